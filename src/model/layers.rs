@@ -1,0 +1,232 @@
+//! Shared building blocks: linear layers with pre-transposed weights, Gemma RMSNorm
+//! (`x * rsqrt(mean(x^2) + eps) * (1 + w)`, f32), adaptive RMSNorm, LayerNorm, RoPE tables
+//! and the sin-cos time embedding (computed in f64 like LeRobot).
+
+use candle_core::Tensor;
+
+use super::weights::Weights;
+use super::Result;
+
+/// `y = x W^T + b`, with `W^T` stored contiguous `[in, out]` so every call is one gemm over
+/// all rows (`x` is flattened to 2-D first).
+#[derive(Clone)]
+pub struct Linear {
+    wt: Tensor,
+    b: Option<Tensor>,
+    out: usize,
+}
+
+impl Linear {
+    /// From a `[out, in]` weight and an optional `[out]` bias.
+    pub fn new(weight: &Tensor, b: Option<Tensor>) -> Result<Self> {
+        let (out, _) = weight.dims2()?;
+        Ok(Linear {
+            wt: weight.t()?.contiguous()?,
+            b,
+            out,
+        })
+    }
+
+    pub fn load(w: &Weights, key: &str, input: usize, out: usize, bias: bool) -> Result<Self> {
+        let weight = w.get(&format!("{key}.weight"), &[out, input])?;
+        let b = if bias {
+            Some(w.get(&format!("{key}.bias"), &[out])?)
+        } else {
+            None
+        };
+        Ok(Linear {
+            wt: weight.t()?.contiguous()?,
+            b,
+            out,
+        })
+    }
+
+    /// Output features.
+    pub fn out_features(&self) -> usize {
+        self.out
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let input = dims[dims.len() - 1];
+        let rows = x.elem_count() / input;
+        let x2 = x.reshape((rows, input))?;
+        let mut y = x2.matmul(&self.wt)?;
+        if let Some(b) = &self.b {
+            y = y.broadcast_add(b)?;
+        }
+        let mut shape = dims.to_vec();
+        *shape.last_mut().expect("rank >= 1") = self.out;
+        Ok(y.reshape(shape)?)
+    }
+}
+
+/// Gemma's RMSNorm with the `(1 + w)` offset folded into the stored scale.
+#[derive(Clone)]
+pub struct GemmaRmsNorm {
+    scale: Tensor,
+    eps: f32,
+}
+
+pub const GEMMA_EPS: f32 = 1e-6;
+
+impl GemmaRmsNorm {
+    pub fn load(w: &Weights, key: &str, dim: usize) -> Result<Self> {
+        let weight = w.get(&format!("{key}.weight"), &[dim])?;
+        Ok(GemmaRmsNorm {
+            scale: (weight + 1.0)?,
+            eps: GEMMA_EPS,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(candle_nn::ops::rms_norm(x, &self.scale, self.eps)?)
+    }
+}
+
+/// PI0.5's adaptive RMSNorm: `dense(cond)` gives scale, shift and gate;
+/// `y = rmsnorm(x) * (1 + scale) + shift`, and the gate multiplies the residual branch.
+#[derive(Clone)]
+pub struct AdaRmsNorm {
+    dense: Linear,
+    ones: Tensor,
+    dim: usize,
+}
+
+/// The per-step modulation of one adaptive norm, computed once per step for all samples.
+pub struct Modulation {
+    /// `1 + scale`, `[dim]`.
+    pub one_plus_scale: Tensor,
+    pub shift: Tensor,
+    pub gate: Tensor,
+}
+
+impl AdaRmsNorm {
+    pub fn load(w: &Weights, key: &str, dim: usize, cond_dim: usize) -> Result<Self> {
+        Ok(AdaRmsNorm {
+            dense: Linear::load(w, &format!("{key}.dense"), cond_dim, 3 * dim, true)?,
+            ones: Tensor::ones(dim, candle_core::DType::F32, &candle_core::Device::Cpu)?,
+            dim,
+        })
+    }
+
+    /// `cond` is `[cond_dim]`.
+    pub fn modulation(&self, cond: &Tensor) -> Result<Modulation> {
+        let m = self.dense.forward(&cond.unsqueeze(0)?)?.squeeze(0)?;
+        Ok(Modulation {
+            one_plus_scale: (m.narrow(0, 0, self.dim)? + 1.0)?,
+            shift: m.narrow(0, self.dim, self.dim)?,
+            gate: m.narrow(0, 2 * self.dim, self.dim)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, m: &Modulation) -> Result<Tensor> {
+        let normed = candle_nn::ops::rms_norm(x, &self.ones, GEMMA_EPS)?;
+        Ok(normed
+            .broadcast_mul(&m.one_plus_scale)?
+            .broadcast_add(&m.shift)?)
+    }
+}
+
+/// LayerNorm with weight and bias (SigLIP).
+#[derive(Clone)]
+pub struct LayerNorm {
+    w: Tensor,
+    b: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub fn load(w: &Weights, key: &str, dim: usize, eps: f32) -> Result<Self> {
+        Ok(LayerNorm {
+            w: w.get(&format!("{key}.weight"), &[dim])?,
+            b: w.get(&format!("{key}.bias"), &[dim])?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(candle_nn::ops::layer_norm(x, &self.w, &self.b, self.eps)?)
+    }
+}
+
+/// RoPE cos/sin tables `[len, head_dim/2]` for positions `start..start+len`, computed in
+/// f32 as HF Gemma does (`inv_freq = 1 / theta^(2i/d)`, `freq = pos * inv_freq`).
+pub fn rope_tables(start: usize, len: usize, head_dim: usize, theta: f32) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    let inv: Vec<f32> = (0..half)
+        .map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32))
+        .collect();
+    let mut cos = Vec::with_capacity(len * half);
+    let mut sin = Vec::with_capacity(len * half);
+    for p in start..start + len {
+        for &f in &inv {
+            let a = p as f32 * f;
+            cos.push(a.cos());
+            sin.push(a.sin());
+        }
+    }
+    let dev = candle_core::Device::Cpu;
+    Ok((
+        Tensor::from_vec(cos, (len, half), &dev)?,
+        Tensor::from_vec(sin, (len, half), &dev)?,
+    ))
+}
+
+pub const ROPE_THETA: f32 = 10_000.0;
+
+/// torch.linspace(0, 1, n) in f64, reproducing its two-sided evaluation.
+fn linspace01(n: usize) -> Vec<f64> {
+    if n == 1 {
+        return vec![0.0];
+    }
+    let step = 1.0 / (n - 1) as f64;
+    let halfway = n / 2;
+    (0..n)
+        .map(|i| {
+            if i < halfway {
+                i as f64 * step
+            } else {
+                1.0 - (n - 1 - i) as f64 * step
+            }
+        })
+        .collect()
+}
+
+/// The sin-cos embedding of a flow time `t` (already rounded to f32, as LeRobot's time
+/// tensor is) with `dim` features, computed in f64 and returned as f32 `[dim]`.
+pub fn sincos_time(t: f32, dim: usize, min_period: f64, max_period: f64) -> Result<Tensor> {
+    let frac = linspace01(dim / 2);
+    let ratio = max_period / min_period;
+    let mut v = vec![0f32; dim];
+    for (i, f) in frac.iter().enumerate() {
+        let period = min_period * ratio.powf(*f);
+        let scaling = 1.0 / period * 2.0 * std::f64::consts::PI;
+        let x = t as f64 * scaling;
+        v[i] = x.sin() as f32;
+        v[dim / 2 + i] = x.cos() as f32;
+    }
+    Ok(Tensor::from_vec(v, dim, &candle_core::Device::Cpu)?)
+}
+
+/// Splits `[rows, heads*hd]` into `[batch, heads, seq, hd]` (contiguous).
+pub fn split_heads(x: &Tensor, batch: usize, seq: usize, heads: usize, hd: usize) -> Result<Tensor> {
+    Ok(x.reshape((batch, seq, heads, hd))?.transpose(1, 2)?.contiguous()?)
+}
+
+/// Merges `[batch, heads, seq, hd]` back into `[batch*seq, heads*hd]`.
+pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, h, s, hd) = x.dims4()?;
+    Ok(x.transpose(1, 2)?.contiguous()?.reshape((b * s, h * hd))?)
+}
+
+/// Softmax over the last dim in f32.
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    Ok(candle_nn::ops::softmax_last_dim(x)?)
+}
+
+/// `gelu_pytorch_tanh`.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    Ok(x.gelu()?)
+}
+

@@ -1,0 +1,463 @@
+//! [`Policy`]: a loaded checkpoint and the four steps of its request path.
+//!
+//! Invariant: the prefix holds only valid tokens. LeRobot pads the prompt and masks the
+//! padding (and absent cameras) out of every attention with a large finite negative, so
+//! those tokens change nothing that is read; we drop them instead of computing them, which
+//! gives the same actions with less work. Positions are then simply `0..P` for the prefix
+//! and `P..` for the suffix, as LeRobot's `cumsum(pad) - 1`.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+use super::config::{keys, ArchConfig, LeRobotConfig, Sidecar};
+use super::gemma::{Gemma, KvCache};
+use super::image;
+use super::layers::{sincos_time, Linear};
+use super::processor::{build_prompt, Normalizers, PromptTokenizer};
+use super::siglip::Siglip;
+use super::weights::Weights;
+use super::{ModelError, PolicyInfo, PolicyKind, RawObservation, Result};
+
+/// big_vision's mask value: finite, never -inf.
+pub const MASK_VALUE: f32 = -2.381_976_3e38;
+
+/// Options for [`Policy::load`].
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// A `tokenizer.json` to use instead of the one in the checkpoint directory.
+    pub tokenizer: Option<PathBuf>,
+}
+
+/// An observation after preprocessing: what `prefill` consumes.
+#[derive(Debug, Clone)]
+pub struct PreparedObservation {
+    /// Per declared camera (config order): CHW `[3, S, S]` in `[-1, 1]`, or `None` if absent.
+    pub images: Vec<Option<Vec<f32>>>,
+    /// Normalized state, real dims.
+    pub state_norm: Vec<f32>,
+    /// Valid prompt token ids (no padding).
+    pub tokens: Vec<u32>,
+}
+
+/// The immutable result of one prefill: the prefix K/V cache of every VLM layer and what
+/// the sampler needs from the observation. Any number of `sample` calls may share one.
+pub struct PrefixContext {
+    cache: KvCache,
+    /// Normalized state padded to `max_state_dim`, `[max_state_dim]`.
+    state: Tensor,
+    /// Each VLM layer's output hidden states `[P, width]` (only when asked for).
+    hidden: Vec<Tensor>,
+}
+
+impl PrefixContext {
+    /// Number of valid prefix tokens (image tokens of present cameras + real text tokens).
+    pub fn prefix_tokens(&self) -> usize {
+        self.cache.len
+    }
+
+    /// Bytes held by this context (K/V cache and features).
+    pub fn byte_size(&self) -> usize {
+        self.cache.byte_size()
+            + self.hidden.iter().map(|h| h.elem_count() * 4).sum::<usize>()
+            + self.state.elem_count() * 4
+    }
+
+    /// The prefix K/V cache.
+    pub fn cache(&self) -> &KvCache {
+        &self.cache
+    }
+
+    /// Each VLM layer's output hidden states over the prefix (empty unless prefilled with
+    /// `keep_hidden`).
+    pub fn hidden(&self) -> &[Tensor] {
+        &self.hidden
+    }
+}
+
+enum Head {
+    Pi0 {
+        state_proj: Linear,
+        mlp_in: Linear,
+        mlp_out: Linear,
+    },
+    Pi05 {
+        time_in: Linear,
+        time_out: Linear,
+    },
+}
+
+/// A loaded PI0 / PI0.5 policy.
+pub struct Policy {
+    info: PolicyInfo,
+    arch: ArchConfig,
+    siglip: Siglip,
+    vlm: Gemma,
+    expert: Gemma,
+    embed: Tensor,
+    embed_scale: f64,
+    action_in: Linear,
+    action_out: Linear,
+    head: Head,
+    norms: Normalizers,
+    tokenizer: Option<PromptTokenizer>,
+}
+
+fn block_mask(ar: &[bool]) -> Result<Tensor> {
+    // big_vision: token i may attend j iff cumsum(ar)[j] <= cumsum(ar)[i].
+    let cum: Vec<u32> = ar
+        .iter()
+        .scan(0u32, |c, &a| {
+            *c += a as u32;
+            Some(*c)
+        })
+        .collect();
+    let n = ar.len();
+    let mut m = vec![0f32; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            if cum[j] > cum[i] {
+                m[i * n + j] = MASK_VALUE;
+            }
+        }
+    }
+    Ok(Tensor::from_vec(m, (n, n), &Device::Cpu)?)
+}
+
+impl Policy {
+    /// Loads a LeRobot checkpoint directory.
+    pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Self> {
+        let cfg = LeRobotConfig::load(dir)?;
+        let sidecar = Sidecar::load(dir)?;
+        let weights = Weights::load(&dir.join("model.safetensors"))?;
+        Self::from_parts(dir, &cfg, sidecar.as_ref(), &weights, opts)
+    }
+
+    /// Builds a policy from an already read config and weights (the loader's seam, also
+    /// used by tests that rewrite a checkpoint's tensors).
+    pub fn from_parts(
+        dir: &Path,
+        cfg: &LeRobotConfig,
+        sidecar: Option<&Sidecar>,
+        w: &Weights,
+        opts: &LoadOptions,
+    ) -> Result<Self> {
+        let arch = ArchConfig::infer(cfg, sidecar, w, dir)?;
+        let kind = arch.kind;
+        let state_dim = cfg.state_dim(dir)?;
+        let action_dim = cfg.action_dim(dir)?;
+        if state_dim > arch.max_state_dim || action_dim > arch.max_action_dim {
+            return Err(ModelError::Checkpoint {
+                path: dir.join("config.json"),
+                msg: format!(
+                    "state dim {state_dim} / action dim {action_dim} exceed max_state_dim {} / max_action_dim {}",
+                    arch.max_state_dim, arch.max_action_dim
+                ),
+            });
+        }
+        let cameras: Vec<String> = cfg
+            .camera_keys()
+            .iter()
+            .map(|k| k.strip_prefix("observation.images.").unwrap_or(k).to_string())
+            .collect();
+        if cameras.is_empty() {
+            return Err(ModelError::Checkpoint {
+                path: dir.join("config.json"),
+                msg: "no VISUAL input features (observation.images.*)".into(),
+            });
+        }
+        let image_size = cfg
+            .image_resolution
+            .as_ref()
+            .and_then(|r| r.first().copied())
+            .unwrap_or(arch.vision.image_size);
+        if image_size != arch.vision.image_size {
+            return Err(ModelError::Checkpoint {
+                path: dir.join("config.json"),
+                msg: format!(
+                    "image_resolution {image_size} does not match the SigLIP position grid ({} px)",
+                    arch.vision.image_size
+                ),
+            });
+        }
+        let (vw, ew) = (arch.vlm.width, arch.expert.width);
+        let siglip = Siglip::load(w, &arch.vision, vw)?;
+        let vlm = Gemma::load(w, keys::VLM, &arch.vlm, false)?;
+        let expert = Gemma::load(w, keys::EXPERT, &arch.expert, kind == PolicyKind::Pi05)?;
+        let embed = w.get(&format!("{}.embed_tokens.weight", keys::VLM), &[arch.vocab_size, vw])?;
+        let (pa, ps) = (arch.max_action_dim, arch.max_state_dim);
+        let action_in = Linear::load(w, "action_in_proj", pa, ew, true)?;
+        let action_out = Linear::load(w, "action_out_proj", ew, pa, true)?;
+        let head = match kind {
+            PolicyKind::Pi0 => Head::Pi0 {
+                state_proj: Linear::load(w, "state_proj", ps, ew, true)?,
+                mlp_in: Linear::load(w, "action_time_mlp_in", 2 * ew, ew, true)?,
+                mlp_out: Linear::load(w, "action_time_mlp_out", ew, ew, true)?,
+            },
+            PolicyKind::Pi05 => Head::Pi05 {
+                time_in: Linear::load(w, "time_mlp_in", ew, ew, true)?,
+                time_out: Linear::load(w, "time_mlp_out", ew, ew, true)?,
+            },
+        };
+        let norms = Normalizers::load(dir, state_dim, action_dim)?;
+        let max_len = cfg.tokenizer_max_length.unwrap_or(match kind {
+            PolicyKind::Pi0 => 48,
+            PolicyKind::Pi05 => 200,
+        });
+        let tok_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
+        let tokenizer = if tok_path.exists() {
+            Some(PromptTokenizer::load(&tok_path, max_len)?)
+        } else if opts.tokenizer.is_some() {
+            return Err(ModelError::Io {
+                path: tok_path,
+                source: std::io::Error::new(std::io::ErrorKind::NotFound, "tokenizer not found"),
+            });
+        } else {
+            None
+        };
+        let info = PolicyInfo {
+            kind,
+            cameras,
+            state_dim,
+            action_dim,
+            horizon: arch.horizon,
+            max_state_dim: ps,
+            max_action_dim: pa,
+            default_steps: cfg.num_inference_steps,
+            image_size,
+            vocab_size: arch.vocab_size,
+            tokenizer_max_length: max_len,
+        };
+        Ok(Policy {
+            info,
+            embed_scale: (vw as f64).sqrt(),
+            arch,
+            siglip,
+            vlm,
+            expert,
+            embed,
+            action_in,
+            action_out,
+            head,
+            norms,
+            tokenizer,
+        })
+    }
+
+    pub fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    /// The inferred architecture.
+    pub fn arch(&self) -> &ArchConfig {
+        &self.arch
+    }
+
+    /// Whether a tokenizer is loaded (otherwise clients must send token ids).
+    pub fn has_tokenizer(&self) -> bool {
+        self.tokenizer.is_some()
+    }
+
+    /// Decodes and resizes images, normalizes the state and tokenizes the prompt.
+    pub fn preprocess(&self, obs: &RawObservation) -> Result<PreparedObservation> {
+        let info = &self.info;
+        if obs.state.len() != info.state_dim {
+            return Err(ModelError::invalid(
+                "observation.state",
+                format!("expected {} values, got {}", info.state_dim, obs.state.len()),
+            ));
+        }
+        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::invalid(
+                format!("observation.state[{i}]"),
+                "must be finite",
+            ));
+        }
+        let mut images: Vec<Option<Vec<f32>>> = vec![None; info.cameras.len()];
+        for (i, img) in obs.images.iter().enumerate() {
+            let field = format!("observation.images[{i}]");
+            let slot = info
+                .cameras
+                .iter()
+                .position(|c| *c == img.camera)
+                .ok_or_else(|| {
+                    ModelError::invalid(
+                        format!("{field}.camera"),
+                        format!("unknown camera `{}`; the model's cameras are {:?}", img.camera, info.cameras),
+                    )
+                })?;
+            if images[slot].is_some() {
+                return Err(ModelError::invalid(
+                    format!("{field}.camera"),
+                    format!("camera `{}` appears more than once", img.camera),
+                ));
+            }
+            let decoded = image::decode(&img.pixels, &field)?;
+            let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
+            images[slot] = Some(image::to_chw_signed(&resized));
+        }
+        if images.iter().all(Option::is_none) {
+            return Err(ModelError::invalid(
+                "observation.images",
+                "at least one camera image is required",
+            ));
+        }
+        let state_norm = self.norms.state.normalize(&obs.state);
+        let tokens = if !obs.token_ids.is_empty() {
+            if let Some(i) = obs.token_ids.iter().position(|&t| t as usize >= info.vocab_size) {
+                return Err(ModelError::invalid(
+                    format!("observation.token_ids[{i}]"),
+                    format!("must be below the vocabulary size {}", info.vocab_size),
+                ));
+            }
+            let mut t = obs.token_ids.clone();
+            t.truncate(info.tokenizer_max_length);
+            t
+        } else {
+            let tok = self.tokenizer.as_ref().ok_or_else(|| {
+                ModelError::invalid(
+                    "observation.instruction",
+                    "this server has no tokenizer (start it with --tokenizer FILE); send token_ids instead",
+                )
+            })?;
+            let prompt = build_prompt(info.kind, &obs.instruction, &state_norm);
+            let ids = tok.encode(&prompt)?;
+            if let Some(i) = ids.iter().position(|&t| t as usize >= info.vocab_size) {
+                return Err(ModelError::Tokenizer(format!(
+                    "token {i} of the prompt has id {} >= the model's vocabulary {}",
+                    ids[i], info.vocab_size
+                )));
+            }
+            ids
+        };
+        Ok(PreparedObservation {
+            images,
+            state_norm,
+            tokens,
+        })
+    }
+
+    /// The prefix embeddings `[P, width]`: image tokens of each present camera in config
+    /// order, then the language embeddings scaled by sqrt(width).
+    pub fn embed_prefix(&self, obs: &PreparedObservation) -> Result<Tensor> {
+        let present: Vec<&[f32]> = obs.images.iter().flatten().map(|v| v.as_slice()).collect();
+        let w = self.arch.vlm.width;
+        let img = self.siglip.forward(&present)?;
+        let img = img.reshape((present.len() * self.arch.vision.num_patches, w))?;
+        if obs.tokens.is_empty() {
+            return Ok(img);
+        }
+        let ids = Tensor::new(obs.tokens.as_slice(), &Device::Cpu)?;
+        let lang = (self.embed.index_select(&ids, 0)? * self.embed_scale)?;
+        Ok(Tensor::cat(&[&img, &lang], 0)?)
+    }
+
+    /// Runs SigLIP and the VLM once over the prefix.
+    pub fn prefill(&self, obs: &PreparedObservation) -> Result<PrefixContext> {
+        self.prefill_with(obs, false)
+    }
+
+    /// Like [`Policy::prefill`]; with `keep_hidden` the context also keeps each VLM
+    /// layer's hidden states (the critic's raw features). The K/V cache is the same.
+    pub fn prefill_with(&self, obs: &PreparedObservation, keep_hidden: bool) -> Result<PrefixContext> {
+        let x = self.embed_prefix(obs)?;
+        let (cache, hidden) = self.vlm.prefill(&x, keep_hidden)?;
+        let mut state = obs.state_norm.clone();
+        state.resize(self.info.max_state_dim, 0.0);
+        Ok(PrefixContext {
+            cache,
+            state: Tensor::from_vec(state, self.info.max_state_dim, &Device::Cpu)?,
+            hidden,
+        })
+    }
+
+    /// The velocity `v(x, t)` `[n, H, max_action_dim]` for `x` of the same shape.
+    pub fn velocity(&self, ctx: &PrefixContext, x: &Tensor, t: f32) -> Result<Tensor> {
+        let (n, h, _) = x.dims3()?;
+        let ew = self.arch.expert.width;
+        let temb = sincos_time(t, ew, self.arch.min_period, self.arch.max_period)?;
+        let actions = self.action_in.forward(x)?;
+        let p = ctx.cache.len;
+        let out = match &self.head {
+            Head::Pi0 {
+                state_proj,
+                mlp_in,
+                mlp_out,
+            } => {
+                let state = state_proj.forward(&ctx.state.unsqueeze(0)?)?;
+                let temb = temb.reshape((1, 1, ew))?.broadcast_as((n, h, ew))?;
+                let at = Tensor::cat(&[&actions, &temb], 2)?;
+                let at = mlp_out.forward(&candle_nn::ops::silu(&mlp_in.forward(&at)?)?)?;
+                let state = state.reshape((1, 1, ew))?.broadcast_as((n, 1, ew))?;
+                let suffix = Tensor::cat(&[&state, &at], 1)?;
+                let mut ar = vec![false; h + 1];
+                ar[0] = true;
+                ar[1] = true;
+                let bias = block_mask(&ar)?;
+                let y = self.expert.forward_suffix(&suffix, &ctx.cache, p, Some(&bias), None)?;
+                y.narrow(1, 1, h)?
+            }
+            Head::Pi05 { time_in, time_out } => {
+                let cond = candle_nn::ops::silu(&time_in.forward(&temb.unsqueeze(0)?)?)?;
+                let cond = candle_nn::ops::silu(&time_out.forward(&cond)?)?.squeeze(0)?;
+                let m = self.expert.modulation(&cond)?;
+                // ar = [1, 0, 0, ...]: the 50 action tokens attend to each other freely.
+                self.expert.forward_suffix(&actions, &ctx.cache, p, None, Some(&m))?
+            }
+        };
+        self.action_out.forward(&out.contiguous()?)
+    }
+
+    /// Draws `n` action chunks from one context with the given initial noise
+    /// (`[n, horizon, max_action_dim]`, row-major) and `steps` Euler steps.
+    /// Returns normalized, padded actions `[n, horizon, max_action_dim]`.
+    pub fn sample(&self, ctx: &PrefixContext, noise: &[f32], n: usize, steps: usize) -> Result<Vec<f32>> {
+        let (h, d) = (self.info.horizon, self.info.max_action_dim);
+        if noise.len() != n * h * d || n == 0 {
+            return Err(ModelError::invalid(
+                "noise",
+                format!("expected {n} x {h} x {d} values, got {}", noise.len()),
+            ));
+        }
+        if steps == 0 {
+            return Err(ModelError::invalid("num_steps", "must be at least 1"));
+        }
+        let mut x = Tensor::from_slice(noise, (n, h, d), &Device::Cpu)?;
+        // LeRobot: dt = -1/steps; t = 1 + k*dt (a Python float, then an f32 tensor).
+        let dt = -1.0f64 / steps as f64;
+        let dt32 = dt as f32 as f64;
+        for k in 0..steps {
+            let t = (1.0 + k as f64 * dt) as f32;
+            let v = self.velocity(ctx, &x, t)?;
+            x = (x + (v * dt32)?)?;
+        }
+        Ok(x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// Slices padded normalized actions `[n, H, max_action_dim]` to the real action dims:
+    /// `[n, H, action_dim]`, still normalized (the space DTW and the critic work in).
+    pub fn slice_actions(&self, padded: &[f32], n: usize) -> Vec<f32> {
+        let h = self.info.horizon;
+        let (pd, ad) = (self.info.max_action_dim, self.info.action_dim);
+        let mut out = Vec::with_capacity(n * h * ad);
+        for row in padded.chunks_exact(pd).take(n * h) {
+            out.extend_from_slice(&row[..ad]);
+        }
+        out
+    }
+
+    /// Unnormalizes sliced actions `[n, H, action_dim]` into the robot's units.
+    pub fn unnormalize_actions(&self, sliced: &[f32]) -> Vec<f32> {
+        self.norms.action.unnormalize(sliced)
+    }
+
+    /// Normalizes real-unit actions `[.., action_dim]` (used by Compare and curation).
+    pub fn normalize_actions(&self, real: &[f32]) -> Vec<f32> {
+        self.norms.action.normalize(real)
+    }
+
+    /// Normalizes a raw state (real dims).
+    pub fn normalize_state(&self, raw: &[f32]) -> Vec<f32> {
+        self.norms.state.normalize(raw)
+    }
+}

@@ -1,0 +1,115 @@
+//! SigLIP vision tower + PaliGemma's multi-modal projector: images `[C, 3, S, S]` in
+//! `[-1, 1]` -> `[C, num_patches, vlm_width]` image tokens (not scaled).
+
+use candle_core::{Device, Tensor};
+
+use super::config::{keys, VisionDims};
+use super::layers::{gelu_tanh, merge_heads, softmax, split_heads, LayerNorm, Linear};
+use super::weights::Weights;
+use super::Result;
+
+const LN_EPS: f32 = 1e-6;
+
+struct Block {
+    ln1: LayerNorm,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+/// The vision tower and projector.
+pub struct Siglip {
+    dims: VisionDims,
+    patch: Linear,
+    pos: Tensor,
+    blocks: Vec<Block>,
+    post_ln: LayerNorm,
+    projector: Linear,
+}
+
+impl Siglip {
+    pub fn load(w: &Weights, dims: &VisionDims, vlm_width: usize) -> Result<Self> {
+        let p = keys::VISION;
+        let d = dims.width;
+        let pk = format!("{p}.embeddings.patch_embedding");
+        let conv = w.get(&format!("{pk}.weight"), &[d, 3, dims.patch, dims.patch])?;
+        let bias = w.get(&format!("{pk}.bias"), &[d])?;
+        let patch = Linear::new(&conv.reshape((d, 3 * dims.patch * dims.patch))?, Some(bias))?;
+        let pos = w.get(&format!("{p}.embeddings.position_embedding.weight"), &[dims.num_patches, d])?;
+        let mut blocks = Vec::with_capacity(dims.depth);
+        for i in 0..dims.depth {
+            let b = format!("{p}.encoder.layers.{i}");
+            blocks.push(Block {
+                ln1: LayerNorm::load(w, &format!("{b}.layer_norm1"), d, LN_EPS)?,
+                q: Linear::load(w, &format!("{b}.self_attn.q_proj"), d, d, true)?,
+                k: Linear::load(w, &format!("{b}.self_attn.k_proj"), d, d, true)?,
+                v: Linear::load(w, &format!("{b}.self_attn.v_proj"), d, d, true)?,
+                o: Linear::load(w, &format!("{b}.self_attn.out_proj"), d, d, true)?,
+                ln2: LayerNorm::load(w, &format!("{b}.layer_norm2"), d, LN_EPS)?,
+                fc1: Linear::load(w, &format!("{b}.mlp.fc1"), d, dims.mlp, true)?,
+                fc2: Linear::load(w, &format!("{b}.mlp.fc2"), dims.mlp, d, true)?,
+            });
+        }
+        Ok(Siglip {
+            dims: dims.clone(),
+            patch,
+            pos,
+            blocks,
+            post_ln: LayerNorm::load(w, &format!("{p}.post_layernorm"), d, LN_EPS)?,
+            projector: Linear::load(w, keys::PROJECTOR, d, vlm_width, true)?,
+        })
+    }
+
+    /// Cuts `[3, S, S]` images into patch rows `[C * num_patches, 3 * p * p]` in the order
+    /// of the conv weight (channel, row, column), so the patch conv is one matmul.
+    fn patchify(&self, images: &[&[f32]]) -> Result<Tensor> {
+        let (s, p) = (self.dims.image_size, self.dims.patch);
+        let g = s / p;
+        let row = 3 * p * p;
+        let mut out = vec![0f32; images.len() * g * g * row];
+        for (ci, img) in images.iter().enumerate() {
+            for py in 0..g {
+                for px in 0..g {
+                    let base = ((ci * g + py) * g + px) * row;
+                    for c in 0..3 {
+                        for ky in 0..p {
+                            let src = c * s * s + (py * p + ky) * s + px * p;
+                            let dst = base + (c * p + ky) * p;
+                            out[dst..dst + p].copy_from_slice(&img[src..src + p]);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(Tensor::from_vec(out, (images.len() * g * g, row), &Device::Cpu)?)
+    }
+
+    /// Image tokens `[C, num_patches, vlm_width]` for `C` images (each `3*S*S`, CHW, [-1,1]).
+    pub fn forward(&self, images: &[&[f32]]) -> Result<Tensor> {
+        let c = images.len();
+        let (t, d, h) = (self.dims.num_patches, self.dims.width, self.dims.heads);
+        let hd = d / h;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let x = self.patch.forward(&self.patchify(images)?)?.reshape((c, t, d))?;
+        let mut x = x.broadcast_add(&self.pos)?;
+        for b in &self.blocks {
+            let y = b.ln1.forward(&x)?;
+            let q = split_heads(&b.q.forward(&y)?, c, t, h, hd)?;
+            let k = split_heads(&b.k.forward(&y)?, c, t, h, hd)?;
+            let v = split_heads(&b.v.forward(&y)?, c, t, h, hd)?;
+            let att = (q.matmul(&k.t()?)? * scale)?;
+            let att = softmax(&att)?.matmul(&v)?;
+            let o = b.o.forward(&merge_heads(&att)?)?.reshape((c, t, d))?;
+            x = (x + o)?;
+            let y = b.ln2.forward(&x)?;
+            let y = b.fc2.forward(&gelu_tanh(&b.fc1.forward(&y)?)?)?;
+            x = (x + y)?;
+        }
+        let x = self.post_ln.forward(&x)?;
+        self.projector.forward(&x)
+    }
+}

@@ -1,0 +1,122 @@
+//! Checkpoint tensors: reads `model.safetensors` once, applies LeRobot's key fallbacks and
+//! hands out f32 tensors by key with the expected shape checked.
+//!
+//! Fallbacks (SPEC section 2): keys may lack the `model.` prefix; a missing
+//! `language_model.embed_tokens` is taken from `paligemma.lm_head.weight`; both `lm_head`s
+//! are otherwise skipped; F32, BF16 and F16 storage all become f32 (CPU computes in f32).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+use super::{ModelError, Result};
+
+const EMBED_KEY: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const LM_HEAD_KEY: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+
+/// The tensors of one checkpoint, keyed without the `model.` prefix.
+pub struct Weights {
+    map: HashMap<String, Tensor>,
+    path: PathBuf,
+}
+
+impl Weights {
+    /// Reads a safetensors file and normalizes its keys and dtypes.
+    pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let raw = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
+            ModelError::Checkpoint {
+                path: path.to_path_buf(),
+                msg: format!("not a readable safetensors file: {e}"),
+            }
+        })?;
+        Self::from_tensors(raw, path)
+    }
+
+    /// Builds from already loaded tensors (keys with or without the `model.` prefix).
+    pub fn from_tensors(raw: HashMap<String, Tensor>, path: &Path) -> Result<Self> {
+        let mut map = HashMap::with_capacity(raw.len());
+        let mut lm_head = None;
+        for (key, t) in raw {
+            let key = key.strip_prefix("model.").map(str::to_string).unwrap_or(key);
+            let t = match t.dtype() {
+                DType::F32 => t,
+                DType::BF16 | DType::F16 | DType::F64 => t.to_dtype(DType::F32)?,
+                other => {
+                    return Err(ModelError::Checkpoint {
+                        path: path.to_path_buf(),
+                        msg: format!("tensor `{key}` has dtype {other:?}; expected F32 or BF16"),
+                    })
+                }
+            };
+            if key == LM_HEAD_KEY {
+                lm_head = Some(t);
+            } else if !key.ends_with("lm_head.weight") {
+                map.insert(key, t);
+            }
+        }
+        if !map.contains_key(EMBED_KEY) {
+            if let Some(t) = lm_head {
+                map.insert(EMBED_KEY.to_string(), t);
+            }
+        }
+        Ok(Weights {
+            map,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The file these weights came from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether a key exists.
+    pub fn contains(&self, key: &str) -> bool {
+        self.map.contains_key(key)
+    }
+
+    /// The shape of a tensor, or an error naming the key.
+    pub fn shape(&self, key: &str) -> Result<Vec<usize>> {
+        self.map
+            .get(key)
+            .map(|t| t.dims().to_vec())
+            .ok_or_else(|| ModelError::MissingTensor {
+                key: key.to_string(),
+                expected: vec![],
+            })
+    }
+
+    /// A tensor with exactly `shape`, or an error naming the key and the expected shape.
+    pub fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        let t = self.map.get(key).ok_or_else(|| ModelError::MissingTensor {
+            key: key.to_string(),
+            expected: shape.to_vec(),
+        })?;
+        if t.dims() != shape {
+            return Err(ModelError::TensorShape {
+                key: key.to_string(),
+                expected: shape.to_vec(),
+                got: t.dims().to_vec(),
+            });
+        }
+        Ok(t.clone())
+    }
+
+    /// Counts `prefix.{i}.` layers present (0, 1, 2, ... without gaps).
+    pub fn count_layers(&self, prefix: &str) -> usize {
+        let mut n = 0;
+        while self
+            .map
+            .keys()
+            .any(|k| k.starts_with(&format!("{prefix}.{n}.")))
+        {
+            n += 1;
+        }
+        n
+    }
+}

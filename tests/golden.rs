@@ -1,0 +1,83 @@
+//! Golden parity with LeRobot 0.6.1 on the tiny PI0 / PI0.5 fixtures (made by the real
+//! library): preprocessing, prefix embeddings, the velocity at t=1, the full sampler, the
+//! unnormalized actions and the shared-prefix N-sample case.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use common::{fixture_dir, max_abs_diff, Golden};
+use vla_attc::model::{LoadOptions, Policy};
+
+const TOL: f32 = 1e-4;
+
+fn check(kind: &str) {
+    let policy = Policy::load(&fixture_dir(kind), &LoadOptions::default()).unwrap();
+    let g = Golden::load(kind);
+    let info = policy.info().clone();
+    let (h, pd) = (info.horizon, info.max_action_dim);
+    for b in 0..2 {
+        let obs = policy.preprocess(&g.observation(b)).unwrap();
+        let e = max_abs_diff(&obs.state_norm, &g.row_f32("pre.state_norm", b));
+        assert!(e < 1e-6, "{kind} row {b}: state_norm off by {e}");
+
+        let mask = g.row_i64("pre.lang_mask", b);
+        let want: Vec<u32> = g
+            .row_i64("pre.lang_tokens", b)
+            .iter()
+            .zip(&mask)
+            .filter(|(_, m)| **m == 1)
+            .map(|(t, _)| *t as u32)
+            .collect();
+        assert_eq!(obs.tokens, want, "{kind} row {b}: tokens");
+
+        let emb = policy.embed_prefix(&obs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let pad = g.row_i64("mid.prefix_pad_masks", b);
+        let gold = g.row_f32("mid.prefix_embs", b);
+        let w = gold.len() / pad.len();
+        let valid: Vec<f32> = pad
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| **m == 1)
+            .flat_map(|(i, _)| gold[i * w..(i + 1) * w].to_vec())
+            .collect();
+        let e = max_abs_diff(&emb, &valid);
+        assert!(e < 1e-5, "{kind} row {b}: prefix embeddings off by {e}");
+
+        let ctx = policy.prefill(&obs).unwrap();
+        let noise = g.row_f32("in.noise", b);
+        let x = Tensor::from_slice(&noise, (1, h, pd), &Device::Cpu).unwrap();
+        let v = policy.velocity(&ctx, &x, 1.0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let e = max_abs_diff(&v, &g.row_f32("mid.v_t_at_t1", b));
+        assert!(e < TOL, "{kind} row {b}: v(t=1) off by {e}");
+
+        let padded = policy.sample(&ctx, &noise, 1, info.default_steps).unwrap();
+        let e = max_abs_diff(&padded, &g.row_f32("out.actions_padded_norm", b));
+        assert!(e < TOL, "{kind} row {b}: padded actions off by {e}");
+        let sliced = policy.slice_actions(&padded, 1);
+        let e = max_abs_diff(&sliced, &g.row_f32("out.actions_norm", b));
+        assert!(e < TOL, "{kind} row {b}: normalized actions off by {e}");
+        let real = policy.unnormalize_actions(&sliced);
+        let e = max_abs_diff(&real, &g.row_f32("out.actions", b));
+        assert!(e < TOL, "{kind} row {b}: actions off by {e}");
+        eprintln!("{kind} row {b}: actions max abs err {e:.2e}");
+    }
+
+    // Shared prefill: row 0's observation, 4 noises, one prefill, one batched sample call.
+    let obs = policy.preprocess(&g.observation(0)).unwrap();
+    let ctx = policy.prefill(&obs).unwrap();
+    let noise = g.get("ttc.noise").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let out = policy.sample(&ctx, &noise, 4, info.default_steps).unwrap();
+    let want = g.get("ttc.actions_norm").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let e = max_abs_diff(&policy.slice_actions(&out, 4), &want);
+    assert!(e < TOL, "{kind}: shared-prefill ttc actions off by {e}");
+}
+
+#[test]
+fn pi0_matches_lerobot() {
+    check("tiny_pi0");
+}
+
+#[test]
+fn pi05_matches_lerobot() {
+    check("tiny_pi05");
+}
