@@ -1,0 +1,188 @@
+//! Loader fallbacks and load errors, on the LeRobot PI0 fixture with its tensors rewritten
+//! in the test.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use common::{fixture_dir, max_abs_diff, Golden};
+use vla_attc::model::config::{LeRobotConfig, Sidecar};
+use vla_attc::model::weights::Weights;
+use vla_attc::model::{LoadOptions, ModelError, Policy};
+
+const EMBED: &str = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const LM_HEAD: &str = "model.paligemma_with_expert.paligemma.lm_head.weight";
+
+fn raw() -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(fixture_dir("tiny_pi0").join("model.safetensors"), &Device::Cpu).unwrap()
+}
+
+fn build(raw: HashMap<String, Tensor>) -> Result<Policy, ModelError> {
+    let dir = fixture_dir("tiny_pi0");
+    let cfg = LeRobotConfig::load(&dir).unwrap();
+    let side = Sidecar::load(&dir).unwrap();
+    let w = Weights::from_tensors(raw, Path::new("rewritten.safetensors"))?;
+    Policy::from_parts(&dir, &cfg, side.as_ref(), &w, &LoadOptions::default())
+}
+
+/// Row 0's final unnormalized actions.
+fn actions(p: &Policy) -> Vec<f32> {
+    let g = Golden::load("tiny_pi0");
+    let obs = p.preprocess(&g.observation(0)).unwrap();
+    let ctx = p.prefill(&obs).unwrap();
+    let out = p.sample(&ctx, &g.row_f32("in.noise", 0), 1, 10).unwrap();
+    p.unnormalize_actions(&p.slice_actions(&out, 1))
+}
+
+fn golden_actions() -> Vec<f32> {
+    Golden::load("tiny_pi0").row_f32("out.actions", 0)
+}
+
+#[test]
+fn keys_without_the_model_prefix_load_the_same() {
+    let stripped = raw()
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix("model.").unwrap().to_string(), v))
+        .collect();
+    let a = actions(&build(stripped).unwrap());
+    assert!(max_abs_diff(&a, &golden_actions()) < 1e-4);
+}
+
+#[test]
+fn missing_embed_tokens_falls_back_to_the_lm_head() {
+    let mut t = raw();
+    let embed = t.remove(EMBED).unwrap();
+    // The fixture's lm_head is an untied random tensor; put the real embedding there so the
+    // golden actions are reachable only through the fallback.
+    t.insert(LM_HEAD.to_string(), embed);
+    let a = actions(&build(t).unwrap());
+    assert!(max_abs_diff(&a, &golden_actions()) < 1e-4);
+
+    let mut t = raw();
+    t.remove(EMBED);
+    let b = actions(&build(t).unwrap());
+    assert!(max_abs_diff(&b, &golden_actions()) > 1e-3, "the untied lm_head must change the result");
+}
+
+#[test]
+fn bf16_tensors_load_and_compute_in_f32() {
+    let bf16: HashMap<String, Tensor> = raw()
+        .into_iter()
+        .map(|(k, v)| (k, v.to_dtype(DType::BF16).unwrap()))
+        .collect();
+    let rounded: HashMap<String, Tensor> = bf16
+        .iter()
+        .map(|(k, v)| (k.clone(), v.to_dtype(DType::F32).unwrap()))
+        .collect();
+    let a = actions(&build(bf16).unwrap());
+    let b = actions(&build(rounded).unwrap());
+    assert_eq!(a, b, "BF16 storage must compute exactly as its f32 widening");
+    // bf16 rounding moves the tiny model's actions, but not far.
+    assert!(max_abs_diff(&a, &golden_actions()) < 0.5);
+}
+
+#[test]
+fn a_missing_tensor_names_the_key_and_shape() {
+    let mut t = raw();
+    let key = "model.paligemma_with_expert.gemma_expert.model.layers.2.mlp.up_proj.weight";
+    t.remove(key);
+    match build(t) {
+        Err(ModelError::MissingTensor { key: k, expected }) => {
+            assert_eq!(k, key.strip_prefix("model.").unwrap());
+            assert_eq!(expected, vec![128, 64]);
+        }
+        other => panic!("expected MissingTensor, got {:?}", other.err()),
+    }
+}
+
+#[test]
+fn a_misshaped_tensor_names_the_key_and_both_shapes() {
+    let mut t = raw();
+    let key = "model.action_out_proj.weight";
+    t.insert(key.to_string(), Tensor::zeros((31, 64), DType::F32, &Device::Cpu).unwrap());
+    let err = build(t).err().expect("must fail");
+    let msg = err.to_string();
+    assert!(matches!(err, ModelError::TensorShape { .. }), "{msg}");
+    assert!(msg.contains("action_out_proj.weight") && msg.contains("[32, 64]") && msg.contains("[31, 64]"), "{msg}");
+}
+
+#[test]
+fn an_integer_tensor_is_rejected_with_its_key() {
+    let mut t = raw();
+    t.insert(
+        "model.state_proj.bias".to_string(),
+        Tensor::zeros(64, DType::U32, &Device::Cpu).unwrap(),
+    );
+    let msg = build(t).err().expect("must fail").to_string();
+    assert!(msg.contains("state_proj.bias") && msg.contains("U32"), "{msg}");
+}
+
+fn copy_fixture() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(fixture_dir("tiny_pi0")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.path().join(e.file_name())).unwrap();
+    }
+    dir
+}
+
+#[test]
+fn file_level_errors_name_the_file() {
+    let cases: &[(&str, &str)] = &[
+        ("config.json", "config.json"),
+        ("model.safetensors", "model.safetensors"),
+        ("policy_preprocessor.json", "policy_preprocessor.json"),
+        (
+            "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
+            "unnormalizer_processor.safetensors",
+        ),
+    ];
+    for (remove, needle) in cases {
+        let dir = copy_fixture();
+        std::fs::remove_file(dir.path().join(remove)).unwrap();
+        let msg = match Policy::load(dir.path(), &LoadOptions::default()) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("loading without {remove} must fail"),
+        };
+        assert!(msg.contains(needle), "removing {remove}: {msg}");
+    }
+    // A truncated weights file and an unsupported policy type.
+    let dir = copy_fixture();
+    std::fs::write(dir.path().join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    assert!(msg.contains("model.safetensors"), "{msg}");
+    let dir = copy_fixture();
+    let cfg = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
+    std::fs::write(dir.path().join("config.json"), cfg.replace("\"pi0\"", "\"act\"")).unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    assert!(msg.contains("\"act\"") && msg.contains("pi05"), "{msg}");
+    // A wrong head count in the sidecar is caught against the shapes.
+    let dir = copy_fixture();
+    std::fs::write(dir.path().join("vla_attc.json"), r#"{"vlm": {"num_heads": 3}}"#).unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    assert!(msg.contains("3 heads"), "{msg}");
+}
+
+#[test]
+fn an_explicit_tokenizer_file_is_used_and_a_missing_one_is_an_error() {
+    let dir = copy_fixture();
+    let tok = dir.path().join("tokenizer.json");
+    let moved = dir.path().join("my_tokenizer.json");
+    std::fs::rename(&tok, &moved).unwrap();
+    let p = Policy::load(dir.path(), &LoadOptions::default()).unwrap();
+    assert!(!p.has_tokenizer());
+    let g = Golden::load("tiny_pi0");
+    let err = p.preprocess(&g.observation(0)).err().unwrap().to_string();
+    assert!(err.contains("token_ids"), "{err}");
+    let opts = LoadOptions {
+        tokenizer: Some(moved),
+    };
+    let p = Policy::load(dir.path(), &opts).unwrap();
+    assert!(max_abs_diff(&actions(&p), &golden_actions()) < 1e-4);
+    let opts = LoadOptions {
+        tokenizer: Some(dir.path().join("nope.json")),
+    };
+    assert!(Policy::load(dir.path(), &opts).err().unwrap().to_string().contains("nope.json"));
+}
