@@ -81,3 +81,17 @@ fn pi0_matches_lerobot() {
 fn pi05_matches_lerobot() {
     check("tiny_pi05");
 }
+
+// A camera declared in config.json but absent from the observation: LeRobot feeds an all -1
+// image whose tokens are masked; we skip computing it. The goldens were made by LeRobot with
+// the masked camera, so matching them shows the result does not depend on whether a fully
+// masked camera's tokens are computed.
+#[test]
+fn pi0_with_a_missing_camera_matches_lerobot() {
+    check("tiny_pi0_missing_cam");
+}
+
+#[test]
+fn pi05_with_a_missing_camera_matches_lerobot() {
+    check("tiny_pi05_missing_cam");
+}
