@@ -150,6 +150,12 @@ fn taps(in_size: usize, out_size: usize) -> Vec<Tap> {
 
 /// `scale * (dst + 0.5) - 0.5` in f32, clamped at 0 (torch's
 /// `area_pixel_compute_source_index` for linear modes, `align_corners=False`).
+///
+/// A separate multiply and subtract, not a fused multiply-add: that is what torch's generic
+/// CPU kernel does (the one it runs with more than one intra-op thread and output
+/// height + width > 128, always the case for 224x224). Its single-thread channels-last kernel
+/// fuses this expression instead, which moves a weight by one ulp of the source index where
+/// `scale * (dst + 0.5)` crosses a power of two (differences of a few 1e-6 at most).
 #[inline]
 fn source_index(scale: f32, dst: usize) -> f32 {
     let src = scale * (dst as f32 + 0.5) - 0.5;
@@ -158,6 +164,14 @@ fn source_index(scale: f32, dst: usize) -> f32 {
     } else {
         src
     }
+}
+
+/// `a * w0 + b * w1` rounded as torch's x86-64 CPU build computes `t0 * w0 + t1 * w1` in its
+/// generic kernel: the compiler contracts it to `fma(a, w0, b * w1)`. This is bit-exact with
+/// torch 2.15 (AVX2 / AVX512 dispatch); the plain two-product form differs by up to 1 ulp.
+#[inline]
+fn lerp(a: f32, b: f32, w0: f32, w1: f32) -> f32 {
+    a.mul_add(w0, b * w1)
 }
 
 /// Resizes `img` without distortion to fit `out_h x out_w` and zero-pads it, centred.
@@ -205,10 +219,9 @@ pub fn resize_with_pad(img: &ImageF32, out_h: usize, out_w: usize) -> ImageF32 {
             for (c, out) in out_px.iter_mut().enumerate() {
                 // torch's generic kernel: interpolate along W within each of the two rows,
                 // then combine the rows along H.
-                let top = row0[a0 + c] * s.w0 + row0[a1 + c] * s.w1;
-                let bottom = row1[a0 + c] * s.w0 + row1[a1 + c] * s.w1;
-                let v = top * t.w0 + bottom * t.w1;
-                *out = v.clamp(0.0, 1.0);
+                let top = lerp(row0[a0 + c], row0[a1 + c], s.w0, s.w1);
+                let bottom = lerp(row1[a0 + c], row1[a1 + c], s.w0, s.w1);
+                *out = lerp(top, bottom, t.w0, t.w1).clamp(0.0, 1.0);
             }
         }
     }

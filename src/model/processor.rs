@@ -251,7 +251,7 @@ pub fn build_prompt(kind: PolicyKind, task: &str, state_norm: &[f32]) -> String 
             }
         }
         PolicyKind::Pi05 => {
-            let cleaned = task.trim().replace('_', " ").replace('\n', " ");
+            let cleaned = task.trim().replace(['_', '\n'], " ");
             let bins: Vec<String> = state_norm.iter().map(|&x| state_bin(x).to_string()).collect();
             format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
         }
