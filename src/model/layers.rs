@@ -222,11 +222,11 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
 
 /// Softmax over the last dim in f32.
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    Ok(candle_nn::ops::softmax_last_dim(x)?)
+    Ok(super::kernels::softmax_last_dim(x)?)
 }
 
 /// `gelu_pytorch_tanh`.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    Ok(x.gelu()?)
+    Ok(super::kernels::gelu_tanh(x)?)
 }
 

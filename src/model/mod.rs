@@ -78,6 +78,7 @@ pub mod make_tiny;
 pub mod image;
 pub mod config;
 pub mod gemma;
+mod kernels;
 pub mod layers;
 pub mod processor;
 pub mod siglip;
