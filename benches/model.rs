@@ -14,7 +14,9 @@ fn observation() -> RawObservation {
     let img = |seed: u8| Pixels::Rgb8 {
         height: 224,
         width: 224,
-        data: (0..224 * 224 * 3).map(|i| ((i * 7) as u8).wrapping_add(seed)).collect(),
+        data: (0..224 * 224 * 3)
+            .map(|i| ((i * 7) as u8).wrapping_add(seed))
+            .collect(),
     };
     RawObservation {
         images: vec![
@@ -58,7 +60,9 @@ fn benches(c: &mut Criterion) {
     g.sample_size(10);
     // 10.45 GFLOP for SigLIP + projector, 60.55 GFLOP for the whole prefix (SPEC section 10).
     g.throughput(Throughput::Elements(10_450_000_000));
-    g.bench_function("vision", |bch| bch.iter(|| policy.embed_prefix(&obs).unwrap()));
+    g.bench_function("vision", |bch| {
+        bch.iter(|| policy.embed_prefix(&obs).unwrap())
+    });
     g.throughput(Throughput::Elements(60_550_000_000));
     g.bench_function("prefill", |bch| bch.iter(|| policy.prefill(&obs).unwrap()));
     g.finish();

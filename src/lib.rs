@@ -2,6 +2,6 @@
 //! test-time compute (VLA-ATTC). Dependencies point one way: `api -> engine -> model`.
 
 pub mod api;
+pub mod cli;
 pub mod engine;
 pub mod model;
-pub mod cli;

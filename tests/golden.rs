@@ -30,7 +30,13 @@ fn check(kind: &str) {
             .collect();
         assert_eq!(obs.tokens, want, "{kind} row {b}: tokens");
 
-        let emb = policy.embed_prefix(&obs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let emb = policy
+            .embed_prefix(&obs)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let pad = g.row_i64("mid.prefix_pad_masks", b);
         let gold = g.row_f32("mid.prefix_embs", b);
         let w = gold.len() / pad.len();
@@ -46,7 +52,13 @@ fn check(kind: &str) {
         let ctx = policy.prefill(&obs).unwrap();
         let noise = g.row_f32("in.noise", b);
         let x = Tensor::from_slice(&noise, (1, h, pd), &Device::Cpu).unwrap();
-        let v = policy.velocity(&ctx, &x, 1.0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let v = policy
+            .velocity(&ctx, &x, 1.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let e = max_abs_diff(&v, &g.row_f32("mid.v_t_at_t1", b));
         assert!(e < TOL, "{kind} row {b}: v(t=1) off by {e}");
 
@@ -65,9 +77,19 @@ fn check(kind: &str) {
     // Shared prefill: row 0's observation, 4 noises, one prefill, one batched sample call.
     let obs = policy.preprocess(&g.observation(0)).unwrap();
     let ctx = policy.prefill(&obs).unwrap();
-    let noise = g.get("ttc.noise").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let noise = g
+        .get("ttc.noise")
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let out = policy.sample(&ctx, &noise, 4, info.default_steps).unwrap();
-    let want = g.get("ttc.actions_norm").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let want = g
+        .get("ttc.actions_norm")
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let e = max_abs_diff(&policy.slice_actions(&out, 4), &want);
     assert!(e < TOL, "{kind}: shared-prefill ttc actions off by {e}");
 }

@@ -13,13 +13,20 @@ fn batched_samples_equal_single_calls() {
         let g = Golden::load(kind);
         let obs = p.preprocess(&g.observation(1)).unwrap();
         let ctx = p.prefill(&obs).unwrap();
-        let noise = g.get("ttc.noise").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let noise = g
+            .get("ttc.noise")
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let per = 50 * 32;
         let batched = p.sample(&ctx, &noise, 4, 5).unwrap();
         for i in 0..4 {
             // A fresh prefill each time: shared prefill == separate prefills too.
             let ctx_i = p.prefill(&obs).unwrap();
-            let single = p.sample(&ctx_i, &noise[i * per..(i + 1) * per], 1, 5).unwrap();
+            let single = p
+                .sample(&ctx_i, &noise[i * per..(i + 1) * per], 1, 5)
+                .unwrap();
             let e = max_abs_diff(&single, &batched[i * per..(i + 1) * per]);
             assert!(e < 1e-5, "{kind} sample {i}: batched differs by {e}");
         }

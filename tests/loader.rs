@@ -12,11 +12,16 @@ use vla_attc::model::config::{LeRobotConfig, Sidecar};
 use vla_attc::model::weights::Weights;
 use vla_attc::model::{LoadOptions, ModelError, Policy};
 
-const EMBED: &str = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const EMBED: &str =
+    "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 const LM_HEAD: &str = "model.paligemma_with_expert.paligemma.lm_head.weight";
 
 fn raw() -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture_dir("tiny_pi0").join("model.safetensors"), &Device::Cpu).unwrap()
+    candle_core::safetensors::load(
+        fixture_dir("tiny_pi0").join("model.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap()
 }
 
 fn build(raw: HashMap<String, Tensor>) -> Result<Policy, ModelError> {
@@ -63,7 +68,10 @@ fn missing_embed_tokens_falls_back_to_the_lm_head() {
     let mut t = raw();
     t.remove(EMBED);
     let b = actions(&build(t).unwrap());
-    assert!(max_abs_diff(&b, &golden_actions()) > 1e-3, "the untied lm_head must change the result");
+    assert!(
+        max_abs_diff(&b, &golden_actions()) > 1e-3,
+        "the untied lm_head must change the result"
+    );
 }
 
 #[test]
@@ -78,7 +86,10 @@ fn bf16_tensors_load_and_compute_in_f32() {
         .collect();
     let a = actions(&build(bf16).unwrap());
     let b = actions(&build(rounded).unwrap());
-    assert_eq!(a, b, "BF16 storage must compute exactly as its f32 widening");
+    assert_eq!(
+        a, b,
+        "BF16 storage must compute exactly as its f32 widening"
+    );
     // bf16 rounding moves the tiny model's actions, but not far.
     assert!(max_abs_diff(&a, &golden_actions()) < 0.5);
 }
@@ -101,11 +112,19 @@ fn a_missing_tensor_names_the_key_and_shape() {
 fn a_misshaped_tensor_names_the_key_and_both_shapes() {
     let mut t = raw();
     let key = "model.action_out_proj.weight";
-    t.insert(key.to_string(), Tensor::zeros((31, 64), DType::F32, &Device::Cpu).unwrap());
+    t.insert(
+        key.to_string(),
+        Tensor::zeros((31, 64), DType::F32, &Device::Cpu).unwrap(),
+    );
     let err = build(t).err().expect("must fail");
     let msg = err.to_string();
     assert!(matches!(err, ModelError::TensorShape { .. }), "{msg}");
-    assert!(msg.contains("action_out_proj.weight") && msg.contains("[32, 64]") && msg.contains("[31, 64]"), "{msg}");
+    assert!(
+        msg.contains("action_out_proj.weight")
+            && msg.contains("[32, 64]")
+            && msg.contains("[31, 64]"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -116,7 +135,10 @@ fn an_integer_tensor_is_rejected_with_its_key() {
         Tensor::zeros(64, DType::U32, &Device::Cpu).unwrap(),
     );
     let msg = build(t).err().expect("must fail").to_string();
-    assert!(msg.contains("state_proj.bias") && msg.contains("U32"), "{msg}");
+    assert!(
+        msg.contains("state_proj.bias") && msg.contains("U32"),
+        "{msg}"
+    );
 }
 
 fn copy_fixture() -> tempfile::TempDir {
@@ -150,18 +172,39 @@ fn file_level_errors_name_the_file() {
     }
     // A truncated weights file and an unsupported policy type.
     let dir = copy_fixture();
-    std::fs::write(dir.path().join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
-    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    std::fs::write(
+        dir.path().join("model.safetensors"),
+        b"\x10\x00\x00\x00\x00\x00\x00\x00{}",
+    )
+    .unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("model.safetensors"), "{msg}");
     let dir = copy_fixture();
     let cfg = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
-    std::fs::write(dir.path().join("config.json"), cfg.replace("\"pi0\"", "\"act\"")).unwrap();
-    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    std::fs::write(
+        dir.path().join("config.json"),
+        cfg.replace("\"pi0\"", "\"act\""),
+    )
+    .unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("\"act\"") && msg.contains("pi05"), "{msg}");
     // A wrong head count in the sidecar is caught against the shapes.
     let dir = copy_fixture();
-    std::fs::write(dir.path().join("vla_attc.json"), r#"{"vlm": {"num_heads": 3}}"#).unwrap();
-    let msg = Policy::load(dir.path(), &LoadOptions::default()).err().unwrap().to_string();
+    std::fs::write(
+        dir.path().join("vla_attc.json"),
+        r#"{"vlm": {"num_heads": 3}}"#,
+    )
+    .unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("3 heads"), "{msg}");
 }
 
@@ -184,5 +227,9 @@ fn an_explicit_tokenizer_file_is_used_and_a_missing_one_is_an_error() {
     let opts = LoadOptions {
         tokenizer: Some(dir.path().join("nope.json")),
     };
-    assert!(Policy::load(dir.path(), &opts).err().unwrap().to_string().contains("nope.json"));
+    assert!(Policy::load(dir.path(), &opts)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("nope.json"));
 }

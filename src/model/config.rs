@@ -246,15 +246,11 @@ pub mod keys {
     pub const VISION: &str = super::VIS;
     pub const VLM: &str = super::VLM;
     pub const EXPERT: &str = super::EXPERT;
-    pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+    pub const PROJECTOR: &str =
+        "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
 }
 
-fn gemma_dims(
-    w: &Weights,
-    prefix: &str,
-    heads: (usize, usize),
-    path: &Path,
-) -> Result<GemmaDims> {
+fn gemma_dims(w: &Weights, prefix: &str, heads: (usize, usize), path: &Path) -> Result<GemmaDims> {
     let depth = w.count_layers(&format!("{prefix}.layers"));
     if depth == 0 {
         return Err(ModelError::MissingTensor {
@@ -296,7 +292,12 @@ fn gemma_dims(
 impl ArchConfig {
     /// Infers the architecture from tensor shapes plus the head counts of the variant or
     /// the sidecar.
-    pub fn infer(cfg: &LeRobotConfig, sidecar: Option<&Sidecar>, w: &Weights, dir: &Path) -> Result<Self> {
+    pub fn infer(
+        cfg: &LeRobotConfig,
+        sidecar: Option<&Sidecar>,
+        w: &Weights,
+        dir: &Path,
+    ) -> Result<Self> {
         let kind = cfg.policy_kind(dir)?;
         let path = w.path().to_path_buf();
         let pick = |side: Option<&SidecarHeads>, variant: &str| {
@@ -307,10 +308,16 @@ impl ArchConfig {
             )
         };
         let vlm_heads = pick(sidecar.and_then(|s| s.vlm.as_ref()), &cfg.paligemma_variant);
-        let exp_heads = pick(sidecar.and_then(|s| s.expert.as_ref()), &cfg.action_expert_variant);
+        let exp_heads = pick(
+            sidecar.and_then(|s| s.expert.as_ref()),
+            &cfg.action_expert_variant,
+        );
         let vlm = gemma_dims(w, VLM, vlm_heads, &path)?;
         let expert = gemma_dims(w, EXPERT, exp_heads, &path)?;
-        if vlm.head_dim != expert.head_dim || vlm.kv_heads != expert.kv_heads || vlm.depth != expert.depth {
+        if vlm.head_dim != expert.head_dim
+            || vlm.kv_heads != expert.kv_heads
+            || vlm.depth != expert.depth
+        {
             return Err(ModelError::Checkpoint {
                 path,
                 msg: format!(
@@ -330,7 +337,11 @@ impl ArchConfig {
         }
         let vis_width = patch[0];
         // LeRobot's tiny `dummy` checkpoints use a 2-head SigLIP; real ones So400m's 16.
-        let default_vis_heads = if cfg.paligemma_variant == "dummy" { 2 } else { 16 };
+        let default_vis_heads = if cfg.paligemma_variant == "dummy" {
+            2
+        } else {
+            16
+        };
         let vis_heads = sidecar
             .and_then(|s| s.vision.as_ref())
             .and_then(|v| v.num_attention_heads)

@@ -45,7 +45,11 @@ impl Norm {
     }
 
     /// Normalizes; returns the gate of an adaptive norm.
-    fn forward<'a>(&self, x: &Tensor, m: Option<&'a Modulation>) -> Result<(Tensor, Option<&'a Tensor>)> {
+    fn forward<'a>(
+        &self,
+        x: &Tensor,
+        m: Option<&'a Modulation>,
+    ) -> Result<(Tensor, Option<&'a Tensor>)> {
         match (self, m) {
             (Norm::Plain(n), _) => Ok((n.forward(x)?, None)),
             (Norm::Ada(n), Some(m)) => Ok((n.forward(x, m)?, Some(&m.gate))),
@@ -152,10 +156,34 @@ impl Gemma {
             let l = format!("{prefix}.layers.{i}");
             layers.push(Layer {
                 in_norm: Norm::load(w, &format!("{l}.input_layernorm"), d, adaptive)?,
-                q: Linear::load(w, &format!("{l}.self_attn.q_proj"), d, dims.heads * hd, false)?,
-                k: Linear::load(w, &format!("{l}.self_attn.k_proj"), d, dims.kv_heads * hd, false)?,
-                v: Linear::load(w, &format!("{l}.self_attn.v_proj"), d, dims.kv_heads * hd, false)?,
-                o: Linear::load(w, &format!("{l}.self_attn.o_proj"), dims.heads * hd, d, false)?,
+                q: Linear::load(
+                    w,
+                    &format!("{l}.self_attn.q_proj"),
+                    d,
+                    dims.heads * hd,
+                    false,
+                )?,
+                k: Linear::load(
+                    w,
+                    &format!("{l}.self_attn.k_proj"),
+                    d,
+                    dims.kv_heads * hd,
+                    false,
+                )?,
+                v: Linear::load(
+                    w,
+                    &format!("{l}.self_attn.v_proj"),
+                    d,
+                    dims.kv_heads * hd,
+                    false,
+                )?,
+                o: Linear::load(
+                    w,
+                    &format!("{l}.self_attn.o_proj"),
+                    dims.heads * hd,
+                    d,
+                    false,
+                )?,
                 post_norm: Norm::load(w, &format!("{l}.post_attention_layernorm"), d, adaptive)?,
                 gate: Linear::load(w, &format!("{l}.mlp.gate_proj"), d, dims.mlp, false)?,
                 up: Linear::load(w, &format!("{l}.mlp.up_proj"), d, dims.mlp, false)?,
@@ -182,7 +210,13 @@ impl Gemma {
     }
 
     /// q, k, v of `x` `[B, T, width]` with RoPE at `cos`/`sin`; q pre-scaled by hd^-1/2.
-    fn qkv(&self, l: &Layer, y: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    fn qkv(
+        &self,
+        l: &Layer,
+        y: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, t, _) = y.dims3()?;
         let (h, kv, hd) = (self.dims.heads, self.dims.kv_heads, self.dims.head_dim);
         let q = split_heads(&l.q.forward(y)?, b, t, h, hd)?;
@@ -239,7 +273,13 @@ impl Gemma {
                 hidden.push(x.squeeze(0)?);
             }
         }
-        Ok((KvCache { layers: cache, len: p }, hidden))
+        Ok((
+            KvCache {
+                layers: cache,
+                len: p,
+            },
+            hidden,
+        ))
     }
 
     /// Runs suffix tokens `x` `[B, T, width]` at positions `start..start+T` through the

@@ -26,7 +26,7 @@ fn exp(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
     // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
     let bits = ((n as i32 + 127) as u32) << 23;
@@ -51,7 +51,8 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s, l).ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 only".into()))?;
+        let x = contiguous(s, l)
+            .ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 only".into()))?;
         let mut out = vec![0f32; x.len()];
         const K: f32 = 0.797_884_6; // sqrt(2/pi)
         out.par_chunks_mut(CHUNK)
@@ -74,7 +75,8 @@ impl CustomOp1 for Softmax {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s, l).ok_or_else(|| candle_core::Error::Msg("softmax: contiguous f32 only".into()))?;
+        let x = contiguous(s, l)
+            .ok_or_else(|| candle_core::Error::Msg("softmax: contiguous f32 only".into()))?;
         let dim = *l.dims().last().unwrap_or(&1);
         let mut out = vec![0f32; x.len()];
         let rows_per_task = (CHUNK / dim.max(1)).max(1);
@@ -142,7 +144,10 @@ mod tests {
     fn gelu_and_softmax_match_candle() {
         let dev = candle_core::Device::Cpu;
         let x = Tensor::randn(0f32, 3.0, (37, 129), &dev).unwrap();
-        let d = (gelu_tanh(&x).unwrap() - x.gelu().unwrap()).unwrap().abs().unwrap();
+        let d = (gelu_tanh(&x).unwrap() - x.gelu().unwrap())
+            .unwrap()
+            .abs()
+            .unwrap();
         assert!(d.max_all().unwrap().to_scalar::<f32>().unwrap() < 1e-6);
         let d = (softmax_last_dim(&x).unwrap() - candle_nn::ops::softmax_last_dim(&x).unwrap())
             .unwrap()

@@ -152,7 +152,12 @@ impl LayerNorm {
 
 /// RoPE cos/sin tables `[len, head_dim/2]` for positions `start..start+len`, computed in
 /// f32 as HF Gemma does (`inv_freq = 1 / theta^(2i/d)`, `freq = pos * inv_freq`).
-pub fn rope_tables(start: usize, len: usize, head_dim: usize, theta: f32) -> Result<(Tensor, Tensor)> {
+pub fn rope_tables(
+    start: usize,
+    len: usize,
+    head_dim: usize,
+    theta: f32,
+) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     let inv: Vec<f32> = (0..half)
         .map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32))
@@ -210,8 +215,16 @@ pub fn sincos_time(t: f32, dim: usize, min_period: f64, max_period: f64) -> Resu
 }
 
 /// Splits `[rows, heads*hd]` into `[batch, heads, seq, hd]` (contiguous).
-pub fn split_heads(x: &Tensor, batch: usize, seq: usize, heads: usize, hd: usize) -> Result<Tensor> {
-    Ok(x.reshape((batch, seq, heads, hd))?.transpose(1, 2)?.contiguous()?)
+pub fn split_heads(
+    x: &Tensor,
+    batch: usize,
+    seq: usize,
+    heads: usize,
+    hd: usize,
+) -> Result<Tensor> {
+    Ok(x.reshape((batch, seq, heads, hd))?
+        .transpose(1, 2)?
+        .contiguous()?)
 }
 
 /// Merges `[batch, heads, seq, hd]` back into `[batch*seq, heads*hd]`.
@@ -229,4 +242,3 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     Ok(super::kernels::gelu_tanh(x)?)
 }
-

@@ -127,7 +127,13 @@ impl Gen {
         self.vector(&format!("{key}.bias"), out)
     }
 
-    fn gemma(&mut self, prefix: &str, d: (usize, usize, usize, usize), heads: usize, ada: bool) -> Result<()> {
+    fn gemma(
+        &mut self,
+        prefix: &str,
+        d: (usize, usize, usize, usize),
+        heads: usize,
+        ada: bool,
+    ) -> Result<()> {
         let (w, depth, mlp, hd) = d;
         let norm = |g: &mut Gen, key: String| -> Result<()> {
             if ada {
@@ -175,8 +181,8 @@ fn save(map: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
 pub fn tokenizer_json() -> serde_json::Value {
     let mut vocab = serde_json::Map::new();
     let words = [
-        "<pad>", "<eos>", "<bos>", "<unk>", "pick", "up", "the", "red", "cube", "and", "place", "it",
-        "in", "box", "task", "state", "action", ":", ",", ";",
+        "<pad>", "<eos>", "<bos>", "<unk>", "pick", "up", "the", "red", "cube", "and", "place",
+        "it", "in", "box", "task", "state", "action", ":", ",", ";",
     ];
     let mut id = 0u32;
     let mut add = |w: &str, vocab: &mut serde_json::Map<String, serde_json::Value>| {
@@ -190,9 +196,9 @@ pub fn tokenizer_json() -> serde_json::Value {
         add(&n.to_string(), &mut vocab);
     }
     for w in [
-        "green", "blue", "yellow", "put", "move", "push", "open", "close", "drawer", "on", "to", "of",
-        "a", "left", "right", "top", "bottom", "table", "bowl", "plate", "mug", "pot", "stove", "-",
-        ".",
+        "green", "blue", "yellow", "put", "move", "push", "open", "close", "drawer", "on", "to",
+        "of", "a", "left", "right", "top", "bottom", "table", "bowl", "plate", "mug", "pot",
+        "stove", "-", ".",
     ] {
         add(w, &mut vocab);
     }
@@ -211,7 +217,10 @@ pub fn tokenizer_json() -> serde_json::Value {
 
 fn features_json() -> serde_json::Value {
     let mut f = serde_json::Map::new();
-    f.insert("observation.state".into(), json!({"type": "STATE", "shape": [STATE_DIM]}));
+    f.insert(
+        "observation.state".into(),
+        json!({"type": "STATE", "shape": [STATE_DIM]}),
+    );
     for c in CAMERAS {
         f.insert(
             format!("observation.images.{c}"),
@@ -237,11 +246,22 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
     let vis = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
     let (vw, vdepth, vmlp, vheads) = d.vis;
     let n_patches = (IMAGE / PATCH) * (IMAGE / PATCH);
-    let conv = g.normal(vw * 3 * PATCH * PATCH, 1.0 / ((3 * PATCH * PATCH) as f32).sqrt());
-    g.put(&format!("{vis}.embeddings.patch_embedding.weight"), &[vw, 3, PATCH, PATCH], conv)?;
+    let conv = g.normal(
+        vw * 3 * PATCH * PATCH,
+        1.0 / ((3 * PATCH * PATCH) as f32).sqrt(),
+    );
+    g.put(
+        &format!("{vis}.embeddings.patch_embedding.weight"),
+        &[vw, 3, PATCH, PATCH],
+        conv,
+    )?;
     g.vector(&format!("{vis}.embeddings.patch_embedding.bias"), vw)?;
     let pos = g.normal(n_patches * vw, 0.1);
-    g.put(&format!("{vis}.embeddings.position_embedding.weight"), &[n_patches, vw], pos)?;
+    g.put(
+        &format!("{vis}.embeddings.position_embedding.weight"),
+        &[n_patches, vw],
+        pos,
+    )?;
     for i in 0..vdepth {
         let l = format!("{vis}.encoder.layers.{i}");
         for n in ["layer_norm1", "layer_norm2"] {
@@ -271,8 +291,18 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
         emb,
     )?;
     g.matrix("paligemma_with_expert.paligemma.lm_head", d.vocab, lw)?;
-    g.gemma("paligemma_with_expert.paligemma.model.language_model", d.vlm, d.heads, false)?;
-    g.gemma("paligemma_with_expert.gemma_expert.model", d.exp, d.heads, pi05)?;
+    g.gemma(
+        "paligemma_with_expert.paligemma.model.language_model",
+        d.vlm,
+        d.heads,
+        false,
+    )?;
+    g.gemma(
+        "paligemma_with_expert.gemma_expert.model",
+        d.exp,
+        d.heads,
+        pi05,
+    )?;
     g.matrix("paligemma_with_expert.gemma_expert.lm_head", d.vocab, ew)?;
     g.linear("action_in_proj", ew, MAX_DIM)?;
     g.linear("action_out_proj", MAX_DIM, ew)?;
@@ -300,8 +330,14 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
         } else {
             a.iter().map(|x| 0.5 + x.abs().min(1.0)).collect()
         };
-        stats.insert(format!("{feat}.{lo}"), Tensor::from_vec(a, dim, &Device::Cpu)?);
-        stats.insert(format!("{feat}.{hi}"), Tensor::from_vec(b, dim, &Device::Cpu)?);
+        stats.insert(
+            format!("{feat}.{lo}"),
+            Tensor::from_vec(a, dim, &Device::Cpu)?,
+        );
+        stats.insert(
+            format!("{feat}.{hi}"),
+            Tensor::from_vec(b, dim, &Device::Cpu)?,
+        );
     }
     let pre_file = if pi05 {
         "policy_preprocessor_step_3_normalizer_processor.safetensors"
@@ -339,7 +375,10 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
             normalizer,
         ]
     };
-    write_json(&out.join("policy_preprocessor.json"), &json!({"name": "policy_preprocessor", "steps": steps}))?;
+    write_json(
+        &out.join("policy_preprocessor.json"),
+        &json!({"name": "policy_preprocessor", "steps": steps}),
+    )?;
     write_json(
         &out.join("policy_postprocessor.json"),
         &json!({"name": "policy_postprocessor", "steps": [

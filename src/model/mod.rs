@@ -49,7 +49,11 @@ pub struct PolicyInfo {
 #[derive(Debug, Clone)]
 pub enum Pixels {
     /// HWC row-major RGB8.
-    Rgb8 { height: u32, width: u32, data: Vec<u8> },
+    Rgb8 {
+        height: u32,
+        width: u32,
+        data: Vec<u8>,
+    },
     /// A JPEG or PNG file.
     Encoded(Vec<u8>),
 }
@@ -73,13 +77,13 @@ pub struct RawObservation {
 }
 
 mod policy;
-pub use policy::{LoadOptions, Policy, PreparedObservation, PrefixContext, MASK_VALUE};
-pub mod make_tiny;
-pub mod image;
+pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, MASK_VALUE};
 pub mod config;
 pub mod gemma;
+pub mod image;
 mod kernels;
 pub mod layers;
+pub mod make_tiny;
 pub mod processor;
 pub mod siglip;
 pub mod weights;

@@ -59,7 +59,11 @@ impl PrefixContext {
     /// Bytes held by this context (K/V cache and features).
     pub fn byte_size(&self) -> usize {
         self.cache.byte_size()
-            + self.hidden.iter().map(|h| h.elem_count() * 4).sum::<usize>()
+            + self
+                .hidden
+                .iter()
+                .map(|h| h.elem_count() * 4)
+                .sum::<usize>()
             + self.state.elem_count() * 4
     }
 
@@ -158,7 +162,11 @@ impl Policy {
         let cameras: Vec<String> = cfg
             .camera_keys()
             .iter()
-            .map(|k| k.strip_prefix("observation.images.").unwrap_or(k).to_string())
+            .map(|k| {
+                k.strip_prefix("observation.images.")
+                    .unwrap_or(k)
+                    .to_string()
+            })
             .collect();
         if cameras.is_empty() {
             return Err(ModelError::Checkpoint {
@@ -184,7 +192,10 @@ impl Policy {
         let siglip = Siglip::load(w, &arch.vision, vw)?;
         let vlm = Gemma::load(w, keys::VLM, &arch.vlm, false)?;
         let expert = Gemma::load(w, keys::EXPERT, &arch.expert, kind == PolicyKind::Pi05)?;
-        let embed = w.get(&format!("{}.embed_tokens.weight", keys::VLM), &[arch.vocab_size, vw])?;
+        let embed = w.get(
+            &format!("{}.embed_tokens.weight", keys::VLM),
+            &[arch.vocab_size, vw],
+        )?;
         let (pa, ps) = (arch.max_action_dim, arch.max_state_dim);
         let action_in = Linear::load(w, "action_in_proj", pa, ew, true)?;
         let action_out = Linear::load(w, "action_out_proj", ew, pa, true)?;
@@ -204,7 +215,10 @@ impl Policy {
             PolicyKind::Pi0 => 48,
             PolicyKind::Pi05 => 200,
         });
-        let tok_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
+        let tok_path = opts
+            .tokenizer
+            .clone()
+            .unwrap_or_else(|| dir.join("tokenizer.json"));
         let tokenizer = if tok_path.exists() {
             Some(PromptTokenizer::load(&tok_path, max_len)?)
         } else if opts.tokenizer.is_some() {
@@ -264,7 +278,11 @@ impl Policy {
         if obs.state.len() != info.state_dim {
             return Err(ModelError::invalid(
                 "observation.state",
-                format!("expected {} values, got {}", info.state_dim, obs.state.len()),
+                format!(
+                    "expected {} values, got {}",
+                    info.state_dim,
+                    obs.state.len()
+                ),
             ));
         }
         if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
@@ -283,7 +301,10 @@ impl Policy {
                 .ok_or_else(|| {
                     ModelError::invalid(
                         format!("{field}.camera"),
-                        format!("unknown camera `{}`; the model's cameras are {:?}", img.camera, info.cameras),
+                        format!(
+                            "unknown camera `{}`; the model's cameras are {:?}",
+                            img.camera, info.cameras
+                        ),
                     )
                 })?;
             if images[slot].is_some() {
@@ -304,7 +325,11 @@ impl Policy {
         }
         let state_norm = self.norms.state.normalize(&obs.state);
         let tokens = if !obs.token_ids.is_empty() {
-            if let Some(i) = obs.token_ids.iter().position(|&t| t as usize >= info.vocab_size) {
+            if let Some(i) = obs
+                .token_ids
+                .iter()
+                .position(|&t| t as usize >= info.vocab_size)
+            {
                 return Err(ModelError::invalid(
                     format!("observation.token_ids[{i}]"),
                     format!("must be below the vocabulary size {}", info.vocab_size),
@@ -359,7 +384,11 @@ impl Policy {
 
     /// Like [`Policy::prefill`]; with `keep_hidden` the context also keeps each VLM
     /// layer's hidden states (the critic's raw features). The K/V cache is the same.
-    pub fn prefill_with(&self, obs: &PreparedObservation, keep_hidden: bool) -> Result<PrefixContext> {
+    pub fn prefill_with(
+        &self,
+        obs: &PreparedObservation,
+        keep_hidden: bool,
+    ) -> Result<PrefixContext> {
         let x = self.embed_prefix(obs)?;
         let (cache, hidden) = self.vlm.prefill(&x, keep_hidden)?;
         let mut state = obs.state_norm.clone();
@@ -394,7 +423,9 @@ impl Policy {
                 ar[0] = true;
                 ar[1] = true;
                 let bias = block_mask(&ar)?;
-                let y = self.expert.forward_suffix(&suffix, &ctx.cache, p, Some(&bias), None)?;
+                let y = self
+                    .expert
+                    .forward_suffix(&suffix, &ctx.cache, p, Some(&bias), None)?;
                 y.narrow(1, 1, h)?
             }
             Head::Pi05 { time_in, time_out } => {
@@ -402,7 +433,8 @@ impl Policy {
                 let cond = candle_nn::ops::silu(&time_out.forward(&cond)?)?.squeeze(0)?;
                 let m = self.expert.modulation(&cond)?;
                 // ar = [1, 0, 0, ...]: the 50 action tokens attend to each other freely.
-                self.expert.forward_suffix(&actions, &ctx.cache, p, None, Some(&m))?
+                self.expert
+                    .forward_suffix(&actions, &ctx.cache, p, None, Some(&m))?
             }
         };
         self.action_out.forward(&out.contiguous()?)
@@ -411,7 +443,13 @@ impl Policy {
     /// Draws `n` action chunks from one context with the given initial noise
     /// (`[n, horizon, max_action_dim]`, row-major) and `steps` Euler steps.
     /// Returns normalized, padded actions `[n, horizon, max_action_dim]`.
-    pub fn sample(&self, ctx: &PrefixContext, noise: &[f32], n: usize, steps: usize) -> Result<Vec<f32>> {
+    pub fn sample(
+        &self,
+        ctx: &PrefixContext,
+        noise: &[f32],
+        n: usize,
+        steps: usize,
+    ) -> Result<Vec<f32>> {
         let (h, d) = (self.info.horizon, self.info.max_action_dim);
         if noise.len() != n * h * d || n == 0 {
             return Err(ModelError::invalid(

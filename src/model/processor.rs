@@ -145,7 +145,13 @@ fn read_pipeline(path: &Path) -> Result<PipelineJson> {
 
 /// Loads the normalizer for `feature` (`observation.state` or `action`) from the
 /// (un)normalizer step `step_name` of a processor pipeline file.
-fn load_normalizer(dir: &Path, file: &str, step_name: &str, feature: &str, dim: usize) -> Result<Normalizer> {
+fn load_normalizer(
+    dir: &Path,
+    file: &str,
+    step_name: &str,
+    feature: &str,
+    dim: usize,
+) -> Result<Normalizer> {
     let path = dir.join(file);
     let pipeline = read_pipeline(&path)?;
     let step = pipeline
@@ -163,8 +169,16 @@ fn load_normalizer(dir: &Path, file: &str, step_name: &str, feature: &str, dim: 
         .and_then(|f| f.get(feature))
         .and_then(|f| f.get("type"))
         .and_then(|t| t.as_str())
-        .unwrap_or(if feature == "action" { "ACTION" } else { "STATE" });
-    let mode = match cfg.get("norm_map").and_then(|m| m.get(ftype)).and_then(|v| v.as_str()) {
+        .unwrap_or(if feature == "action" {
+            "ACTION"
+        } else {
+            "STATE"
+        });
+    let mode = match cfg
+        .get("norm_map")
+        .and_then(|m| m.get(ftype))
+        .and_then(|v| v.as_str())
+    {
         Some(s) => NormMode::parse(s, &path)?,
         None => NormMode::Identity,
     };
@@ -174,21 +188,23 @@ fn load_normalizer(dir: &Path, file: &str, step_name: &str, feature: &str, dim: 
             ..Normalizer::identity(dim)
         });
     };
-    let state_file = step.state_file.as_deref().ok_or_else(|| ModelError::Checkpoint {
-        path: path.clone(),
-        msg: format!("`{step_name}` names no state_file with the {feature} stats"),
-    })?;
+    let state_file = step
+        .state_file
+        .as_deref()
+        .ok_or_else(|| ModelError::Checkpoint {
+            path: path.clone(),
+            msg: format!("`{step_name}` names no state_file with the {feature} stats"),
+        })?;
     let stats_path: PathBuf = dir.join(state_file);
     let bytes = std::fs::read(&stats_path).map_err(|source| ModelError::Io {
         path: stats_path.clone(),
         source,
     })?;
-    let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).map_err(|e| {
-        ModelError::Checkpoint {
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+        .map_err(|e| ModelError::Checkpoint {
             path: stats_path.clone(),
             msg: format!("not a readable safetensors file: {e}"),
-        }
-    })?;
+        })?;
     let get = |stat: &str| -> Result<Vec<f32>> {
         let key = format!("{feature}.{stat}");
         let t = tensors.get(&key).ok_or_else(|| ModelError::MissingTensor {
@@ -252,7 +268,10 @@ pub fn build_prompt(kind: PolicyKind, task: &str, state_norm: &[f32]) -> String 
         }
         PolicyKind::Pi05 => {
             let cleaned = task.trim().replace(['_', '\n'], " ");
-            let bins: Vec<String> = state_norm.iter().map(|&x| state_bin(x).to_string()).collect();
+            let bins: Vec<String> = state_norm
+                .iter()
+                .map(|&x| state_bin(x).to_string())
+                .collect();
             format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
         }
     }
@@ -322,7 +341,8 @@ mod tests {
         };
         let x = [1.0f32, 0.0];
         let y = n.normalize(&x);
-        assert_eq!(y[0], 0.0);
+        // 2 * (1 - (-2)) / 4 - 1; a zero range uses eps as the denominator.
+        assert_eq!(y, vec![0.5, -1.0]);
         let back = n.unnormalize(&y);
         assert!((back[0] - 1.0).abs() < 1e-6);
     }

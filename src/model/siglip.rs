@@ -39,7 +39,10 @@ impl Siglip {
         let conv = w.get(&format!("{pk}.weight"), &[d, 3, dims.patch, dims.patch])?;
         let bias = w.get(&format!("{pk}.bias"), &[d])?;
         let patch = Linear::new(&conv.reshape((d, 3 * dims.patch * dims.patch))?, Some(bias))?;
-        let pos = w.get(&format!("{p}.embeddings.position_embedding.weight"), &[dims.num_patches, d])?;
+        let pos = w.get(
+            &format!("{p}.embeddings.position_embedding.weight"),
+            &[dims.num_patches, d],
+        )?;
         let mut blocks = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let b = format!("{p}.encoder.layers.{i}");
@@ -85,7 +88,11 @@ impl Siglip {
                 }
             }
         }
-        Ok(Tensor::from_vec(out, (images.len() * g * g, row), &Device::Cpu)?)
+        Ok(Tensor::from_vec(
+            out,
+            (images.len() * g * g, row),
+            &Device::Cpu,
+        )?)
     }
 
     /// Image tokens `[C, num_patches, vlm_width]` for `C` images (each `3*S*S`, CHW, [-1,1]).
@@ -94,7 +101,10 @@ impl Siglip {
         let (t, d, h) = (self.dims.num_patches, self.dims.width, self.dims.heads);
         let hd = d / h;
         let scale = 1.0 / (hd as f64).sqrt();
-        let x = self.patch.forward(&self.patchify(images)?)?.reshape((c, t, d))?;
+        let x = self
+            .patch
+            .forward(&self.patchify(images)?)?
+            .reshape((c, t, d))?;
         let mut x = x.broadcast_add(&self.pos)?;
         for b in &self.blocks {
             let y = b.ln1.forward(&x)?;

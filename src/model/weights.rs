@@ -42,7 +42,10 @@ impl Weights {
         let mut map = HashMap::with_capacity(raw.len());
         let mut lm_head = None;
         for (key, t) in raw {
-            let key = key.strip_prefix("model.").map(str::to_string).unwrap_or(key);
+            let key = key
+                .strip_prefix("model.")
+                .map(str::to_string)
+                .unwrap_or(key);
             let t = match t.dtype() {
                 DType::F32 => t,
                 DType::BF16 | DType::F16 | DType::F64 => t.to_dtype(DType::F32)?,

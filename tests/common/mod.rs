@@ -22,23 +22,39 @@ pub struct Golden {
 impl Golden {
     pub fn load(kind: &str) -> Self {
         let dir = fixture_dir(kind);
-        let t = candle_core::safetensors::load(dir.join("golden_io.safetensors"), &Device::Cpu).unwrap();
+        let t = candle_core::safetensors::load(dir.join("golden_io.safetensors"), &Device::Cpu)
+            .unwrap();
         let meta: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("golden_meta.json")).unwrap()).unwrap();
+            serde_json::from_str(&std::fs::read_to_string(dir.join("golden_meta.json")).unwrap())
+                .unwrap();
         Golden { t, meta }
     }
 
     pub fn get(&self, key: &str) -> &Tensor {
-        self.t.get(key).unwrap_or_else(|| panic!("golden key {key}"))
+        self.t
+            .get(key)
+            .unwrap_or_else(|| panic!("golden key {key}"))
     }
 
     /// Row `b` of a golden tensor, flattened to f32.
     pub fn row_f32(&self, key: &str, b: usize) -> Vec<f32> {
-        self.get(key).get(b).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        self.get(key)
+            .get(b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     }
 
     pub fn row_i64(&self, key: &str, b: usize) -> Vec<i64> {
-        self.get(key).get(b).unwrap().flatten_all().unwrap().to_vec1::<i64>().unwrap()
+        self.get(key)
+            .get(b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<i64>()
+            .unwrap()
     }
 
     /// Batch row `b` as a client would send it: uint8 HWC images, raw state, the task.
@@ -52,7 +68,8 @@ impl Golden {
             for c in 0..3 {
                 for y in 0..h {
                     for x in 0..w {
-                        data[(y * w + x) * 3 + c] = (chw[(c * h + y) * w + x] * 255.0).round() as u8;
+                        data[(y * w + x) * 3 + c] =
+                            (chw[(c * h + y) * w + x] * 255.0).round() as u8;
                     }
                 }
             }
@@ -76,5 +93,8 @@ impl Golden {
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "length mismatch");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }

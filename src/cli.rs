@@ -1,0 +1,325 @@
+//! The `vla-attc` command line: one binary, one subcommand per job.
+//!
+//! Invariant: every flag has a `///` doc (its `--help` text) and reads the environment
+//! variable `VLA_ATTC_<FLAG>` when not given; parsing here only turns flags into the
+//! library's own config types, so `main.rs` stays a one-liner.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use tokio::net::TcpListener;
+
+use crate::api::server::{self, ServerConfig};
+use crate::engine::service::EngineConfig;
+use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
+use crate::model::{LoadOptions, Policy, PolicyKind};
+
+/// gRPC inference server for PI0 / PI0.5 robot policies with adaptive test-time compute.
+#[derive(Debug, Parser)]
+#[command(name = "vla-attc", version, about)]
+pub struct Cli {
+    /// Log format: human-readable text or one JSON object per line.
+    #[arg(long, value_enum, default_value_t = LogFormat::Text, env = "VLA_ATTC_LOG_FORMAT", global = true)]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// How logs are written (to stderr; the filter comes from `RUST_LOG`, default `info`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve a policy over gRPC (with no --model: an embedded demo model with random weights).
+    Serve(ServeArgs),
+    /// Write a random checkpoint in the LeRobot layout.
+    MakeTiny(MakeTinyArgs),
+}
+
+/// Flags of `serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// LeRobot checkpoint directory (config.json, model.safetensors, processor files).
+    /// Without it the server makes and serves a tiny demo model with RANDOM weights.
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
+    pub model: Option<PathBuf>,
+    /// A tokenizer.json to use instead of the one in the model directory.
+    #[arg(long, value_name = "FILE", env = "VLA_ATTC_TOKENIZER")]
+    pub tokenizer: Option<PathBuf>,
+    /// gRPC listen address; port 0 picks a free port (the bound address is logged).
+    #[arg(
+        long,
+        value_name = "ADDR",
+        default_value = "0.0.0.0:50051",
+        env = "VLA_ATTC_LISTEN"
+    )]
+    pub listen: String,
+    /// Prometheus metrics listen address (accepted; the metrics endpoint is not served yet).
+    #[arg(
+        long,
+        value_name = "ADDR",
+        default_value = "0.0.0.0:9090",
+        env = "VLA_ATTC_METRICS_LISTEN"
+    )]
+    pub metrics_listen: String,
+    /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_QUEUE_CAPACITY")]
+    pub queue_capacity: u32,
+    /// Milliseconds a prefilled context lives after its last use.
+    #[arg(long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..),
+          env = "VLA_ATTC_CONTEXT_TTL_MS")]
+    pub context_ttl_ms: u64,
+    /// Bytes all prefilled contexts may hold together; the least recently used are evicted.
+    #[arg(long, value_name = "BYTES", default_value_t = 4 << 30, env = "VLA_ATTC_CONTEXT_BUDGET_BYTES")]
+    pub context_budget_bytes: u64,
+    /// Largest gRPC request or response message, in bytes.
+    #[arg(long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
+          env = "VLA_ATTC_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: u32,
+}
+
+/// Policy family for `make-tiny`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KindArg {
+    Pi0,
+    Pi05,
+}
+
+/// Size preset for `make-tiny`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PresetArg {
+    /// Fixture-sized (64-wide Gemma, 32-wide SigLIP): for tests.
+    Tiny,
+    /// PI0 proportions at 1/4 width and 1/3 depth: the performance yardstick.
+    Bench,
+}
+
+/// Flags of `make-tiny`.
+#[derive(Debug, Args)]
+pub struct MakeTinyArgs {
+    /// Policy family.
+    #[arg(long, value_enum, default_value_t = KindArg::Pi0, env = "VLA_ATTC_KIND")]
+    pub kind: KindArg,
+    /// Size preset.
+    #[arg(long, value_enum, default_value_t = PresetArg::Tiny, env = "VLA_ATTC_PRESET")]
+    pub preset: PresetArg,
+    /// Seed of the random weights and statistics.
+    #[arg(long, value_name = "S", default_value_t = 0, env = "VLA_ATTC_SEED")]
+    pub seed: u64,
+    /// Output directory.
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_OUT")]
+    pub out: PathBuf,
+}
+
+impl From<KindArg> for PolicyKind {
+    fn from(k: KindArg) -> Self {
+        match k {
+            KindArg::Pi0 => PolicyKind::Pi0,
+            KindArg::Pi05 => PolicyKind::Pi05,
+        }
+    }
+}
+
+impl From<PresetArg> for Preset {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Tiny => Preset::Tiny,
+            PresetArg::Bench => Preset::Bench,
+        }
+    }
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    init_logging(cli.log_format);
+    match cli.command {
+        Command::Serve(args) => {
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .thread_name("vla-attc-io")
+                .build()
+                .context("cannot start the async runtime")?;
+            runtime.block_on(serve(args))
+        }
+        Command::MakeTiny(args) => {
+            let opts = MakeTinyOptions {
+                kind: args.kind.into(),
+                preset: args.preset.into(),
+                seed: args.seed,
+                out: args.out.clone(),
+            };
+            make_tiny::write_checkpoint(&opts)
+                .with_context(|| format!("cannot write a checkpoint to {}", args.out.display()))?;
+            println!("{}", args.out.display());
+            Ok(())
+        }
+    }
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr);
+    // A second init (e.g. `run` called twice in one process) keeps the first subscriber.
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let ServeArgs {
+        model,
+        tokenizer,
+        listen,
+        metrics_listen,
+        queue_capacity,
+        context_ttl_ms,
+        context_budget_bytes,
+        max_message_bytes,
+    } = args;
+    let config = ServerConfig {
+        engine: EngineConfig {
+            queue_capacity: queue_capacity as usize,
+            context_ttl: Duration::from_millis(context_ttl_ms),
+            context_budget_bytes: usize::try_from(context_budget_bytes).unwrap_or(usize::MAX),
+            ..EngineConfig::default()
+        },
+        max_message_bytes: max_message_bytes as usize,
+        ..ServerConfig::default()
+    };
+    tracing::info!(
+        "metrics are not served yet; --metrics-listen {metrics_listen} is accepted but unused"
+    );
+    let listener = TcpListener::bind(&listen)
+        .await
+        .with_context(|| format!("cannot listen on {listen}"))?;
+    let opts = LoadOptions { tokenizer };
+    let handle = match model {
+        Some(dir) => {
+            tracing::info!("loading the model from {}", dir.display());
+            server::start(listener, config, move || Policy::load(&dir, &opts)).await?
+        }
+        None => {
+            let dir = tempfile::Builder::new()
+                .prefix("vla-attc-demo-")
+                .tempdir()
+                .context("cannot make a temporary directory for the demo model")?;
+            tracing::warn!(
+                "DEMO MODEL: no --model given, so this server makes and serves a tiny PI0 \
+                 checkpoint with RANDOM weights (in {}). Its actions are meaningless; pass \
+                 --model DIR to serve a real policy.",
+                dir.path().display()
+            );
+            server::start(listener, config, move || {
+                make_tiny::write_checkpoint(&MakeTinyOptions {
+                    kind: PolicyKind::Pi0,
+                    preset: Preset::Tiny,
+                    seed: 0,
+                    out: dir.path().to_path_buf(),
+                })?;
+                // `dir` is dropped (deleted) once the weights are in memory.
+                Policy::load(dir.path(), &opts)
+            })
+            .await?
+        }
+    };
+    let trigger = handle.shutdown_trigger();
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        tracing::info!("shutdown signal received");
+        trigger.trigger();
+    });
+    handle.wait().await?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::warn!("cannot listen for Ctrl-C: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    use super::*;
+
+    #[test]
+    fn the_command_line_is_well_formed() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn serve_defaults() {
+        let cli = Cli::try_parse_from(["vla-attc", "serve"]).unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!()
+        };
+        assert_eq!(s.listen, "0.0.0.0:50051");
+        assert_eq!(s.metrics_listen, "0.0.0.0:9090");
+        assert_eq!(s.queue_capacity, 64);
+        assert_eq!(s.context_ttl_ms, 30_000);
+        assert_eq!(s.max_message_bytes, 16 << 20);
+        assert!(s.model.is_none());
+    }
+
+    #[test]
+    fn make_tiny_flags() {
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "make-tiny",
+            "--kind",
+            "pi05",
+            "--preset",
+            "bench",
+            "--seed",
+            "3",
+            "--out",
+            "/tmp/x",
+        ])
+        .unwrap();
+        let Command::MakeTiny(m) = cli.command else {
+            panic!()
+        };
+        assert_eq!(m.kind, KindArg::Pi05);
+        assert_eq!(m.preset, PresetArg::Bench);
+        assert_eq!(m.seed, 3);
+        assert_eq!(m.out, PathBuf::from("/tmp/x"));
+    }
+}

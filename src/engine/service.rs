@@ -1,0 +1,547 @@
+//! [`Engine`]: the transport-free handle every front end (gRPC, the demo, the load tester)
+//! calls. It owns the model worker and the context store and speaks only domain types.
+//!
+//! Invariants:
+//! - Requests reach the model only through the worker's bounded queue.
+//! - A context id handed out by [`Engine::prefill`] is usable until it is released, evicted
+//!   or unused for the TTL; after that every use is [`EngineError::NotFound`].
+//! - Noise is drawn on the host (ChaCha, standard normal, `[N, H, max_action_dim]`) from the
+//!   request seed unless the request carries explicit noise, so runs are reproducible.
+//! - Chunks leave the engine row-major `[count, horizon, action_dim]`, in robot units; the
+//!   uncertainty is computed on the normalized actions restricted to the real action dims.
+
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant};
+
+use super::contexts::{ContextStore, Evictions};
+use super::error::EngineError;
+use super::worker::{Command, Sampled, Stages, Worker, WorkerCounters};
+use crate::model::{
+    ModelError, Pixels, Policy, PolicyInfo, PrefixContext, RawImage, RawObservation,
+};
+
+/// Where the initial noise of a draw comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NoiseSpec {
+    /// Drawn on the host from this seed.
+    Seed(u64),
+    /// Given by the caller, `[count, horizon, max_action_dim]` row-major.
+    Explicit(Vec<f32>),
+}
+
+impl NoiseSpec {
+    /// The noise of a request that may or may not carry a seed: without one, a random seed.
+    pub fn seed_or_random(seed: Option<u64>) -> Self {
+        NoiseSpec::Seed(seed.unwrap_or_else(rand::random))
+    }
+}
+
+/// How much test-time compute a step gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClutchMode {
+    /// Deliberate only when the uncertainty exceeds the threshold.
+    Auto,
+    /// One sample, plain PI0.
+    Never,
+    /// Always deliberate (the paper's "Full").
+    Always,
+}
+
+impl ClutchMode {
+    /// A short stable label for metrics and logs.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ClutchMode::Auto => "auto",
+            ClutchMode::Never => "never",
+            ClutchMode::Always => "always",
+        }
+    }
+}
+
+/// How a winner is chosen among candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Selector {
+    /// `Critic` when a critic is loaded, else `Medoid`.
+    Default,
+    /// The Relative Action Critic tournament.
+    Critic,
+    /// The candidate with the least summed DTW to the others.
+    Medoid,
+}
+
+/// Bounds on requests, enforced by the API and reported by GetInfo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    pub max_samples: usize,
+    pub max_candidates: usize,
+    pub max_steps: usize,
+    pub max_image_side: u32,
+    pub max_instruction_bytes: usize,
+    pub max_pairs: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_samples: 64,
+            max_candidates: 64,
+            max_steps: 100,
+            max_image_side: 4096,
+            max_instruction_bytes: 4096,
+            max_pairs: 256,
+        }
+    }
+}
+
+/// Clutch settings; in [`EngineInfo::default_clutch`] they are what zeros resolve to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClutchSettings {
+    pub mode: ClutchMode,
+    pub threshold: Option<f32>,
+    pub percentile: Option<f32>,
+    pub num_candidates: usize,
+    pub num_steps: usize,
+    pub selector: Selector,
+    pub symmetric: bool,
+}
+
+/// What the engine serves.
+#[derive(Debug, Clone)]
+pub struct EngineInfo {
+    pub policy: PolicyInfo,
+    pub critic_loaded: bool,
+    pub calibration_loaded: bool,
+    pub default_clutch: ClutchSettings,
+    pub limits: Limits,
+    /// How long a context lives after its last use.
+    pub context_ttl: Duration,
+}
+
+/// How to start an [`Engine`].
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    /// Jobs that may wait for the model; more are refused with `ResourceExhausted`.
+    pub queue_capacity: usize,
+    /// How long a context lives after its last use.
+    pub context_ttl: Duration,
+    /// Bytes all contexts may hold together; the least recently used go first.
+    pub context_budget_bytes: usize,
+    pub limits: Limits,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig {
+            queue_capacity: 64,
+            context_ttl: Duration::from_secs(30),
+            context_budget_bytes: 4 << 30,
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// Action chunks: `[count, horizon, action_dim]` row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chunks {
+    pub count: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub values: Vec<f32>,
+}
+
+impl Chunks {
+    /// Chunk `i`, `[horizon, action_dim]`.
+    pub fn chunk(&self, i: usize) -> &[f32] {
+        let len = self.horizon * self.action_dim;
+        &self.values[i * len..(i + 1) * len]
+    }
+}
+
+/// Where the time of one request went, in microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Timing {
+    pub queue_us: u64,
+    pub prefill_us: u64,
+    pub sample_us: u64,
+    pub critic_us: u64,
+    pub total_us: u64,
+}
+
+/// The answer of [`Engine::prefill`].
+#[derive(Debug, Clone)]
+pub struct PrefillOutput {
+    pub context_id: String,
+    pub expires_in: Duration,
+    pub prefix_tokens: usize,
+    pub timing: Timing,
+}
+
+/// The answer of [`Engine::sample`].
+#[derive(Debug, Clone)]
+pub struct SampleOutput {
+    /// In robot units.
+    pub chunks: Chunks,
+    /// The same chunks normalized (the space of DTW and the critic).
+    pub normalized: Chunks,
+    /// DTW of the first two normalized chunks; 0 with one sample.
+    pub uncertainty: f32,
+    pub timing: Timing,
+}
+
+/// What one Act asks for. Zeros and `None` mean the server default.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActOptions {
+    pub mode: ClutchMode,
+    pub threshold: Option<f32>,
+    pub percentile: Option<f32>,
+    pub num_candidates: usize,
+    pub selector: Selector,
+    pub symmetric: bool,
+    /// Euler steps; 0 = the model's default.
+    pub steps: usize,
+    pub noise: NoiseSpec,
+}
+
+impl ActOptions {
+    /// `mode` with the given noise and server defaults for everything else.
+    pub fn new(mode: ClutchMode, noise: NoiseSpec) -> Self {
+        ActOptions {
+            mode,
+            threshold: None,
+            percentile: None,
+            num_candidates: 0,
+            selector: Selector::Default,
+            symmetric: false,
+            steps: 0,
+            noise,
+        }
+    }
+}
+
+/// What the clutch did on one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Deliberation {
+    pub triggered: bool,
+    pub uncertainty: f32,
+    pub threshold: f32,
+    pub candidates: usize,
+    pub rounds: usize,
+    pub comparisons: usize,
+    pub winner: usize,
+    pub selector: Selector,
+}
+
+/// The answer of [`Engine::act`].
+#[derive(Debug, Clone)]
+pub struct ActOutput {
+    /// One chunk, in robot units.
+    pub chunk: Chunks,
+    pub deliberation: Deliberation,
+    pub timing: Timing,
+}
+
+/// Counters and gauges of an engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EngineStats {
+    pub worker: WorkerCounters,
+    pub queue_depth: usize,
+    pub contexts: usize,
+    pub context_bytes: usize,
+    pub evictions: Evictions,
+}
+
+struct Inner {
+    worker: Worker,
+    contexts: Mutex<ContextStore<PrefixContext>>,
+    info: EngineInfo,
+}
+
+/// The engine handle; cheap to clone. The model thread stops when the last clone drops.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+impl Engine {
+    /// Starts the model thread, loads the policy on it with `load` and returns when it is
+    /// loaded (not yet warmed up: see [`Engine::warm_up`]).
+    pub async fn start<F>(config: EngineConfig, load: F) -> Result<Engine, EngineError>
+    where
+        F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
+    {
+        let (worker, policy) = Worker::spawn(config.queue_capacity, load).await?;
+        let default_clutch = ClutchSettings {
+            mode: ClutchMode::Auto,
+            threshold: None,
+            percentile: None,
+            num_candidates: 16,
+            num_steps: policy.default_steps,
+            selector: Selector::Medoid,
+            symmetric: false,
+        };
+        let info = EngineInfo {
+            policy,
+            critic_loaded: false,
+            calibration_loaded: false,
+            default_clutch,
+            limits: config.limits,
+            context_ttl: config.context_ttl,
+        };
+        Ok(Engine {
+            inner: Arc::new(Inner {
+                worker,
+                contexts: Mutex::new(ContextStore::new(
+                    config.context_ttl,
+                    config.context_budget_bytes,
+                )),
+                info,
+            }),
+        })
+    }
+
+    /// What this engine serves.
+    pub fn info(&self) -> &EngineInfo {
+        &self.inner.info
+    }
+
+    /// Runs one dummy Act through the worker (black images for every camera, zero state,
+    /// one step), so the first real request pays no lazy initialisation.
+    pub async fn warm_up(&self) -> Result<Duration, EngineError> {
+        let start = Instant::now();
+        let p = &self.inner.info.policy;
+        let side = u32::try_from(p.image_size).map_err(|_| {
+            EngineError::Internal(format!("image size {} out of range", p.image_size))
+        })?;
+        let images = p
+            .cameras
+            .iter()
+            .map(|camera| RawImage {
+                camera: camera.clone(),
+                pixels: Pixels::Rgb8 {
+                    height: side,
+                    width: side,
+                    data: vec![0; p.image_size * p.image_size * 3],
+                },
+            })
+            .collect();
+        let obs = RawObservation {
+            images,
+            state: vec![0.0; p.state_dim],
+            instruction: "warm up".into(),
+            token_ids: Vec::new(),
+        };
+        let mut opts = ActOptions::new(ClutchMode::Never, NoiseSpec::Seed(0));
+        opts.steps = 1;
+        self.act(obs, opts).await?;
+        Ok(start.elapsed())
+    }
+
+    /// Runs the VLM once over `obs` and keeps the context; returns its id.
+    #[tracing::instrument(level = "debug", skip_all)]
+    pub async fn prefill(&self, obs: RawObservation) -> Result<PrefillOutput, EngineError> {
+        let start = Instant::now();
+        let p = self
+            .inner
+            .worker
+            .call(|reply| Command::Prefill { obs, reply })
+            .await?;
+        let context_id = self
+            .contexts()
+            .insert(Arc::new(p.ctx), p.bytes, Instant::now())
+            .map_err(|e| EngineError::ResourceExhausted(e.to_string()))?;
+        Ok(PrefillOutput {
+            context_id,
+            expires_in: self.inner.info.context_ttl,
+            prefix_tokens: p.prefix_tokens,
+            timing: timing(p.stages, start),
+        })
+    }
+
+    /// Draws `n` chunks from a stored context with `steps` Euler steps (0 = default).
+    #[tracing::instrument(level = "debug", skip_all, fields(n, steps))]
+    pub async fn sample(
+        &self,
+        context_id: &str,
+        n: usize,
+        steps: usize,
+        noise: NoiseSpec,
+    ) -> Result<SampleOutput, EngineError> {
+        let start = Instant::now();
+        let limits = &self.inner.info.limits;
+        if n == 0 || n > limits.max_samples {
+            return Err(EngineError::invalid(
+                "num_samples",
+                format!("must be in 1..={}, got {n}", limits.max_samples),
+            ));
+        }
+        let steps = self.resolve_steps(steps)?;
+        self.check_noise(&noise, n)?;
+        let ctx = self.context(context_id)?;
+        let s = self
+            .inner
+            .worker
+            .call(|reply| Command::Sample {
+                ctx,
+                n,
+                steps,
+                noise,
+                reply,
+            })
+            .await?;
+        let (chunks, normalized) = self.chunks(n, s.actions, s.normalized);
+        Ok(SampleOutput {
+            chunks,
+            normalized,
+            uncertainty: s.uncertainty,
+            timing: timing(s.stages, start),
+        })
+    }
+
+    /// The whole pipeline for one control step. Only [`ClutchMode::Never`] is built yet.
+    #[tracing::instrument(level = "debug", skip_all, fields(mode = opts.mode.as_str()))]
+    pub async fn act(
+        &self,
+        obs: RawObservation,
+        opts: ActOptions,
+    ) -> Result<ActOutput, EngineError> {
+        let start = Instant::now();
+        match opts.mode {
+            ClutchMode::Never => {}
+            ClutchMode::Auto | ClutchMode::Always => {
+                return Err(EngineError::Unimplemented(format!(
+                    "clutch mode {} is not implemented yet; use CLUTCH_MODE_NEVER",
+                    opts.mode.as_str().to_uppercase()
+                )));
+            }
+        }
+        let steps = self.resolve_steps(opts.steps)?;
+        self.check_noise(&opts.noise, 1)?;
+        let noise = opts.noise;
+        let Sampled {
+            normalized,
+            actions,
+            stages,
+            ..
+        } = self
+            .inner
+            .worker
+            .call(|reply| Command::Act {
+                obs,
+                steps,
+                noise,
+                reply,
+            })
+            .await?;
+        let (chunk, _) = self.chunks(1, actions, normalized);
+        Ok(ActOutput {
+            chunk,
+            deliberation: Deliberation {
+                triggered: false,
+                uncertainty: 0.0,
+                threshold: 0.0,
+                candidates: 1,
+                rounds: 0,
+                comparisons: 0,
+                winner: 0,
+                selector: Selector::Default,
+            },
+            timing: timing(stages, start),
+        })
+    }
+
+    /// Frees a context now.
+    pub async fn release(&self, context_id: &str) -> Result<(), EngineError> {
+        if self.contexts().remove(context_id, Instant::now()) {
+            Ok(())
+        } else {
+            Err(not_found(context_id))
+        }
+    }
+
+    /// Current counters and gauges.
+    pub fn stats(&self) -> EngineStats {
+        let (contexts, context_bytes, evictions) = {
+            let mut store = self.contexts();
+            store.expire(Instant::now());
+            (store.len(), store.bytes(), store.evictions())
+        };
+        EngineStats {
+            worker: self.inner.worker.stats().snapshot(),
+            queue_depth: self.inner.worker.queue_depth(),
+            contexts,
+            context_bytes,
+            evictions,
+        }
+    }
+
+    fn contexts(&self) -> MutexGuard<'_, ContextStore<PrefixContext>> {
+        // The store's operations cannot leave it half-updated on a panic worth
+        // propagating (they do not call out), so a poisoned lock is still usable.
+        self.inner
+            .contexts
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn context(&self, id: &str) -> Result<Arc<PrefixContext>, EngineError> {
+        self.contexts()
+            .get(id, Instant::now())
+            .ok_or_else(|| not_found(id))
+    }
+
+    fn resolve_steps(&self, steps: usize) -> Result<usize, EngineError> {
+        let max = self.inner.info.limits.max_steps;
+        match steps {
+            0 => Ok(self.inner.info.policy.default_steps),
+            s if s <= max => Ok(s),
+            s => Err(EngineError::invalid(
+                "num_steps",
+                format!("must be in 1..={max} (0 = default), got {s}"),
+            )),
+        }
+    }
+
+    fn check_noise(&self, noise: &NoiseSpec, count: usize) -> Result<(), EngineError> {
+        let p = &self.inner.info.policy;
+        let want = count * p.horizon * p.max_action_dim;
+        match noise {
+            NoiseSpec::Explicit(v) if v.len() != want => Err(EngineError::invalid(
+                "noise.values",
+                format!(
+                    "must hold count*horizon*dim = {count}*{}*{} = {want} values, got {}",
+                    p.horizon,
+                    p.max_action_dim,
+                    v.len()
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    fn chunks(&self, count: usize, actions: Vec<f32>, normalized: Vec<f32>) -> (Chunks, Chunks) {
+        let p = &self.inner.info.policy;
+        let make = |values| Chunks {
+            count,
+            horizon: p.horizon,
+            action_dim: p.action_dim,
+            values,
+        };
+        (make(actions), make(normalized))
+    }
+}
+
+fn not_found(id: &str) -> EngineError {
+    EngineError::NotFound(format!(
+        "context_id: no context `{id}` (unknown, expired or released); run Prefill again"
+    ))
+}
+
+fn timing(stages: Stages, start: Instant) -> Timing {
+    Timing {
+        queue_us: stages.queue_us,
+        prefill_us: stages.prefill_us,
+        sample_us: stages.sample_us,
+        critic_us: 0,
+        total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
+    }
+}

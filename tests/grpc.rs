@@ -1,0 +1,672 @@
+//! The gRPC API end to end: an in-process server on `127.0.0.1:0` serving a `make-tiny`
+//! checkpoint, reached with real tonic clients (health, policy service).
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tonic::transport::Channel;
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+
+use vla_attc::api::pb;
+use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
+use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
+use vla_attc::engine::error::EngineError;
+use vla_attc::engine::service::{Engine, EngineConfig, NoiseSpec};
+use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
+use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
+
+const CAMERA_PREFIX: &str = "observation.images.";
+
+/// One server for the whole test binary, on its own runtime thread.
+struct Shared {
+    addr: SocketAddr,
+    dir: std::path::PathBuf,
+}
+
+fn tiny_checkpoint() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_checkpoint(&MakeTinyOptions {
+        kind: PolicyKind::Pi0,
+        preset: Preset::Tiny,
+        seed: 0,
+        out: dir.path().to_path_buf(),
+    })
+    .expect("make-tiny");
+    dir
+}
+
+fn shared() -> &'static Shared {
+    static SHARED: OnceLock<Shared> = OnceLock::new();
+    SHARED.get_or_init(|| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .expect("runtime");
+            rt.block_on(async move {
+                let dir = tiny_checkpoint();
+                let path = dir.path().to_path_buf();
+                let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+                let load_path = path.clone();
+                let handle = server::start(listener, ServerConfig::default(), move || {
+                    Policy::load(&load_path, &LoadOptions::default())
+                })
+                .await
+                .expect("server start");
+                tx.send((handle.local_addr(), path)).expect("send addr");
+                let result = handle.wait().await;
+                drop(dir);
+                panic!("the shared test server stopped: {result:?}");
+            });
+        });
+        let (addr, dir) = rx.recv().expect("server address");
+        Shared { addr, dir }
+    })
+}
+
+async fn channel(addr: SocketAddr) -> Channel {
+    Channel::from_shared(format!("http://{addr}"))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect")
+}
+
+async fn wait_serving(addr: SocketAddr) {
+    let mut health = HealthClient::new(channel(addr).await);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let mut all = true;
+        for service in ["", SERVICE_NAME] {
+            let status = health
+                .check(HealthCheckRequest {
+                    service: service.into(),
+                })
+                .await
+                .expect("health check")
+                .into_inner()
+                .status;
+            all &= status == ServingStatus::Serving as i32;
+        }
+        if all {
+            return;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "server never became SERVING"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn client() -> PolicyServiceClient<Channel> {
+    let addr = shared().addr;
+    wait_serving(addr).await;
+    PolicyServiceClient::new(channel(addr).await)
+}
+
+async fn info(c: &mut PolicyServiceClient<Channel>) -> pb::ModelInfo {
+    c.get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner()
+}
+
+/// An observation with a deterministic pattern for every camera.
+fn observation(info: &pb::ModelInfo) -> pb::Observation {
+    let side = 32u32;
+    let images = info
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(k, camera)| pb::Image {
+            camera: camera.clone(),
+            height: side,
+            width: side,
+            pixels: Some(pb::image::Pixels::Rgb8(
+                (0..side * side * 3)
+                    .map(|i| ((i as usize * 7 + k * 31) % 256) as u8)
+                    .collect(),
+            )),
+        })
+        .collect();
+    pb::Observation {
+        images,
+        state: (0..info.state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
+        instruction: "pick up the red cube".into(),
+        token_ids: vec![],
+    }
+}
+
+fn sample_req(id: &str, n: u32, seed: Option<u64>) -> pb::SampleRequest {
+    pb::SampleRequest {
+        context_id: id.into(),
+        num_samples: n,
+        num_steps: 0,
+        seed,
+        noise: None,
+    }
+}
+
+fn act_req(obs: pb::Observation, seed: Option<u64>) -> pb::ActRequest {
+    pb::ActRequest {
+        observation: Some(obs),
+        clutch: Some(pb::Clutch {
+            mode: pb::ClutchMode::Never as i32,
+            ..Default::default()
+        }),
+        seed,
+        noise: None,
+        sequence: 42,
+    }
+}
+
+async fn prefill(
+    c: &mut PolicyServiceClient<Channel>,
+    obs: pb::Observation,
+) -> pb::PrefillResponse {
+    c.prefill(pb::PrefillRequest {
+        observation: Some(obs),
+    })
+    .await
+    .expect("Prefill")
+    .into_inner()
+}
+
+#[tokio::test]
+async fn get_info_reports_the_checkpoint() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    assert_eq!(i.model_type, "pi0");
+    assert!(!i.cameras.is_empty());
+    assert!(
+        i.cameras.iter().all(|c| !c.starts_with(CAMERA_PREFIX)),
+        "{:?}",
+        i.cameras
+    );
+    assert!(i.state_dim > 0 && i.action_dim > 0);
+    assert!(i.action_dim <= i.max_action_dim);
+    assert_eq!(i.horizon, 50);
+    assert!(i.default_steps > 0);
+    assert_eq!(i.image_size, 224);
+    assert!(!i.critic_loaded && !i.calibration_loaded);
+    assert_eq!(i.max_message_bytes, 16 << 20);
+    assert_eq!(i.context_ttl_ms, 30_000);
+    let clutch = i.default_clutch.expect("default clutch");
+    assert_eq!(clutch.num_candidates, 16);
+}
+
+#[tokio::test]
+async fn prefill_sample_release() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    let p = prefill(&mut c, observation(&i)).await;
+    assert_eq!(p.context_id.len(), 32);
+    assert!(p.prefix_tokens > 0);
+    assert_eq!(p.expires_in_ms, 30_000);
+    assert!(p.timing.expect("timing").prefill_us > 0);
+
+    let n = 3;
+    let s = c
+        .sample(sample_req(&p.context_id, n, Some(7)))
+        .await
+        .expect("Sample")
+        .into_inner();
+    assert_eq!(s.chunks.len(), n as usize);
+    for chunk in &s.chunks {
+        assert_eq!(chunk.horizon, i.horizon);
+        assert_eq!(chunk.action_dim, i.action_dim);
+        assert_eq!(chunk.values.len(), (i.horizon * i.action_dim) as usize);
+        assert!(chunk.values.iter().all(|v| v.is_finite()));
+    }
+    assert!(s.uncertainty.is_finite() && s.uncertainty >= 0.0);
+    assert!(
+        s.uncertainty > 0.0,
+        "two different noises gave identical chunks"
+    );
+    let t = s.timing.expect("timing");
+    assert!(t.sample_us > 0 && t.total_us >= t.sample_us);
+
+    // Same seed, same chunks; another seed, other chunks.
+    let again = c
+        .sample(sample_req(&p.context_id, n, Some(7)))
+        .await
+        .expect("Sample")
+        .into_inner();
+    assert_eq!(again.chunks, s.chunks);
+    assert_eq!(again.uncertainty, s.uncertainty);
+    let other = c
+        .sample(sample_req(&p.context_id, n, Some(8)))
+        .await
+        .expect("Sample")
+        .into_inner();
+    assert_ne!(other.chunks[0].values, s.chunks[0].values);
+
+    // The first chunk of a seeded draw does not depend on how many follow.
+    let one = c
+        .sample(sample_req(&p.context_id, 1, Some(7)))
+        .await
+        .expect("Sample")
+        .into_inner();
+    assert_eq!(one.uncertainty, 0.0);
+    assert_eq!(one.chunks.len(), 1);
+    for (a, b) in one.chunks[0].values.iter().zip(&s.chunks[0].values) {
+        assert!((a - b).abs() <= 1e-5, "batched vs single: {a} vs {b}");
+    }
+
+    c.release(pb::ReleaseRequest {
+        context_id: p.context_id.clone(),
+    })
+    .await
+    .expect("Release");
+    let err = c
+        .sample(sample_req(&p.context_id, 1, Some(7)))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound, "{err:?}");
+    assert!(err.message().contains("context_id"), "{}", err.message());
+    let err = c
+        .release(pb::ReleaseRequest {
+            context_id: p.context_id,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+}
+
+#[tokio::test]
+async fn sample_with_explicit_noise_is_reproducible() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    let p = prefill(&mut c, observation(&i)).await;
+    let len = (2 * i.horizon * i.max_action_dim) as usize;
+    let noise = pb::Noise {
+        count: 2,
+        horizon: i.horizon,
+        dim: i.max_action_dim,
+        values: (0..len)
+            .map(|k| ((k * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect(),
+    };
+    let req = || pb::SampleRequest {
+        context_id: p.context_id.clone(),
+        num_samples: 2,
+        num_steps: 5,
+        seed: Some(1),
+        noise: Some(noise.clone()),
+    };
+    let a = c.sample(req()).await.expect("Sample").into_inner();
+    let b = c.sample(req()).await.expect("Sample").into_inner();
+    assert_eq!(a.chunks, b.chunks);
+
+    let mut bad = req();
+    bad.noise.as_mut().expect("noise").count = 1;
+    let err = c.sample(bad).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("noise.count:"),
+        "{}",
+        err.message()
+    );
+}
+
+#[tokio::test]
+async fn act_never_is_one_deterministic_chunk() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    let a = c
+        .act(act_req(observation(&i), Some(11)))
+        .await
+        .expect("Act")
+        .into_inner();
+    assert_eq!(a.sequence, 42);
+    let chunk = a.chunk.clone().expect("chunk");
+    assert_eq!(chunk.horizon, i.horizon);
+    assert_eq!(chunk.action_dim, i.action_dim);
+    assert_eq!(chunk.values.len(), (i.horizon * i.action_dim) as usize);
+    let d = a.deliberation.expect("deliberation");
+    assert!(!d.triggered);
+    assert_eq!(d.candidates, 1);
+    let t = a.timing.expect("timing");
+    assert!(t.prefill_us > 0 && t.sample_us > 0 && t.total_us >= t.prefill_us + t.sample_us);
+
+    let b = c
+        .act(act_req(observation(&i), Some(11)))
+        .await
+        .expect("Act")
+        .into_inner();
+    assert_eq!(b.chunk, a.chunk);
+    let other = c
+        .act(act_req(observation(&i), Some(12)))
+        .await
+        .expect("Act")
+        .into_inner();
+    assert_ne!(other.chunk, a.chunk);
+
+    // Act NEVER == Prefill + Sample of one chunk with the same seed.
+    let p = prefill(&mut c, observation(&i)).await;
+    let mut s = sample_req(&p.context_id, 1, Some(11));
+    s.num_steps = 0;
+    let s = c.sample(s).await.expect("Sample").into_inner();
+    assert_eq!(Some(&s.chunks[0]), a.chunk.as_ref());
+}
+
+#[tokio::test]
+async fn act_modes_not_built_yet_are_unimplemented() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    for mode in [pb::ClutchMode::Auto, pb::ClutchMode::Always] {
+        let mut req = act_req(observation(&i), Some(1));
+        req.clutch = Some(pb::Clutch {
+            mode: mode as i32,
+            ..Default::default()
+        });
+        let err = c.act(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::Unimplemented, "{err:?}");
+        assert!(
+            err.message().contains("CLUTCH_MODE_NEVER"),
+            "{}",
+            err.message()
+        );
+    }
+    let err = c
+        .compare(pb::CompareRequest {
+            context_id: "x".into(),
+            pairs: vec![],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unimplemented);
+    let err = c
+        .control(tokio_stream::iter(Vec::<pb::ActRequest>::new()))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unimplemented);
+}
+
+#[tokio::test]
+async fn bad_input_is_invalid_argument_naming_the_field() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+
+    let mut obs = observation(&i);
+    obs.images[0].camera = "no_such_camera".into();
+    let err = c
+        .prefill(pb::PrefillRequest {
+            observation: Some(obs),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("observation.images[0].camera:"),
+        "{}",
+        err.message()
+    );
+    assert!(
+        err.message().contains("no_such_camera"),
+        "{}",
+        err.message()
+    );
+
+    let mut obs = observation(&i);
+    obs.state.push(1.0);
+    let err = c.act(act_req(obs, None)).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("observation.state:"),
+        "{}",
+        err.message()
+    );
+
+    let mut obs = observation(&i);
+    obs.images.clear();
+    let err = c.act(act_req(obs, None)).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("observation.images:"),
+        "{}",
+        err.message()
+    );
+
+    let p = prefill(&mut c, observation(&i)).await;
+    for (n, steps, field) in [
+        (0, 0, "num_samples"),
+        (65, 0, "num_samples"),
+        (1, 101, "num_steps"),
+    ] {
+        let mut req = sample_req(&p.context_id, n, None);
+        req.num_steps = steps;
+        let err = c.sample(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument);
+        assert!(
+            err.message().starts_with(&format!("{field}:")),
+            "{}",
+            err.message()
+        );
+    }
+
+    // A message over the size limit is refused by the transport, not the model.
+    let mut obs = observation(&i);
+    obs.images[0].pixels = Some(pb::image::Pixels::Rgb8(vec![0; 17 << 20]));
+    let err = c
+        .prefill(pb::PrefillRequest {
+            observation: Some(obs),
+        })
+        .await
+        .unwrap_err();
+    assert_ne!(err.code(), Code::Ok);
+    assert_ne!(err.code(), Code::Internal);
+}
+
+#[tokio::test]
+async fn reflection_lists_the_services() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let addr = shared().addr;
+    let mut r = ServerReflectionClient::new(channel(addr).await);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = r
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .expect("reflection")
+        .into_inner();
+    let resp = stream
+        .message()
+        .await
+        .expect("message")
+        .expect("a response");
+    let Some(MessageResponse::ListServicesResponse(list)) = resp.message_response else {
+        panic!("unexpected reflection response {resp:?}");
+    };
+    let names: Vec<_> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.iter().any(|n| n == SERVICE_NAME), "{names:?}");
+    assert!(
+        names.iter().any(|n| n == "grpc.health.v1.Health"),
+        "{names:?}"
+    );
+}
+
+/// Health is NOT_SERVING (and the API UNAVAILABLE) until the model is loaded and warm.
+#[tokio::test]
+async fn health_waits_for_the_model() {
+    let dir = shared().dir.clone();
+    let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let handle = server::start(listener, ServerConfig::default(), move || {
+        let _ = release_rx.recv();
+        Policy::load(&dir, &LoadOptions::default())
+    })
+    .await
+    .expect("start");
+    let addr = handle.local_addr();
+    let mut health = HealthClient::new(channel(addr).await);
+    for service in ["", SERVICE_NAME] {
+        let status = health
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .expect("health")
+            .into_inner()
+            .status;
+        assert_eq!(
+            status,
+            ServingStatus::NotServing as i32,
+            "service {service:?}"
+        );
+    }
+    let mut c = PolicyServiceClient::new(channel(addr).await);
+    let err = c.get_info(pb::GetInfoRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable);
+
+    release_tx.send(()).expect("release the loader");
+    wait_serving(addr).await;
+    assert!(c.get_info(pb::GetInfoRequest {}).await.is_ok());
+    assert!(handle.engine().is_some());
+
+    handle.shutdown().await.expect("clean shutdown");
+}
+
+fn engine_observation(engine: &Engine) -> RawObservation {
+    let p = &engine.info().policy;
+    RawObservation {
+        images: vec![RawImage {
+            camera: p.cameras[0].clone(),
+            pixels: Pixels::Rgb8 {
+                height: 8,
+                width: 8,
+                data: vec![100; 8 * 8 * 3],
+            },
+        }],
+        state: vec![0.0; p.state_dim],
+        instruction: "pick up the cube".into(),
+        token_ids: vec![],
+    }
+}
+
+/// A full queue refuses at once; a job whose caller left is skipped, not run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
+    let dir = shared().dir.clone();
+    let config = EngineConfig {
+        queue_capacity: 1,
+        ..EngineConfig::default()
+    };
+    let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
+        .await
+        .expect("engine");
+    let ctx = engine
+        .prefill(engine_observation(&engine))
+        .await
+        .expect("prefill")
+        .context_id;
+    let before = engine.stats().worker;
+
+    // A: a long job that occupies the worker.
+    let (e, id) = (engine.clone(), ctx.clone());
+    let long = tokio::spawn(async move { e.sample(&id, 8, 20, NoiseSpec::Seed(1)).await });
+    // Give the worker time to take A off the queue; A itself runs far longer.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    while engine.stats().queue_depth > 0 {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(
+        !long.is_finished(),
+        "job A finished too fast for this test; make it longer"
+    );
+
+    // B: queued, polled once (so it is enqueued), then abandoned.
+    {
+        let b = engine.sample(&ctx, 1, 1, NoiseSpec::Seed(2));
+        tokio::pin!(b);
+        tokio::select! {
+            biased;
+            r = &mut b => panic!("B finished while A was running: {r:?}"),
+            _ = std::future::ready(()) => {}
+        }
+    }
+    assert_eq!(engine.stats().queue_depth, 1);
+
+    // C: the queue (capacity 1) is full.
+    let err = engine
+        .sample(&ctx, 1, 1, NoiseSpec::Seed(3))
+        .await
+        .unwrap_err();
+    assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
+
+    long.await.expect("join").expect("A");
+    // After A, the worker drops B unrun.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while engine.stats().worker.skipped == before.skipped {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "B was never skipped"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let after = engine.stats().worker;
+    assert_eq!(after.skipped, before.skipped + 1);
+    assert_eq!(after.executed, before.executed + 1);
+    assert_eq!(after.panicked, 0);
+}
+
+/// Contexts expire after the TTL and a context over the memory budget is refused.
+#[tokio::test]
+async fn contexts_expire_and_respect_the_budget() {
+    let dir = shared().dir.clone();
+    let config = EngineConfig {
+        context_ttl: Duration::from_millis(200),
+        ..EngineConfig::default()
+    };
+    let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
+        .await
+        .expect("engine");
+    let p = engine
+        .prefill(engine_observation(&engine))
+        .await
+        .expect("prefill");
+    assert_eq!(p.expires_in, Duration::from_millis(200));
+    let stats = engine.stats();
+    assert_eq!(stats.contexts, 1);
+    assert!(stats.context_bytes > 0);
+    engine
+        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0))
+        .await
+        .expect("sample before the TTL");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let err = engine
+        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0))
+        .await
+        .unwrap_err();
+    assert!(matches!(err, EngineError::NotFound(_)), "{err:?}");
+    assert_eq!(engine.stats().contexts, 0);
+    assert_eq!(engine.stats().evictions.expired, 1);
+
+    let dir = shared().dir.clone();
+    let config = EngineConfig {
+        context_budget_bytes: 1,
+        ..EngineConfig::default()
+    };
+    let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
+        .await
+        .expect("engine");
+    let err = engine
+        .prefill(engine_observation(&engine))
+        .await
+        .unwrap_err();
+    assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
+}
