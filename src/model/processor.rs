@@ -132,17 +132,6 @@ struct StepJson {
     state_file: Option<String>,
 }
 
-fn read_pipeline(path: &Path) -> Result<PipelineJson> {
-    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
-        path: path.to_path_buf(),
-        msg: format!("invalid processor JSON: {e}"),
-    })
-}
-
 /// Loads the normalizer for `feature` (`observation.state` or `action`) from the
 /// (un)normalizer step `step_name` of a processor pipeline file.
 fn load_normalizer(
@@ -153,7 +142,7 @@ fn load_normalizer(
     dim: usize,
 ) -> Result<Normalizer> {
     let path = dir.join(file);
-    let pipeline = read_pipeline(&path)?;
+    let pipeline: PipelineJson = super::config::read_json(&path)?;
     let step = pipeline
         .steps
         .iter()
