@@ -13,7 +13,8 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use tokio::net::TcpListener;
 
 use crate::api::server::{self, ServerConfig};
-use crate::engine::service::EngineConfig;
+use crate::engine::calibration::Calibration;
+use crate::engine::service::{DemoCalibration, EngineConfig};
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, Policy, PolicyKind};
 
@@ -84,6 +85,21 @@ pub struct ServeArgs {
     #[arg(long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
           env = "VLA_ATTC_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: u32,
+    /// Clutch calibration file (written by `vla-attc calibrate`); needed for percentiles.
+    /// Without it and without --model, a demo calibration is computed at start.
+    #[arg(long, value_name = "FILE", env = "VLA_ATTC_CALIBRATION")]
+    pub calibration: Option<PathBuf>,
+    /// Percentile of the calibration that AUTO uses when a request names none (0..=100).
+    #[arg(
+        long,
+        value_name = "P",
+        default_value_t = 80.0,
+        env = "VLA_ATTC_DEFAULT_PERCENTILE"
+    )]
+    pub default_percentile: f32,
+    /// Threshold AUTO uses when neither the request nor a calibration gives one (>= 0).
+    #[arg(long, value_name = "U", env = "VLA_ATTC_DEFAULT_THRESHOLD")]
+    pub default_threshold: Option<f32>,
 }
 
 /// Policy family for `make-tiny`.
@@ -188,12 +204,41 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         context_ttl_ms,
         context_budget_bytes,
         max_message_bytes,
+        calibration,
+        default_percentile,
+        default_threshold,
     } = args;
+    if !(0.0..=100.0).contains(&default_percentile) {
+        anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
+    }
+    if let Some(t) = default_threshold.filter(|t| !(t.is_finite() && *t >= 0.0)) {
+        anyhow::bail!("--default-threshold must be finite and >= 0, got {t}");
+    }
+    let calibration = match calibration {
+        Some(path) => {
+            let cal = Calibration::load(&path)
+                .with_context(|| format!("cannot load --calibration {}", path.display()))?;
+            tracing::info!(
+                observations = cal.num_observations,
+                model = %cal.model,
+                "loaded calibration {}",
+                path.display()
+            );
+            Some(cal)
+        }
+        None => None,
+    };
+    let demo_calibration =
+        (model.is_none() && calibration.is_none()).then(DemoCalibration::default);
     let config = ServerConfig {
         engine: EngineConfig {
             queue_capacity: queue_capacity as usize,
             context_ttl: Duration::from_millis(context_ttl_ms),
             context_budget_bytes: usize::try_from(context_budget_bytes).unwrap_or(usize::MAX),
+            calibration,
+            demo_calibration,
+            default_percentile: Some(default_percentile),
+            default_threshold,
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
@@ -297,6 +342,30 @@ mod tests {
         assert_eq!(s.context_ttl_ms, 30_000);
         assert_eq!(s.max_message_bytes, 16 << 20);
         assert!(s.model.is_none());
+        assert!(s.calibration.is_none());
+        assert_eq!(s.default_percentile, 80.0);
+        assert!(s.default_threshold.is_none());
+    }
+
+    #[test]
+    fn serve_clutch_flags() {
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "serve",
+            "--calibration",
+            "/tmp/cal.json",
+            "--default-percentile",
+            "90",
+            "--default-threshold",
+            "0.5",
+        ])
+        .unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!()
+        };
+        assert_eq!(s.calibration, Some(PathBuf::from("/tmp/cal.json")));
+        assert_eq!(s.default_percentile, 90.0);
+        assert_eq!(s.default_threshold, Some(0.5));
     }
 
     #[test]

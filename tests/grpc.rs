@@ -16,7 +16,9 @@ use vla_attc::api::pb;
 use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
 use vla_attc::engine::error::EngineError;
-use vla_attc::engine::service::{Engine, EngineConfig, NoiseSpec};
+use vla_attc::engine::service::{
+    ActOptions, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
+};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
 
@@ -358,24 +360,215 @@ async fn act_never_is_one_deterministic_chunk() {
     assert_eq!(Some(&s.chunks[0]), a.chunk.as_ref());
 }
 
+fn clutch_req(
+    obs: pb::Observation,
+    seed: Option<u64>,
+    mode: pb::ClutchMode,
+    clutch: pb::Clutch,
+) -> pb::ActRequest {
+    let mut req = act_req(obs, seed);
+    req.clutch = Some(pb::Clutch {
+        mode: mode as i32,
+        ..clutch
+    });
+    req
+}
+
 #[tokio::test]
-async fn act_modes_not_built_yet_are_unimplemented() {
+async fn act_auto_threshold_decides_deliberation() {
     let mut c = client().await;
     let i = info(&mut c).await;
-    for mode in [pb::ClutchMode::Auto, pb::ClutchMode::Always] {
-        let mut req = act_req(observation(&i), Some(1));
-        req.clutch = Some(pb::Clutch {
-            mode: mode as i32,
-            ..Default::default()
-        });
-        let err = c.act(req).await.unwrap_err();
-        assert_eq!(err.code(), Code::Unimplemented, "{err:?}");
-        assert!(
-            err.message().contains("CLUTCH_MODE_NEVER"),
-            "{}",
-            err.message()
+    assert!(!i.calibration_loaded);
+    let n = 5u32;
+    // Threshold 0: U > 0, so AUTO deliberates over N candidates and picks the medoid.
+    let hot = c
+        .act(clutch_req(
+            observation(&i),
+            Some(21),
+            pb::ClutchMode::Auto,
+            pb::Clutch {
+                threshold: Some(0.0),
+                num_candidates: n,
+                ..Default::default()
+            },
+        ))
+        .await
+        .expect("Act AUTO tau=0")
+        .into_inner();
+    let d = hot.deliberation.expect("deliberation");
+    assert!(d.uncertainty > 0.0, "{d:?}");
+    assert!(d.triggered, "{d:?}");
+    assert_eq!(d.threshold, 0.0);
+    assert_eq!(d.candidates, n);
+    assert!(d.winner < n);
+    assert_eq!((d.rounds, d.comparisons), (0, 0));
+    assert_eq!(d.selector, pb::Selector::Medoid as i32);
+    let t = hot.timing.expect("timing");
+    assert!(t.prefill_us > 0 && t.sample_us > 0 && t.critic_us == 0);
+
+    // A huge threshold: never triggers, returns chunk 0 with the same U.
+    let cold = c
+        .act(clutch_req(
+            observation(&i),
+            Some(21),
+            pb::ClutchMode::Auto,
+            pb::Clutch {
+                threshold: Some(1e30),
+                num_candidates: n,
+                ..Default::default()
+            },
+        ))
+        .await
+        .expect("Act AUTO tau=huge")
+        .into_inner();
+    let dc = cold.deliberation.expect("deliberation");
+    assert!(!dc.triggered, "{dc:?}");
+    assert_eq!(dc.uncertainty, d.uncertainty);
+    assert_eq!(dc.threshold, 1e30);
+    assert_eq!((dc.candidates, dc.winner), (1, 0));
+
+    // AUTO's first chunk is what NEVER gives for the same seed.
+    let never = c
+        .act(act_req(observation(&i), Some(21)))
+        .await
+        .expect("Act NEVER")
+        .into_inner();
+    assert_eq!(never.chunk, cold.chunk);
+
+    // And the winner of the deliberation is candidate `winner` of a plain Sample of N.
+    let p = prefill(&mut c, observation(&i)).await;
+    let s = c
+        .sample(sample_req(&p.context_id, n, Some(21)))
+        .await
+        .expect("Sample")
+        .into_inner();
+    assert_eq!(Some(&s.chunks[d.winner as usize]), hot.chunk.as_ref());
+    assert_eq!(s.uncertainty, d.uncertainty);
+}
+
+#[tokio::test]
+async fn act_always_deliberates_over_n_candidates() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    for (n, selector) in [(0u32, pb::Selector::Default), (3, pb::Selector::Medoid)] {
+        let a = c
+            .act(clutch_req(
+                observation(&i),
+                Some(5),
+                pb::ClutchMode::Always,
+                pb::Clutch {
+                    num_candidates: n,
+                    selector: selector as i32,
+                    ..Default::default()
+                },
+            ))
+            .await
+            .expect("Act ALWAYS")
+            .into_inner();
+        let d = a.deliberation.expect("deliberation");
+        let want = if n == 0 { 16 } else { n };
+        assert!(d.triggered);
+        assert_eq!(d.candidates, want);
+        assert!(d.winner < want);
+        assert_eq!(d.threshold, 0.0);
+        assert_eq!(d.selector, pb::Selector::Medoid as i32);
+        assert_eq!(
+            a.chunk.expect("chunk").values.len(),
+            (i.horizon * i.action_dim) as usize
         );
     }
+    // Explicit noise must cover the N candidates.
+    let row = (i.horizon * i.max_action_dim) as usize;
+    let noise = |count: u32| pb::Noise {
+        count,
+        horizon: i.horizon,
+        dim: i.max_action_dim,
+        values: (0..count as usize * row)
+            .map(|k| ((k % 17) as f32 - 8.0) / 8.0)
+            .collect(),
+    };
+    let mut req = clutch_req(
+        observation(&i),
+        None,
+        pb::ClutchMode::Always,
+        pb::Clutch {
+            num_candidates: 3,
+            ..Default::default()
+        },
+    );
+    req.noise = Some(noise(3));
+    let d = c
+        .act(req.clone())
+        .await
+        .expect("Act ALWAYS explicit noise")
+        .into_inner()
+        .deliberation
+        .expect("deliberation");
+    assert_eq!(d.candidates, 3);
+    req.noise = Some(noise(2));
+    let err = c.act(req).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+}
+
+#[tokio::test]
+async fn act_clutch_preconditions_and_limits() {
+    let mut c = client().await;
+    let i = info(&mut c).await;
+    // A percentile needs a calibration; so does AUTO with no threshold at all.
+    for clutch in [
+        pb::Clutch {
+            percentile: Some(80.0),
+            ..Default::default()
+        },
+        pb::Clutch::default(),
+    ] {
+        let err = c
+            .act(clutch_req(
+                observation(&i),
+                Some(1),
+                pb::ClutchMode::Auto,
+                clutch,
+            ))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+        assert!(err.message().contains("--calibration"), "{}", err.message());
+    }
+    let err = c
+        .act(clutch_req(
+            observation(&i),
+            Some(1),
+            pb::ClutchMode::Always,
+            pb::Clutch {
+                selector: pb::Selector::Critic as i32,
+                ..Default::default()
+            },
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("--critic"), "{}", err.message());
+    for n in [1u32, 65] {
+        let err = c
+            .act(clutch_req(
+                observation(&i),
+                Some(1),
+                pb::ClutchMode::Always,
+                pb::Clutch {
+                    num_candidates: n,
+                    ..Default::default()
+                },
+            ))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+        assert!(err.message().contains("clutch.num_candidates"));
+    }
+}
+
+#[tokio::test]
+async fn compare_and_control_are_unimplemented() {
+    let mut c = client().await;
     let err = c
         .compare(pb::CompareRequest {
             context_id: "x".into(),
@@ -389,6 +582,45 @@ async fn act_modes_not_built_yet_are_unimplemented() {
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::Unimplemented);
+}
+
+/// The demo calibration: computed at start, reported by the engine, and used by AUTO's
+/// default percentile (and a request percentile).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_calibration_serves_auto_defaults() {
+    let dir = shared().dir.clone();
+    let config = EngineConfig {
+        demo_calibration: Some(DemoCalibration {
+            observations: 4,
+            seed: 3,
+        }),
+        ..EngineConfig::default()
+    };
+    let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
+        .await
+        .expect("engine");
+    assert!(engine.info().calibration_loaded);
+    assert_eq!(engine.info().default_clutch.percentile, Some(80.0));
+    let cal = engine.calibration().expect("calibration").clone();
+    assert_eq!(cal.num_observations, 4);
+    let tau = cal.threshold_at(80.0);
+    let mut opts = ActOptions::new(ClutchMode::Auto, NoiseSpec::Seed(9));
+    opts.num_candidates = 3;
+    let out = engine
+        .act(engine_observation(&engine), opts.clone())
+        .await
+        .expect("AUTO with the default percentile");
+    assert_eq!(out.deliberation.threshold, tau);
+    assert_eq!(
+        out.deliberation.triggered,
+        out.deliberation.uncertainty > tau
+    );
+    opts.percentile = Some(0.0);
+    let out = engine
+        .act(engine_observation(&engine), opts)
+        .await
+        .expect("AUTO with a request percentile");
+    assert_eq!(out.deliberation.threshold, cal.threshold_at(0.0));
 }
 
 #[tokio::test]

@@ -13,9 +13,15 @@
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::calibration::{
+    resolve_threshold, Calibration, ThresholdError, ThresholdErrorKind, DEFAULT_PERCENTILE,
+};
 use super::contexts::{ContextStore, Evictions};
 use super::error::EngineError;
-use super::worker::{Command, Sampled, Stages, Worker, WorkerCounters};
+use super::worker::{ActPlan, Acted, Command, Stages, Worker, WorkerCounters};
 use crate::model::{
     ModelError, Pixels, Policy, PolicyInfo, PrefixContext, RawImage, RawObservation,
 };
@@ -127,6 +133,15 @@ pub struct EngineConfig {
     /// Bytes all contexts may hold together; the least recently used go first.
     pub context_budget_bytes: usize,
     pub limits: Limits,
+    /// The clutch calibration (`serve --calibration`); percentiles need one.
+    pub calibration: Option<Calibration>,
+    /// Without a calibration: compute one at start from synthetic observations (the
+    /// embedded demo model only; such a threshold means nothing for a real robot).
+    pub demo_calibration: Option<DemoCalibration>,
+    /// The percentile AUTO uses when the request names none (80 when `None`).
+    pub default_percentile: Option<f32>,
+    /// The threshold AUTO uses when neither the request nor a calibration gives one.
+    pub default_threshold: Option<f32>,
 }
 
 impl Default for EngineConfig {
@@ -136,6 +151,28 @@ impl Default for EngineConfig {
             context_ttl: Duration::from_secs(30),
             context_budget_bytes: 4 << 30,
             limits: Limits::default(),
+            calibration: None,
+            demo_calibration: None,
+            default_percentile: None,
+            default_threshold: None,
+        }
+    }
+}
+
+/// A calibration computed at start from random observations: for each, two samples from
+/// one prefill and their DTW.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DemoCalibration {
+    pub observations: usize,
+    /// Seed of the random images, states and sampling noise.
+    pub seed: u64,
+}
+
+impl Default for DemoCalibration {
+    fn default() -> Self {
+        DemoCalibration {
+            observations: 16,
+            seed: 0,
         }
     }
 }
@@ -254,6 +291,9 @@ struct Inner {
     worker: Worker,
     contexts: Mutex<ContextStore<PrefixContext>>,
     info: EngineInfo,
+    calibration: Option<Calibration>,
+    default_percentile: Option<f32>,
+    default_threshold: Option<f32>,
 }
 
 /// The engine handle; cheap to clone. The model thread stops when the last clone drops.
@@ -270,10 +310,19 @@ impl Engine {
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
         let (worker, policy) = Worker::spawn(config.queue_capacity, load).await?;
+        let calibration = match (config.calibration, config.demo_calibration) {
+            (Some(c), _) => Some(c),
+            (None, Some(demo)) => Some(demo_calibration(&worker, &policy, demo).await?),
+            (None, None) => None,
+        };
+        let default_percentile = config.default_percentile;
+        let default_threshold = config.default_threshold;
         let default_clutch = ClutchSettings {
             mode: ClutchMode::Auto,
-            threshold: None,
-            percentile: None,
+            threshold: default_threshold,
+            percentile: calibration
+                .as_ref()
+                .map(|_| default_percentile.unwrap_or(DEFAULT_PERCENTILE)),
             num_candidates: 16,
             num_steps: policy.default_steps,
             selector: Selector::Medoid,
@@ -282,7 +331,7 @@ impl Engine {
         let info = EngineInfo {
             policy,
             critic_loaded: false,
-            calibration_loaded: false,
+            calibration_loaded: calibration.is_some(),
             default_clutch,
             limits: config.limits,
             context_ttl: config.context_ttl,
@@ -295,8 +344,16 @@ impl Engine {
                     config.context_budget_bytes,
                 )),
                 info,
+                calibration,
+                default_percentile,
+                default_threshold,
             }),
         })
+    }
+
+    /// The loaded (or demo) calibration, if any.
+    pub fn calibration(&self) -> Option<&Calibration> {
+        self.inner.calibration.as_ref()
     }
 
     /// What this engine serves.
@@ -397,7 +454,11 @@ impl Engine {
         })
     }
 
-    /// The whole pipeline for one control step. Only [`ClutchMode::Never`] is built yet.
+    /// The whole pipeline for one control step: preprocess, one prefill, then the clutch
+    /// (SPEC section 4). NEVER draws one chunk (noise row 0). AUTO and ALWAYS draw two
+    /// (rows 0..2) and compute their DTW `U`; AUTO returns chunk 0 when `U <= tau`,
+    /// otherwise (and ALWAYS always) rows 2..N are drawn on the same context and the
+    /// selector picks among all N.
     #[tracing::instrument(level = "debug", skip_all, fields(mode = opts.mode.as_str()))]
     pub async fn act(
         &self,
@@ -405,23 +466,21 @@ impl Engine {
         opts: ActOptions,
     ) -> Result<ActOutput, EngineError> {
         let start = Instant::now();
-        match opts.mode {
-            ClutchMode::Never => {}
-            ClutchMode::Auto | ClutchMode::Always => {
-                return Err(EngineError::Unimplemented(format!(
-                    "clutch mode {} is not implemented yet; use CLUTCH_MODE_NEVER",
-                    opts.mode.as_str().to_uppercase()
-                )));
-            }
-        }
         let steps = self.resolve_steps(opts.steps)?;
-        self.check_noise(&opts.noise, 1)?;
+        let (plan, threshold, selector) = self.plan(&opts)?;
+        let count = match plan {
+            ActPlan::Single => 1,
+            ActPlan::Deliberate { candidates, .. } => candidates,
+        };
+        self.check_noise(&opts.noise, count)?;
         let noise = opts.noise;
-        let Sampled {
-            normalized,
+        let Acted {
             actions,
+            uncertainty,
+            triggered,
+            candidates,
+            winner,
             stages,
-            ..
         } = self
             .inner
             .worker
@@ -429,24 +488,87 @@ impl Engine {
                 obs,
                 steps,
                 noise,
+                plan,
                 reply,
             })
             .await?;
-        let (chunk, _) = self.chunks(1, actions, normalized);
+        let (chunk, _) = self.chunks(1, actions, Vec::new());
         Ok(ActOutput {
             chunk,
             deliberation: Deliberation {
-                triggered: false,
-                uncertainty: 0.0,
-                threshold: 0.0,
-                candidates: 1,
+                triggered,
+                uncertainty,
+                threshold: threshold.unwrap_or(0.0),
+                candidates,
                 rounds: 0,
                 comparisons: 0,
-                winner: 0,
-                selector: Selector::Default,
+                winner,
+                selector,
             },
             timing: timing(stages, start),
         })
+    }
+
+    /// The worker plan, the threshold (AUTO only) and the selector of an Act.
+    fn plan(&self, opts: &ActOptions) -> Result<(ActPlan, Option<f32>, Selector), EngineError> {
+        if opts.mode == ClutchMode::Never {
+            return Ok((ActPlan::Single, None, Selector::Default));
+        }
+        let selector = match opts.selector {
+            Selector::Medoid => Selector::Medoid,
+            // No critic can be loaded yet, so the default is the medoid.
+            Selector::Default if !self.inner.info.critic_loaded => Selector::Medoid,
+            Selector::Critic | Selector::Default => {
+                return Err(EngineError::FailedPrecondition(
+                    "clutch.selector: no critic loaded; start serve with --critic DIR (or use \
+                     SELECTOR_MEDOID)"
+                        .into(),
+                ))
+            }
+        };
+        let max = self.inner.info.limits.max_candidates;
+        let candidates = match opts.num_candidates {
+            0 => self.inner.info.default_clutch.num_candidates,
+            n => n,
+        };
+        if candidates < 2 || candidates > max {
+            return Err(EngineError::invalid(
+                "clutch.num_candidates",
+                format!("must be in 2..={max} (0 = default), got {candidates}"),
+            ));
+        }
+        let threshold = match opts.mode {
+            ClutchMode::Auto => {
+                let (tau, _source) = resolve_threshold(
+                    opts.threshold,
+                    opts.percentile,
+                    self.inner.calibration.as_ref(),
+                    self.inner.default_percentile,
+                    self.inner.default_threshold,
+                )
+                .map_err(|e| match (&e, e.kind()) {
+                    (ThresholdError::InvalidThreshold { .. }, _) => {
+                        EngineError::invalid("clutch.threshold", e.to_string())
+                    }
+                    (_, ThresholdErrorKind::InvalidArgument) => {
+                        EngineError::invalid("clutch.percentile", e.to_string())
+                    }
+                    (_, ThresholdErrorKind::FailedPrecondition) => {
+                        EngineError::FailedPrecondition(e.to_string())
+                    }
+                })?;
+                Some(tau)
+            }
+            ClutchMode::Always | ClutchMode::Never => None,
+        };
+        Ok((
+            ActPlan::Deliberate {
+                threshold,
+                candidates,
+            },
+            threshold,
+            selector,
+        ))
     }
 
     /// Frees a context now.
@@ -528,6 +650,71 @@ impl Engine {
         };
         (make(actions), make(normalized))
     }
+}
+
+/// Computes the demo calibration: random images and states from `demo.seed`, one prefill
+/// and two samples each (default steps), the DTW of the pair.
+async fn demo_calibration(
+    worker: &Worker,
+    policy: &PolicyInfo,
+    demo: DemoCalibration,
+) -> Result<Calibration, EngineError> {
+    let start = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(demo.seed);
+    let side = u32::try_from(policy.image_size).map_err(|_| {
+        EngineError::Internal(format!("image size {} too large", policy.image_size))
+    })?;
+    let mut values = Vec::with_capacity(demo.observations);
+    for k in 0..demo.observations.max(1) {
+        let images = policy
+            .cameras
+            .iter()
+            .map(|camera| RawImage {
+                camera: camera.clone(),
+                pixels: Pixels::Rgb8 {
+                    height: side,
+                    width: side,
+                    data: (0..policy.image_size * policy.image_size * 3)
+                        .map(|_| rng.random::<u8>())
+                        .collect(),
+                },
+            })
+            .collect();
+        let obs = RawObservation {
+            images,
+            state: (0..policy.state_dim)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect(),
+            instruction: format!("demo calibration {k}"),
+            token_ids: Vec::new(),
+        };
+        let noise = NoiseSpec::Seed(rng.random());
+        let acted = worker
+            .call(|reply| Command::Act {
+                obs,
+                steps: policy.default_steps,
+                noise,
+                plan: ActPlan::Deliberate {
+                    threshold: Some(f32::INFINITY),
+                    candidates: 2,
+                },
+                reply,
+            })
+            .await?;
+        values.push(acted.uncertainty);
+    }
+    let steps = u32::try_from(policy.default_steps).unwrap_or(u32::MAX);
+    let cal = Calibration::from_samples(&values, steps, "embedded demo model (random weights)")
+        .map_err(|e| EngineError::Internal(format!("cannot build the demo calibration: {e}")))?;
+    tracing::warn!(
+        observations = values.len(),
+        p50 = cal.threshold_at(50.0),
+        p80 = cal.threshold_at(DEFAULT_PERCENTILE),
+        "DEMO CALIBRATION: computed in {:?} from synthetic random observations of the demo \
+         model; its thresholds are meaningless for a real policy (pass --calibration FILE)",
+        start.elapsed()
+    );
+    Ok(cal)
 }
 
 fn not_found(id: &str) -> EngineError {

@@ -21,7 +21,7 @@ use std::time::Instant;
 use tokio::sync::{mpsc, oneshot};
 use tracing::Span;
 
-use super::dtw::dtw_distance;
+use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
 use super::service::NoiseSpec;
@@ -45,12 +45,13 @@ pub(crate) enum Command {
         noise: NoiseSpec,
         reply: Reply<Sampled>,
     },
-    /// Preprocess, prefill and draw one chunk (mode NEVER).
+    /// Preprocess, prefill once and run the clutch plan on that one context.
     Act {
         obs: RawObservation,
         steps: usize,
         noise: NoiseSpec,
-        reply: Reply<Sampled>,
+        plan: ActPlan,
+        reply: Reply<Acted>,
     },
 }
 
@@ -66,7 +67,8 @@ impl Command {
     fn caller_gone(&self) -> bool {
         match self {
             Command::Prefill { reply, .. } => reply.is_closed(),
-            Command::Sample { reply, .. } | Command::Act { reply, .. } => reply.is_closed(),
+            Command::Sample { reply, .. } => reply.is_closed(),
+            Command::Act { reply, .. } => reply.is_closed(),
         }
     }
 }
@@ -93,6 +95,32 @@ pub(crate) struct Sampled {
     pub actions: Vec<f32>,
     /// DTW of the first two normalized chunks; 0 when `n < 2`.
     pub uncertainty: f32,
+    pub stages: Stages,
+}
+
+/// What an Act job draws after its prefill.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum ActPlan {
+    /// One chunk (noise row 0).
+    Single,
+    /// Two chunks (rows 0..2); if their DTW exceeds `threshold` (or always when it is
+    /// `None`) draw rows `2..candidates` of the same noise on the same context and pick
+    /// the medoid of all `candidates`.
+    Deliberate {
+        threshold: Option<f32>,
+        candidates: usize,
+    },
+}
+
+/// The answer of an Act job: one chosen chunk `[H, action_dim]`.
+pub(crate) struct Acted {
+    pub actions: Vec<f32>,
+    /// DTW of the first two normalized chunks; 0 for [`ActPlan::Single`].
+    pub uncertainty: f32,
+    pub triggered: bool,
+    /// How many candidates the winner was chosen among (1 when not triggered).
+    pub candidates: usize,
+    pub winner: usize,
     pub stages: Stages,
 }
 
@@ -287,6 +315,7 @@ fn execute(policy: &Policy, cmd: Command, queue_us: u64, stats: &WorkerStats) {
             obs,
             steps,
             noise,
+            plan,
             reply,
         } => {
             let prefilled = match guarded(stats, || prefill(policy, &obs, queue_us)) {
@@ -300,7 +329,7 @@ fn execute(policy: &Policy, cmd: Command, queue_us: u64, stats: &WorkerStats) {
                 return;
             }
             let result = guarded(stats, || {
-                sample(policy, &prefilled.ctx, 1, steps, noise, prefilled.stages)
+                act(policy, &prefilled.ctx, steps, noise, plan, prefilled.stages)
             });
             answer(stats, reply, result)
         }
@@ -378,6 +407,113 @@ fn sample(
         uncertainty,
         stages,
     })
+}
+
+/// The clutch on one prefilled context (SPEC section 4): the first draw is rows 0..k of
+/// the noise (k = 1 or 2), a deliberation draws rows k..N of the same noise, so the first
+/// chunks are exactly what a NEVER act or a plain Sample with the same seed gives.
+fn act(
+    policy: &Policy,
+    ctx: &PrefixContext,
+    steps: usize,
+    noise: NoiseSpec,
+    plan: ActPlan,
+    mut stages: Stages,
+) -> Result<Acted, EngineError> {
+    let start = Instant::now();
+    let info = policy.info();
+    let (h, ad, d) = (info.horizon, info.action_dim, info.max_action_dim);
+    let len = h * ad;
+    let (first, total) = match plan {
+        ActPlan::Single => (1, 1),
+        ActPlan::Deliberate { candidates, .. } => (2, candidates.max(2)),
+    };
+    let mut source = NoiseSource::new(noise, total, h, d)?;
+    let draw = |source: &mut NoiseSource, n: usize| -> Result<Vec<f32>, EngineError> {
+        let noise = source.next(n)?;
+        let padded = policy.sample(ctx, &noise, n, steps)?;
+        Ok(policy.slice_actions(&padded, n))
+    };
+    let mut normalized = draw(&mut source, first)?;
+    let uncertainty = if first >= 2 && ad > 0 {
+        dtw_distance(&normalized[..len], &normalized[len..2 * len], ad)
+    } else {
+        0.0
+    };
+    let triggered = match plan {
+        ActPlan::Single => false,
+        ActPlan::Deliberate { threshold, .. } => threshold.is_none_or(|tau| uncertainty > tau),
+    };
+    let (candidates, winner) = if triggered {
+        if total > first {
+            normalized.extend(draw(&mut source, total - first)?);
+        }
+        stages.sample_us = micros_since(start);
+        let chunks: Vec<&[f32]> = normalized.chunks_exact(len.max(1)).collect();
+        let winner = if ad > 0 { medoid(&chunks, ad) } else { 0 };
+        (total, winner)
+    } else {
+        stages.sample_us = micros_since(start);
+        (1, 0)
+    };
+    let chosen = normalized
+        .get(winner * len..(winner + 1) * len)
+        .ok_or_else(|| EngineError::Internal(format!("candidate {winner} was not drawn")))?
+        .to_vec();
+    let actions = policy.unnormalize_actions(&chosen);
+    Ok(Acted {
+        actions,
+        uncertainty,
+        triggered,
+        candidates,
+        winner,
+        stages,
+    })
+}
+
+/// Noise handed out a few chunks at a time: a seeded stream continues where it left off,
+/// explicit noise is read row by row.
+enum NoiseSource {
+    Stream(Box<NoiseStream>, usize, usize),
+    Explicit(Vec<f32>, usize, usize),
+}
+
+impl NoiseSource {
+    fn new(noise: NoiseSpec, total: usize, h: usize, d: usize) -> Result<Self, EngineError> {
+        let row = h * d;
+        match noise {
+            NoiseSpec::Seed(seed) => {
+                Ok(NoiseSource::Stream(Box::new(NoiseStream::new(seed)), h, d))
+            }
+            NoiseSpec::Explicit(values) if values.len() == total * row => {
+                Ok(NoiseSource::Explicit(values, 0, row))
+            }
+            NoiseSpec::Explicit(values) => Err(EngineError::invalid(
+                "noise.values",
+                format!(
+                    "must hold count*horizon*dim = {total}*{h}*{d} = {} values, got {}",
+                    total * row,
+                    values.len()
+                ),
+            )),
+        }
+    }
+
+    /// The next `n` chunks `[n, h, d]`.
+    fn next(&mut self, n: usize) -> Result<Vec<f32>, EngineError> {
+        match self {
+            NoiseSource::Stream(stream, h, d) => Ok(stream.next_chunks(n, *h, *d)),
+            NoiseSource::Explicit(values, used, row) => {
+                let end = *used + n * *row;
+                let out = values
+                    .get(*used..end)
+                    .ok_or_else(|| EngineError::Internal("explicit noise has too few rows".into()))?
+                    .to_vec();
+                *used = end;
+                Ok(out)
+            }
+        }
+    }
 }
 
 /// The initial noise `[n, h, d]` of a job.
