@@ -282,16 +282,17 @@ impl Gemma {
         ))
     }
 
-    /// Runs suffix tokens `x` `[B, T, width]` at positions `start..start+T` through the
-    /// stack, attending to the shared prefix `cache` and to each other under `bias`
-    /// `[T, T]`. Returns the final-normed hidden states `[B, T, width]`.
-    pub fn forward_suffix(
+    /// Runs tokens `x` `[B, T, width]` at positions `start..start+T` through every layer,
+    /// attending to the shared prefix `cache` and to each other under `bias` `[T, T]`;
+    /// `on_layer` sees each layer's output. Returns the last layer's output (not normed).
+    fn run_over_cache(
         &self,
         x: &Tensor,
         cache: &KvCache,
         start: usize,
         bias: Option<&Tensor>,
         m: Option<&StepModulation>,
+        mut on_layer: impl FnMut(&Tensor),
     ) -> Result<Tensor> {
         let t = x.dim(1)?;
         let (cos, sin) = rope_tables(start, t, self.dims.head_dim, ROPE_THETA)?;
@@ -306,10 +307,35 @@ impl Gemma {
             let (kp, vp) = &cache.layers[i];
             let att = attend(&q, &k, &v, Some((kp, vp)), bias)?;
             x = self.finish_layer(l, &x, &att, (gate1, m2))?;
+            on_layer(&x);
         }
+        Ok(x)
+    }
+
+    /// Runs suffix tokens `x` `[B, T, width]` at positions `start..start+T` through the
+    /// stack, attending to the shared prefix `cache` and to each other under `bias`
+    /// `[T, T]`. Returns the final-normed hidden states `[B, T, width]`.
+    pub fn forward_suffix(
+        &self,
+        x: &Tensor,
+        cache: &KvCache,
+        start: usize,
+        bias: Option<&Tensor>,
+        m: Option<&StepModulation>,
+    ) -> Result<Tensor> {
+        let x = self.run_over_cache(x, cache, start, bias, m, |_| ())?;
         let (y, _) = self
             .final_norm
             .forward(&x, m.and_then(|m| m.final_norm.as_ref()))?;
         Ok(y)
+    }
+
+    /// Runs an extra block of tokens `x` `[B, T, width]` after the prefix (they attend to
+    /// the prefix and to each other; nothing attends to them) and returns each layer's
+    /// output `[B, T, width]`, layers 1..=L.
+    pub fn block_hidden(&self, x: &Tensor, cache: &KvCache, start: usize) -> Result<Vec<Tensor>> {
+        let mut out = Vec::with_capacity(self.layers.len());
+        self.run_over_cache(x, cache, start, None, None, |h| out.push(h.clone()))?;
+        Ok(out)
     }
 }

@@ -101,8 +101,10 @@ impl CustomOp1 for Softmax {
     }
 }
 
+/// The fast kernels have no backward pass: tensors that carry gradients (critic training
+/// through the frozen VLM) take candle's differentiable ops instead.
 fn fast_path(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == candle_core::DType::F32
+    x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op()
 }
 
 /// `gelu_pytorch_tanh`.
@@ -118,6 +120,8 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if fast_path(x) {
         x.contiguous()?.apply_op1_no_bwd(&Softmax)
+    } else if x.track_op() {
+        candle_nn::ops::softmax(x, candle_core::D::Minus1)
     } else {
         candle_nn::ops::softmax_last_dim(x)
     }

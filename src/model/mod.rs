@@ -79,6 +79,7 @@ pub struct RawObservation {
 mod policy;
 pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, MASK_VALUE};
 pub mod config;
+pub mod critic;
 pub mod gemma;
 pub mod image;
 mod kernels;

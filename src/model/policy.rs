@@ -67,6 +67,11 @@ impl PrefixContext {
             + self.state.elem_count() * 4
     }
 
+    /// The normalized state padded to `max_state_dim`.
+    pub fn state(&self) -> &Tensor {
+        &self.state
+    }
+
     /// The prefix K/V cache.
     pub fn cache(&self) -> &KvCache {
         &self.cache
@@ -105,6 +110,7 @@ pub struct Policy {
     head: Head,
     norms: Normalizers,
     tokenizer: Option<PromptTokenizer>,
+    fingerprint: String,
 }
 
 fn block_mask(ar: &[bool]) -> Result<Tensor> {
@@ -255,6 +261,7 @@ impl Policy {
             head,
             norms,
             tokenizer,
+            fingerprint: w.fingerprint(),
         })
     }
 
@@ -265,6 +272,11 @@ impl Policy {
     /// The inferred architecture.
     pub fn arch(&self) -> &ArchConfig {
         &self.arch
+    }
+
+    /// A fingerprint of the checkpoint's tensor names and shapes.
+    pub fn fingerprint(&self) -> &str {
+        &self.fingerprint
     }
 
     /// Whether a tokenizer is loaded (otherwise clients must send token ids).
@@ -398,6 +410,17 @@ impl Policy {
             state: Tensor::from_vec(state, self.info.max_state_dim, &Device::Cpu)?,
             hidden,
         })
+    }
+
+    /// Runs `tokens` `[T, vlm_width]` through the VLM as an extra block after the prefix
+    /// (they attend to every prefix token and to each other; the prefix and the action
+    /// expert never attend to them) and returns each layer's output `[T, vlm_width]`.
+    /// This is how the critic's learnable queries read the context.
+    pub fn vlm_block_hidden(&self, ctx: &PrefixContext, tokens: &Tensor) -> Result<Vec<Tensor>> {
+        let hidden = self
+            .vlm
+            .block_hidden(&tokens.unsqueeze(0)?, &ctx.cache, ctx.cache.len)?;
+        hidden.into_iter().map(|h| Ok(h.squeeze(0)?)).collect()
     }
 
     /// The velocity `v(x, t)` `[n, H, max_action_dim]` for `x` of the same shape.

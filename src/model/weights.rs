@@ -110,6 +110,27 @@ impl Weights {
         Ok(t.clone())
     }
 
+    /// A fingerprint of the tensor names and shapes (FNV-1a 64, hex): identifies the
+    /// architecture a critic was made for without hashing gigabytes of values.
+    pub fn fingerprint(&self) -> String {
+        let mut keys: Vec<(&String, &Tensor)> = self.map.iter().collect();
+        keys.sort_by(|a, b| a.0.cmp(b.0));
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        for (k, t) in keys {
+            eat(k.as_bytes());
+            for d in t.dims() {
+                eat(&(*d as u64).to_le_bytes());
+            }
+        }
+        format!("{h:016x}")
+    }
+
     /// Counts `prefix.{i}.` layers present (0, 1, 2, ... without gaps).
     pub fn count_layers(&self, prefix: &str) -> usize {
         let mut n = 0;
