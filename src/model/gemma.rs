@@ -8,7 +8,7 @@ use candle_core::Tensor;
 
 use super::config::GemmaDims;
 use super::layers::{
-    gelu_tanh, rope_tables, softmax, split_heads, AdaRmsNorm, GemmaRmsNorm, Linear, Modulation,
+    geglu, rope_tables, softmax, split_heads, AdaRmsNorm, GemmaRmsNorm, Linear, Modulation,
     ROPE_THETA,
 };
 use super::weights::Weights;
@@ -77,13 +77,12 @@ fn gated_residual(x: &Tensor, y: &Tensor, gate: Option<&Tensor>) -> Result<Tenso
 
 struct Layer {
     in_norm: Norm,
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    /// q, k and v projections stacked into one `[width, (heads + 2*kv_heads) * hd]` matmul.
+    qkv: Linear,
     o: Linear,
     post_norm: Norm,
-    gate: Linear,
-    up: Linear,
+    /// gate and up projections stacked: one matmul, then a fused GeGLU.
+    gate_up: Linear,
     down: Linear,
 }
 
@@ -154,29 +153,21 @@ impl Gemma {
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let l = format!("{prefix}.layers.{i}");
+            let get = |name: &str, rows: usize, cols: usize| {
+                w.get(&format!("{l}.{name}.weight"), &[rows, cols])
+            };
+            let (q, kk, vv) = (
+                get("self_attn.q_proj", dims.heads * hd, d)?,
+                get("self_attn.k_proj", dims.kv_heads * hd, d)?,
+                get("self_attn.v_proj", dims.kv_heads * hd, d)?,
+            );
+            let (g, u) = (
+                get("mlp.gate_proj", dims.mlp, d)?,
+                get("mlp.up_proj", dims.mlp, d)?,
+            );
             layers.push(Layer {
                 in_norm: Norm::load(w, &format!("{l}.input_layernorm"), d, adaptive)?,
-                q: Linear::load(
-                    w,
-                    &format!("{l}.self_attn.q_proj"),
-                    d,
-                    dims.heads * hd,
-                    false,
-                )?,
-                k: Linear::load(
-                    w,
-                    &format!("{l}.self_attn.k_proj"),
-                    d,
-                    dims.kv_heads * hd,
-                    false,
-                )?,
-                v: Linear::load(
-                    w,
-                    &format!("{l}.self_attn.v_proj"),
-                    d,
-                    dims.kv_heads * hd,
-                    false,
-                )?,
+                qkv: Linear::new(&Tensor::cat(&[&q, &kk, &vv], 0)?, None)?,
                 o: Linear::load(
                     w,
                     &format!("{l}.self_attn.o_proj"),
@@ -185,8 +176,7 @@ impl Gemma {
                     false,
                 )?,
                 post_norm: Norm::load(w, &format!("{l}.post_attention_layernorm"), d, adaptive)?,
-                gate: Linear::load(w, &format!("{l}.mlp.gate_proj"), d, dims.mlp, false)?,
-                up: Linear::load(w, &format!("{l}.mlp.up_proj"), d, dims.mlp, false)?,
+                gate_up: Linear::new(&Tensor::cat(&[&g, &u], 0)?, None)?,
                 down: Linear::load(w, &format!("{l}.mlp.down_proj"), dims.mlp, d, false)?,
             });
         }
@@ -219,9 +209,10 @@ impl Gemma {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, t, _) = y.dims3()?;
         let (h, kv, hd) = (self.dims.heads, self.dims.kv_heads, self.dims.head_dim);
-        let q = split_heads(&l.q.forward(y)?, b, t, h, hd)?;
-        let k = split_heads(&l.k.forward(y)?, b, t, kv, hd)?;
-        let v = split_heads(&l.v.forward(y)?, b, t, kv, hd)?;
+        let qkv = l.qkv.forward(y)?;
+        let q = split_heads(&qkv.narrow(2, 0, h * hd)?, b, t, h, hd)?;
+        let k = split_heads(&qkv.narrow(2, h * hd, kv * hd)?, b, t, kv, hd)?;
+        let v = split_heads(&qkv.narrow(2, (h + kv) * hd, kv * hd)?, b, t, kv, hd)?;
         let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
         // hd^-1/2 is a power of two for every Gemma head dim (16, 64, 256), so scaling q
@@ -242,7 +233,7 @@ impl Gemma {
         let o = l.o.forward(&att)?;
         let x = gated_residual(x, &o, gates.0)?;
         let (y, gate2) = l.post_norm.forward(&x, gates.1)?;
-        let m = (gelu_tanh(&l.gate.forward(&y)?)? * l.up.forward(&y)?)?;
+        let m = geglu(&l.gate_up.forward(&y)?)?;
         let m = l.down.forward(&m)?;
         let out = gated_residual(&x, &m, gate2)?;
         debug_assert_eq!(out.dims3()?, (b, t, d));

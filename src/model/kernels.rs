@@ -17,8 +17,11 @@ fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
+    // Round to nearest with the 1.5 * 2^23 trick: `f32::round` is a libm call on baseline
+    // x86-64 and would stop the loop from vectorizing.
+    const MAGIC: f32 = 12_582_912.0;
     let x = x.clamp(-87.336_54, 88.376_26);
-    let n = (x * LOG2E).round();
+    let n = (x * LOG2E + MAGIC) - MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
     // e^r on [-ln2/2, ln2/2] (Cephes expf coefficients).
     let p = 1.987_569_1e-4f32;
@@ -34,6 +37,154 @@ fn exp(x: f32) -> f32 {
 }
 
 const CHUNK: usize = 16 * 1024;
+
+#[inline(always)]
+fn gelu1(v: f32) -> f32 {
+    const K: f32 = 0.797_884_6; // sqrt(2/pi)
+    let z = K * (v + 0.044_715 * v * v * v);
+    v / (1.0 + exp(-2.0 * z))
+}
+
+#[inline(always)]
+fn gelu_slice(o: &mut [f32], x: &[f32]) {
+    for (o, &v) in o.iter_mut().zip(x) {
+        *o = gelu1(v);
+    }
+}
+
+/// Rows of `x` are `[gate (m), up (m)]`; `o` rows are `gelu(gate) * up`.
+#[inline(always)]
+fn geglu_rows(o: &mut [f32], x: &[f32], m: usize) {
+    for (o, x) in o.chunks_exact_mut(m).zip(x.chunks_exact(2 * m)) {
+        let (g, u) = x.split_at(m);
+        for ((o, &g), &u) in o.iter_mut().zip(g).zip(u) {
+            *o = gelu1(g) * u;
+        }
+    }
+}
+
+const LANES: usize = 16;
+
+/// max and sum over 16 independent lanes so the reductions vectorize.
+#[inline(always)]
+fn lane_max(x: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            m[i] = if c[i] > m[i] { c[i] } else { m[i] };
+        }
+    }
+    let tail = chunks
+        .remainder()
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    m.iter().copied().fold(tail, f32::max)
+}
+
+#[inline(always)]
+fn lane_sum(x: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            s[i] += c[i];
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().sum();
+    s.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+fn softmax_rows(o: &mut [f32], x: &[f32], dim: usize) {
+    for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
+        let max = lane_max(x);
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = exp(v - max);
+        }
+        let sum = lane_sum(o);
+        let inv = 1.0 / sum;
+        for o in o.iter_mut() {
+            *o *= inv;
+        }
+    }
+}
+
+// The same loops compiled for wider vector units, picked at run time. Rust never fuses
+// a*b+c on its own, so every variant computes bit-identical results.
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn gelu_avx512(o: &mut [f32], x: &[f32]) {
+        super::gelu_slice(o, x)
+    }
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn gelu_avx2(o: &mut [f32], x: &[f32]) {
+        super::gelu_slice(o, x)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn geglu_avx512(o: &mut [f32], x: &[f32], m: usize) {
+        super::geglu_rows(o, x, m)
+    }
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn geglu_avx2(o: &mut [f32], x: &[f32], m: usize) {
+        super::geglu_rows(o, x, m)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn softmax_avx512(o: &mut [f32], x: &[f32], dim: usize) {
+        super::softmax_rows(o, x, dim)
+    }
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn softmax_avx2(o: &mut [f32], x: &[f32], dim: usize) {
+        super::softmax_rows(o, x, dim)
+    }
+}
+
+fn gelu_dispatch(o: &mut [f32], x: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the instructions the function was compiled for.
+            return unsafe { wide::gelu_avx512(o, x) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { wide::gelu_avx2(o, x) };
+        }
+    }
+    gelu_slice(o, x)
+}
+
+fn geglu_dispatch(o: &mut [f32], x: &[f32], m: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the instructions the function was compiled for.
+            return unsafe { wide::geglu_avx512(o, x, m) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { wide::geglu_avx2(o, x, m) };
+        }
+    }
+    geglu_rows(o, x, m)
+}
+
+fn softmax_dispatch(o: &mut [f32], x: &[f32], dim: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the instructions the function was compiled for.
+            return unsafe { wide::softmax_avx512(o, x, dim) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { wide::softmax_avx2(o, x, dim) };
+        }
+    }
+    softmax_rows(o, x, dim)
+}
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Option<&'a [f32]> {
     let (start, end) = l.contiguous_offsets()?;
@@ -54,16 +205,38 @@ impl CustomOp1 for Gelu {
         let x = contiguous(s, l)
             .ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 only".into()))?;
         let mut out = vec![0f32; x.len()];
-        const K: f32 = 0.797_884_6; // sqrt(2/pi)
         out.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK))
-            .for_each(|(o, x)| {
-                for (o, &v) in o.iter_mut().zip(x) {
-                    let z = K * (v + 0.044_715 * v * v * v);
-                    *o = v / (1.0 + exp(-2.0 * z));
-                }
-            });
+            .for_each(|(o, x)| gelu_dispatch(o, x));
         Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+struct GeGlu;
+
+impl CustomOp1 for GeGlu {
+    fn name(&self) -> &'static str {
+        "vla-geglu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s, l)
+            .ok_or_else(|| candle_core::Error::Msg("geglu: contiguous f32 only".into()))?;
+        let two_m = *l.dims().last().unwrap_or(&0);
+        let m = two_m / 2;
+        let rows = if two_m == 0 { 0 } else { x.len() / two_m };
+        let mut out = vec![0f32; rows * m];
+        let rows_per_task = (CHUNK / two_m.max(1)).max(1);
+        if m > 0 {
+            out.par_chunks_mut(rows_per_task * m)
+                .zip(x.par_chunks(rows_per_task * two_m))
+                .for_each(|(o, x)| geglu_dispatch(o, x, m));
+        }
+        let mut dims = l.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = m;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
 }
 
@@ -82,21 +255,7 @@ impl CustomOp1 for Softmax {
         let rows_per_task = (CHUNK / dim.max(1)).max(1);
         out.par_chunks_mut(rows_per_task * dim)
             .zip(x.par_chunks(rows_per_task * dim))
-            .for_each(|(o, x)| {
-                for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
-                    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for (o, &v) in o.iter_mut().zip(x) {
-                        let e = exp(v - max);
-                        *o = e;
-                        sum += e;
-                    }
-                    let inv = 1.0 / sum;
-                    for o in o.iter_mut() {
-                        *o *= inv;
-                    }
-                }
-            });
+            .for_each(|(o, x)| softmax_dispatch(o, x, dim));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
@@ -113,6 +272,18 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
         x.contiguous()?.apply_op1_no_bwd(&Gelu)
     } else {
         x.gelu()
+    }
+}
+
+/// `gelu_tanh(x[.., :m]) * x[.., m:]` for `x` `[.., 2m]`.
+pub fn geglu(x: &Tensor) -> Result<Tensor> {
+    let m = x.dim(candle_core::D::Minus1)? / 2;
+    if fast_path(x) {
+        x.contiguous()?.apply_op1_no_bwd(&GeGlu)
+    } else {
+        let g = x.narrow(candle_core::D::Minus1, 0, m)?;
+        let u = x.narrow(candle_core::D::Minus1, m, m)?;
+        g.gelu()? * u
     }
 }
 
@@ -153,6 +324,18 @@ mod tests {
             .abs()
             .unwrap();
         assert!(d.max_all().unwrap().to_scalar::<f32>().unwrap() < 1e-6);
+        let gg = geglu(&x.narrow(1, 0, 128).unwrap()).unwrap();
+        let want =
+            (x.narrow(1, 0, 64).unwrap().gelu().unwrap() * x.narrow(1, 64, 64).unwrap()).unwrap();
+        let e = (gg - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(e < 1e-5, "geglu off by {e}");
         let d = (softmax_last_dim(&x).unwrap() - candle_nn::ops::softmax_last_dim(&x).unwrap())
             .unwrap()
             .abs()

@@ -238,6 +238,12 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
     Ok(super::kernels::softmax_last_dim(x)?)
 }
 
+/// `gelu_tanh(x[.., :m]) * x[.., m:]` for `x` `[.., 2m]` (Gemma's GeGLU on stacked
+/// gate/up projections).
+pub fn geglu(x: &Tensor) -> Result<Tensor> {
+    Ok(super::kernels::geglu(x)?)
+}
+
 /// `gelu_pytorch_tanh`.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     Ok(super::kernels::gelu_tanh(x)?)
