@@ -14,7 +14,8 @@ use tokio::net::TcpListener;
 
 use crate::api::server::{self, ServerConfig};
 use crate::engine::calibration::Calibration;
-use crate::engine::service::{DemoCalibration, EngineConfig};
+use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
+use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, Policy, PolicyKind};
 
@@ -40,7 +41,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Serve a policy over gRPC (with no --model: an embedded demo model with random weights).
     Serve(ServeArgs),
-    /// Write a random checkpoint in the LeRobot layout.
+    /// Write a random checkpoint in the LeRobot layout (with --critic: a random critic for
+    /// the checkpoint in --model).
     MakeTiny(MakeTinyArgs),
 }
 
@@ -89,6 +91,11 @@ pub struct ServeArgs {
     /// Without it and without --model, a demo calibration is computed at start.
     #[arg(long, value_name = "FILE", env = "VLA_ATTC_CALIBRATION")]
     pub calibration: Option<PathBuf>,
+    /// Relative Action Critic directory (config.json + model.safetensors) made for --model;
+    /// enables the CRITIC selector and Compare. Without it and without --model, a random
+    /// demo critic is made at start.
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_CRITIC")]
+    pub critic: Option<PathBuf>,
     /// Percentile of the calibration that AUTO uses when a request names none (0..=100).
     #[arg(
         long,
@@ -133,6 +140,16 @@ pub struct MakeTinyArgs {
     /// Output directory.
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_OUT")]
     pub out: PathBuf,
+    /// Write a random critic matched to the base checkpoint in --model instead.
+    #[arg(long, env = "VLA_ATTC_CRITIC")]
+    pub critic: bool,
+    /// The base checkpoint a --critic is made for (required with --critic).
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
+    pub model: Option<PathBuf>,
+    /// Width of a --critic.
+    #[arg(long, value_name = "D", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_D_MODEL")]
+    pub d_model: u32,
 }
 
 impl From<KindArg> for PolicyKind {
@@ -164,6 +181,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 .build()
                 .context("cannot start the async runtime")?;
             runtime.block_on(serve(args))
+        }
+        Command::MakeTiny(args) if args.critic => {
+            let Some(model) = &args.model else {
+                anyhow::bail!("make-tiny --critic needs --model BASE_DIR");
+            };
+            let policy = Policy::load(model, &LoadOptions::default())
+                .with_context(|| format!("cannot load the base model {}", model.display()))?;
+            Critic::write_random(&policy, args.d_model as usize, args.seed, &args.out)
+                .with_context(|| format!("cannot write a critic to {}", args.out.display()))?;
+            println!("{}", args.out.display());
+            Ok(())
         }
         Command::MakeTiny(args) => {
             let opts = MakeTinyOptions {
@@ -205,6 +233,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         context_budget_bytes,
         max_message_bytes,
         calibration,
+        critic,
         default_percentile,
         default_threshold,
     } = args;
@@ -230,6 +259,14 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let demo_calibration =
         (model.is_none() && calibration.is_none()).then(DemoCalibration::default);
+    let critic = match (critic, &model) {
+        (Some(dir), _) => Some(CriticSource::Dir(dir)),
+        (None, None) => Some(CriticSource::Random {
+            d_model: 64,
+            seed: 0,
+        }),
+        (None, Some(_)) => None,
+    };
     let config = ServerConfig {
         engine: EngineConfig {
             queue_capacity: queue_capacity as usize,
@@ -239,6 +276,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             demo_calibration,
             default_percentile: Some(default_percentile),
             default_threshold,
+            critic,
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
@@ -345,6 +383,34 @@ mod tests {
         assert!(s.calibration.is_none());
         assert_eq!(s.default_percentile, 80.0);
         assert!(s.default_threshold.is_none());
+        assert!(s.critic.is_none());
+    }
+
+    #[test]
+    fn critic_flags() {
+        let cli = Cli::try_parse_from(["vla-attc", "serve", "--critic", "/tmp/c"]).unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!()
+        };
+        assert_eq!(s.critic, Some(PathBuf::from("/tmp/c")));
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "make-tiny",
+            "--critic",
+            "--model",
+            "/tmp/m",
+            "--out",
+            "/tmp/c",
+            "--d-model",
+            "32",
+        ])
+        .unwrap();
+        let Command::MakeTiny(m) = cli.command else {
+            panic!()
+        };
+        assert!(m.critic);
+        assert_eq!(m.model, Some(PathBuf::from("/tmp/m")));
+        assert_eq!(m.d_model, 32);
     }
 
     #[test]

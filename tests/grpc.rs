@@ -566,17 +566,33 @@ async fn act_clutch_preconditions_and_limits() {
     }
 }
 
+/// Without a critic, Compare is FAILED_PRECONDITION (checked before the context, so even a
+/// valid context gets it); Control is not built yet.
 #[tokio::test]
-async fn compare_and_control_are_unimplemented() {
+async fn compare_needs_a_critic_and_control_is_unimplemented() {
     let mut c = client().await;
-    let err = c
-        .compare(pb::CompareRequest {
-            context_id: "x".into(),
-            pairs: vec![],
-        })
+    let i = info(&mut c).await;
+    let p = prefill(&mut c, observation(&i)).await;
+    let s = c
+        .sample(sample_req(&p.context_id, 2, Some(1)))
         .await
-        .unwrap_err();
-    assert_eq!(err.code(), Code::Unimplemented);
+        .expect("Sample")
+        .into_inner();
+    for id in [p.context_id.as_str(), "00000000000000000000000000000000"] {
+        let err = c
+            .compare(pb::CompareRequest {
+                context_id: id.into(),
+                pairs: vec![pb::ChunkPair {
+                    a: Some(s.chunks[0].clone()),
+                    b: Some(s.chunks[1].clone()),
+                }],
+                symmetric: false,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+        assert!(err.message().contains("--critic"), "{}", err.message());
+    }
     let err = c
         .control(tokio_stream::iter(Vec::<pb::ActRequest>::new()))
         .await

@@ -6,8 +6,8 @@
 
 use super::pb;
 use crate::engine::service::{
-    ActOutput, Chunks, ClutchMode, ClutchSettings, Deliberation, EngineInfo, PrefillOutput,
-    SampleOutput, Selector, Timing,
+    ActOutput, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
+    PrefillOutput, SampleOutput, Selector, Timing,
 };
 
 fn u32_of(v: usize) -> u32 {
@@ -173,6 +173,13 @@ impl From<SampleOutput> for pb::SampleResponse {
             uncertainty,
             timing: Some(timing.into()),
         }
+    }
+}
+
+impl From<CompareOutput> for pb::CompareResponse {
+    fn from(o: CompareOutput) -> Self {
+        let CompareOutput { p, timing: _ } = o;
+        pb::CompareResponse { p }
     }
 }
 

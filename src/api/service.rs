@@ -90,15 +90,15 @@ impl PolicyService for PolicyApi {
         Ok(Response::new(out.into()))
     }
 
+    #[tracing::instrument(name = "Compare", skip_all)]
     async fn compare(
         &self,
-        _request: Request<pb::CompareRequest>,
+        request: Request<pb::CompareRequest>,
     ) -> Result<Response<pb::CompareResponse>, Status> {
-        self.engine()?;
-        Err(EngineError::Unimplemented(
-            "Compare needs the Relative Action Critic, which is not implemented yet".into(),
-        )
-        .into())
+        let engine = self.engine()?;
+        let v = validate::compare(request.into_inner(), engine.info())?;
+        let out = engine.compare(&v.context_id, v.pairs, v.symmetric).await?;
+        Ok(Response::new(out.into()))
     }
 
     #[tracing::instrument(name = "Act", skip_all)]

@@ -11,7 +11,7 @@ use std::io::Cursor;
 
 use super::pb;
 use crate::engine::error::EngineError;
-use crate::engine::service::{ActOptions, ClutchMode, EngineInfo, NoiseSpec, Selector};
+use crate::engine::service::{ActOptions, ChunkPairs, ClutchMode, EngineInfo, NoiseSpec, Selector};
 use crate::model::{Pixels, RawImage, RawObservation};
 
 /// A validated `PrefillRequest`.
@@ -36,6 +36,14 @@ pub struct ValidAct {
     pub observation: RawObservation,
     pub options: ActOptions,
     pub sequence: u64,
+}
+
+/// A validated `CompareRequest`: every chunk has the model's shape and finite values.
+#[derive(Debug, Clone)]
+pub struct ValidCompare {
+    pub context_id: String,
+    pub pairs: ChunkPairs,
+    pub symmetric: bool,
 }
 
 /// A validated `ReleaseRequest`.
@@ -157,6 +165,85 @@ pub fn act(req: pb::ActRequest, info: &EngineInfo) -> Result<ValidAct, EngineErr
         },
         sequence,
     })
+}
+
+/// Validates a `CompareRequest`.
+pub fn compare(req: pb::CompareRequest, info: &EngineInfo) -> Result<ValidCompare, EngineError> {
+    let pb::CompareRequest {
+        context_id,
+        pairs,
+        symmetric,
+    } = req;
+    let context_id = context_id_of("context_id", context_id)?;
+    let max = info.limits.max_pairs;
+    if pairs.is_empty() || pairs.len() > max {
+        return Err(invalid(
+            "pairs",
+            format!("must hold 1..={max} pairs, got {}", pairs.len()),
+        ));
+    }
+    let len = info.policy.horizon * info.policy.action_dim;
+    let mut a = Vec::with_capacity(pairs.len() * len);
+    let mut b = Vec::with_capacity(pairs.len() * len);
+    let count = pairs.len();
+    for (k, pair) in pairs.into_iter().enumerate() {
+        let pb::ChunkPair { a: ca, b: cb } = pair;
+        chunk_into(&format!("pairs[{k}].a"), ca, info, &mut a)?;
+        chunk_into(&format!("pairs[{k}].b"), cb, info, &mut b)?;
+    }
+    Ok(ValidCompare {
+        context_id,
+        pairs: ChunkPairs { count, a, b },
+        symmetric,
+    })
+}
+
+/// Checks one real-unit chunk against the model's shape and appends its values.
+fn chunk_into(
+    field: &str,
+    chunk: Option<pb::Chunk>,
+    info: &EngineInfo,
+    out: &mut Vec<f32>,
+) -> Result<(), EngineError> {
+    let Some(pb::Chunk {
+        horizon,
+        action_dim,
+        values,
+    }) = chunk
+    else {
+        return Err(invalid(field, "is required"));
+    };
+    let (h, ad) = (info.policy.horizon, info.policy.action_dim);
+    if horizon as usize != h {
+        return Err(invalid(
+            format!("{field}.horizon"),
+            format!("must be the model's horizon {h}, got {horizon}"),
+        ));
+    }
+    if action_dim as usize != ad {
+        return Err(invalid(
+            format!("{field}.action_dim"),
+            format!("must be the model's action_dim {ad}, got {action_dim}"),
+        ));
+    }
+    if values.len() != h * ad {
+        return Err(invalid(
+            format!("{field}.values"),
+            format!(
+                "must hold horizon*action_dim = {h}*{ad} = {} values, got {}",
+                h * ad,
+                values.len()
+            ),
+        ));
+    }
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(invalid(
+            format!("{field}.values"),
+            format!("must be finite, got {} at index {i}", values[i]),
+        ));
+    }
+    out.extend_from_slice(&values);
+    Ok(())
 }
 
 /// Validates a `ReleaseRequest`.
@@ -784,5 +871,48 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn compare_rules() {
+        let chunk = || pb::Chunk {
+            horizon: 50,
+            action_dim: 7,
+            values: vec![0.5; 350],
+        };
+        let req = |pairs: Vec<pb::ChunkPair>| pb::CompareRequest {
+            context_id: "abc".into(),
+            pairs,
+            symmetric: true,
+        };
+        let good = || pb::ChunkPair {
+            a: Some(chunk()),
+            b: Some(chunk()),
+        };
+        let v = compare(req(vec![good(), good()]), &info()).unwrap();
+        assert_eq!(v.pairs.count, 2);
+        assert_eq!((v.pairs.a.len(), v.pairs.b.len()), (700, 700));
+        assert!(v.symmetric);
+        let field = |r: pb::CompareRequest| match compare(r, &info()) {
+            Err(EngineError::InvalidInput { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(field(req(vec![])), "pairs");
+        assert_eq!(field(req(vec![good(); 257])), "pairs");
+        let mut bad = good();
+        bad.b = None;
+        assert_eq!(field(req(vec![good(), bad])), "pairs[1].b");
+        let mut bad = good();
+        bad.a.as_mut().unwrap().horizon = 49;
+        assert_eq!(field(req(vec![bad])), "pairs[0].a.horizon");
+        let mut bad = good();
+        bad.b.as_mut().unwrap().values[3] = f32::INFINITY;
+        assert_eq!(
+            field(req(vec![good(), good(), good(), bad])),
+            "pairs[3].b.values"
+        );
+        let mut r = req(vec![good()]);
+        r.context_id.clear();
+        assert_eq!(field(r), "context_id");
     }
 }

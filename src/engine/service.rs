@@ -10,6 +10,7 @@
 //! - Chunks leave the engine row-major `[count, horizon, action_dim]`, in robot units; the
 //!   uncertainty is computed on the normalized actions restricted to the real action dims.
 
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -21,10 +22,21 @@ use super::calibration::{
 };
 use super::contexts::{ContextStore, Evictions};
 use super::error::EngineError;
-use super::worker::{ActPlan, Acted, Command, Stages, Worker, WorkerCounters};
-use crate::model::{
-    ModelError, Pixels, Policy, PolicyInfo, PrefixContext, RawImage, RawObservation,
+use super::worker::{
+    ActPlan, Acted, Command, Compared, Pick, Stages, StoredContext, Worker, WorkerCounters,
 };
+use crate::model::{ModelError, Pixels, Policy, PolicyInfo, RawImage, RawObservation};
+
+/// Where the Relative Action Critic comes from (loaded on the model thread after the
+/// policy, for that policy).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CriticSource {
+    /// A critic directory (`config.json` + `model.safetensors`), `serve --critic DIR`.
+    Dir(PathBuf),
+    /// A random critic written for the loaded policy at start-up (the embedded demo model;
+    /// its preferences mean nothing).
+    Random { d_model: usize, seed: u64 },
+}
 
 /// Where the initial noise of a draw comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -142,6 +154,8 @@ pub struct EngineConfig {
     pub default_percentile: Option<f32>,
     /// The threshold AUTO uses when neither the request nor a calibration gives one.
     pub default_threshold: Option<f32>,
+    /// The critic, if any; a critic that fails to load fails the start.
+    pub critic: Option<CriticSource>,
 }
 
 impl Default for EngineConfig {
@@ -155,6 +169,7 @@ impl Default for EngineConfig {
             demo_calibration: None,
             default_percentile: None,
             default_threshold: None,
+            critic: None,
         }
     }
 }
@@ -225,6 +240,23 @@ pub struct SampleOutput {
     pub timing: Timing,
 }
 
+/// Pairs of chunks for [`Engine::compare`]: `a` and `b` are each `[count, horizon,
+/// action_dim]` row-major, in robot units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkPairs {
+    pub count: usize,
+    pub a: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+/// The answer of [`Engine::compare`].
+#[derive(Debug, Clone)]
+pub struct CompareOutput {
+    /// `p(a_k > b_k)` per pair, in order.
+    pub p: Vec<f32>,
+    pub timing: Timing,
+}
+
 /// What one Act asks for. Zeros and `None` mean the server default.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActOptions {
@@ -289,7 +321,7 @@ pub struct EngineStats {
 
 struct Inner {
     worker: Worker,
-    contexts: Mutex<ContextStore<PrefixContext>>,
+    contexts: Mutex<ContextStore<StoredContext>>,
     info: EngineInfo,
     calibration: Option<Calibration>,
     default_percentile: Option<f32>,
@@ -309,7 +341,8 @@ impl Engine {
     where
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
-        let (worker, policy) = Worker::spawn(config.queue_capacity, load).await?;
+        let (worker, policy, critic_loaded) =
+            Worker::spawn(config.queue_capacity, config.critic, load).await?;
         let calibration = match (config.calibration, config.demo_calibration) {
             (Some(c), _) => Some(c),
             (None, Some(demo)) => Some(demo_calibration(&worker, &policy, demo).await?),
@@ -325,12 +358,16 @@ impl Engine {
                 .map(|_| default_percentile.unwrap_or(DEFAULT_PERCENTILE)),
             num_candidates: 16,
             num_steps: policy.default_steps,
-            selector: Selector::Medoid,
+            selector: if critic_loaded {
+                Selector::Critic
+            } else {
+                Selector::Medoid
+            },
             symmetric: false,
         };
         let info = EngineInfo {
             policy,
-            critic_loaded: false,
+            critic_loaded,
             calibration_loaded: calibration.is_some(),
             default_clutch,
             limits: config.limits,
@@ -480,6 +517,8 @@ impl Engine {
             triggered,
             candidates,
             winner,
+            rounds,
+            comparisons,
             stages,
         } = self
             .inner
@@ -500,8 +539,8 @@ impl Engine {
                 uncertainty,
                 threshold: threshold.unwrap_or(0.0),
                 candidates,
-                rounds: 0,
-                comparisons: 0,
+                rounds,
+                comparisons,
                 winner,
                 selector,
             },
@@ -514,10 +553,16 @@ impl Engine {
         if opts.mode == ClutchMode::Never {
             return Ok((ActPlan::Single, None, Selector::Default));
         }
-        let selector = match opts.selector {
-            Selector::Medoid => Selector::Medoid,
-            // No critic can be loaded yet, so the default is the medoid.
-            Selector::Default if !self.inner.info.critic_loaded => Selector::Medoid,
+        let critic_loaded = self.inner.info.critic_loaded;
+        let (selector, pick) = match opts.selector {
+            Selector::Medoid => (Selector::Medoid, Pick::Medoid),
+            Selector::Default if !critic_loaded => (Selector::Medoid, Pick::Medoid),
+            Selector::Critic | Selector::Default if critic_loaded => (
+                Selector::Critic,
+                Pick::Critic {
+                    symmetric: opts.symmetric,
+                },
+            ),
             Selector::Critic | Selector::Default => {
                 return Err(EngineError::FailedPrecondition(
                     "clutch.selector: no critic loaded; start serve with --critic DIR (or use \
@@ -565,10 +610,69 @@ impl Engine {
             ActPlan::Deliberate {
                 threshold,
                 candidates,
+                pick,
             },
             threshold,
             selector,
         ))
+    }
+
+    /// Critic probabilities `p(a_k > b_k)` for pairs of real-unit chunks on a stored
+    /// context, in one batched pass; the critic's per-context part is built once per
+    /// context and reused by later calls.
+    #[tracing::instrument(level = "debug", skip_all, fields(pairs = pairs.count))]
+    pub async fn compare(
+        &self,
+        context_id: &str,
+        pairs: ChunkPairs,
+        symmetric: bool,
+    ) -> Result<CompareOutput, EngineError> {
+        let start = Instant::now();
+        if !self.inner.info.critic_loaded {
+            return Err(EngineError::FailedPrecondition(
+                "Compare needs a critic; start serve with --critic DIR".into(),
+            ));
+        }
+        let max = self.inner.info.limits.max_pairs;
+        let ChunkPairs { count, a, b } = pairs;
+        if count == 0 || count > max {
+            return Err(EngineError::invalid(
+                "pairs",
+                format!("must hold 1..={max} pairs, got {count}"),
+            ));
+        }
+        let p = &self.inner.info.policy;
+        let want = count * p.horizon * p.action_dim;
+        for (field, v) in [("pairs.a", &a), ("pairs.b", &b)] {
+            if v.len() != want {
+                return Err(EngineError::invalid(
+                    field,
+                    format!(
+                        "must hold pairs*horizon*action_dim = {count}*{}*{} = {want} values, got {}",
+                        p.horizon,
+                        p.action_dim,
+                        v.len()
+                    ),
+                ));
+            }
+        }
+        let ctx = self.context(context_id)?;
+        let Compared { p, stages } = self
+            .inner
+            .worker
+            .call(|reply| Command::Compare {
+                ctx,
+                a,
+                b,
+                n: count,
+                symmetric,
+                reply,
+            })
+            .await?;
+        Ok(CompareOutput {
+            p,
+            timing: timing(stages, start),
+        })
     }
 
     /// Frees a context now.
@@ -596,7 +700,7 @@ impl Engine {
         }
     }
 
-    fn contexts(&self) -> MutexGuard<'_, ContextStore<PrefixContext>> {
+    fn contexts(&self) -> MutexGuard<'_, ContextStore<StoredContext>> {
         // The store's operations cannot leave it half-updated on a panic worth
         // propagating (they do not call out), so a poisoned lock is still usable.
         self.inner
@@ -605,7 +709,7 @@ impl Engine {
             .unwrap_or_else(PoisonError::into_inner)
     }
 
-    fn context(&self, id: &str) -> Result<Arc<PrefixContext>, EngineError> {
+    fn context(&self, id: &str) -> Result<Arc<StoredContext>, EngineError> {
         self.contexts()
             .get(id, Instant::now())
             .ok_or_else(|| not_found(id))
@@ -697,6 +801,7 @@ async fn demo_calibration(
                 plan: ActPlan::Deliberate {
                     threshold: Some(f32::INFINITY),
                     candidates: 2,
+                    pick: Pick::Medoid,
                 },
                 reply,
             })
@@ -728,7 +833,7 @@ fn timing(stages: Stages, start: Instant) -> Timing {
         queue_us: stages.queue_us,
         prefill_us: stages.prefill_us,
         sample_us: stages.sample_us,
-        critic_us: 0,
+        critic_us: stages.critic_us,
         total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
     }
 }

@@ -11,11 +11,17 @@
 //! - Every job is answered: model errors become replies, and a panic inside the model is
 //!   caught, counted and answered as `Internal` so one bad job cannot stop the worker.
 //!
+//! - The optional [`Critic`] is loaded here too, right after the policy. With a critic
+//!   every prefill keeps the per-layer hidden states (`prefill_with(.., true)`; the K/V and
+//!   the samples are bit-identical), and the critic's per-context K/V projections are
+//!   built at most once per prefix context ([`StoredContext`]) and shared by every
+//!   tournament round and every Compare on it.
+//!
 //! Contexts are not stored here; see [`super::contexts`] for why the store is outside.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use tokio::sync::{mpsc, oneshot};
@@ -24,7 +30,9 @@ use tracing::Span;
 use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
-use super::service::NoiseSpec;
+use super::service::{CriticSource, NoiseSpec};
+use super::tournament::run_tournament;
+use crate::model::critic::{Critic, CriticContext};
 use crate::model::{ModelError, Policy, PolicyInfo, PrefixContext, RawObservation};
 
 /// Where a reply goes.
@@ -39,7 +47,7 @@ pub(crate) enum Command {
     },
     /// Draw `n` chunks from a context with `steps` Euler steps.
     Sample {
-        ctx: Arc<PrefixContext>,
+        ctx: Arc<StoredContext>,
         n: usize,
         steps: usize,
         noise: NoiseSpec,
@@ -53,6 +61,15 @@ pub(crate) enum Command {
         plan: ActPlan,
         reply: Reply<Acted>,
     },
+    /// Critic `p(a_k > b_k)` for `n` pairs of real-unit chunks `[n, H, action_dim]`.
+    Compare {
+        ctx: Arc<StoredContext>,
+        a: Vec<f32>,
+        b: Vec<f32>,
+        n: usize,
+        symmetric: bool,
+        reply: Reply<Compared>,
+    },
 }
 
 impl Command {
@@ -61,6 +78,7 @@ impl Command {
             Command::Prefill { .. } => "prefill",
             Command::Sample { .. } => "sample",
             Command::Act { .. } => "act",
+            Command::Compare { .. } => "compare",
         }
     }
 
@@ -69,6 +87,7 @@ impl Command {
             Command::Prefill { reply, .. } => reply.is_closed(),
             Command::Sample { reply, .. } => reply.is_closed(),
             Command::Act { reply, .. } => reply.is_closed(),
+            Command::Compare { reply, .. } => reply.is_closed(),
         }
     }
 }
@@ -79,11 +98,47 @@ pub(crate) struct Stages {
     pub queue_us: u64,
     pub prefill_us: u64,
     pub sample_us: u64,
+    /// In the critic: its per-context K/V build (when not built before) and every pass.
+    pub critic_us: u64,
+}
+
+/// A prefix context as the store holds it, with the critic's per-context part built
+/// lazily, at most once, on the model thread.
+pub(crate) struct StoredContext {
+    pub ctx: PrefixContext,
+    critic: OnceLock<CriticContext>,
+}
+
+impl StoredContext {
+    pub(crate) fn new(ctx: PrefixContext) -> Self {
+        StoredContext {
+            ctx,
+            critic: OnceLock::new(),
+        }
+    }
+
+    /// The critic's context features, built on first use. Only the model thread calls
+    /// this, so two builds never race; a failed build is not cached.
+    fn critic_context(
+        &self,
+        critic: &Critic,
+        policy: &Policy,
+        stats: &WorkerStats,
+    ) -> Result<&CriticContext, EngineError> {
+        if let Some(c) = self.critic.get() {
+            return Ok(c);
+        }
+        let built = critic.context(policy, &self.ctx)?;
+        stats
+            .critic_context_builds
+            .store(critic.context_builds(), Ordering::Relaxed);
+        Ok(self.critic.get_or_init(|| built))
+    }
 }
 
 /// A prefilled context, not yet stored.
 pub(crate) struct Prefilled {
-    pub ctx: PrefixContext,
+    pub ctx: StoredContext,
     pub prefix_tokens: usize,
     pub bytes: usize,
     pub stages: Stages,
@@ -98,6 +153,21 @@ pub(crate) struct Sampled {
     pub stages: Stages,
 }
 
+/// Critic probabilities for pairs, in pair order.
+pub(crate) struct Compared {
+    pub p: Vec<f32>,
+    pub stages: Stages,
+}
+
+/// How a deliberating Act picks its winner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Pick {
+    /// The least summed DTW to the others.
+    Medoid,
+    /// The critic tournament (needs a loaded critic).
+    Critic { symmetric: bool },
+}
+
 /// What an Act job draws after its prefill.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum ActPlan {
@@ -105,10 +175,11 @@ pub(crate) enum ActPlan {
     Single,
     /// Two chunks (rows 0..2); if their DTW exceeds `threshold` (or always when it is
     /// `None`) draw rows `2..candidates` of the same noise on the same context and pick
-    /// the medoid of all `candidates`.
+    /// among all `candidates` with `pick`.
     Deliberate {
         threshold: Option<f32>,
         candidates: usize,
+        pick: Pick,
     },
 }
 
@@ -121,6 +192,9 @@ pub(crate) struct Acted {
     /// How many candidates the winner was chosen among (1 when not triggered).
     pub candidates: usize,
     pub winner: usize,
+    /// Tournament rounds and matches (0 unless the critic picked).
+    pub rounds: usize,
+    pub comparisons: usize,
     pub stages: Stages,
 }
 
@@ -138,6 +212,8 @@ pub struct WorkerStats {
     skipped: AtomicU64,
     failed: AtomicU64,
     panicked: AtomicU64,
+    critic_context_builds: AtomicU64,
+    critic_comparisons: AtomicU64,
 }
 
 /// A snapshot of [`WorkerStats`].
@@ -152,6 +228,10 @@ pub struct WorkerCounters {
     pub failed: u64,
     /// Executed jobs whose model code panicked (a bug; also counted in `failed`).
     pub panicked: u64,
+    /// The critic's own count of per-context K/V builds ([`Critic::context_builds`]).
+    pub critic_context_builds: u64,
+    /// Tournament matches decided plus pairs scored by Compare.
+    pub critic_comparisons: u64,
 }
 
 impl WorkerStats {
@@ -162,6 +242,8 @@ impl WorkerStats {
             skipped: self.skipped.load(Ordering::Relaxed),
             failed: self.failed.load(Ordering::Relaxed),
             panicked: self.panicked.load(Ordering::Relaxed),
+            critic_context_builds: self.critic_context_builds.load(Ordering::Relaxed),
+            critic_comparisons: self.critic_comparisons.load(Ordering::Relaxed),
         }
     }
 }
@@ -176,11 +258,13 @@ pub(crate) struct Worker {
 }
 
 impl Worker {
-    /// Starts the model thread, runs `load` on it and returns once the policy is loaded.
+    /// Starts the model thread, runs `load` on it, then loads the critic (if any) for
+    /// that policy, and returns once both are loaded, with whether a critic is.
     pub(crate) async fn spawn<F>(
         capacity: usize,
+        critic: Option<CriticSource>,
         load: F,
-    ) -> Result<(Worker, PolicyInfo), EngineError>
+    ) -> Result<(Worker, PolicyInfo, bool), EngineError>
     where
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
@@ -204,11 +288,29 @@ impl Worker {
                         panic_message(&*panic)
                     ))),
                 };
+                let loaded = loaded.and_then(|policy| {
+                    let critic = match critic {
+                        None => None,
+                        Some(source) => Some(
+                            match catch_unwind(AssertUnwindSafe(|| load_critic(&policy, &source))) {
+                                Ok(r) => r?,
+                                Err(panic) => {
+                                    return Err(EngineError::Internal(format!(
+                                        "loading the critic panicked: {}",
+                                        panic_message(&*panic)
+                                    )))
+                                }
+                            },
+                        ),
+                    };
+                    Ok((policy, critic))
+                });
                 match loaded {
-                    Ok(policy) => {
-                        if info_tx.send(Ok(policy.info().clone())).is_ok() {
+                    Ok((policy, critic)) => {
+                        let reply = (policy.info().clone(), critic.is_some());
+                        if info_tx.send(Ok(reply)).is_ok() {
                             drop(_enter);
-                            run(&policy, rx, &thread_stats);
+                            run(&policy, critic.as_ref(), rx, &thread_stats);
                         }
                     }
                     Err(e) => {
@@ -217,7 +319,7 @@ impl Worker {
                 }
             })
             .map_err(|e| EngineError::Internal(format!("cannot start the model thread: {e}")))?;
-        let info = info_rx
+        let (info, critic_loaded) = info_rx
             .await
             .map_err(|_| EngineError::Internal("the model thread died while loading".into()))??;
         Ok((
@@ -227,6 +329,7 @@ impl Worker {
                 stats,
             },
             info,
+            critic_loaded,
         ))
     }
 
@@ -265,8 +368,47 @@ impl Worker {
     }
 }
 
+/// Loads the critic for `policy` (on the model thread).
+fn load_critic(policy: &Policy, source: &CriticSource) -> Result<Critic, EngineError> {
+    match source {
+        CriticSource::Dir(dir) => {
+            let critic = Critic::load(dir, policy).map_err(|e| {
+                EngineError::Internal(format!("cannot load the critic {}: {e}", dir.display()))
+            })?;
+            tracing::info!("loaded the critic {}", dir.display());
+            Ok(critic)
+        }
+        CriticSource::Random { d_model, seed } => {
+            let dir = tempfile::Builder::new()
+                .prefix("vla-attc-demo-critic-")
+                .tempdir()
+                .map_err(|e| {
+                    EngineError::Internal(format!(
+                        "cannot make a directory for the demo critic: {e}"
+                    ))
+                })?;
+            let fail =
+                |e: ModelError| EngineError::Internal(format!("cannot make the demo critic: {e}"));
+            Critic::write_random(policy, *d_model, *seed, dir.path()).map_err(fail)?;
+            let critic = Critic::load(dir.path(), policy).map_err(fail)?;
+            tracing::warn!(
+                d_model,
+                seed,
+                "DEMO CRITIC: a random DEMO critic (untrained, random weights) was made for \
+                 this model; its preferences are meaningless (pass --critic DIR)"
+            );
+            Ok(critic)
+        }
+    }
+}
+
 /// The thread's loop: until every sender is gone.
-fn run(policy: &Policy, mut rx: mpsc::Receiver<Envelope>, stats: &WorkerStats) {
+fn run(
+    policy: &Policy,
+    critic: Option<&Critic>,
+    mut rx: mpsc::Receiver<Envelope>,
+    stats: &WorkerStats,
+) {
     tracing::debug!("model worker ready");
     while let Some(Envelope {
         cmd,
@@ -281,36 +423,58 @@ fn run(policy: &Policy, mut rx: mpsc::Receiver<Envelope>, stats: &WorkerStats) {
             tracing::debug!(job = name, "caller gone; job skipped");
             continue;
         }
-        execute(policy, cmd, micros_since(enqueued), stats);
+        let model = Model {
+            policy,
+            critic,
+            stats,
+        };
+        execute(model, cmd, micros_since(enqueued));
     }
     tracing::debug!("model worker stopped");
 }
 
+/// What a job runs with on the model thread.
+#[derive(Clone, Copy)]
+struct Model<'a> {
+    policy: &'a Policy,
+    critic: Option<&'a Critic>,
+    stats: &'a WorkerStats,
+}
+
+impl Model<'_> {
+    fn critic(&self) -> Result<&Critic, EngineError> {
+        self.critic.ok_or_else(|| {
+            EngineError::FailedPrecondition(
+                "no critic loaded; start serve with --critic DIR".into(),
+            )
+        })
+    }
+}
+
 /// Runs one job and answers it.
-fn execute(policy: &Policy, cmd: Command, queue_us: u64, stats: &WorkerStats) {
+fn execute(m: Model<'_>, cmd: Command, queue_us: u64) {
+    let stats = m.stats;
+    let stages = Stages {
+        queue_us,
+        ..Stages::default()
+    };
     match cmd {
-        Command::Prefill { obs, reply } => answer(
-            stats,
-            reply,
-            guarded(stats, || prefill(policy, &obs, queue_us)),
-        ),
+        Command::Prefill { obs, reply } => {
+            answer(stats, reply, guarded(stats, || prefill(m, &obs, queue_us)))
+        }
         Command::Sample {
             ctx,
             n,
             steps,
             noise,
             reply,
-        } => {
-            let stages = Stages {
-                queue_us,
-                ..Stages::default()
-            };
-            answer(
-                stats,
-                reply,
-                guarded(stats, || sample(policy, &ctx, n, steps, noise, stages)),
-            )
-        }
+        } => answer(
+            stats,
+            reply,
+            guarded(stats, || {
+                sample(m.policy, &ctx.ctx, n, steps, noise, stages)
+            }),
+        ),
         Command::Act {
             obs,
             steps,
@@ -318,7 +482,7 @@ fn execute(policy: &Policy, cmd: Command, queue_us: u64, stats: &WorkerStats) {
             plan,
             reply,
         } => {
-            let prefilled = match guarded(stats, || prefill(policy, &obs, queue_us)) {
+            let prefilled = match guarded(stats, || prefill(m, &obs, queue_us)) {
                 Ok(p) => p,
                 Err(e) => return answer(stats, reply, Err(e)),
             };
@@ -329,10 +493,22 @@ fn execute(policy: &Policy, cmd: Command, queue_us: u64, stats: &WorkerStats) {
                 return;
             }
             let result = guarded(stats, || {
-                act(policy, &prefilled.ctx, steps, noise, plan, prefilled.stages)
+                act(m, &prefilled.ctx, steps, noise, plan, prefilled.stages)
             });
             answer(stats, reply, result)
         }
+        Command::Compare {
+            ctx,
+            a,
+            b,
+            n,
+            symmetric,
+            reply,
+        } => answer(
+            stats,
+            reply,
+            guarded(stats, || compare(m, &ctx, &a, &b, n, symmetric, stages)),
+        ),
     }
 }
 
@@ -363,20 +539,80 @@ fn answer<T>(stats: &WorkerStats, reply: Reply<T>, result: Result<T, EngineError
     let _ = reply.send(result);
 }
 
-fn prefill(policy: &Policy, obs: &RawObservation, queue_us: u64) -> Result<Prefilled, EngineError> {
+fn prefill(m: Model<'_>, obs: &RawObservation, queue_us: u64) -> Result<Prefilled, EngineError> {
     let start = Instant::now();
-    let prepared = policy.preprocess(obs)?;
-    let ctx = policy.prefill(&prepared)?;
+    let prepared = m.policy.preprocess(obs)?;
+    // The critic reads each VLM layer's hidden states; keeping them changes nothing else.
+    let ctx = m.policy.prefill_with(&prepared, m.critic.is_some())?;
     Ok(Prefilled {
         prefix_tokens: ctx.prefix_tokens(),
         bytes: ctx.byte_size(),
-        ctx,
+        ctx: StoredContext::new(ctx),
         stages: Stages {
             queue_us,
             prefill_us: micros_since(start),
-            sample_us: 0,
+            ..Stages::default()
         },
     })
+}
+
+/// Scores `n` pairs of real-unit chunks in one batched critic pass.
+fn compare(
+    m: Model<'_>,
+    ctx: &StoredContext,
+    a: &[f32],
+    b: &[f32],
+    n: usize,
+    symmetric: bool,
+    mut stages: Stages,
+) -> Result<Compared, EngineError> {
+    let critic = m.critic()?;
+    let start = Instant::now();
+    let a = m.policy.normalize_actions(a);
+    let b = m.policy.normalize_actions(b);
+    let cctx = ctx.critic_context(critic, m.policy, m.stats)?;
+    let p = critic.compare(cctx, &a, &b, n, symmetric)?;
+    m.stats
+        .critic_comparisons
+        .fetch_add(n as u64, Ordering::Relaxed);
+    stages.critic_us = micros_since(start).max(1);
+    Ok(Compared { p, stages })
+}
+
+/// The critic tournament over `count` normalized candidates `[count, len]`: each round's
+/// pairs go through one batched `compare`.
+fn tournament(
+    m: Model<'_>,
+    ctx: &StoredContext,
+    normalized: &[f32],
+    count: usize,
+    len: usize,
+    symmetric: bool,
+) -> Result<(usize, usize, usize), EngineError> {
+    let critic = m.critic()?;
+    let cctx = ctx.critic_context(critic, m.policy, m.stats)?;
+    let chunk = |i: usize| {
+        normalized
+            .get(i * len..(i + 1) * len)
+            .ok_or_else(|| EngineError::Internal(format!("candidate {i} was not drawn")))
+    };
+    let result = run_tournament(count, |pairs| -> Result<Vec<f32>, EngineError> {
+        let mut a = Vec::with_capacity(pairs.len() * len);
+        let mut b = Vec::with_capacity(pairs.len() * len);
+        for &(i, j) in pairs {
+            a.extend_from_slice(chunk(i)?);
+            b.extend_from_slice(chunk(j)?);
+        }
+        Ok(critic.compare(cctx, &a, &b, pairs.len(), symmetric)?)
+    })?;
+    m.stats
+        .critic_comparisons
+        .fetch_add(u64::from(result.comparisons), Ordering::Relaxed);
+    Ok((
+        result.winner,
+        result.rounds as usize,
+        result.comparisons as usize,
+    ))
 }
 
 fn sample(
@@ -413,14 +649,16 @@ fn sample(
 /// the noise (k = 1 or 2), a deliberation draws rows k..N of the same noise, so the first
 /// chunks are exactly what a NEVER act or a plain Sample with the same seed gives.
 fn act(
-    policy: &Policy,
-    ctx: &PrefixContext,
+    m: Model<'_>,
+    stored: &StoredContext,
     steps: usize,
     noise: NoiseSpec,
     plan: ActPlan,
     mut stages: Stages,
 ) -> Result<Acted, EngineError> {
     let start = Instant::now();
+    let policy = m.policy;
+    let ctx = &stored.ctx;
     let info = policy.info();
     let (h, ad, d) = (info.horizon, info.action_dim, info.max_action_dim);
     let len = h * ad;
@@ -440,21 +678,34 @@ fn act(
     } else {
         0.0
     };
-    let triggered = match plan {
-        ActPlan::Single => false,
-        ActPlan::Deliberate { threshold, .. } => threshold.is_none_or(|tau| uncertainty > tau),
+    let (triggered, pick) = match plan {
+        ActPlan::Single => (false, Pick::Medoid),
+        ActPlan::Deliberate {
+            threshold, pick, ..
+        } => (threshold.is_none_or(|tau| uncertainty > tau), pick),
     };
-    let (candidates, winner) = if triggered {
+    let (candidates, winner, rounds, comparisons) = if triggered {
         if total > first {
             normalized.extend(draw(&mut source, total - first)?);
         }
         stages.sample_us = micros_since(start);
-        let chunks: Vec<&[f32]> = normalized.chunks_exact(len.max(1)).collect();
-        let winner = if ad > 0 { medoid(&chunks, ad) } else { 0 };
-        (total, winner)
+        match pick {
+            Pick::Medoid => {
+                let chunks: Vec<&[f32]> = normalized.chunks_exact(len.max(1)).collect();
+                let winner = if ad > 0 { medoid(&chunks, ad) } else { 0 };
+                (total, winner, 0, 0)
+            }
+            Pick::Critic { symmetric } => {
+                let t = Instant::now();
+                let (winner, rounds, comparisons) =
+                    tournament(m, stored, &normalized, total, len, symmetric)?;
+                stages.critic_us = micros_since(t).max(1);
+                (total, winner, rounds, comparisons)
+            }
+        }
     } else {
         stages.sample_us = micros_since(start);
-        (1, 0)
+        (1, 0, 0, 0)
     };
     let chosen = normalized
         .get(winner * len..(winner + 1) * len)
@@ -467,6 +718,8 @@ fn act(
         triggered,
         candidates,
         winner,
+        rounds,
+        comparisons,
         stages,
     })
 }

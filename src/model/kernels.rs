@@ -224,7 +224,7 @@ impl CustomOp1 for GeGlu {
             .ok_or_else(|| candle_core::Error::Msg("geglu: contiguous f32 only".into()))?;
         let two_m = *l.dims().last().unwrap_or(&0);
         let m = two_m / 2;
-        let rows = if two_m == 0 { 0 } else { x.len() / two_m };
+        let rows = x.len().checked_div(two_m).unwrap_or(0);
         let mut out = vec![0f32; rows * m];
         let rows_per_task = (CHUNK / two_m.max(1)).max(1);
         if m > 0 {

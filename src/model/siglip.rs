@@ -12,9 +12,8 @@ const LN_EPS: f32 = 1e-6;
 
 struct Block {
     ln1: LayerNorm,
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    /// q, k and v stacked into one matmul.
+    qkv: Linear,
     o: Linear,
     ln2: LayerNorm,
     fc1: Linear,
@@ -48,9 +47,19 @@ impl Siglip {
             let b = format!("{p}.encoder.layers.{i}");
             blocks.push(Block {
                 ln1: LayerNorm::load(w, &format!("{b}.layer_norm1"), d, LN_EPS)?,
-                q: Linear::load(w, &format!("{b}.self_attn.q_proj"), d, d, true)?,
-                k: Linear::load(w, &format!("{b}.self_attn.k_proj"), d, d, true)?,
-                v: Linear::load(w, &format!("{b}.self_attn.v_proj"), d, d, true)?,
+                qkv: {
+                    let part = |n: &str| -> Result<(Tensor, Tensor)> {
+                        Ok((
+                            w.get(&format!("{b}.self_attn.{n}.weight"), &[d, d])?,
+                            w.get(&format!("{b}.self_attn.{n}.bias"), &[d])?,
+                        ))
+                    };
+                    let (q, k, v) = (part("q_proj")?, part("k_proj")?, part("v_proj")?);
+                    Linear::new(
+                        &Tensor::cat(&[&q.0, &k.0, &v.0], 0)?,
+                        Some(Tensor::cat(&[&q.1, &k.1, &v.1], 0)?),
+                    )?
+                },
                 o: Linear::load(w, &format!("{b}.self_attn.out_proj"), d, d, true)?,
                 ln2: LayerNorm::load(w, &format!("{b}.layer_norm2"), d, LN_EPS)?,
                 fc1: Linear::load(w, &format!("{b}.mlp.fc1"), d, dims.mlp, true)?,
@@ -108,9 +117,10 @@ impl Siglip {
         let mut x = x.broadcast_add(&self.pos)?;
         for b in &self.blocks {
             let y = b.ln1.forward(&x)?;
-            let q = split_heads(&b.q.forward(&y)?, c, t, h, hd)?;
-            let k = split_heads(&b.k.forward(&y)?, c, t, h, hd)?;
-            let v = split_heads(&b.v.forward(&y)?, c, t, h, hd)?;
+            let qkv = b.qkv.forward(&y)?;
+            let q = split_heads(&qkv.narrow(2, 0, d)?, c, t, h, hd)?;
+            let k = split_heads(&qkv.narrow(2, d, d)?, c, t, h, hd)?;
+            let v = split_heads(&qkv.narrow(2, 2 * d, d)?, c, t, h, hd)?;
             let att = (q.matmul(&k.t()?)? * scale)?;
             let att = softmax(&att)?.matmul(&v)?;
             let o = b.o.forward(&merge_heads(&att)?)?.reshape((c, t, d))?;

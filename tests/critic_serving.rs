@@ -1,0 +1,425 @@
+//! Serving with a Relative Action Critic: a `make-tiny` checkpoint with a random critic
+//! (`Critic::write_random`), through the engine and through gRPC.
+//!
+//! Every test starts its own engine or server, so the critic's counters it reads are its own.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tonic::transport::Channel;
+use tonic::Code;
+
+use vla_attc::api::pb;
+use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
+use vla_attc::api::server::{self, ServerConfig, ServerHandle};
+use vla_attc::engine::error::EngineError;
+use vla_attc::engine::service::{
+    ActOptions, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+};
+use vla_attc::model::critic::Critic;
+use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
+use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
+
+struct Dirs {
+    model: PathBuf,
+    critic: PathBuf,
+}
+
+/// A tiny PI0 checkpoint and a random critic for it, written once per test binary.
+fn dirs() -> &'static Dirs {
+    static DIRS: OnceLock<Dirs> = OnceLock::new();
+    DIRS.get_or_init(|| {
+        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("critic_serving");
+        let model = root.join("model");
+        let critic = root.join("critic");
+        write_checkpoint(&MakeTinyOptions {
+            kind: PolicyKind::Pi0,
+            preset: Preset::Tiny,
+            seed: 0,
+            out: model.clone(),
+        })
+        .expect("make-tiny");
+        let policy = Policy::load(&model, &LoadOptions::default()).expect("load");
+        Critic::write_random(&policy, 32, 5, &critic).expect("critic");
+        Dirs { model, critic }
+    })
+}
+
+fn config(with_critic: bool) -> EngineConfig {
+    EngineConfig {
+        critic: with_critic.then(|| CriticSource::Dir(dirs().critic.clone())),
+        ..EngineConfig::default()
+    }
+}
+
+async fn engine(with_critic: bool) -> Engine {
+    let model = dirs().model.clone();
+    Engine::start(config(with_critic), move || {
+        Policy::load(&model, &LoadOptions::default())
+    })
+    .await
+    .expect("engine")
+}
+
+fn observation(engine: &Engine) -> RawObservation {
+    let p = &engine.info().policy;
+    RawObservation {
+        images: p
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(k, camera)| RawImage {
+                camera: camera.clone(),
+                pixels: Pixels::Rgb8 {
+                    height: 16,
+                    width: 16,
+                    data: (0..16 * 16 * 3)
+                        .map(|i| ((i * 5 + k * 17) % 256) as u8)
+                        .collect(),
+                },
+            })
+            .collect(),
+        state: (0..p.state_dim).map(|i| 0.2 * i as f32 - 0.5).collect(),
+        instruction: "stack the blocks".into(),
+        token_ids: vec![],
+    }
+}
+
+fn opts(mode: ClutchMode, seed: u64, n: usize, selector: Selector) -> ActOptions {
+    let mut o = ActOptions::new(mode, NoiseSpec::Seed(seed));
+    o.num_candidates = n;
+    o.selector = selector;
+    o
+}
+
+/// (a) A loaded critic leaves the base policy bit-identical: NEVER, and AUTO's untriggered
+/// chunk, equal those of a server without a critic for the same seed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_loaded_critic_leaves_the_policy_bit_identical() {
+    let (plain, with) = (engine(false).await, engine(true).await);
+    assert!(!plain.info().critic_loaded && with.info().critic_loaded);
+    assert_eq!(with.info().default_clutch.selector, Selector::Critic);
+    assert_eq!(plain.info().default_clutch.selector, Selector::Medoid);
+    for seed in [3u64, 11] {
+        let never = |e: Engine| async move {
+            e.act(
+                observation(&e),
+                ActOptions::new(ClutchMode::Never, NoiseSpec::Seed(seed)),
+            )
+            .await
+            .expect("NEVER")
+        };
+        let (a, b) = (never(plain.clone()).await, never(with.clone()).await);
+        assert_eq!(a.chunk.values, b.chunk.values, "seed {seed}: NEVER differs");
+
+        let auto = |e: Engine| async move {
+            let mut o = opts(ClutchMode::Auto, seed, 8, Selector::Default);
+            o.threshold = Some(1e30);
+            e.act(observation(&e), o).await.expect("AUTO")
+        };
+        let (x, y) = (auto(plain.clone()).await, auto(with.clone()).await);
+        assert!(!x.deliberation.triggered && !y.deliberation.triggered);
+        assert_eq!(x.deliberation.uncertainty, y.deliberation.uncertainty);
+        assert_eq!(x.chunk.values, y.chunk.values, "seed {seed}: AUTO differs");
+        assert_eq!(
+            x.chunk.values, a.chunk.values,
+            "AUTO's first chunk is NEVER's"
+        );
+        assert_eq!(y.timing.critic_us, 0);
+    }
+}
+
+/// (b) The CRITIC tournament: ceil(log2 N) rounds, N-1 comparisons, one critic context
+/// build per Act; the winner is candidate `winner` of a plain Sample with the same seed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn act_always_with_the_critic_runs_the_tournament() {
+    let e = engine(true).await;
+    for (n, rounds, comparisons, selector, symmetric) in [
+        (16usize, 4usize, 15usize, Selector::Critic, false),
+        (5, 3, 4, Selector::Critic, true),
+        (5, 3, 4, Selector::Default, false),
+    ] {
+        let before = e.stats().worker.critic_context_builds;
+        let mut o = opts(ClutchMode::Always, 9, n, selector);
+        o.symmetric = symmetric;
+        let out = e.act(observation(&e), o).await.expect("ALWAYS CRITIC");
+        let d = out.deliberation;
+        assert!(d.triggered);
+        assert_eq!(d.selector, Selector::Critic);
+        assert_eq!(
+            (d.candidates, d.rounds, d.comparisons),
+            (n, rounds, comparisons)
+        );
+        assert!(d.winner < n, "{d:?}");
+        assert!(out.timing.critic_us > 0, "{:?}", out.timing);
+        assert_eq!(
+            e.stats().worker.critic_context_builds,
+            before + 1,
+            "one critic context per Act"
+        );
+
+        let ctx = e
+            .prefill(observation(&e))
+            .await
+            .expect("prefill")
+            .context_id;
+        let s = e
+            .sample(&ctx, n, 0, NoiseSpec::Seed(9))
+            .await
+            .expect("sample");
+        assert_eq!(s.chunks.chunk(d.winner), out.chunk.values.as_slice());
+    }
+    // MEDOID stays available with a critic loaded.
+    let out = e
+        .act(
+            observation(&e),
+            opts(ClutchMode::Always, 9, 5, Selector::Medoid),
+        )
+        .await
+        .expect("ALWAYS MEDOID");
+    assert_eq!(out.deliberation.selector, Selector::Medoid);
+    assert_eq!(
+        (out.deliberation.rounds, out.deliberation.comparisons),
+        (0, 0)
+    );
+    assert_eq!(out.timing.critic_us, 0);
+}
+
+/// (d) Without a critic, an explicit CRITIC selector stays FAILED_PRECONDITION, as does
+/// Compare; a bad critic directory fails the start with the loader's message.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_critic_critic_work_is_a_failed_precondition() {
+    let e = engine(false).await;
+    let err = e
+        .act(
+            observation(&e),
+            opts(ClutchMode::Always, 1, 4, Selector::Critic),
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(err, EngineError::FailedPrecondition(_)), "{err:?}");
+
+    let bad = tempfile::tempdir().expect("tempdir");
+    std::fs::copy(
+        dirs().critic.join("config.json"),
+        bad.path().join("config.json"),
+    )
+    .expect("copy");
+    let model = dirs().model.clone();
+    let cfg = EngineConfig {
+        critic: Some(CriticSource::Dir(bad.path().to_path_buf())),
+        ..EngineConfig::default()
+    };
+    let err = Engine::start(cfg, move || Policy::load(&model, &LoadOptions::default()))
+        .await
+        .err()
+        .expect("a critic without weights must fail the start");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("critic") && msg.contains("model.safetensors"),
+        "{msg}"
+    );
+}
+
+async fn serve(with_critic: bool) -> (ServerHandle, PolicyServiceClient<Channel>) {
+    let model = dirs().model.clone();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let handle = server::start(
+        listener,
+        ServerConfig {
+            engine: config(with_critic),
+            ..ServerConfig::default()
+        },
+        move || Policy::load(&model, &LoadOptions::default()),
+    )
+    .await
+    .expect("server");
+    let addr: SocketAddr = handle.local_addr();
+    let channel = Channel::from_shared(format!("http://{addr}"))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
+    let mut client = PolicyServiceClient::new(channel);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    while client.get_info(pb::GetInfoRequest {}).await.is_err() {
+        assert!(tokio::time::Instant::now() < deadline, "never served");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    (handle, client)
+}
+
+fn pb_observation(i: &pb::ModelInfo) -> pb::Observation {
+    pb::Observation {
+        images: i
+            .cameras
+            .iter()
+            .map(|camera| pb::Image {
+                camera: camera.clone(),
+                height: 16,
+                width: 16,
+                pixels: Some(pb::image::Pixels::Rgb8(
+                    (0..16 * 16 * 3).map(|k| (k % 251) as u8).collect(),
+                )),
+            })
+            .collect(),
+        state: (0..i.state_dim).map(|k| 0.1 * k as f32).collect(),
+        instruction: "open the drawer".into(),
+        token_ids: vec![],
+    }
+}
+
+fn pair(a: &pb::Chunk, b: &pb::Chunk) -> pb::ChunkPair {
+    pb::ChunkPair {
+        a: Some(a.clone()),
+        b: Some(b.clone()),
+    }
+}
+
+/// (c) Compare over gRPC, plus GetInfo and an Act with the default selector.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compare_over_grpc() {
+    let (handle, mut c) = serve(true).await;
+    let engine = handle.engine().expect("engine");
+    let i = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    assert!(i.critic_loaded);
+    assert_eq!(
+        i.default_clutch.as_ref().map(|d| d.selector),
+        Some(pb::Selector::Critic as i32)
+    );
+
+    let ctx = c
+        .prefill(pb::PrefillRequest {
+            observation: Some(pb_observation(&i)),
+        })
+        .await
+        .expect("Prefill")
+        .into_inner()
+        .context_id;
+    let chunks = c
+        .sample(pb::SampleRequest {
+            context_id: ctx.clone(),
+            num_samples: 6,
+            num_steps: 0,
+            seed: Some(4),
+            noise: None,
+        })
+        .await
+        .expect("Sample")
+        .into_inner()
+        .chunks;
+    let compare = |pairs: Vec<pb::ChunkPair>, symmetric: bool, id: &str| pb::CompareRequest {
+        context_id: id.into(),
+        pairs,
+        symmetric,
+    };
+    let builds = engine.stats().worker.critic_context_builds;
+    let forward: Vec<_> = (0..3).map(|k| pair(&chunks[k], &chunks[k + 3])).collect();
+    let backward: Vec<_> = (0..3).map(|k| pair(&chunks[k + 3], &chunks[k])).collect();
+    for symmetric in [false, true] {
+        let p = c
+            .compare(compare(forward.clone(), symmetric, &ctx))
+            .await
+            .expect("Compare")
+            .into_inner()
+            .p;
+        assert_eq!(p.len(), 3);
+        assert!(p.iter().all(|p| (0.0..=1.0).contains(p)), "{p:?}");
+        for (k, pk) in p.iter().enumerate() {
+            let one = c
+                .compare(compare(vec![forward[k].clone()], symmetric, &ctx))
+                .await
+                .expect("Compare one")
+                .into_inner()
+                .p;
+            assert!((one[0] - pk).abs() < 1e-6, "pair {k}: {} vs {pk}", one[0]);
+        }
+        if symmetric {
+            let q = c
+                .compare(compare(backward.clone(), true, &ctx))
+                .await
+                .expect("Compare back")
+                .into_inner()
+                .p;
+            for k in 0..3 {
+                assert_eq!(p[k] + q[k], 1.0, "pair {k}: {} + {}", p[k], q[k]);
+            }
+        }
+    }
+    assert_eq!(
+        engine.stats().worker.critic_context_builds,
+        builds + 1,
+        "every Compare on one context shares one critic context"
+    );
+
+    // Unknown context.
+    let err = c
+        .compare(compare(
+            forward.clone(),
+            false,
+            "0123456789abcdef0123456789abcdef",
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound, "{err:?}");
+    // Shapes and values are checked and the field named.
+    let mut short = forward.clone();
+    if let Some(b) = short[1].b.as_mut() {
+        b.values.pop();
+    }
+    let mut wide = forward.clone();
+    if let Some(a) = wide[2].a.as_mut() {
+        a.action_dim += 1;
+    }
+    let mut nan = forward.clone();
+    if let Some(a) = nan[0].a.as_mut() {
+        a.values[5] = f32::NAN;
+    }
+    let mut missing = forward.clone();
+    missing[0].b = None;
+    for (pairs, field) in [
+        (short, "pairs[1].b.values"),
+        (wide, "pairs[2].a.action_dim"),
+        (nan, "pairs[0].a.values"),
+        (missing, "pairs[0].b"),
+        (vec![], "pairs"),
+        (vec![forward[0].clone(); 257], "pairs"),
+    ] {
+        let err = c.compare(compare(pairs, false, &ctx)).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+        assert!(
+            err.message().starts_with(&format!("{field}: ")),
+            "{field}: {}",
+            err.message()
+        );
+    }
+
+    // SELECTOR_DEFAULT is the critic tournament when a critic is loaded.
+    let a = c
+        .act(pb::ActRequest {
+            observation: Some(pb_observation(&i)),
+            clutch: Some(pb::Clutch {
+                mode: pb::ClutchMode::Always as i32,
+                num_candidates: 4,
+                ..Default::default()
+            }),
+            seed: Some(2),
+            noise: None,
+            sequence: 1,
+        })
+        .await
+        .expect("Act")
+        .into_inner();
+    let d = a.deliberation.expect("deliberation");
+    assert_eq!(d.selector, pb::Selector::Critic as i32);
+    assert_eq!((d.rounds, d.comparisons), (2, 3));
+    assert!(a.timing.expect("timing").critic_us > 0);
+    handle.shutdown().await.expect("shutdown");
+}
