@@ -131,7 +131,7 @@ fn attend(
                 let kpj = kp.get(j)?.t()?.broadcast_as((b, hd, p))?;
                 let vpj = vp.get(j)?.broadcast_as((b, p, hd))?;
                 let pre = qj.matmul(&kpj)?;
-                let probs = softmax(&Tensor::cat(&[&pre, &own], 2)?)?;
+                let probs = super::kernels::joint_softmax(&pre, &own)?;
                 let out_p = probs.narrow(2, 0, p)?.matmul(&vpj)?;
                 let out_s = probs.narrow(2, p, t)?.matmul(&vsj)?;
                 (out_p + out_s)?

@@ -8,7 +8,7 @@
 //! `0.5 * (1 + tanh(z)) = 1 / (1 + exp(-2z))`. Both stay within ~1e-7 relative of libm,
 //! far inside the 1e-4 parity budget (the golden tests check it end to end).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// e^x for f32, branch-free (x clamped to the finite range).
@@ -96,6 +96,31 @@ fn lane_sum(x: &[f32]) -> f32 {
     s.iter().sum::<f32>() + tail
 }
 
+/// Softmax over the concatenation of a row of `a` (`pa` wide) and a row of `b` (`pb` wide),
+/// written to `o` rows of `pa + pb`: one pass instead of a concatenation and a softmax.
+#[inline(always)]
+fn joint_softmax_rows(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+    let w = pa + pb;
+    for ((o, a), b) in o
+        .chunks_exact_mut(w)
+        .zip(a.chunks_exact(pa))
+        .zip(b.chunks_exact(pb))
+    {
+        let max = lane_max(a).max(lane_max(b));
+        let (oa, ob) = o.split_at_mut(pa);
+        for (o, &v) in oa.iter_mut().zip(a) {
+            *o = exp(v - max);
+        }
+        for (o, &v) in ob.iter_mut().zip(b) {
+            *o = exp(v - max);
+        }
+        let inv = 1.0 / lane_sum(o);
+        for o in o.iter_mut() {
+            *o *= inv;
+        }
+    }
+}
+
 #[inline(always)]
 fn softmax_rows(o: &mut [f32], x: &[f32], dim: usize) {
     for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
@@ -130,6 +155,14 @@ mod wide {
     #[target_feature(enable = "avx2")]
     pub unsafe fn geglu_avx2(o: &mut [f32], x: &[f32], m: usize) {
         super::geglu_rows(o, x, m)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn joint_avx512(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+        super::joint_softmax_rows(o, a, b, pa, pb)
+    }
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn joint_avx2(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+        super::joint_softmax_rows(o, a, b, pa, pb)
     }
     #[target_feature(enable = "avx512f")]
     pub unsafe fn softmax_avx512(o: &mut [f32], x: &[f32], dim: usize) {
@@ -169,6 +202,21 @@ fn geglu_dispatch(o: &mut [f32], x: &[f32], m: usize) {
         }
     }
     geglu_rows(o, x, m)
+}
+
+fn joint_dispatch(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the instructions the function was compiled for.
+            return unsafe { wide::joint_avx512(o, a, b, pa, pb) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { wide::joint_avx2(o, a, b, pa, pb) };
+        }
+    }
+    joint_softmax_rows(o, a, b, pa, pb)
 }
 
 fn softmax_dispatch(o: &mut [f32], x: &[f32], dim: usize) {
@@ -240,6 +288,52 @@ impl CustomOp1 for GeGlu {
     }
 }
 
+struct JointSoftmax;
+
+impl CustomOp2 for JointSoftmax {
+    fn name(&self) -> &'static str {
+        "vla-joint-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let err = || candle_core::Error::Msg("joint softmax: contiguous f32 only".into());
+        let a = contiguous(s1, l1).ok_or_else(err)?;
+        let b = contiguous(s2, l2).ok_or_else(err)?;
+        let pa = *l1.dims().last().unwrap_or(&0);
+        let pb = *l2.dims().last().unwrap_or(&0);
+        let rows = a.len().checked_div(pa).unwrap_or(0);
+        if pa == 0
+            || pb == 0
+            || b.len() != rows * pb
+            || l1.dims()[..l1.dims().len() - 1] != l2.dims()[..l2.dims().len() - 1]
+        {
+            return Err(candle_core::Error::Msg(format!(
+                "joint softmax: shapes {:?} and {:?} differ outside the last dim",
+                l1.dims(),
+                l2.dims()
+            )));
+        }
+        let w = pa + pb;
+        let mut out = vec![0f32; rows * w];
+        let per = (CHUNK / w).max(1);
+        out.par_chunks_mut(per * w)
+            .zip(a.par_chunks(per * pa))
+            .zip(b.par_chunks(per * pb))
+            .for_each(|((o, a), b)| joint_dispatch(o, a, b, pa, pb));
+        let mut dims = l1.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = w;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+}
+
 struct Softmax;
 
 impl CustomOp1 for Softmax {
@@ -284,6 +378,17 @@ pub fn geglu(x: &Tensor) -> Result<Tensor> {
         let g = x.narrow(candle_core::D::Minus1, 0, m)?;
         let u = x.narrow(candle_core::D::Minus1, m, m)?;
         g.gelu()? * u
+    }
+}
+
+/// `softmax(cat([a, b], last))` without building the concatenation (attention over a shared
+/// prefix's keys `a` and the tokens' own keys `b`).
+pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fast_path(a) && fast_path(b) {
+        a.contiguous()?
+            .apply_op2_no_bwd(&b.contiguous()?, &JointSoftmax)
+    } else {
+        softmax_last_dim(&Tensor::cat(&[a, b], candle_core::D::Minus1)?)
     }
 }
 
@@ -336,6 +441,17 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(e < 1e-5, "geglu off by {e}");
+        let (a, b) = (x.narrow(1, 0, 100).unwrap(), x.narrow(1, 100, 29).unwrap());
+        let j = joint_softmax(&a, &b).unwrap();
+        let e = (j - candle_nn::ops::softmax_last_dim(&x).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(e < 1e-6, "joint softmax off by {e}");
         let d = (softmax_last_dim(&x).unwrap() - candle_nn::ops::softmax_last_dim(&x).unwrap())
             .unwrap()
             .abs()
