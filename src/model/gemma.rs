@@ -131,9 +131,10 @@ fn attend(
                 let kpj = kp.get(j)?.t()?.broadcast_as((b, hd, p))?;
                 let vpj = vp.get(j)?.broadcast_as((b, p, hd))?;
                 let pre = qj.matmul(&kpj)?;
-                let probs = super::kernels::joint_softmax(&pre, &own)?;
-                let out_p = probs.narrow(2, 0, p)?.matmul(&vpj)?;
-                let out_s = probs.narrow(2, p, t)?.matmul(&vsj)?;
+                let (probs_p, probs_s) = super::kernels::joint_softmax(&pre, &own)?;
+                // Both parts are contiguous: the shared-V product folds into one gemm.
+                let out_p = probs_p.matmul(&vpj)?;
+                let out_s = probs_s.matmul(&vsj)?;
                 (out_p + out_s)?
             }
         };

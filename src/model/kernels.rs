@@ -96,26 +96,22 @@ fn lane_sum(x: &[f32]) -> f32 {
     s.iter().sum::<f32>() + tail
 }
 
-/// Softmax over the concatenation of a row of `a` (`pa` wide) and a row of `b` (`pb` wide),
-/// written to `o` rows of `pa + pb`: one pass instead of a concatenation and a softmax.
+/// Softmax over the concatenation of a row of `a` (`pa` wide) and a row of `b` (`pb` wide):
+/// the `a` part goes to `oa` rows and the `b` part to `ob` rows, so each part of the result
+/// stays one contiguous matrix (one gemm each afterwards).
 #[inline(always)]
-fn joint_softmax_rows(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
-    let w = pa + pb;
-    for ((o, a), b) in o
-        .chunks_exact_mut(w)
-        .zip(a.chunks_exact(pa))
-        .zip(b.chunks_exact(pb))
-    {
+fn joint_softmax_rows(oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+    let rows = oa.chunks_exact_mut(pa).zip(ob.chunks_exact_mut(pb));
+    for ((oa, ob), (a, b)) in rows.zip(a.chunks_exact(pa).zip(b.chunks_exact(pb))) {
         let max = lane_max(a).max(lane_max(b));
-        let (oa, ob) = o.split_at_mut(pa);
         for (o, &v) in oa.iter_mut().zip(a) {
             *o = exp(v - max);
         }
         for (o, &v) in ob.iter_mut().zip(b) {
             *o = exp(v - max);
         }
-        let inv = 1.0 / lane_sum(o);
-        for o in o.iter_mut() {
+        let inv = 1.0 / (lane_sum(oa) + lane_sum(ob));
+        for o in oa.iter_mut().chain(ob.iter_mut()) {
             *o *= inv;
         }
     }
@@ -157,12 +153,26 @@ mod wide {
         super::geglu_rows(o, x, m)
     }
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn joint_avx512(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
-        super::joint_softmax_rows(o, a, b, pa, pb)
+    pub unsafe fn joint_avx512(
+        oa: &mut [f32],
+        ob: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+        pa: usize,
+        pb: usize,
+    ) {
+        super::joint_softmax_rows(oa, ob, a, b, pa, pb)
     }
     #[target_feature(enable = "avx2")]
-    pub unsafe fn joint_avx2(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
-        super::joint_softmax_rows(o, a, b, pa, pb)
+    pub unsafe fn joint_avx2(
+        oa: &mut [f32],
+        ob: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+        pa: usize,
+        pb: usize,
+    ) {
+        super::joint_softmax_rows(oa, ob, a, b, pa, pb)
     }
     #[target_feature(enable = "avx512f")]
     pub unsafe fn softmax_avx512(o: &mut [f32], x: &[f32], dim: usize) {
@@ -204,19 +214,19 @@ fn geglu_dispatch(o: &mut [f32], x: &[f32], m: usize) {
     geglu_rows(o, x, m)
 }
 
-fn joint_dispatch(o: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
+fn joint_dispatch(oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports the instructions the function was compiled for.
-            return unsafe { wide::joint_avx512(o, a, b, pa, pb) };
+            return unsafe { wide::joint_avx512(oa, ob, a, b, pa, pb) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: as above.
-            return unsafe { wide::joint_avx2(o, a, b, pa, pb) };
+            return unsafe { wide::joint_avx2(oa, ob, a, b, pa, pb) };
         }
     }
-    joint_softmax_rows(o, a, b, pa, pb)
+    joint_softmax_rows(oa, ob, a, b, pa, pb)
 }
 
 fn softmax_dispatch(o: &mut [f32], x: &[f32], dim: usize) {
@@ -320,17 +330,15 @@ impl CustomOp2 for JointSoftmax {
             )));
         }
         let w = pa + pb;
+        // Blocked layout: all rows' `a` parts, then all rows' `b` parts.
         let mut out = vec![0f32; rows * w];
+        let (oa, ob) = out.split_at_mut(rows * pa);
         let per = (CHUNK / w).max(1);
-        out.par_chunks_mut(per * w)
-            .zip(a.par_chunks(per * pa))
-            .zip(b.par_chunks(per * pb))
-            .for_each(|((o, a), b)| joint_dispatch(o, a, b, pa, pb));
-        let mut dims = l1.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = w;
-        }
-        Ok((CpuStorage::F32(out), Shape::from(dims)))
+        oa.par_chunks_mut(per * pa)
+            .zip(ob.par_chunks_mut(per * pb))
+            .zip(a.par_chunks(per * pa).zip(b.par_chunks(per * pb)))
+            .for_each(|((oa, ob), (a, b))| joint_dispatch(oa, ob, a, b, pa, pb));
+        Ok((CpuStorage::F32(out), Shape::from(rows * w)))
     }
 }
 
@@ -382,13 +390,26 @@ pub fn geglu(x: &Tensor) -> Result<Tensor> {
 }
 
 /// `softmax(cat([a, b], last))` without building the concatenation (attention over a shared
-/// prefix's keys `a` and the tokens' own keys `b`).
-pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+/// prefix's keys `a` and the tokens' own keys `b`), returned as its two parts, each
+/// contiguous and shaped like its input.
+pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<(Tensor, Tensor)> {
     if fast_path(a) && fast_path(b) {
-        a.contiguous()?
-            .apply_op2_no_bwd(&b.contiguous()?, &JointSoftmax)
+        let flat = a
+            .contiguous()?
+            .apply_op2_no_bwd(&b.contiguous()?, &JointSoftmax)?;
+        let na = a.elem_count();
+        Ok((
+            flat.narrow(0, 0, na)?.reshape(a.shape())?,
+            flat.narrow(0, na, b.elem_count())?.reshape(b.shape())?,
+        ))
     } else {
-        softmax_last_dim(&Tensor::cat(&[a, b], candle_core::D::Minus1)?)
+        let pa = a.dim(candle_core::D::Minus1)?;
+        let pb = b.dim(candle_core::D::Minus1)?;
+        let p = softmax_last_dim(&Tensor::cat(&[a, b], candle_core::D::Minus1)?)?;
+        Ok((
+            p.narrow(candle_core::D::Minus1, 0, pa)?,
+            p.narrow(candle_core::D::Minus1, pa, pb)?,
+        ))
     }
 }
 
@@ -442,7 +463,8 @@ mod tests {
             .unwrap();
         assert!(e < 1e-5, "geglu off by {e}");
         let (a, b) = (x.narrow(1, 0, 100).unwrap(), x.narrow(1, 100, 29).unwrap());
-        let j = joint_softmax(&a, &b).unwrap();
+        let (ja, jb) = joint_softmax(&a, &b).unwrap();
+        let j = Tensor::cat(&[&ja, &jb], 1).unwrap();
         let e = (j - candle_nn::ops::softmax_last_dim(&x).unwrap())
             .unwrap()
             .abs()
