@@ -206,6 +206,20 @@ fn file_level_errors_name_the_file() {
         .unwrap()
         .to_string();
     assert!(msg.contains("3 heads"), "{msg}");
+    // A zero head count is refused naming the key, not a division by zero.
+    std::fs::write(
+        dir.path().join("vla_attc.json"),
+        r#"{"vlm": {"num_kv_heads": 0}}"#,
+    )
+    .unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        msg.contains("vlm.num_kv_heads") && msg.contains("at least 1"),
+        "{msg}"
+    );
 }
 
 #[test]

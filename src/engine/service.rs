@@ -356,7 +356,7 @@ impl Engine {
             percentile: calibration
                 .as_ref()
                 .map(|_| default_percentile.unwrap_or(DEFAULT_PERCENTILE)),
-            num_candidates: 16,
+            num_candidates: 16.min(config.limits.max_candidates),
             num_steps: policy.default_steps,
             selector: if critic_loaded {
                 Selector::Critic

@@ -234,7 +234,33 @@ impl Sidecar {
         if !path.exists() {
             return Ok(None);
         }
-        read_json(&path).map(Some)
+        let s: Sidecar = read_json(&path)?;
+        let counts = [
+            (
+                "vision.num_attention_heads",
+                s.vision.as_ref().and_then(|v| v.num_attention_heads),
+            ),
+            ("vlm.num_heads", s.vlm.as_ref().and_then(|v| v.num_heads)),
+            (
+                "vlm.num_kv_heads",
+                s.vlm.as_ref().and_then(|v| v.num_kv_heads),
+            ),
+            (
+                "expert.num_heads",
+                s.expert.as_ref().and_then(|v| v.num_heads),
+            ),
+            (
+                "expert.num_kv_heads",
+                s.expert.as_ref().and_then(|v| v.num_kv_heads),
+            ),
+        ];
+        if let Some((key, _)) = counts.iter().find(|(_, v)| *v == Some(0)) {
+            return Err(ModelError::Checkpoint {
+                path,
+                msg: format!("`{key}` must be at least 1"),
+            });
+        }
+        Ok(Some(s))
     }
 }
 

@@ -216,8 +216,9 @@ impl Gemma {
         let v = split_heads(&qkv.narrow(2, (h + kv) * hd, kv * hd)?, b, t, kv, hd)?;
         let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
-        // hd^-1/2 is a power of two for every Gemma head dim (16, 64, 256), so scaling q
-        // instead of the scores is exact.
+        // For the Gemma head dims (16, 64, 256) hd^-1/2 is a power of two, so scaling q
+        // instead of the scores (as HF does) is exact; for other dims it differs by rounding
+        // only.
         let q = (q * (1.0 / (hd as f64).sqrt()))?;
         Ok((q, k, v))
     }

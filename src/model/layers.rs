@@ -41,11 +41,6 @@ impl Linear {
         })
     }
 
-    /// Output features.
-    pub fn out_features(&self) -> usize {
-        self.out
-    }
-
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
         let input = dims[dims.len() - 1];

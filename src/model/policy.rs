@@ -336,6 +336,12 @@ impl Policy {
             ));
         }
         let state_norm = self.norms.state.normalize(&obs.state);
+        if let Some(i) = state_norm.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::invalid(
+                format!("observation.state[{i}]"),
+                "normalizes to a non-finite value (out of range for the checkpoint's stats)",
+            ));
+        }
         let tokens = if !obs.token_ids.is_empty() {
             if let Some(i) = obs
                 .token_ids
@@ -360,10 +366,13 @@ impl Policy {
             let prompt = build_prompt(info.kind, &obs.instruction, &state_norm);
             let ids = tok.encode(&prompt)?;
             if let Some(i) = ids.iter().position(|&t| t as usize >= info.vocab_size) {
-                return Err(ModelError::Tokenizer(format!(
-                    "token {i} of the prompt has id {} >= the model's vocabulary {}",
-                    ids[i], info.vocab_size
-                )));
+                return Err(ModelError::invalid(
+                    "observation.instruction",
+                    format!(
+                        "token {i} of the prompt has id {} >= the model's vocabulary {} (is --tokenizer the checkpoint's tokenizer?)",
+                        ids[i], info.vocab_size
+                    ),
+                ));
             }
             ids
         };
@@ -515,10 +524,5 @@ impl Policy {
     /// Normalizes real-unit actions `[.., action_dim]` (used by Compare and curation).
     pub fn normalize_actions(&self, real: &[f32]) -> Vec<f32> {
         self.norms.action.normalize(real)
-    }
-
-    /// Normalizes a raw state (real dims).
-    pub fn normalize_state(&self, raw: &[f32]) -> Vec<f32> {
-        self.norms.state.normalize(raw)
     }
 }

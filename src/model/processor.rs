@@ -256,7 +256,10 @@ pub fn build_prompt(kind: PolicyKind, task: &str, state_norm: &[f32]) -> String 
             }
         }
         PolicyKind::Pi05 => {
-            let cleaned = task.trim().replace(['_', '\n'], " ");
+            // Python's str.strip() also strips the separators \x1c..=\x1f.
+            let cleaned = task
+                .trim_matches(|c: char| c.is_whitespace() || ('\x1c'..='\x1f').contains(&c))
+                .replace(['_', '\n'], " ");
             let bins: Vec<String> = state_norm
                 .iter()
                 .map(|&x| state_bin(x).to_string())
@@ -283,8 +286,14 @@ pub struct PromptTokenizer {
 
 impl PromptTokenizer {
     pub fn load(path: &Path, max_len: usize) -> Result<Self> {
-        let inner = tokenizers::Tokenizer::from_file(path)
+        let mut inner = tokenizers::Tokenizer::from_file(path)
             .map_err(|e| ModelError::Tokenizer(format!("cannot load {}: {e}", path.display())))?;
+        // Padding or truncation stored in the file would add pad ids as real tokens (we
+        // drop padding instead of masking it) or override `tokenizer_max_length`.
+        inner.with_padding(None);
+        inner.with_truncation(None).map_err(|e| {
+            ModelError::Tokenizer(format!("cannot configure {}: {e}", path.display()))
+        })?;
         Ok(PromptTokenizer { inner, max_len })
     }
 
@@ -299,10 +308,6 @@ impl PromptTokenizer {
         let mut ids = enc.get_ids().to_vec();
         ids.truncate(self.max_len);
         Ok(ids)
-    }
-
-    pub fn max_len(&self) -> usize {
-        self.max_len
     }
 }
 
