@@ -626,7 +626,7 @@ fn sample(
     let start = Instant::now();
     let info = policy.info();
     let (h, ad) = (info.horizon, info.action_dim);
-    let noise = materialize(noise, n, h, info.max_action_dim)?;
+    let noise = NoiseSource::new(noise, n, h, info.max_action_dim)?.next(n)?;
     let padded = policy.sample(ctx, &noise, n, steps)?;
     let normalized = policy.slice_actions(&padded, n);
     let actions = policy.unnormalize_actions(&normalized);
@@ -766,22 +766,6 @@ impl NoiseSource {
                 Ok(out)
             }
         }
-    }
-}
-
-/// The initial noise `[n, h, d]` of a job.
-fn materialize(noise: NoiseSpec, n: usize, h: usize, d: usize) -> Result<Vec<f32>, EngineError> {
-    match noise {
-        NoiseSpec::Seed(seed) => Ok(NoiseStream::new(seed).next_chunks(n, h, d)),
-        NoiseSpec::Explicit(values) if values.len() == n * h * d => Ok(values),
-        NoiseSpec::Explicit(values) => Err(EngineError::invalid(
-            "noise.values",
-            format!(
-                "must hold count*horizon*dim = {n}*{h}*{d} = {} values, got {}",
-                n * h * d,
-                values.len()
-            ),
-        )),
     }
 }
 

@@ -132,117 +132,42 @@ fn softmax_rows(o: &mut [f32], x: &[f32], dim: usize) {
     }
 }
 
-// The same loops compiled for wider vector units, picked at run time. Rust never fuses
-// a*b+c on its own, so every variant computes bit-identical results.
-#[cfg(target_arch = "x86_64")]
-mod wide {
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn gelu_avx512(o: &mut [f32], x: &[f32]) {
-        super::gelu_slice(o, x)
-    }
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn gelu_avx2(o: &mut [f32], x: &[f32]) {
-        super::gelu_slice(o, x)
-    }
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn geglu_avx512(o: &mut [f32], x: &[f32], m: usize) {
-        super::geglu_rows(o, x, m)
-    }
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn geglu_avx2(o: &mut [f32], x: &[f32], m: usize) {
-        super::geglu_rows(o, x, m)
-    }
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn joint_avx512(
-        oa: &mut [f32],
-        ob: &mut [f32],
-        a: &[f32],
-        b: &[f32],
-        pa: usize,
-        pb: usize,
-    ) {
-        super::joint_softmax_rows(oa, ob, a, b, pa, pb)
-    }
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn joint_avx2(
-        oa: &mut [f32],
-        ob: &mut [f32],
-        a: &[f32],
-        b: &[f32],
-        pa: usize,
-        pb: usize,
-    ) {
-        super::joint_softmax_rows(oa, ob, a, b, pa, pb)
-    }
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn softmax_avx512(o: &mut [f32], x: &[f32], dim: usize) {
-        super::softmax_rows(o, x, dim)
-    }
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn softmax_avx2(o: &mut [f32], x: &[f32], dim: usize) {
-        super::softmax_rows(o, x, dim)
-    }
+/// `$name(args)` runs `$body(args)` compiled for AVX-512 or AVX2 when the CPU has them,
+/// else for the baseline. Rust never fuses a*b+c on its own, so every variant computes
+/// bit-identical results.
+macro_rules! multiversion {
+    ($name:ident => $body:ident($($arg:ident: $ty:ty),*)) => {
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the instructions the function was compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
 }
 
-fn gelu_dispatch(o: &mut [f32], x: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the instructions the function was compiled for.
-            return unsafe { wide::gelu_avx512(o, x) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above.
-            return unsafe { wide::gelu_avx2(o, x) };
-        }
-    }
-    gelu_slice(o, x)
-}
-
-fn geglu_dispatch(o: &mut [f32], x: &[f32], m: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the instructions the function was compiled for.
-            return unsafe { wide::geglu_avx512(o, x, m) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above.
-            return unsafe { wide::geglu_avx2(o, x, m) };
-        }
-    }
-    geglu_rows(o, x, m)
-}
-
-fn joint_dispatch(oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the instructions the function was compiled for.
-            return unsafe { wide::joint_avx512(oa, ob, a, b, pa, pb) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above.
-            return unsafe { wide::joint_avx2(oa, ob, a, b, pa, pb) };
-        }
-    }
-    joint_softmax_rows(oa, ob, a, b, pa, pb)
-}
-
-fn softmax_dispatch(o: &mut [f32], x: &[f32], dim: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the instructions the function was compiled for.
-            return unsafe { wide::softmax_avx512(o, x, dim) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above.
-            return unsafe { wide::softmax_avx2(o, x, dim) };
-        }
-    }
-    softmax_rows(o, x, dim)
-}
+multiversion!(gelu_dispatch => gelu_slice(o: &mut [f32], x: &[f32]));
+multiversion!(geglu_dispatch => geglu_rows(o: &mut [f32], x: &[f32], m: usize));
+multiversion!(softmax_dispatch => softmax_rows(o: &mut [f32], x: &[f32], dim: usize));
+multiversion!(joint_dispatch => joint_softmax_rows(
+    oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize
+));
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Option<&'a [f32]> {
     let (start, end) = l.contiguous_offsets()?;

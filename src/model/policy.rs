@@ -89,6 +89,8 @@ enum Head {
         state_proj: Linear,
         mlp_in: Linear,
         mlp_out: Linear,
+        /// The suffix mask: the state token (its own block) cannot see the actions.
+        suffix_bias: Tensor,
     },
     Pi05 {
         time_in: Linear,
@@ -210,6 +212,8 @@ impl Policy {
                 state_proj: Linear::load(w, "state_proj", ps, ew, true)?,
                 mlp_in: Linear::load(w, "action_time_mlp_in", 2 * ew, ew, true)?,
                 mlp_out: Linear::load(w, "action_time_mlp_out", ew, ew, true)?,
+                // ar = [1, 1, 0, ...]: the state token, then the action block.
+                suffix_bias: block_mask(&(0..=arch.horizon).map(|i| i < 2).collect::<Vec<_>>())?,
             },
             PolicyKind::Pi05 => Head::Pi05 {
                 time_in: Linear::load(w, "time_mlp_in", ew, ew, true)?,
@@ -444,6 +448,7 @@ impl Policy {
                 state_proj,
                 mlp_in,
                 mlp_out,
+                suffix_bias,
             } => {
                 let state = state_proj.forward(&ctx.state.unsqueeze(0)?)?;
                 let temb = temb.reshape((1, 1, ew))?.broadcast_as((n, h, ew))?;
@@ -451,13 +456,9 @@ impl Policy {
                 let at = mlp_out.forward(&candle_nn::ops::silu(&mlp_in.forward(&at)?)?)?;
                 let state = state.reshape((1, 1, ew))?.broadcast_as((n, 1, ew))?;
                 let suffix = Tensor::cat(&[&state, &at], 1)?;
-                let mut ar = vec![false; h + 1];
-                ar[0] = true;
-                ar[1] = true;
-                let bias = block_mask(&ar)?;
-                let y = self
-                    .expert
-                    .forward_suffix(&suffix, &ctx.cache, p, Some(&bias), None)?;
+                let y =
+                    self.expert
+                        .forward_suffix(&suffix, &ctx.cache, p, Some(suffix_bias), None)?;
                 y.narrow(1, 1, h)?
             }
             Head::Pi05 { time_in, time_out } => {
