@@ -5,6 +5,7 @@
 //! (domain -> proto) -> response; errors go through the one mapping in [`status`].
 //! [`server`] starts tonic with health, reflection and message size limits.
 
+pub mod auth;
 pub mod convert;
 pub mod server;
 pub mod service;
