@@ -189,6 +189,7 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
         chunk,
         deliberation,
         timing,
+        context_id,
     } = o;
     pb::ActResponse {
         chunk: chunks(&chunk).into_iter().next(),
@@ -196,5 +197,20 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
         timing: Some(timing.into()),
         sequence,
         superseded,
+        context_id: context_id.unwrap_or_default(),
+        error: None,
+    }
+}
+
+/// `ActResponse` for a Control step that failed: its sequence, the error, nothing else.
+pub fn act_error(status: &tonic::Status, sequence: u64, superseded: u64) -> pb::ActResponse {
+    pb::ActResponse {
+        sequence,
+        superseded,
+        error: Some(pb::StepError {
+            code: status.code() as i32,
+            message: status.message().to_owned(),
+        }),
+        ..Default::default()
     }
 }

@@ -6,6 +6,8 @@
 //! [`server`] starts tonic with health, reflection and message size limits.
 
 pub mod auth;
+pub mod caller;
+pub mod control;
 pub mod convert;
 pub mod server;
 pub mod service;

@@ -8,12 +8,14 @@
 use std::pin::Pin;
 use std::sync::{Arc, OnceLock};
 
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
+use tracing::Instrument;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::pb::policy_service_server::PolicyService;
-use super::{convert, pb, validate};
+use super::{caller, control, convert, pb, validate};
 use crate::engine::error::EngineError;
 use crate::engine::service::Engine;
 
@@ -72,8 +74,9 @@ impl PolicyService for PolicyApi {
         request: Request<pb::PrefillRequest>,
     ) -> Result<Response<pb::PrefillResponse>, Status> {
         let engine = self.engine()?;
+        let caller = caller::of(&request)?;
         let valid = validate::prefill(request.into_inner(), engine.info())?;
-        let out = engine.prefill(valid.observation).await?;
+        let out = engine.prefill(valid.observation, &caller).await?;
         Ok(Response::new(out.into()))
     }
 
@@ -83,9 +86,10 @@ impl PolicyService for PolicyApi {
         request: Request<pb::SampleRequest>,
     ) -> Result<Response<pb::SampleResponse>, Status> {
         let engine = self.engine()?;
+        let caller = caller::of(&request)?;
         let v = validate::sample(request.into_inner(), engine.info())?;
         let out = engine
-            .sample(&v.context_id, v.num_samples, v.num_steps, v.noise)
+            .sample(&v.context_id, v.num_samples, v.num_steps, v.noise, &caller)
             .await?;
         Ok(Response::new(out.into()))
     }
@@ -96,8 +100,11 @@ impl PolicyService for PolicyApi {
         request: Request<pb::CompareRequest>,
     ) -> Result<Response<pb::CompareResponse>, Status> {
         let engine = self.engine()?;
+        let caller = caller::of(&request)?;
         let v = validate::compare(request.into_inner(), engine.info())?;
-        let out = engine.compare(&v.context_id, v.pairs, v.symmetric).await?;
+        let out = engine
+            .compare(&v.context_id, v.pairs, v.symmetric, &caller)
+            .await?;
         Ok(Response::new(out.into()))
     }
 
@@ -107,22 +114,39 @@ impl PolicyService for PolicyApi {
         request: Request<pb::ActRequest>,
     ) -> Result<Response<pb::ActResponse>, Status> {
         let engine = self.engine()?;
+        let caller = caller::of(&request)?;
         let v = validate::act(request.into_inner(), engine.info())?;
-        let out = engine.act(v.observation, v.options).await?;
+        let out = engine.act(v.observation, v.options, &caller).await?;
         Ok(Response::new(convert::act_response(out, v.sequence, 0)))
     }
 
     type ControlStream = ActStream;
 
+    /// A robot session (see [`control`]); a per-call deadline does not apply to a stream.
     async fn control(
         &self,
-        _request: Request<Streaming<pb::ActRequest>>,
+        request: Request<Streaming<pb::ActRequest>>,
     ) -> Result<Response<Self::ControlStream>, Status> {
-        self.engine()?;
-        Err(EngineError::Unimplemented(
-            "the Control stream is not implemented yet; call Act per step".into(),
-        )
-        .into())
+        let engine = self.engine()?.clone();
+        let caller = caller::of(&request)?;
+        let caller = crate::engine::service::Caller {
+            deadline: None,
+            ..caller
+        };
+        let (tx, rx) = mpsc::channel(2);
+        let span = tracing::info_span!("Control");
+        tokio::spawn(
+            control::run(
+                engine,
+                caller,
+                request.into_inner(),
+                tx,
+                self.shutting_down.clone(),
+                control::Hooks::default(),
+            )
+            .instrument(span),
+        );
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
     #[tracing::instrument(name = "Release", skip_all)]
@@ -131,8 +155,9 @@ impl PolicyService for PolicyApi {
         request: Request<pb::ReleaseRequest>,
     ) -> Result<Response<pb::ReleaseResponse>, Status> {
         let engine = self.engine()?;
+        let caller = caller::of(&request)?;
         let v = validate::release(request.into_inner())?;
-        engine.release(&v.context_id).await?;
+        engine.release(&v.context_id, &caller).await?;
         Ok(Response::new(pb::ReleaseResponse {}))
     }
 }

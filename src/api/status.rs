@@ -18,6 +18,7 @@ impl From<EngineError> for Status {
             EngineError::ResourceExhausted(m) => Status::resource_exhausted(m),
             EngineError::FailedPrecondition(m) => Status::failed_precondition(m),
             EngineError::Unimplemented(m) => Status::unimplemented(m),
+            EngineError::DeadlineExceeded(m) => Status::deadline_exceeded(m),
             EngineError::Unavailable(m) => Status::unavailable(m),
             EngineError::Internal(m) => {
                 tracing::error!("internal error: {m}");
@@ -50,6 +51,10 @@ mod tests {
                 Code::FailedPrecondition,
             ),
             (EngineError::Unimplemented("x".into()), Code::Unimplemented),
+            (
+                EngineError::DeadlineExceeded("x".into()),
+                Code::DeadlineExceeded,
+            ),
             (EngineError::Unavailable("x".into()), Code::Unavailable),
             (EngineError::Internal("x".into()), Code::Internal),
         ];

@@ -103,6 +103,7 @@ pub fn act(req: pb::ActRequest, info: &EngineInfo) -> Result<ValidAct, EngineErr
         seed,
         noise,
         sequence,
+        keep_context,
     } = req;
     let observation = observation_of("observation", observation, info)?;
     let pb::Clutch {
@@ -162,6 +163,7 @@ pub fn act(req: pb::ActRequest, info: &EngineInfo) -> Result<ValidAct, EngineErr
             symmetric,
             steps,
             noise,
+            keep_context,
         },
         sequence,
     })
@@ -791,6 +793,7 @@ mod tests {
             seed: None,
             noise: None,
             sequence: 9,
+            keep_context: false,
         };
         let never = pb::Clutch {
             mode: pb::ClutchMode::Never as i32,

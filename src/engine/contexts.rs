@@ -9,6 +9,8 @@
 //! - `bytes` is the sum of the byte sizes of the live contexts and never exceeds `budget`.
 //! - A context past its TTL is never handed out: every operation first expires the front.
 //! - Ids are 128 random bits from the thread-local CSPRNG, as 32 lowercase hex digits.
+//! - A context stored with an owner (the caller's identity when auth is on) is found only
+//!   by that owner; to anyone else it does not exist (the same NOT_FOUND as an unknown id).
 //!
 //! Locking: the engine keeps the store behind one `std::sync::Mutex` rather than inside
 //! the model worker thread. That way Release, an unknown id (NOT_FOUND) and the TTL are
@@ -44,6 +46,7 @@ pub struct TooLarge {
 
 struct Entry<T> {
     value: Arc<T>,
+    owner: Option<Arc<str>>,
     bytes: usize,
     tick: u64,
     last_used: Instant,
@@ -86,6 +89,7 @@ impl<T> ContextStore<T> {
         &mut self,
         value: Arc<T>,
         bytes: usize,
+        owner: Option<&Arc<str>>,
         now: Instant,
     ) -> Result<String, TooLarge> {
         self.expire(now);
@@ -113,6 +117,7 @@ impl<T> ContextStore<T> {
             id.clone(),
             Entry {
                 value,
+                owner: owner.cloned(),
                 bytes,
                 tick,
                 last_used: now,
@@ -123,11 +128,14 @@ impl<T> ContextStore<T> {
     }
 
     /// The context with this id, refreshing its TTL and LRU position; `None` when unknown,
-    /// expired or released.
-    pub fn get(&mut self, id: &str, now: Instant) -> Option<Arc<T>> {
+    /// expired, released or stored by another owner.
+    pub fn get(&mut self, id: &str, owner: Option<&Arc<str>>, now: Instant) -> Option<Arc<T>> {
         self.expire(now);
         let tick = self.tick();
-        let entry = self.entries.get_mut(id)?;
+        let entry = self
+            .entries
+            .get_mut(id)
+            .filter(|e| e.owner.as_ref() == owner)?;
         self.order.remove(&entry.tick);
         self.order.insert(tick, id.to_owned());
         entry.tick = tick;
@@ -135,9 +143,13 @@ impl<T> ContextStore<T> {
         Some(Arc::clone(&entry.value))
     }
 
-    /// Frees the context now; `false` when it was unknown or already gone.
-    pub fn remove(&mut self, id: &str, now: Instant) -> bool {
+    /// Frees the context now; `false` when it was unknown, already gone or another
+    /// owner's.
+    pub fn remove(&mut self, id: &str, owner: Option<&Arc<str>>, now: Instant) -> bool {
         self.expire(now);
+        if self.entries.get(id).is_none_or(|e| e.owner.as_ref() != owner) {
+            return false;
+        }
         let Some(entry) = self.entries.remove(id) else {
             return false;
         };
@@ -218,26 +230,26 @@ mod tests {
     fn ids_are_128_bit_hex_and_distinct() {
         let mut s = store(1000);
         let now = Instant::now();
-        let a = s.insert(Arc::new(1), 1, now).unwrap();
-        let b = s.insert(Arc::new(2), 1, now).unwrap();
+        let a = s.insert(Arc::new(1), 1, None, now).unwrap();
+        let b = s.insert(Arc::new(2), 1, None, now).unwrap();
         assert_eq!(a.len(), 32);
         assert!(a
             .chars()
             .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase()));
         assert_ne!(a, b);
-        assert_eq!(*s.get(&a, now).unwrap(), 1);
-        assert_eq!(*s.get(&b, now).unwrap(), 2);
+        assert_eq!(*s.get(&a, None, now).unwrap(), 1);
+        assert_eq!(*s.get(&b, None, now).unwrap(), 2);
     }
 
     #[test]
     fn unknown_and_released_ids_are_not_found() {
         let mut s = store(1000);
         let now = Instant::now();
-        assert!(s.get("00000000000000000000000000000000", now).is_none());
-        let id = s.insert(Arc::new(1), 10, now).unwrap();
-        assert!(s.remove(&id, now));
-        assert!(!s.remove(&id, now));
-        assert!(s.get(&id, now).is_none());
+        assert!(s.get("00000000000000000000000000000000", None, now).is_none());
+        let id = s.insert(Arc::new(1), 10, None, now).unwrap();
+        assert!(s.remove(&id, None, now));
+        assert!(!s.remove(&id, None, now));
+        assert!(s.get(&id, None, now).is_none());
         assert_eq!(s.bytes(), 0);
         assert_eq!(s.evictions().released, 1);
     }
@@ -246,16 +258,16 @@ mod tests {
     fn ttl_expires_and_use_refreshes() {
         let mut s = store(1000);
         let t0 = Instant::now();
-        let a = s.insert(Arc::new(1), 10, t0).unwrap();
-        let b = s.insert(Arc::new(2), 10, t0).unwrap();
+        let a = s.insert(Arc::new(1), 10, None, t0).unwrap();
+        let b = s.insert(Arc::new(2), 10, None, t0).unwrap();
         // Using `a` at 20 s keeps it alive until 50 s; `b` expires at 30 s.
-        assert!(s.get(&a, t0 + Duration::from_secs(20)).is_some());
-        assert!(s.get(&b, t0 + Duration::from_secs(30)).is_none());
+        assert!(s.get(&a, None, t0 + Duration::from_secs(20)).is_some());
+        assert!(s.get(&b, None, t0 + Duration::from_secs(30)).is_none());
         assert_eq!(s.len(), 1);
         assert_eq!(s.bytes(), 10);
-        assert!(s.get(&a, t0 + Duration::from_secs(49)).is_some());
-        assert!(s.get(&a, t0 + Duration::from_secs(78)).is_some());
-        assert!(s.get(&a, t0 + Duration::from_secs(108)).is_none());
+        assert!(s.get(&a, None, t0 + Duration::from_secs(49)).is_some());
+        assert!(s.get(&a, None, t0 + Duration::from_secs(78)).is_some());
+        assert!(s.get(&a, None, t0 + Duration::from_secs(108)).is_none());
         assert!(s.is_empty());
         assert_eq!(s.bytes(), 0);
         assert_eq!(s.evictions().expired, 2);
@@ -265,16 +277,16 @@ mod tests {
     fn budget_evicts_least_recently_used() {
         let mut s = store(30);
         let now = Instant::now();
-        let a = s.insert(Arc::new(1), 10, now).unwrap();
-        let b = s.insert(Arc::new(2), 10, now).unwrap();
-        let c = s.insert(Arc::new(3), 10, now).unwrap();
+        let a = s.insert(Arc::new(1), 10, None, now).unwrap();
+        let b = s.insert(Arc::new(2), 10, None, now).unwrap();
+        let c = s.insert(Arc::new(3), 10, None, now).unwrap();
         // Touch `a`, so `b` is now the least recently used.
-        assert!(s.get(&a, now).is_some());
-        let d = s.insert(Arc::new(4), 15, now).unwrap();
-        assert!(s.get(&b, now).is_none());
-        assert!(s.get(&c, now).is_none());
-        assert!(s.get(&a, now).is_some());
-        assert!(s.get(&d, now).is_some());
+        assert!(s.get(&a, None, now).is_some());
+        let d = s.insert(Arc::new(4), 15, None, now).unwrap();
+        assert!(s.get(&b, None, now).is_none());
+        assert!(s.get(&c, None, now).is_none());
+        assert!(s.get(&a, None, now).is_some());
+        assert!(s.get(&d, None, now).is_some());
         assert_eq!(s.bytes(), 25);
         assert_eq!(s.evictions().lru, 2);
         assert!(s.bytes() <= s.budget());
@@ -284,8 +296,8 @@ mod tests {
     fn a_context_larger_than_the_budget_is_refused() {
         let mut s = store(30);
         let now = Instant::now();
-        let a = s.insert(Arc::new(1), 10, now).unwrap();
-        let err = s.insert(Arc::new(2), 31, now).unwrap_err();
+        let a = s.insert(Arc::new(1), 10, None, now).unwrap();
+        let err = s.insert(Arc::new(2), 31, None, now).unwrap_err();
         assert_eq!(
             err,
             TooLarge {
@@ -294,16 +306,31 @@ mod tests {
             }
         );
         // Nothing was evicted for a context that could never fit.
-        assert!(s.get(&a, now).is_some());
+        assert!(s.get(&a, None, now).is_some());
     }
 
     #[test]
     fn values_in_use_outlive_their_entry() {
         let mut s = store(10);
         let now = Instant::now();
-        let id = s.insert(Arc::new(7), 10, now).unwrap();
-        let held = s.get(&id, now).unwrap();
-        assert!(s.remove(&id, now));
+        let id = s.insert(Arc::new(7), 10, None, now).unwrap();
+        let held = s.get(&id, None, now).unwrap();
+        assert!(s.remove(&id, None, now));
         assert_eq!(*held, 7);
+    }
+
+    #[test]
+    fn another_owner_sees_nothing() {
+        let mut s = store(100);
+        let now = Instant::now();
+        let alice: Arc<str> = Arc::from("alice");
+        let bob: Arc<str> = Arc::from("bob");
+        let id = s.insert(Arc::new(1), 10, Some(&alice), now).unwrap();
+        assert!(s.get(&id, Some(&bob), now).is_none());
+        assert!(s.get(&id, None, now).is_none());
+        assert!(!s.remove(&id, Some(&bob), now));
+        assert_eq!(*s.get(&id, Some(&alice), now).unwrap(), 1);
+        assert!(s.remove(&id, Some(&alice), now));
+        assert_eq!(s.bytes(), 0);
     }
 }

@@ -26,6 +26,9 @@ pub enum EngineError {
     /// A feature that is not built yet.
     #[error("{0}")]
     Unimplemented(String),
+    /// The caller's deadline passed before the work was done; the work was skipped.
+    #[error("{0}")]
+    DeadlineExceeded(String),
     /// The engine is loading or shutting down.
     #[error("{0}")]
     Unavailable(String),
@@ -43,6 +46,7 @@ impl EngineError {
             EngineError::ResourceExhausted(_) => "resource_exhausted",
             EngineError::FailedPrecondition(_) => "failed_precondition",
             EngineError::Unimplemented(_) => "unimplemented",
+            EngineError::DeadlineExceeded(_) => "deadline_exceeded",
             EngineError::Unavailable(_) => "unavailable",
             EngineError::Internal(_) => "internal",
         }

@@ -269,6 +269,17 @@ pub struct ActOptions {
     /// Euler steps; 0 = the model's default.
     pub steps: usize,
     pub noise: NoiseSpec,
+    /// Keep the prefix context in the store (its id comes back in
+    /// [`ActOutput::context_id`]) for later Sample / Compare calls.
+    pub keep_context: bool,
+}
+
+/// Who asks and until when: the identity contexts are bound to (when auth is on) and the
+/// client's deadline, past which the work is skipped and DEADLINE_EXCEEDED answered.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Caller {
+    pub owner: Option<Arc<str>>,
+    pub deadline: Option<Instant>,
 }
 
 impl ActOptions {
@@ -283,6 +294,7 @@ impl ActOptions {
             symmetric: false,
             steps: 0,
             noise,
+            keep_context: false,
         }
     }
 }
@@ -307,6 +319,8 @@ pub struct ActOutput {
     pub chunk: Chunks,
     pub deliberation: Deliberation,
     pub timing: Timing,
+    /// The kept prefix context, when [`ActOptions::keep_context`] asked for it.
+    pub context_id: Option<String>,
 }
 
 /// Counters and gauges of an engine.
@@ -426,23 +440,24 @@ impl Engine {
         };
         let mut opts = ActOptions::new(ClutchMode::Never, NoiseSpec::Seed(0));
         opts.steps = 1;
-        self.act(obs, opts).await?;
+        self.act(obs, opts, &Caller::default()).await?;
         Ok(start.elapsed())
     }
 
     /// Runs the VLM once over `obs` and keeps the context; returns its id.
     #[tracing::instrument(level = "debug", skip_all)]
-    pub async fn prefill(&self, obs: RawObservation) -> Result<PrefillOutput, EngineError> {
+    pub async fn prefill(
+        &self,
+        obs: RawObservation,
+        caller: &Caller,
+    ) -> Result<PrefillOutput, EngineError> {
         let start = Instant::now();
         let p = self
             .inner
             .worker
-            .call(|reply| Command::Prefill { obs, reply })
+            .call(|reply| Command::Prefill { obs, reply }, caller.deadline)
             .await?;
-        let context_id = self
-            .contexts()
-            .insert(Arc::new(p.ctx), p.bytes, Instant::now())
-            .map_err(|e| EngineError::ResourceExhausted(e.to_string()))?;
+        let context_id = self.store(p.ctx, p.bytes, caller)?;
         Ok(PrefillOutput {
             context_id,
             expires_in: self.inner.info.context_ttl,
@@ -459,6 +474,7 @@ impl Engine {
         n: usize,
         steps: usize,
         noise: NoiseSpec,
+        caller: &Caller,
     ) -> Result<SampleOutput, EngineError> {
         let start = Instant::now();
         let limits = &self.inner.info.limits;
@@ -470,17 +486,20 @@ impl Engine {
         }
         let steps = self.resolve_steps(steps)?;
         self.check_noise(&noise, n)?;
-        let ctx = self.context(context_id)?;
+        let ctx = self.context(context_id, caller)?;
         let s = self
             .inner
             .worker
-            .call(|reply| Command::Sample {
-                ctx,
-                n,
-                steps,
-                noise,
-                reply,
-            })
+            .call(
+                |reply| Command::Sample {
+                    ctx,
+                    n,
+                    steps,
+                    noise,
+                    reply,
+                },
+                caller.deadline,
+            )
             .await?;
         let (chunks, normalized) = self.chunks(n, s.actions, s.normalized);
         Ok(SampleOutput {
@@ -501,6 +520,7 @@ impl Engine {
         &self,
         obs: RawObservation,
         opts: ActOptions,
+        caller: &Caller,
     ) -> Result<ActOutput, EngineError> {
         let start = Instant::now();
         let steps = self.resolve_steps(opts.steps)?;
@@ -511,6 +531,7 @@ impl Engine {
         };
         self.check_noise(&opts.noise, count)?;
         let noise = opts.noise;
+        let keep = opts.keep_context;
         let Acted {
             actions,
             uncertainty,
@@ -520,17 +541,26 @@ impl Engine {
             rounds,
             comparisons,
             stages,
+            kept,
         } = self
             .inner
             .worker
-            .call(|reply| Command::Act {
-                obs,
-                steps,
-                noise,
-                plan,
-                reply,
-            })
+            .call(
+                |reply| Command::Act {
+                    obs,
+                    steps,
+                    noise,
+                    plan,
+                    keep,
+                    reply,
+                },
+                caller.deadline,
+            )
             .await?;
+        let context_id = match kept {
+            Some((ctx, bytes)) => Some(self.store(ctx, bytes, caller)?),
+            None => None,
+        };
         let (chunk, _) = self.chunks(1, actions, Vec::new());
         Ok(ActOutput {
             chunk,
@@ -545,6 +575,7 @@ impl Engine {
                 selector,
             },
             timing: timing(stages, start),
+            context_id,
         })
     }
 
@@ -626,6 +657,7 @@ impl Engine {
         context_id: &str,
         pairs: ChunkPairs,
         symmetric: bool,
+        caller: &Caller,
     ) -> Result<CompareOutput, EngineError> {
         let start = Instant::now();
         if !self.inner.info.critic_loaded {
@@ -656,18 +688,21 @@ impl Engine {
                 ));
             }
         }
-        let ctx = self.context(context_id)?;
+        let ctx = self.context(context_id, caller)?;
         let Compared { p, stages } = self
             .inner
             .worker
-            .call(|reply| Command::Compare {
-                ctx,
-                a,
-                b,
-                n: count,
-                symmetric,
-                reply,
-            })
+            .call(
+                |reply| Command::Compare {
+                    ctx,
+                    a,
+                    b,
+                    n: count,
+                    symmetric,
+                    reply,
+                },
+                caller.deadline,
+            )
             .await?;
         Ok(CompareOutput {
             p,
@@ -676,8 +711,11 @@ impl Engine {
     }
 
     /// Frees a context now.
-    pub async fn release(&self, context_id: &str) -> Result<(), EngineError> {
-        if self.contexts().remove(context_id, Instant::now()) {
+    pub async fn release(&self, context_id: &str, caller: &Caller) -> Result<(), EngineError> {
+        if self
+            .contexts()
+            .remove(context_id, caller.owner.as_ref(), Instant::now())
+        {
             Ok(())
         } else {
             Err(not_found(context_id))
@@ -709,10 +747,22 @@ impl Engine {
             .unwrap_or_else(PoisonError::into_inner)
     }
 
-    fn context(&self, id: &str) -> Result<Arc<StoredContext>, EngineError> {
+    fn context(&self, id: &str, caller: &Caller) -> Result<Arc<StoredContext>, EngineError> {
         self.contexts()
-            .get(id, Instant::now())
+            .get(id, caller.owner.as_ref(), Instant::now())
             .ok_or_else(|| not_found(id))
+    }
+
+    /// Puts a prefilled context in the store for `caller`; returns its id.
+    fn store(
+        &self,
+        ctx: StoredContext,
+        bytes: usize,
+        caller: &Caller,
+    ) -> Result<String, EngineError> {
+        self.contexts()
+            .insert(Arc::new(ctx), bytes, caller.owner.as_ref(), Instant::now())
+            .map_err(|e| EngineError::ResourceExhausted(e.to_string()))
     }
 
     fn resolve_steps(&self, steps: usize) -> Result<usize, EngineError> {
@@ -794,17 +844,21 @@ async fn demo_calibration(
         };
         let noise = NoiseSpec::Seed(rng.random());
         let acted = worker
-            .call(|reply| Command::Act {
-                obs,
-                steps: policy.default_steps,
-                noise,
-                plan: ActPlan::Deliberate {
-                    threshold: Some(f32::INFINITY),
-                    candidates: 2,
-                    pick: Pick::Medoid,
+            .call(
+                |reply| Command::Act {
+                    obs,
+                    steps: policy.default_steps,
+                    noise,
+                    plan: ActPlan::Deliberate {
+                        threshold: Some(f32::INFINITY),
+                        candidates: 2,
+                        pick: Pick::Medoid,
+                    },
+                    keep: false,
+                    reply,
                 },
-                reply,
-            })
+                None,
+            )
             .await?;
         values.push(acted.uncertainty);
     }

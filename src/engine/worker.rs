@@ -5,9 +5,11 @@
 //! - Only this thread ever touches the `Policy`; it is loaded here, so it need not be `Send`.
 //! - The queue is bounded and never waited on: a full queue refuses the job at once
 //!   (`try_send` -> [`EngineError::ResourceExhausted`]) instead of growing latency.
-//! - Every job carries the caller's tracing span and a `oneshot` reply channel. A job whose
-//!   caller has gone (the reply receiver was dropped: client cancelled, deadline passed) is
-//!   skipped before it runs, and an Act is abandoned between its prefill and its sampling.
+//! - Every job carries the caller's tracing span, its deadline and a `oneshot` reply
+//!   channel. A job whose caller has gone (the reply receiver was dropped: client
+//!   cancelled) or whose deadline has passed is skipped before it runs, and an Act is
+//!   abandoned between its prefill and its sampling; both count in `skipped`, never in
+//!   `executed`.
 //! - Every job is answered: model errors become replies, and a panic inside the model is
 //!   caught, counted and answered as `Internal` so one bad job cannot stop the worker.
 //!
@@ -53,12 +55,14 @@ pub(crate) enum Command {
         noise: NoiseSpec,
         reply: Reply<Sampled>,
     },
-    /// Preprocess, prefill once and run the clutch plan on that one context.
+    /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
+    /// the context is handed back for the store.
     Act {
         obs: RawObservation,
         steps: usize,
         noise: NoiseSpec,
         plan: ActPlan,
+        keep: bool,
         reply: Reply<Acted>,
     },
     /// Critic `p(a_k > b_k)` for `n` pairs of real-unit chunks `[n, H, action_dim]`.
@@ -79,6 +83,16 @@ impl Command {
             Command::Sample { .. } => "sample",
             Command::Act { .. } => "act",
             Command::Compare { .. } => "compare",
+        }
+    }
+
+    /// Answers the job with `e` without running it.
+    fn refuse(self, e: EngineError) {
+        match self {
+            Command::Prefill { reply, .. } => drop(reply.send(Err(e))),
+            Command::Sample { reply, .. } => drop(reply.send(Err(e))),
+            Command::Act { reply, .. } => drop(reply.send(Err(e))),
+            Command::Compare { reply, .. } => drop(reply.send(Err(e))),
         }
     }
 
@@ -196,12 +210,15 @@ pub(crate) struct Acted {
     pub rounds: usize,
     pub comparisons: usize,
     pub stages: Stages,
+    /// The prefix context and its byte size, when the job was asked to keep it.
+    pub kept: Option<(StoredContext, usize)>,
 }
 
 struct Envelope {
     cmd: Command,
     span: Span,
     enqueued: Instant,
+    deadline: Option<Instant>,
 }
 
 /// Counters of the worker, readable from any thread. A job is counted before its answer
@@ -333,16 +350,24 @@ impl Worker {
         ))
     }
 
-    /// Queues a job and waits for its answer. Dropping the returned future abandons the job.
+    /// Queues a job and waits for its answer, at most until `deadline`: then the answer is
+    /// DEADLINE_EXCEEDED and the job is skipped (or abandoned after its prefill). Dropping
+    /// the returned future abandons the job too.
     pub(crate) async fn call<T>(
         &self,
         make: impl FnOnce(Reply<T>) -> Command,
+        deadline: Option<Instant>,
     ) -> Result<T, EngineError> {
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            self.stats.skipped.fetch_add(1, Ordering::Relaxed);
+            return Err(deadline_exceeded());
+        }
         let (reply, answer) = oneshot::channel();
         let envelope = Envelope {
             cmd: make(reply),
             span: Span::current(),
             enqueued: Instant::now(),
+            deadline,
         };
         self.tx.try_send(envelope).map_err(|e| match e {
             mpsc::error::TrySendError::Full(_) => EngineError::ResourceExhausted(format!(
@@ -353,7 +378,15 @@ impl Worker {
                 EngineError::Unavailable("the model worker has stopped".into())
             }
         })?;
-        answer.await.map_err(|_| {
+        let answered = match deadline {
+            None => answer.await,
+            Some(d) => match tokio::time::timeout_at(d.into(), answer).await {
+                Ok(answered) => answered,
+                // Dropping `answer` here tells the worker nobody waits for the job.
+                Err(_) => return Err(deadline_exceeded()),
+            },
+        };
+        answered.map_err(|_| {
             EngineError::Unavailable("the model worker stopped before answering".into())
         })?
     }
@@ -414,6 +447,7 @@ fn run(
         cmd,
         span,
         enqueued,
+        deadline,
     }) = rx.blocking_recv()
     {
         let _enter = span.enter();
@@ -423,12 +457,18 @@ fn run(
             tracing::debug!(job = name, "caller gone; job skipped");
             continue;
         }
+        if passed(deadline) {
+            stats.skipped.fetch_add(1, Ordering::Relaxed);
+            tracing::debug!(job = name, "deadline passed in the queue; job skipped");
+            cmd.refuse(deadline_exceeded());
+            continue;
+        }
         let model = Model {
             policy,
             critic,
             stats,
         };
-        execute(model, cmd, micros_since(enqueued));
+        execute(model, cmd, micros_since(enqueued), deadline);
     }
     tracing::debug!("model worker stopped");
 }
@@ -451,8 +491,21 @@ impl Model<'_> {
     }
 }
 
+/// Whether a deadline is set and has passed.
+fn passed(deadline: Option<Instant>) -> bool {
+    deadline.is_some_and(|d| Instant::now() >= d)
+}
+
+fn deadline_exceeded() -> EngineError {
+    EngineError::DeadlineExceeded(
+        "the request's deadline passed before the model got to it; the work was skipped \
+         (allow more time, or lower num_candidates / num_steps)"
+            .into(),
+    )
+}
+
 /// Runs one job and answers it.
-fn execute(m: Model<'_>, cmd: Command, queue_us: u64) {
+fn execute(m: Model<'_>, cmd: Command, queue_us: u64, deadline: Option<Instant>) {
     let stats = m.stats;
     let stages = Stages {
         queue_us,
@@ -480,6 +533,7 @@ fn execute(m: Model<'_>, cmd: Command, queue_us: u64) {
             steps,
             noise,
             plan,
+            keep,
             reply,
         } => {
             let prefilled = match guarded(stats, || prefill(m, &obs, queue_us)) {
@@ -487,13 +541,20 @@ fn execute(m: Model<'_>, cmd: Command, queue_us: u64) {
                 Err(e) => return answer(stats, reply, Err(e)),
             };
             // The prefill is the first half of the work; don't do the second for nobody.
-            if reply.is_closed() {
-                tracing::debug!("caller gone after prefill; act abandoned");
+            if reply.is_closed() || passed(deadline) {
+                tracing::debug!("caller gone or deadline passed after prefill; act abandoned");
                 stats.skipped.fetch_add(1, Ordering::Relaxed);
+                let _ = reply.send(Err(deadline_exceeded()));
                 return;
             }
             let result = guarded(stats, || {
                 act(m, &prefilled.ctx, steps, noise, plan, prefilled.stages)
+            })
+            .map(|mut acted| {
+                if keep {
+                    acted.kept = Some((prefilled.ctx, prefilled.bytes));
+                }
+                acted
             });
             answer(stats, reply, result)
         }
@@ -721,6 +782,7 @@ fn act(
         rounds,
         comparisons,
         stages,
+        kept: None,
     })
 }
 

@@ -1,0 +1,106 @@
+//! Who calls and until when: the [`Caller`] of a request, from its metadata.
+//!
+//! - The owner is the [`Identity`] the auth layer put in the request's extensions (none
+//!   when auth is off); contexts are bound to it.
+//! - The deadline comes from the `grpc-timeout` header, counted from [`ReceivedAt`] (set
+//!   by the outermost layer of our stack, when the request arrived) and shortened by a
+//!   small margin: tonic's own timeout fires at the exact deadline and answers CANCELLED,
+//!   so ours must fire first for the client to see DEADLINE_EXCEEDED.
+
+use std::time::{Duration, Instant};
+
+use tonic::{Request, Status};
+
+use super::auth::Identity;
+use crate::engine::service::Caller;
+
+/// When the request reached the server (a request extension).
+#[derive(Debug, Clone, Copy)]
+pub struct ReceivedAt(pub Instant);
+
+/// Stamps [`ReceivedAt`] on an incoming request (a `tower::util::MapRequestLayer` fn).
+pub fn stamp<B>(mut req: http::Request<B>) -> http::Request<B> {
+    req.extensions_mut().insert(ReceivedAt(Instant::now()));
+    req
+}
+
+/// How much earlier than the client's deadline our work stops (see the module docs).
+const MARGIN: Duration = Duration::from_millis(2);
+
+/// The caller of `req`; an unparsable `grpc-timeout` is INVALID_ARGUMENT.
+pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
+    let owner = req.extensions().get::<Identity>().map(|i| i.0.clone());
+    let received = req
+        .extensions()
+        .get::<ReceivedAt>()
+        .map_or_else(Instant::now, |r| r.0);
+    let deadline = match req.metadata().get("grpc-timeout") {
+        None => None,
+        Some(v) => {
+            let timeout = v.to_str().ok().and_then(parse_timeout).ok_or_else(|| {
+                Status::invalid_argument(
+                    "grpc-timeout: must be 1 to 8 digits and a unit of H, M, S, m, u or n",
+                )
+            })?;
+            Some(received + timeout.saturating_sub(MARGIN.min(timeout / 2)))
+        }
+    };
+    Ok(Caller { owner, deadline })
+}
+
+/// Parses a gRPC `TimeoutValue TimeoutUnit` (e.g. `100m`, `5S`).
+fn parse_timeout(s: &str) -> Option<Duration> {
+    let (digits, unit) = s.split_at(s.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timeouts_parse_per_the_grpc_spec() {
+        assert_eq!(parse_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_timeout("5S"), Some(Duration::from_secs(5)));
+        assert_eq!(parse_timeout("2M"), Some(Duration::from_secs(120)));
+        assert_eq!(parse_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_timeout("250u"), Some(Duration::from_micros(250)));
+        assert_eq!(parse_timeout("99999999n"), Some(Duration::from_nanos(99_999_999)));
+        for bad in ["", "m", "100", "123456789m", "1x", "-1m", "1.5S"] {
+            assert_eq!(parse_timeout(bad), None, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn the_deadline_is_a_little_before_the_clients() {
+        let mut req = Request::new(());
+        let t0 = Instant::now();
+        req.extensions_mut().insert(ReceivedAt(t0));
+        req.metadata_mut()
+            .insert("grpc-timeout", "100m".parse().unwrap());
+        req.extensions_mut().insert(Identity("alice".into()));
+        let c = of(&req).unwrap();
+        assert_eq!(c.deadline, Some(t0 + Duration::from_millis(98)));
+        assert_eq!(c.owner.as_deref(), Some("alice"));
+
+        let mut bad = Request::new(());
+        bad.metadata_mut()
+            .insert("grpc-timeout", "soon".parse().unwrap());
+        let e = of(&bad).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("grpc-timeout"));
+        assert_eq!(of(&Request::new(())).unwrap(), Caller::default());
+    }
+}
