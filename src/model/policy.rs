@@ -17,7 +17,7 @@ use super::layers::{sincos_time, Linear};
 use super::processor::{build_prompt, Normalizers, PromptTokenizer};
 use super::siglip::Siglip;
 use super::weights::Weights;
-use super::{ModelError, PolicyInfo, PolicyKind, RawObservation, Result};
+use super::{ModelError, Pixels, PolicyInfo, PolicyKind, RawObservation, Result};
 
 /// big_vision's mask value: finite, never -inf.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
@@ -329,7 +329,11 @@ impl Policy {
                     format!("camera `{}` appears more than once", img.camera),
                 ));
             }
-            let decoded = image::decode(&img.pixels, &field)?;
+            let pixels_field = match img.pixels {
+                Pixels::Rgb8 { .. } => format!("{field}.rgb8"),
+                Pixels::Encoded(_) => format!("{field}.encoded"),
+            };
+            let decoded = image::decode(&img.pixels, &pixels_field)?;
             let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
             images[slot] = Some(image::to_chw_signed(&resized));
         }
