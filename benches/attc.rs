@@ -12,6 +12,7 @@ use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::dtw::{dtw, DtwScratch};
 use vla_attc::engine::noise::seeded_noise;
 use vla_attc::engine::service::{
+    Caller,
     ActOptions, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::engine::tournament::run_tournament;
@@ -128,12 +129,12 @@ fn model_benches(c: &mut Criterion) {
     let stream = 20;
     let mut us = Vec::with_capacity(stream);
     for i in 0..stream {
-        let p = rt.block_on(engine.prefill(observation(i))).unwrap();
+        let p = rt.block_on(engine.prefill(observation(i), &Caller::default())).unwrap();
         let s = rt
-            .block_on(engine.sample(&p.context_id, 2, 0, NoiseSpec::Seed(i as u64)))
+            .block_on(engine.sample(&p.context_id, 2, 0, NoiseSpec::Seed(i as u64), &Caller::default()))
             .unwrap();
         us.push(s.uncertainty);
-        rt.block_on(engine.release(&p.context_id)).unwrap();
+        rt.block_on(engine.release(&p.context_id, &Caller::default())).unwrap();
     }
     let calibration = Calibration::from_samples(&us, 10, "bench").unwrap();
     drop(engine);
@@ -155,7 +156,7 @@ fn model_benches(c: &mut Criterion) {
                 opts.percentile = Some(80.0);
                 opts.num_candidates = 16;
                 opts.selector = Selector::Critic;
-                rt.block_on(engine.act(observation(i % stream), opts))
+                rt.block_on(engine.act(observation(i % stream), opts, &Caller::default()))
                     .unwrap()
             })
         });
@@ -175,7 +176,7 @@ fn model_benches(c: &mut Criterion) {
             opts.percentile = Some(80.0);
             opts.num_candidates = 16;
             opts.selector = Selector::Critic;
-            let out = rt.block_on(engine.act(observation(i), opts)).unwrap();
+            let out = rt.block_on(engine.act(observation(i), opts, &Caller::default())).unwrap();
             pre += out.timing.prefill_us;
             smp += out.timing.sample_us;
             crit += out.timing.critic_us;

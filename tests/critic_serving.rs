@@ -17,6 +17,7 @@ use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::service::{
+    Caller,
     ActOptions, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::model::critic::Critic;
@@ -108,6 +109,7 @@ async fn a_loaded_critic_leaves_the_policy_bit_identical() {
             e.act(
                 observation(&e),
                 ActOptions::new(ClutchMode::Never, NoiseSpec::Seed(seed)),
+                &Caller::default(),
             )
             .await
             .expect("NEVER")
@@ -118,7 +120,7 @@ async fn a_loaded_critic_leaves_the_policy_bit_identical() {
         let auto = |e: Engine| async move {
             let mut o = opts(ClutchMode::Auto, seed, 8, Selector::Default);
             o.threshold = Some(1e30);
-            e.act(observation(&e), o).await.expect("AUTO")
+            e.act(observation(&e), o, &Caller::default()).await.expect("AUTO")
         };
         let (x, y) = (auto(plain.clone()).await, auto(with.clone()).await);
         assert!(!x.deliberation.triggered && !y.deliberation.triggered);
@@ -145,7 +147,7 @@ async fn act_always_with_the_critic_runs_the_tournament() {
         let before = e.stats().worker.critic_context_builds;
         let mut o = opts(ClutchMode::Always, 9, n, selector);
         o.symmetric = symmetric;
-        let out = e.act(observation(&e), o).await.expect("ALWAYS CRITIC");
+        let out = e.act(observation(&e), o, &Caller::default()).await.expect("ALWAYS CRITIC");
         let d = out.deliberation;
         assert!(d.triggered);
         assert_eq!(d.selector, Selector::Critic);
@@ -162,12 +164,12 @@ async fn act_always_with_the_critic_runs_the_tournament() {
         );
 
         let ctx = e
-            .prefill(observation(&e))
+            .prefill(observation(&e), &Caller::default())
             .await
             .expect("prefill")
             .context_id;
         let s = e
-            .sample(&ctx, n, 0, NoiseSpec::Seed(9))
+            .sample(&ctx, n, 0, NoiseSpec::Seed(9), &Caller::default())
             .await
             .expect("sample");
         assert_eq!(s.chunks.chunk(d.winner), out.chunk.values.as_slice());
@@ -177,6 +179,7 @@ async fn act_always_with_the_critic_runs_the_tournament() {
         .act(
             observation(&e),
             opts(ClutchMode::Always, 9, 5, Selector::Medoid),
+            &Caller::default(),
         )
         .await
         .expect("ALWAYS MEDOID");
@@ -197,6 +200,7 @@ async fn without_a_critic_critic_work_is_a_failed_precondition() {
         .act(
             observation(&e),
             opts(ClutchMode::Always, 1, 4, Selector::Critic),
+            &Caller::default(),
         )
         .await
         .unwrap_err();
@@ -404,6 +408,7 @@ async fn compare_over_grpc() {
     // SELECTOR_DEFAULT is the critic tournament when a critic is loaded.
     let a = c
         .act(pb::ActRequest {
+            keep_context: false,
             observation: Some(pb_observation(&i)),
             clutch: Some(pb::Clutch {
                 mode: pb::ClutchMode::Always as i32,

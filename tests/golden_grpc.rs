@@ -226,6 +226,7 @@ async fn lerobot_fixture_actions_over_grpc() {
     // The same through Act (mode NEVER).
     let a = c
         .act(pb::ActRequest {
+            keep_context: false,
             observation: Some(obs),
             clutch: Some(pb::Clutch {
                 mode: pb::ClutchMode::Never as i32,

@@ -17,6 +17,7 @@ use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::service::{
+    Caller,
     ActOptions, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
 };
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
@@ -167,6 +168,7 @@ fn act_req(obs: pb::Observation, seed: Option<u64>) -> pb::ActRequest {
         seed,
         noise: None,
         sequence: 42,
+        keep_context: false,
     }
 }
 
@@ -623,7 +625,7 @@ async fn demo_calibration_serves_auto_defaults() {
     let mut opts = ActOptions::new(ClutchMode::Auto, NoiseSpec::Seed(9));
     opts.num_candidates = 3;
     let out = engine
-        .act(engine_observation(&engine), opts.clone())
+        .act(engine_observation(&engine), opts.clone(), &Caller::default())
         .await
         .expect("AUTO with the default percentile");
     assert_eq!(out.deliberation.threshold, tau);
@@ -633,7 +635,7 @@ async fn demo_calibration_serves_auto_defaults() {
     );
     opts.percentile = Some(0.0);
     let out = engine
-        .act(engine_observation(&engine), opts)
+        .act(engine_observation(&engine), opts, &Caller::default())
         .await
         .expect("AUTO with a request percentile");
     assert_eq!(out.deliberation.threshold, cal.threshold_at(0.0));
@@ -818,7 +820,7 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
         .await
         .expect("engine");
     let ctx = engine
-        .prefill(engine_observation(&engine))
+        .prefill(engine_observation(&engine), &Caller::default())
         .await
         .expect("prefill")
         .context_id;
@@ -826,7 +828,7 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
 
     // A: a long job that occupies the worker.
     let (e, id) = (engine.clone(), ctx.clone());
-    let long = tokio::spawn(async move { e.sample(&id, 8, 20, NoiseSpec::Seed(1)).await });
+    let long = tokio::spawn(async move { e.sample(&id, 8, 20, NoiseSpec::Seed(1), &Caller::default()).await });
     // Give the worker time to take A off the queue; A itself runs far longer.
     tokio::time::sleep(Duration::from_millis(100)).await;
     while engine.stats().queue_depth > 0 {
@@ -838,8 +840,9 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
     );
 
     // B: queued, polled once (so it is enqueued), then abandoned.
+    let anyone = Caller::default();
     {
-        let b = engine.sample(&ctx, 1, 1, NoiseSpec::Seed(2));
+        let b = engine.sample(&ctx, 1, 1, NoiseSpec::Seed(2), &anyone);
         tokio::pin!(b);
         tokio::select! {
             biased;
@@ -851,7 +854,7 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
 
     // C: the queue (capacity 1) is full.
     let err = engine
-        .sample(&ctx, 1, 1, NoiseSpec::Seed(3))
+        .sample(&ctx, 1, 1, NoiseSpec::Seed(3), &Caller::default())
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
@@ -884,7 +887,7 @@ async fn contexts_expire_and_respect_the_budget() {
         .await
         .expect("engine");
     let p = engine
-        .prefill(engine_observation(&engine))
+        .prefill(engine_observation(&engine), &Caller::default())
         .await
         .expect("prefill");
     assert_eq!(p.expires_in, Duration::from_millis(200));
@@ -892,12 +895,12 @@ async fn contexts_expire_and_respect_the_budget() {
     assert_eq!(stats.contexts, 1);
     assert!(stats.context_bytes > 0);
     engine
-        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0))
+        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0), &Caller::default())
         .await
         .expect("sample before the TTL");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let err = engine
-        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0))
+        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0), &Caller::default())
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::NotFound(_)), "{err:?}");
@@ -913,7 +916,7 @@ async fn contexts_expire_and_respect_the_budget() {
         .await
         .expect("engine");
     let err = engine
-        .prefill(engine_observation(&engine))
+        .prefill(engine_observation(&engine), &Caller::default())
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");

@@ -121,6 +121,7 @@ fn act_req(obs: pb::Observation, clutch: pb::Clutch, noise: Option<pb::Noise>) -
         seed: Some(7),
         noise,
         sequence: 1,
+        keep_context: false,
     }
 }
 

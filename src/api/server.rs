@@ -23,6 +23,7 @@ use tonic::transport::Server;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
+use super::caller;
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
 use super::service::PolicyApi;
@@ -159,6 +160,8 @@ where
         conn
     });
     let router = Server::builder()
+        // Outermost: when the request arrived, for its deadline (see `caller`).
+        .layer(tower::util::MapRequestLayer::new(caller::stamp))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

@@ -547,10 +547,17 @@ fn execute(m: Model<'_>, cmd: Command, queue_us: u64, deadline: Option<Instant>)
                 let _ = reply.send(Err(deadline_exceeded()));
                 return;
             }
+            let gone = || reply.is_closed() || passed(deadline);
             let result = guarded(stats, || {
-                act(m, &prefilled.ctx, steps, noise, plan, prefilled.stages)
-            })
-            .map(|mut acted| {
+                act(m, &prefilled.ctx, steps, noise, plan, prefilled.stages, &gone)
+            });
+            if let Err(EngineError::DeadlineExceeded(_)) = result {
+                tracing::debug!("caller gone or deadline passed after two samples; act abandoned");
+                stats.skipped.fetch_add(1, Ordering::Relaxed);
+                let _ = reply.send(result);
+                return;
+            }
+            let result = result.map(|mut acted| {
                 if keep {
                     acted.kept = Some((prefilled.ctx, prefilled.bytes));
                 }
@@ -716,6 +723,7 @@ fn act(
     noise: NoiseSpec,
     plan: ActPlan,
     mut stages: Stages,
+    gone: &dyn Fn() -> bool,
 ) -> Result<Acted, EngineError> {
     let start = Instant::now();
     let policy = m.policy;
@@ -746,6 +754,10 @@ fn act(
         } => (threshold.is_none_or(|tau| uncertainty > tau), pick),
     };
     let (candidates, winner, rounds, comparisons) = if triggered {
+        // The clutch engaged: the N-2 more draws are most of the work; not for nobody.
+        if gone() {
+            return Err(deadline_exceeded());
+        }
         if total > first {
             normalized.extend(draw(&mut source, total - first)?);
         }
