@@ -9,6 +9,8 @@
 //! - Shutdown: new RPCs answer UNAVAILABLE, in-flight ones drain for up to the grace
 //!   period, then the remaining connections are closed.
 //! - A model that fails to load or warm up stops the server with that error.
+//! - With `tls`, only TLS connections are served; with `auth`, every RPC except health
+//!   needs a bearer token ([`super::auth`]).
 
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -23,6 +25,7 @@ use tonic::transport::Server;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
+use super::auth::{AuthLayer, AuthTokens, TlsError, TlsFiles};
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
 use super::service::PolicyApi;
@@ -41,6 +44,10 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// How long in-flight RPCs may take to finish once shutdown begins.
     pub shutdown_grace: Duration,
+    /// TLS (and mTLS with a client CA); `None` serves plaintext.
+    pub tls: Option<TlsFiles>,
+    /// Accepted bearer tokens; `None` turns auth off. Health never needs a token.
+    pub auth: Option<Arc<AuthTokens>>,
 }
 
 impl Default for ServerConfig {
@@ -49,6 +56,8 @@ impl Default for ServerConfig {
             engine: EngineConfig::default(),
             max_message_bytes: 16 << 20,
             shutdown_grace: Duration::from_secs(10),
+            tls: None,
+            auth: None,
         }
     }
 }
@@ -66,6 +75,8 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     #[error("the server task failed: {0}")]
     Task(#[from] tokio::task::JoinError),
+    #[error(transparent)]
+    Tls(#[from] TlsError),
 }
 
 /// Starts shutdown of a server; cheap to clone.
@@ -158,7 +169,12 @@ where
         }
         conn
     });
-    let router = Server::builder()
+    let mut builder = Server::builder();
+    if let Some(tls) = &config.tls {
+        builder = tls.apply(builder)?;
+    }
+    let router = builder
+        .layer(AuthLayer::optional(config.auth.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -171,6 +187,7 @@ where
         tracing::info!("shutting down: refusing new work, draining in-flight requests");
     }));
     tracing::info!("listening on {local_addr}");
+    super::auth::log_security(config.tls.as_ref(), config.auth.as_deref());
 
     let task = tokio::spawn(run(
         serve,
