@@ -6,12 +6,14 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use tokio::net::TcpListener;
 
+use crate::api::auth::{AuthTokens, TlsFiles};
 use crate::api::server::{self, ServerConfig};
 use crate::engine::calibration::Calibration;
 use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
@@ -37,6 +39,8 @@ pub enum LogFormat {
     Json,
 }
 
+// Parsed once per process: the size of `ServeArgs` does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serve a policy over gRPC (with no --model: an embedded demo model with random weights).
@@ -107,6 +111,43 @@ pub struct ServeArgs {
     /// Threshold AUTO uses when neither the request nor a calibration gives one (>= 0).
     #[arg(long, value_name = "U", env = "VLA_ATTC_DEFAULT_THRESHOLD")]
     pub default_threshold: Option<f32>,
+    /// Serve TLS with this certificate chain (PEM, leaf first); needs --tls-key.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_key",
+        env = "VLA_ATTC_TLS_CERT",
+        help_heading = "Security"
+    )]
+    pub tls_cert: Option<PathBuf>,
+    /// Private key (PEM) of --tls-cert; needs --tls-cert.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_cert",
+        env = "VLA_ATTC_TLS_KEY",
+        help_heading = "Security"
+    )]
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate(s) (PEM) that client certificates must be signed by: turns on mTLS
+    /// (clients without such a certificate are refused); needs --tls-cert.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_cert",
+        env = "VLA_ATTC_TLS_CLIENT_CA",
+        help_heading = "Security"
+    )]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Bearer tokens, one per line (`TOKEN` or `NAME TOKEN`, `#` comments): every RPC
+    /// except health then needs the metadata `authorization: Bearer <token>`.
+    #[arg(
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_AUTH_TOKEN_FILE",
+        help_heading = "Security"
+    )]
+    pub auth_token_file: Option<PathBuf>,
 }
 
 /// Policy family for `make-tiny`.
@@ -236,6 +277,10 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         critic,
         default_percentile,
         default_threshold,
+        tls_cert,
+        tls_key,
+        tls_client_ca,
+        auth_token_file,
     } = args;
     if !(0.0..=100.0).contains(&default_percentile) {
         anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
@@ -280,6 +325,13 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
+        tls: security_tls(tls_cert, tls_key, tls_client_ca)?,
+        auth: match auth_token_file {
+            Some(path) => Some(Arc::new(
+                AuthTokens::load(&path).context("cannot load --auth-token-file")?,
+            )),
+            None => None,
+        },
         ..ServerConfig::default()
     };
     tracing::info!(
@@ -327,6 +379,23 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     handle.wait().await?;
     tracing::info!("stopped");
     Ok(())
+}
+
+/// The TLS files of `serve` (clap already refused one of cert/key without the other).
+fn security_tls(
+    cert: Option<PathBuf>,
+    key: Option<PathBuf>,
+    client_ca: Option<PathBuf>,
+) -> anyhow::Result<Option<TlsFiles>> {
+    match (cert, key, client_ca) {
+        (Some(cert), Some(key), client_ca) => Ok(Some(TlsFiles {
+            cert,
+            key,
+            client_ca,
+        })),
+        (None, None, None) => Ok(None),
+        _ => anyhow::bail!("--tls-cert and --tls-key go together (and --tls-client-ca needs them)"),
+    }
 }
 
 /// Resolves on Ctrl-C or SIGTERM.
@@ -432,6 +501,39 @@ mod tests {
         assert_eq!(s.calibration, Some(PathBuf::from("/tmp/cal.json")));
         assert_eq!(s.default_percentile, 90.0);
         assert_eq!(s.default_threshold, Some(0.5));
+    }
+
+    #[test]
+    fn serve_security_flags() {
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "serve",
+            "--tls-cert",
+            "/tmp/c.pem",
+            "--tls-key",
+            "/tmp/k.pem",
+            "--tls-client-ca",
+            "/tmp/ca.pem",
+            "--auth-token-file",
+            "/tmp/tokens",
+        ])
+        .unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!()
+        };
+        assert_eq!(s.tls_cert, Some(PathBuf::from("/tmp/c.pem")));
+        assert_eq!(s.tls_key, Some(PathBuf::from("/tmp/k.pem")));
+        assert_eq!(s.tls_client_ca, Some(PathBuf::from("/tmp/ca.pem")));
+        assert_eq!(s.auth_token_file, Some(PathBuf::from("/tmp/tokens")));
+        for args in [
+            &["--tls-cert", "/tmp/c.pem"][..],
+            &["--tls-key", "/tmp/k.pem"],
+            &["--tls-client-ca", "/tmp/ca.pem"],
+            &["--tls-client-ca", "/tmp/ca.pem", "--tls-key", "/tmp/k.pem"],
+        ] {
+            let argv = ["vla-attc", "serve"].iter().chain(args);
+            assert!(Cli::try_parse_from(argv).is_err(), "{args:?} was accepted");
+        }
     }
 
     #[test]
