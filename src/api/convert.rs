@@ -93,6 +93,8 @@ impl From<Timing> for pb::Timing {
         let Timing {
             queue_us,
             prefill_us,
+            // Included in prefill_us; exported only as a metrics stage.
+            preprocess_us: _,
             sample_us,
             critic_us,
             total_us,

@@ -213,7 +213,11 @@ impl Chunks {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Timing {
     pub queue_us: u64,
+    /// Preprocess and the VLM pass together.
     pub prefill_us: u64,
+    /// The part of `prefill_us` spent in preprocess (decode, resize, tokenize); not in the
+    /// proto's `Timing`.
+    pub preprocess_us: u64,
     pub sample_us: u64,
     pub critic_us: u64,
     pub total_us: u64,
@@ -832,6 +836,7 @@ fn timing(stages: Stages, start: Instant) -> Timing {
     Timing {
         queue_us: stages.queue_us,
         prefill_us: stages.prefill_us,
+        preprocess_us: stages.preprocess_us,
         sample_us: stages.sample_us,
         critic_us: stages.critic_us,
         total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),

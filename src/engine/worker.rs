@@ -96,7 +96,10 @@ impl Command {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub(crate) struct Stages {
     pub queue_us: u64,
+    /// Preprocess and the VLM pass together.
     pub prefill_us: u64,
+    /// The part of `prefill_us` spent in preprocess (decode, resize, tokenize).
+    pub preprocess_us: u64,
     pub sample_us: u64,
     /// In the critic: its per-context K/V build (when not built before) and every pass.
     pub critic_us: u64,
@@ -542,6 +545,7 @@ fn answer<T>(stats: &WorkerStats, reply: Reply<T>, result: Result<T, EngineError
 fn prefill(m: Model<'_>, obs: &RawObservation, queue_us: u64) -> Result<Prefilled, EngineError> {
     let start = Instant::now();
     let prepared = m.policy.preprocess(obs)?;
+    let preprocess_us = micros_since(start);
     // The critic reads each VLM layer's hidden states; keeping them changes nothing else.
     let ctx = m.policy.prefill_with(&prepared, m.critic.is_some())?;
     Ok(Prefilled {
@@ -551,6 +555,7 @@ fn prefill(m: Model<'_>, obs: &RawObservation, queue_us: u64) -> Result<Prefille
         stages: Stages {
             queue_us,
             prefill_us: micros_since(start),
+            preprocess_us,
             ..Stages::default()
         },
     })
