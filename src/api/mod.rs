@@ -7,6 +7,7 @@
 
 pub mod auth;
 pub mod convert;
+pub mod metrics;
 pub mod server;
 pub mod service;
 pub mod status;
