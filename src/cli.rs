@@ -64,7 +64,8 @@ pub struct ServeArgs {
         env = "VLA_ATTC_LISTEN"
     )]
     pub listen: String,
-    /// Prometheus metrics listen address (accepted; the metrics endpoint is not served yet).
+    /// Prometheus `GET /metrics` listen address; port 0 picks a free port (the bound address
+    /// is logged); `off` serves no metrics.
     #[arg(
         long,
         value_name = "ADDR",
@@ -280,11 +281,18 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
+        metrics_listen: match metrics_listen.as_str() {
+            "off" => None,
+            addr => Some(
+                tokio::net::lookup_host(addr)
+                    .await
+                    .ok()
+                    .and_then(|mut a| a.next())
+                    .with_context(|| format!("--metrics-listen {addr} is not an address"))?,
+            ),
+        },
         ..ServerConfig::default()
     };
-    tracing::info!(
-        "metrics are not served yet; --metrics-listen {metrics_listen} is accepted but unused"
-    );
     let listener = TcpListener::bind(&listen)
         .await
         .with_context(|| format!("cannot listen on {listen}"))?;

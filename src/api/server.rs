@@ -9,6 +9,9 @@
 //! - Shutdown: new RPCs answer UNAVAILABLE, in-flight ones drain for up to the grace
 //!   period, then the remaining connections are closed.
 //! - A model that fails to load or warm up stops the server with that error.
+//! - With `metrics_listen`, `GET /metrics` is served there (see [`super::metrics`]) from
+//!   start until the gRPC server has stopped; every PolicyService RPC is recorded by the
+//!   one [`RequestMetricsLayer`].
 
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -23,6 +26,7 @@ use tonic::transport::Server;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
+use super::metrics::{self, Metrics, RequestMetricsLayer};
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
 use super::service::PolicyApi;
@@ -41,6 +45,9 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// How long in-flight RPCs may take to finish once shutdown begins.
     pub shutdown_grace: Duration,
+    /// Where to serve Prometheus `GET /metrics` (port 0 picks a free port); `None`: no
+    /// metrics listener.
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 impl Default for ServerConfig {
@@ -49,6 +56,7 @@ impl Default for ServerConfig {
             engine: EngineConfig::default(),
             max_message_bytes: 16 << 20,
             shutdown_grace: Duration::from_secs(10),
+            metrics_listen: None,
         }
     }
 }
@@ -58,6 +66,8 @@ impl Default for ServerConfig {
 pub enum ServeError {
     #[error("cannot read the listener's address: {0}")]
     Listener(#[source] std::io::Error),
+    #[error("cannot listen for metrics on {0}: {1}")]
+    MetricsListener(SocketAddr, #[source] std::io::Error),
     #[error("cannot build the reflection service: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("the model failed to start: {0}")]
@@ -82,6 +92,7 @@ impl Shutdown {
 /// A running server.
 pub struct ServerHandle {
     local_addr: SocketAddr,
+    metrics_addr: Option<SocketAddr>,
     shutdown: Shutdown,
     engine: Arc<OnceLock<Engine>>,
     task: JoinHandle<Result<(), ServeError>>,
@@ -91,6 +102,11 @@ impl ServerHandle {
     /// The address the server accepts connections on.
     pub fn local_addr(&self) -> SocketAddr {
         self.local_addr
+    }
+
+    /// The address `GET /metrics` is served on, if any.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_addr
     }
 
     /// The engine, once the model is loaded and warmed up.
@@ -117,7 +133,7 @@ impl ServerHandle {
 
 /// Starts serving on `listener` at once (health NOT_SERVING), loads the policy with `load`
 /// on the model thread, warms it up, then turns health SERVING. Logs
-/// `listening on ADDR` with the bound address.
+/// `listening on ADDR` with the bound address (and `metrics listening on ADDR`).
 pub async fn start<F>(
     listener: TcpListener,
     config: ServerConfig,
@@ -142,11 +158,20 @@ where
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let shutdown = Shutdown(Arc::new(shutdown_tx));
     let slot = Arc::new(OnceLock::new());
+    let metrics = Metrics::new("");
+    let (metrics_addr, metrics_task) = match config.metrics_listen {
+        Some(addr) => {
+            let (addr, task) = serve_metrics(addr, &metrics, &slot).await?;
+            (Some(addr), Some(task))
+        }
+        None => (None, None),
+    };
     let api = PolicyApi::new(
         Arc::clone(&slot),
         shutdown_rx.clone(),
         config.max_message_bytes,
-    );
+    )
+    .with_metrics(Arc::clone(&metrics));
     let policy_service = PolicyServiceServer::new(api)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
@@ -159,6 +184,7 @@ where
         conn
     });
     let router = Server::builder()
+        .layer(RequestMetricsLayer::new(metrics))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -172,7 +198,7 @@ where
     }));
     tracing::info!("listening on {local_addr}");
 
-    let task = tokio::spawn(run(
+    let run = run(
         serve,
         load_engine(
             config.engine,
@@ -184,9 +210,17 @@ where
         shutdown.clone(),
         shutdown_rx,
         config.shutdown_grace,
-    ));
+    );
+    let task = tokio::spawn(async move {
+        let result = run.await;
+        if let Some(task) = metrics_task {
+            task.stop().await;
+        }
+        result
+    });
     Ok(ServerHandle {
         local_addr,
+        metrics_addr,
         shutdown,
         engine: slot,
         task,
@@ -194,6 +228,47 @@ where
 }
 
 type ServeTask = JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// The metrics listener's task and the sender whose drop stops it.
+struct MetricsTask {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: JoinHandle<std::io::Result<()>>,
+}
+
+impl MetricsTask {
+    /// Stops accepting scrapes; open scrape connections get a second to finish.
+    async fn stop(self) {
+        let MetricsTask { stop, mut task } = self;
+        drop(stop);
+        match tokio::time::timeout(Duration::from_secs(1), &mut task).await {
+            Ok(Ok(Err(e))) => tracing::warn!("the metrics listener failed: {e}"),
+            Ok(_) => {}
+            Err(_) => task.abort(),
+        }
+    }
+}
+
+async fn serve_metrics(
+    addr: SocketAddr,
+    metrics: &Arc<Metrics>,
+    slot: &Arc<OnceLock<Engine>>,
+) -> Result<(SocketAddr, MetricsTask), ServeError> {
+    let listener = TcpListener::bind(addr)
+        .await
+        .map_err(|e| ServeError::MetricsListener(addr, e))?;
+    let bound = listener.local_addr().map_err(ServeError::Listener)?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(metrics::serve_http(
+        listener,
+        Arc::clone(metrics),
+        Arc::clone(slot),
+        async move {
+            let _ = stopped.await;
+        },
+    ));
+    tracing::info!("metrics listening on {bound}");
+    Ok((bound, MetricsTask { stop, task }))
+}
 
 async fn run(
     mut serve: ServeTask,

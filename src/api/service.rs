@@ -12,6 +12,7 @@ use tokio::sync::watch;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
+use super::metrics::Metrics;
 use super::pb::policy_service_server::PolicyService;
 use super::{convert, pb, validate};
 use crate::engine::error::EngineError;
@@ -22,6 +23,7 @@ pub struct PolicyApi {
     engine: Arc<OnceLock<Engine>>,
     shutting_down: watch::Receiver<bool>,
     max_message_bytes: usize,
+    metrics: Arc<Metrics>,
 }
 
 impl PolicyApi {
@@ -36,7 +38,14 @@ impl PolicyApi {
             engine,
             shutting_down,
             max_message_bytes,
+            metrics: Metrics::new(""),
         }
+    }
+
+    /// Records Act steps and stage timings in `metrics` (instead of a private registry).
+    pub fn with_metrics(mut self, metrics: Arc<Metrics>) -> Self {
+        self.metrics = metrics;
+        self
     }
 
     fn engine(&self) -> Result<&Engine, Status> {
@@ -74,6 +83,7 @@ impl PolicyService for PolicyApi {
         let engine = self.engine()?;
         let valid = validate::prefill(request.into_inner(), engine.info())?;
         let out = engine.prefill(valid.observation).await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -87,6 +97,7 @@ impl PolicyService for PolicyApi {
         let out = engine
             .sample(&v.context_id, v.num_samples, v.num_steps, v.noise)
             .await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -98,6 +109,7 @@ impl PolicyService for PolicyApi {
         let engine = self.engine()?;
         let v = validate::compare(request.into_inner(), engine.info())?;
         let out = engine.compare(&v.context_id, v.pairs, v.symmetric).await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -108,7 +120,9 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::ActResponse>, Status> {
         let engine = self.engine()?;
         let v = validate::act(request.into_inner(), engine.info())?;
+        let mode = v.options.mode;
         let out = engine.act(v.observation, v.options).await?;
+        self.metrics.record_act(mode, &out);
         Ok(Response::new(convert::act_response(out, v.sequence, 0)))
     }
 
