@@ -1,0 +1,424 @@
+//! Prometheus metrics end to end: a real server with its metrics listener on
+//! `127.0.0.1:0`, gRPC traffic from real tonic clients, then a scrape over real HTTP.
+//!
+//! `ci_scrape_of_the_serve_binary` (ignored; `.ci/run` runs it) does the same against the
+//! `vla-attc serve` binary with its embedded demo model and writes the scrape to
+//! `$VLA_ATTC_SCRAPE_OUT` for `promtool check metrics`.
+
+use std::io::{BufRead, Read, Write};
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tonic::transport::Channel;
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+
+use vla_attc::api::metrics::SPEC_NAMES;
+use vla_attc::api::pb;
+use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
+use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
+use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
+use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+
+/// Sent as the instruction; must never show up in a scrape.
+const INSTRUCTION: &str = "metrics-test: pick up the secret-marker cube";
+
+fn tiny_checkpoint() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_checkpoint(&MakeTinyOptions {
+        kind: PolicyKind::Pi0,
+        preset: Preset::Tiny,
+        seed: 0,
+        out: dir.path().to_path_buf(),
+    })
+    .expect("make-tiny");
+    dir
+}
+
+async fn channel(addr: SocketAddr) -> Channel {
+    Channel::from_shared(format!("http://{addr}"))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect")
+}
+
+async fn wait_serving(addr: SocketAddr) {
+    let mut health = HealthClient::new(channel(addr).await);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let status = health
+            .check(HealthCheckRequest {
+                service: SERVICE_NAME.into(),
+            })
+            .await
+            .expect("health check")
+            .into_inner()
+            .status;
+        if status == ServingStatus::Serving as i32 {
+            return;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "server never became SERVING"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn observation(info: &pb::ModelInfo) -> pb::Observation {
+    let side = 32u32;
+    let images = info
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(k, camera)| pb::Image {
+            camera: camera.clone(),
+            height: side,
+            width: side,
+            pixels: Some(pb::image::Pixels::Rgb8(
+                (0..side * side * 3)
+                    .map(|i| ((i as usize * 7 + k * 31) % 256) as u8)
+                    .collect(),
+            )),
+        })
+        .collect();
+    pb::Observation {
+        images,
+        state: (0..info.state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
+        instruction: INSTRUCTION.into(),
+        token_ids: vec![],
+    }
+}
+
+fn act_req(obs: pb::Observation, mode: pb::ClutchMode, clutch: pb::Clutch) -> pb::ActRequest {
+    pb::ActRequest {
+        observation: Some(obs),
+        clutch: Some(pb::Clutch {
+            mode: mode as i32,
+            ..clutch
+        }),
+        seed: Some(3),
+        noise: None,
+        sequence: 7,
+    }
+}
+
+/// GetInfo, Act NEVER, Act ALWAYS (MEDOID), Prefill + Sample, and a Sample with
+/// `num_samples = 0` (INVALID_ARGUMENT). Returns the context id it made.
+async fn traffic(c: &mut PolicyServiceClient<Channel>) -> String {
+    let info = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    c.act(act_req(
+        observation(&info),
+        pb::ClutchMode::Never,
+        pb::Clutch::default(),
+    ))
+    .await
+    .expect("Act NEVER");
+    let a = c
+        .act(act_req(
+            observation(&info),
+            pb::ClutchMode::Always,
+            pb::Clutch {
+                num_candidates: 3,
+                selector: pb::Selector::Medoid as i32,
+                ..Default::default()
+            },
+        ))
+        .await
+        .expect("Act ALWAYS")
+        .into_inner();
+    assert!(a.deliberation.expect("deliberation").triggered);
+    let p = c
+        .prefill(pb::PrefillRequest {
+            observation: Some(observation(&info)),
+        })
+        .await
+        .expect("Prefill")
+        .into_inner();
+    let sample = |n| pb::SampleRequest {
+        context_id: p.context_id.clone(),
+        num_samples: n,
+        num_steps: 0,
+        seed: Some(1),
+        noise: None,
+    };
+    c.sample(sample(2)).await.expect("Sample");
+    let err = c.sample(sample(0)).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    p.context_id
+}
+
+/// `GET /metrics` over a plain HTTP/1.1 connection: (status line, content type, body).
+async fn scrape(addr: SocketAddr) -> (String, String, String) {
+    tokio::task::spawn_blocking(move || scrape_blocking(addr))
+        .await
+        .expect("scrape task")
+}
+
+fn scrape_blocking(addr: SocketAddr) -> (String, String, String) {
+    let mut s = std::net::TcpStream::connect(addr).expect("connect to the metrics listener");
+    s.set_read_timeout(Some(Duration::from_secs(30)))
+        .expect("timeout");
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .expect("send");
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).expect("read the scrape");
+    let (head, body) = raw.split_once("\r\n\r\n").expect("an HTTP response");
+    let status = head.lines().next().unwrap_or_default().to_owned();
+    let content_type = head
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.eq_ignore_ascii_case("content-type")
+                .then(|| v.trim().to_owned())
+        })
+        .unwrap_or_default();
+    (status, content_type, body.to_owned())
+}
+
+/// The value of one exact series (`name{labels}`) of a scrape.
+fn value(text: &str, series: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+}
+
+fn assert_every_spec_name(text: &str) {
+    for name in SPEC_NAMES {
+        for kind in ["HELP", "TYPE"] {
+            let line = format!("# {kind} {name} ");
+            let found = text.lines().find(|l| l.starts_with(&line));
+            assert!(found.is_some(), "no `{line}` line in\n{text}");
+            if kind == "HELP" {
+                assert!(
+                    found.unwrap().len() > line.len() + 10,
+                    "short HELP for {name}"
+                );
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scrape_after_traffic_lists_every_spec_name() {
+    let dir = tiny_checkpoint();
+    let path = dir.path().to_path_buf();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let config = ServerConfig {
+        metrics_listen: Some("127.0.0.1:0".parse().unwrap()),
+        ..ServerConfig::default()
+    };
+    let handle = server::start(listener, config, move || {
+        Policy::load(&path, &LoadOptions::default())
+    })
+    .await
+    .expect("server start");
+    let metrics_addr = handle.metrics_addr().expect("a metrics listener");
+    assert_ne!(metrics_addr.port(), 0);
+
+    // Before the model is loaded, a scrape already lists every name.
+    let (status, _, early) = scrape(metrics_addr).await;
+    assert!(status.contains("200"), "{status}");
+    assert_every_spec_name(&early);
+
+    wait_serving(handle.local_addr()).await;
+    let mut c = PolicyServiceClient::new(channel(handle.local_addr()).await);
+    let context_id = traffic(&mut c).await;
+
+    let (status, content_type, text) = scrape(metrics_addr).await;
+    assert!(status.contains("200"), "{status}");
+    assert!(
+        content_type.starts_with("text/plain; version=0.0.4"),
+        "{content_type}"
+    );
+    assert_every_spec_name(&text);
+
+    let req = |rpc: &str, code: &str| {
+        value(
+            &text,
+            &format!("vla_attc_requests_total{{rpc=\"{rpc}\",code=\"{code}\"}}"),
+        )
+    };
+    assert!(req("Act", "OK").is_some_and(|v| v >= 2.0), "{text}");
+    assert_eq!(req("GetInfo", "OK"), Some(1.0), "{text}");
+    assert_eq!(req("Prefill", "OK"), Some(1.0), "{text}");
+    assert_eq!(req("Sample", "OK"), Some(1.0), "{text}");
+    assert_eq!(req("Sample", "INVALID_ARGUMENT"), Some(1.0), "{text}");
+    // Health checks are not PolicyService RPCs.
+    assert!(
+        !text.contains("Health") && !text.contains("Check"),
+        "{text}"
+    );
+    assert_eq!(
+        value(
+            &text,
+            "vla_attc_request_duration_seconds_count{rpc=\"Act\"}"
+        ),
+        Some(2.0)
+    );
+
+    assert!(value(&text, "vla_attc_acts_total{mode=\"never\"}").is_some_and(|v| v >= 1.0));
+    assert_eq!(
+        value(&text, "vla_attc_acts_total{mode=\"always\"}"),
+        Some(1.0)
+    );
+    assert_eq!(
+        value(&text, "vla_attc_deliberations_total{mode=\"always\"}"),
+        Some(1.0)
+    );
+    assert_eq!(
+        value(&text, "vla_attc_deliberations_total{mode=\"auto\"}"),
+        Some(0.0)
+    );
+    // Only ALWAYS drew two samples.
+    assert_eq!(value(&text, "vla_attc_uncertainty_count"), Some(1.0));
+    assert_eq!(value(&text, "vla_attc_contexts"), Some(1.0));
+    assert!(value(&text, "vla_attc_context_bytes").is_some_and(|v| v > 0.0));
+    // No critic: no comparisons; MEDOID picked the winner.
+    assert_eq!(value(&text, "vla_attc_critic_comparisons_total"), Some(0.0));
+
+    for (stage, want) in [
+        ("queue", 4.0),
+        ("preprocess", 3.0),
+        ("prefill", 3.0),
+        ("sample", 3.0),
+        ("critic", 0.0),
+    ] {
+        let series = format!("vla_attc_stage_duration_seconds_count{{stage=\"{stage}\"}}");
+        assert_eq!(value(&text, &series), Some(want), "{series}\n{text}");
+    }
+    for le in ["0.0005", "5"] {
+        let series = format!("vla_attc_request_duration_seconds_bucket{{rpc=\"Act\",le=\"{le}\"}}");
+        assert!(value(&text, &series).is_some(), "{series}\n{text}");
+    }
+    assert!(
+        text.contains("vla_attc_uncertainty_bucket{le=\"0.01\"}"),
+        "{text}"
+    );
+    assert!(text.contains(&format!(
+        "vla_attc_build_info{{version=\"{}\",model_type=\"pi0\"}} 1",
+        env!("CARGO_PKG_VERSION")
+    )));
+
+    // No payloads, tokens or ids.
+    assert!(!text.contains("secret-marker"), "{text}");
+    assert!(!text.contains(&context_id), "{text}");
+
+    // Release counts as an eviction by reason.
+    c.release(pb::ReleaseRequest { context_id })
+        .await
+        .expect("Release");
+    let (_, _, text) = scrape(metrics_addr).await;
+    assert_eq!(
+        value(
+            &text,
+            "vla_attc_context_evictions_total{reason=\"released\"}"
+        ),
+        Some(1.0)
+    );
+    assert_eq!(value(&text, "vla_attc_contexts"), Some(0.0));
+
+    handle.shutdown().await.expect("shutdown");
+    assert!(
+        std::net::TcpStream::connect_timeout(&metrics_addr, Duration::from_secs(1)).is_err(),
+        "the metrics listener outlived the server"
+    );
+    drop(dir);
+}
+
+/// Kills the child process when the test ends, however it ends.
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `vla-attc serve` (embedded demo model) on port 0 with metrics on port 0, sends
+/// traffic, scrapes and writes the scrape to `$VLA_ATTC_SCRAPE_OUT` (for `.ci/run`'s
+/// `promtool check metrics`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "starts the serve binary; run by .ci/run with VLA_ATTC_SCRAPE_OUT set"]
+async fn ci_scrape_of_the_serve_binary() {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-listen",
+            "127.0.0.1:0",
+        ])
+        .env("RUST_LOG", "info")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start vla-attc serve");
+    let stderr = child.stderr.take().expect("piped stderr");
+    let child = Child(child);
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    // Reads the log to its end (so the server never blocks on a full pipe).
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines() {
+            let Ok(line) = line else { break };
+            eprintln!("serve: {line}");
+            let _ = tx.send(line);
+        }
+    });
+    let addr_after = |line: &str, marker: &str| -> Option<SocketAddr> {
+        let rest = &line[line.find(marker)? + marker.len()..];
+        rest.split_whitespace().next()?.parse().ok()
+    };
+    let (mut grpc, mut metrics) = (None, None);
+    while grpc.is_none() || metrics.is_none() {
+        let line = rx
+            .recv_timeout(Duration::from_secs(120))
+            .expect("serve logged both addresses");
+        if let Some(a) = addr_after(&line, "metrics listening on ") {
+            metrics = Some(a);
+        } else if let Some(a) = addr_after(&line, "listening on ") {
+            grpc = Some(a);
+        }
+    }
+    let (grpc, metrics) = (grpc.unwrap(), metrics.unwrap());
+    wait_serving(grpc).await;
+    let mut c = PolicyServiceClient::new(channel(grpc).await);
+    traffic(&mut c).await;
+    let info = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    // AUTO with the demo calibration and the demo critic.
+    c.act(act_req(
+        observation(&info),
+        pb::ClutchMode::Auto,
+        pb::Clutch {
+            num_candidates: 4,
+            ..Default::default()
+        },
+    ))
+    .await
+    .expect("Act AUTO");
+    let (status, _, text) = scrape(metrics).await;
+    assert!(status.contains("200"), "{status}");
+    assert_every_spec_name(&text);
+    assert!(!text.contains("secret-marker"));
+    match std::env::var_os("VLA_ATTC_SCRAPE_OUT") {
+        Some(path) => std::fs::write(&path, &text).expect("write the scrape"),
+        None => print!("{text}"),
+    }
+    drop(child);
+}
