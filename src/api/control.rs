@@ -18,12 +18,14 @@
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
 
 use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
 
+use super::metrics::Metrics;
 use super::{convert, pb, validate};
-use crate::engine::service::{Caller, Engine};
+use crate::engine::service::{ActOutput, Caller, ClutchMode, Engine};
 
 /// Kept contexts a session holds at most; older ones are released as new ones come.
 pub const KEPT_PER_SESSION: usize = 2;
@@ -89,6 +91,7 @@ pub async fn run(
         mailbox: Mutex::new(Mailbox::default()),
         arrived: Notify::new(),
     });
+    let _session = hooks.metrics.session_opened();
     let _reader = AbortOnDrop(tokio::spawn(read(inbound, Arc::clone(&shared), hooks.clone())));
     let mut kept: VecDeque<String> = VecDeque::new();
     loop {
@@ -180,12 +183,39 @@ async fn read(mut inbound: Streaming<pb::ActRequest>, shared: Arc<Shared>, hooks
     shared.arrived.notify_one();
 }
 
-/// What a session reports as it goes (metrics).
-#[derive(Clone, Default)]
-pub struct Hooks {}
+/// What a session reports as it goes: its metrics, and the open-sessions gauge held for
+/// the session's lifetime.
+#[derive(Clone)]
+pub struct Hooks {
+    metrics: Arc<Metrics>,
+    last_response: Arc<Mutex<Option<Instant>>>,
+}
 
 impl Hooks {
-    fn acted(&self, _mode: crate::engine::service::ClutchMode, _out: &crate::engine::service::ActOutput) {}
-    fn responded(&self) {}
-    fn superseded(&self) {}
+    pub fn new(metrics: Arc<Metrics>) -> Self {
+        Hooks {
+            metrics,
+            last_response: Arc::new(Mutex::new(None)),
+        }
+    }
+
+    fn acted(&self, mode: ClutchMode, out: &ActOutput) {
+        self.metrics.record_act(mode, out);
+    }
+
+    /// Records the time since the previous response of this session.
+    fn responded(&self) {
+        let now = Instant::now();
+        let mut last = self
+            .last_response
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        if let Some(prev) = last.replace(now) {
+            self.metrics.control_interval(now - prev);
+        }
+    }
+
+    fn superseded(&self) {
+        self.metrics.superseded(1);
+    }
 }

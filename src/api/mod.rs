@@ -9,6 +9,7 @@ pub mod auth;
 pub mod caller;
 pub mod control;
 pub mod convert;
+pub mod metrics;
 pub mod server;
 pub mod service;
 pub mod status;

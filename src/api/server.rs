@@ -11,6 +11,9 @@
 //! - A model that fails to load or warm up stops the server with that error.
 //! - With `tls`, only TLS connections are served; with `auth`, every RPC except health
 //!   needs a bearer token ([`super::auth`]).
+//! - With `metrics_listen`, `GET /metrics` is served there (see [`super::metrics`]) from
+//!   start until the gRPC server has stopped; every PolicyService RPC is recorded by the
+//!   one [`RequestMetricsLayer`].
 
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -27,6 +30,7 @@ use tonic_health::ServingStatus;
 
 use super::auth::{AuthLayer, AuthTokens, TlsError, TlsFiles};
 use super::caller;
+use super::metrics::{self, Metrics, RequestMetricsLayer};
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
 use super::service::PolicyApi;
@@ -49,6 +53,9 @@ pub struct ServerConfig {
     pub tls: Option<TlsFiles>,
     /// Accepted bearer tokens; `None` turns auth off. Health never needs a token.
     pub auth: Option<Arc<AuthTokens>>,
+    /// Where to serve Prometheus `GET /metrics` (port 0 picks a free port); `None`: no
+    /// metrics listener.
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 impl Default for ServerConfig {
@@ -59,6 +66,7 @@ impl Default for ServerConfig {
             shutdown_grace: Duration::from_secs(10),
             tls: None,
             auth: None,
+            metrics_listen: None,
         }
     }
 }
@@ -68,6 +76,8 @@ impl Default for ServerConfig {
 pub enum ServeError {
     #[error("cannot read the listener's address: {0}")]
     Listener(#[source] std::io::Error),
+    #[error("cannot listen for metrics on {0}: {1}")]
+    MetricsListener(SocketAddr, #[source] std::io::Error),
     #[error("cannot build the reflection service: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("the model failed to start: {0}")]
@@ -94,6 +104,7 @@ impl Shutdown {
 /// A running server.
 pub struct ServerHandle {
     local_addr: SocketAddr,
+    metrics_addr: Option<SocketAddr>,
     shutdown: Shutdown,
     engine: Arc<OnceLock<Engine>>,
     task: JoinHandle<Result<(), ServeError>>,
@@ -103,6 +114,11 @@ impl ServerHandle {
     /// The address the server accepts connections on.
     pub fn local_addr(&self) -> SocketAddr {
         self.local_addr
+    }
+
+    /// The address `GET /metrics` is served on, if any.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_addr
     }
 
     /// The engine, once the model is loaded and warmed up.
@@ -129,7 +145,7 @@ impl ServerHandle {
 
 /// Starts serving on `listener` at once (health NOT_SERVING), loads the policy with `load`
 /// on the model thread, warms it up, then turns health SERVING. Logs
-/// `listening on ADDR` with the bound address.
+/// `listening on ADDR` with the bound address (and `metrics listening on ADDR`).
 pub async fn start<F>(
     listener: TcpListener,
     config: ServerConfig,
@@ -154,11 +170,20 @@ where
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let shutdown = Shutdown(Arc::new(shutdown_tx));
     let slot = Arc::new(OnceLock::new());
+    let metrics = Metrics::new("");
+    let (metrics_addr, metrics_task) = match config.metrics_listen {
+        Some(addr) => {
+            let (addr, task) = serve_metrics(addr, &metrics, &slot).await?;
+            (Some(addr), Some(task))
+        }
+        None => (None, None),
+    };
     let api = PolicyApi::new(
         Arc::clone(&slot),
         shutdown_rx.clone(),
         config.max_message_bytes,
-    );
+    )
+    .with_metrics(Arc::clone(&metrics));
     let policy_service = PolicyServiceServer::new(api)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
@@ -177,6 +202,8 @@ where
     let router = builder
         // Outermost: when the request arrived, for its deadline (see `caller`).
         .layer(tower::util::MapRequestLayer::new(caller::stamp))
+        // Requests refused by auth are counted too.
+        .layer(RequestMetricsLayer::new(metrics))
         .layer(AuthLayer::optional(config.auth.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
@@ -192,7 +219,7 @@ where
     tracing::info!("listening on {local_addr}");
     super::auth::log_security(config.tls.as_ref(), config.auth.as_deref());
 
-    let task = tokio::spawn(run(
+    let run = run(
         serve,
         load_engine(
             config.engine,
@@ -204,9 +231,17 @@ where
         shutdown.clone(),
         shutdown_rx,
         config.shutdown_grace,
-    ));
+    );
+    let task = tokio::spawn(async move {
+        let result = run.await;
+        if let Some(task) = metrics_task {
+            task.stop().await;
+        }
+        result
+    });
     Ok(ServerHandle {
         local_addr,
+        metrics_addr,
         shutdown,
         engine: slot,
         task,
@@ -214,6 +249,47 @@ where
 }
 
 type ServeTask = JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// The metrics listener's task and the sender whose drop stops it.
+struct MetricsTask {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: JoinHandle<std::io::Result<()>>,
+}
+
+impl MetricsTask {
+    /// Stops accepting scrapes; open scrape connections get a second to finish.
+    async fn stop(self) {
+        let MetricsTask { stop, mut task } = self;
+        drop(stop);
+        match tokio::time::timeout(Duration::from_secs(1), &mut task).await {
+            Ok(Ok(Err(e))) => tracing::warn!("the metrics listener failed: {e}"),
+            Ok(_) => {}
+            Err(_) => task.abort(),
+        }
+    }
+}
+
+async fn serve_metrics(
+    addr: SocketAddr,
+    metrics: &Arc<Metrics>,
+    slot: &Arc<OnceLock<Engine>>,
+) -> Result<(SocketAddr, MetricsTask), ServeError> {
+    let listener = TcpListener::bind(addr)
+        .await
+        .map_err(|e| ServeError::MetricsListener(addr, e))?;
+    let bound = listener.local_addr().map_err(ServeError::Listener)?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(metrics::serve_http(
+        listener,
+        Arc::clone(metrics),
+        Arc::clone(slot),
+        async move {
+            let _ = stopped.await;
+        },
+    ));
+    tracing::info!("metrics listening on {bound}");
+    Ok((bound, MetricsTask { stop, task }))
+}
 
 async fn run(
     mut serve: ServeTask,

@@ -14,6 +14,7 @@ use tokio_stream::Stream;
 use tracing::Instrument;
 use tonic::{Request, Response, Status, Streaming};
 
+use super::metrics::Metrics;
 use super::pb::policy_service_server::PolicyService;
 use super::{caller, control, convert, pb, validate};
 use crate::engine::error::EngineError;
@@ -24,6 +25,7 @@ pub struct PolicyApi {
     engine: Arc<OnceLock<Engine>>,
     shutting_down: watch::Receiver<bool>,
     max_message_bytes: usize,
+    metrics: Arc<Metrics>,
 }
 
 impl PolicyApi {
@@ -38,7 +40,14 @@ impl PolicyApi {
             engine,
             shutting_down,
             max_message_bytes,
+            metrics: Metrics::new(""),
         }
+    }
+
+    /// Records Act steps and stage timings in `metrics` (instead of a private registry).
+    pub fn with_metrics(mut self, metrics: Arc<Metrics>) -> Self {
+        self.metrics = metrics;
+        self
     }
 
     fn engine(&self) -> Result<&Engine, Status> {
@@ -77,6 +86,7 @@ impl PolicyService for PolicyApi {
         let caller = caller::of(&request)?;
         let valid = validate::prefill(request.into_inner(), engine.info())?;
         let out = engine.prefill(valid.observation, &caller).await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -91,6 +101,7 @@ impl PolicyService for PolicyApi {
         let out = engine
             .sample(&v.context_id, v.num_samples, v.num_steps, v.noise, &caller)
             .await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -105,6 +116,7 @@ impl PolicyService for PolicyApi {
         let out = engine
             .compare(&v.context_id, v.pairs, v.symmetric, &caller)
             .await?;
+        self.metrics.record_timing(&out.timing);
         Ok(Response::new(out.into()))
     }
 
@@ -116,7 +128,9 @@ impl PolicyService for PolicyApi {
         let engine = self.engine()?;
         let caller = caller::of(&request)?;
         let v = validate::act(request.into_inner(), engine.info())?;
+        let mode = v.options.mode;
         let out = engine.act(v.observation, v.options, &caller).await?;
+        self.metrics.record_act(mode, &out);
         Ok(Response::new(convert::act_response(out, v.sequence, 0)))
     }
 
@@ -142,7 +156,7 @@ impl PolicyService for PolicyApi {
                 request.into_inner(),
                 tx,
                 self.shutting_down.clone(),
-                control::Hooks::default(),
+                control::Hooks::new(Arc::clone(&self.metrics)),
             )
             .instrument(span),
         );
