@@ -149,6 +149,14 @@ pub struct ServeArgs {
         help_heading = "Security"
     )]
     pub auth_token_file: Option<PathBuf>,
+    /// Seconds in-flight requests and open streams get to finish after SIGTERM / Ctrl-C.
+    #[arg(long, value_name = "SECONDS", default_value_t = 10.0, env = "VLA_ATTC_SHUTDOWN_GRACE")]
+    pub shutdown_grace: f64,
+    /// A TOML file with `serve` settings: keys are the flag names (`queue-capacity = 8`,
+    /// `listen = "0.0.0.0:50051"`). Precedence: command line, then `VLA_ATTC_*`, then this
+    /// file, then the defaults.
+    #[arg(long, value_name = "FILE", env = "VLA_ATTC_CONFIG")]
+    pub config: Option<PathBuf>,
 }
 
 /// Policy family for `make-tiny`.
@@ -212,6 +220,87 @@ impl From<PresetArg> for Preset {
     }
 }
 
+impl Cli {
+    /// Parses the process's arguments, with `serve --config FILE` merged in (see
+    /// [`Cli::try_parse_with_config`]); exits with clap's message on an error.
+    pub fn parse_args() -> Cli {
+        match Cli::try_parse_with_config(std::env::args_os().collect()) {
+            Ok(cli) => cli,
+            Err(e) => {
+                if let Some(clap) = e.downcast_ref::<clap::Error>() {
+                    clap.exit();
+                }
+                eprintln!("error: {e:#}");
+                std::process::exit(2);
+            }
+        }
+    }
+
+    /// Parses `args`; for `serve --config FILE`, every key of the TOML file that is not
+    /// already set on the command line or through its `VLA_ATTC_*` variable is added as
+    /// that flag. Unknown keys and values of the wrong type are errors naming the key.
+    pub fn try_parse_with_config(args: Vec<std::ffi::OsString>) -> anyhow::Result<Cli> {
+        use clap::parser::ValueSource;
+        use clap::{CommandFactory, FromArgMatches};
+
+        let matches = Cli::command().try_get_matches_from(args.clone())?;
+        let Some(("serve", serve)) = matches.subcommand() else {
+            return Ok(Cli::from_arg_matches(&matches)?);
+        };
+        let Some(file) = serve.get_one::<PathBuf>("config") else {
+            return Ok(Cli::from_arg_matches(&matches)?);
+        };
+        let text = std::fs::read_to_string(file)
+            .with_context(|| format!("cannot read --config {}", file.display()))?;
+        let table: toml::Table = toml::from_str(&text)
+            .with_context(|| format!("--config {}: not valid TOML", file.display()))?;
+        let command = Cli::command();
+        let serve_cmd = command
+            .find_subcommand("serve")
+            .context("no serve subcommand")?;
+        let mut extra: Vec<std::ffi::OsString> = Vec::new();
+        for (key, value) in &table {
+            let id = key.replace('-', "_");
+            let known = serve_cmd
+                .get_arguments()
+                .any(|a| a.get_id().as_str() == id && a.get_long().is_some());
+            if !known || id == "config" {
+                anyhow::bail!(
+                    "--config {}: unknown key `{key}` (keys are serve's flag names)",
+                    file.display()
+                );
+            }
+            if matches!(
+                serve.value_source(&id),
+                Some(ValueSource::CommandLine | ValueSource::EnvVariable)
+            ) {
+                continue;
+            }
+            let flag = format!("--{}", id.replace('_', "-"));
+            let text = match value {
+                toml::Value::String(v) => v.clone(),
+                toml::Value::Integer(v) => v.to_string(),
+                toml::Value::Float(v) => v.to_string(),
+                toml::Value::Boolean(true) => {
+                    extra.push(flag.into());
+                    continue;
+                }
+                toml::Value::Boolean(false) => continue,
+                _ => anyhow::bail!(
+                    "--config {}: key `{key}` must be a string, number or boolean",
+                    file.display()
+                ),
+            };
+            extra.push(format!("{flag}={text}").into());
+        }
+        // `serve` is the last subcommand, so its flags can follow the given ones.
+        let mut all = args;
+        all.extend(extra);
+        Cli::try_parse_from(all)
+            .with_context(|| format!("in --config {}", file.display()))
+    }
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     init_logging(cli.log_format);
@@ -265,6 +354,8 @@ fn init_logging(format: LogFormat) {
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    // Paths and numbers only: token values live in the token file and are never read here.
+    tracing::info!("effective configuration: {args:?}");
     let ServeArgs {
         model,
         tokenizer,
@@ -282,7 +373,12 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tls_key,
         tls_client_ca,
         auth_token_file,
+        shutdown_grace,
+        config: _,
     } = args;
+    if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
+        anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
+    }
     if !(0.0..=100.0).contains(&default_percentile) {
         anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
     }
@@ -326,6 +422,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
+        shutdown_grace: Duration::from_secs_f64(shutdown_grace),
         tls: security_tls(tls_cert, tls_key, tls_client_ca)?,
         auth: match auth_token_file {
             Some(path) => Some(Arc::new(
@@ -461,6 +558,47 @@ mod tests {
         assert_eq!(s.default_percentile, 80.0);
         assert!(s.default_threshold.is_none());
         assert!(s.critic.is_none());
+    }
+
+    #[test]
+    fn a_config_file_fills_what_flags_and_env_leave_unset() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("serve.toml");
+        std::fs::write(
+            &file,
+            "queue-capacity = 8\nlisten = \"127.0.0.1:7000\"\ncontext_ttl_ms = 1234\n\
+             default-percentile = 90.5\n",
+        )
+        .unwrap();
+        let args = |extra: &[&str]| {
+            let mut v: Vec<std::ffi::OsString> = ["vla-attc", "serve", "--config"]
+                .iter()
+                .map(Into::into)
+                .collect();
+            v.push(file.clone().into());
+            v.extend(extra.iter().map(Into::into));
+            v
+        };
+        let Command::Serve(s) = Cli::try_parse_with_config(args(&["--listen", "0.0.0.0:1"]))
+            .unwrap()
+            .command
+        else {
+            panic!()
+        };
+        assert_eq!(s.queue_capacity, 8);
+        assert_eq!(s.context_ttl_ms, 1234);
+        assert_eq!(s.default_percentile, 90.5);
+        assert_eq!(s.listen, "0.0.0.0:1", "the command line wins over the file");
+
+        std::fs::write(&file, "queue-capacity = 8\nno-such-flag = 1\n").unwrap();
+        let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
+        assert!(format!("{e:#}").contains("unknown key `no-such-flag`"), "{e:#}");
+        std::fs::write(&file, "queue-capacity = 0\n").unwrap();
+        let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
+        assert!(format!("{e:#}").contains("queue-capacity"), "{e:#}");
+        std::fs::write(&file, "queue-capacity = [1]\n").unwrap();
+        let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
+        assert!(format!("{e:#}").contains("`queue-capacity` must be"), "{e:#}");
     }
 
     #[test]

@@ -33,7 +33,7 @@ use super::caller;
 use super::metrics::{self, Metrics, RequestMetricsLayer};
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
-use super::service::PolicyApi;
+use super::service::{InFlight, PolicyApi};
 use crate::engine::error::EngineError;
 use crate::engine::service::{Engine, EngineConfig};
 use crate::model::{ModelError, Policy};
@@ -178,12 +178,14 @@ where
         }
         None => (None, None),
     };
+    let in_flight = InFlight::default();
     let api = PolicyApi::new(
         Arc::clone(&slot),
         shutdown_rx.clone(),
         config.max_message_bytes,
     )
-    .with_metrics(Arc::clone(&metrics));
+    .with_metrics(Arc::clone(&metrics))
+    .with_in_flight(in_flight.clone());
     let policy_service = PolicyServiceServer::new(api)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
@@ -211,10 +213,21 @@ where
         .add_service(policy_service);
     let serve_reporter = reporter.clone();
     let mut serve_rx = shutdown_rx.clone();
+    let grace = config.shutdown_grace;
     let serve = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async move {
         let _ = serve_rx.wait_for(|down| *down).await;
         set_health(&serve_reporter, ServingStatus::NotServing).await;
-        tracing::info!("shutting down: refusing new work, draining in-flight requests");
+        tracing::info!(
+            in_flight = in_flight.count(),
+            "shutting down: refusing new work (UNAVAILABLE), draining in-flight requests and \
+             streams"
+        );
+        // Connections stay open while the work drains, so new calls get UNAVAILABLE from
+        // the service (not a closed connection); then tonic closes them gracefully.
+        let start = Instant::now();
+        while in_flight.count() > 0 && start.elapsed() < grace {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
     }));
     tracing::info!("listening on {local_addr}");
     super::auth::log_security(config.tls.as_ref(), config.auth.as_deref());
@@ -316,7 +329,9 @@ async fn run(
 }
 
 async fn drain(mut serve: ServeTask, grace: Duration) -> Result<(), ServeError> {
-    match tokio::time::timeout(grace, &mut serve).await {
+    // The work drains within `grace` (in the shutdown future above); closing the idle
+    // connections after it takes a moment more.
+    match tokio::time::timeout(grace + Duration::from_secs(2), &mut serve).await {
         Ok(r) => Ok(r??),
         Err(_) => {
             tracing::warn!(

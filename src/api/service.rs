@@ -6,6 +6,7 @@
 //! shutdown has begun, every RPC answers UNAVAILABLE.
 
 use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use tokio::sync::{mpsc, watch};
@@ -20,12 +21,40 @@ use super::{caller, control, convert, pb, validate};
 use crate::engine::error::EngineError;
 use crate::engine::service::Engine;
 
+/// Counts the RPCs being handled and the open Control sessions, so shutdown can wait
+/// for them before it closes connections. Cheap to clone.
+#[derive(Debug, Clone, Default)]
+pub struct InFlight(Arc<AtomicUsize>);
+
+impl InFlight {
+    /// Counts one until the guard drops.
+    pub fn enter(&self) -> Busy {
+        self.0.fetch_add(1, Ordering::SeqCst);
+        Busy(Arc::clone(&self.0))
+    }
+
+    /// How many are in flight now.
+    pub fn count(&self) -> usize {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+/// One unit of [`InFlight`] work.
+pub struct Busy(Arc<AtomicUsize>);
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
 /// The service implementation.
 pub struct PolicyApi {
     engine: Arc<OnceLock<Engine>>,
     shutting_down: watch::Receiver<bool>,
     max_message_bytes: usize,
     metrics: Arc<Metrics>,
+    in_flight: InFlight,
 }
 
 impl PolicyApi {
@@ -41,7 +70,14 @@ impl PolicyApi {
             shutting_down,
             max_message_bytes,
             metrics: Metrics::new(""),
+            in_flight: InFlight::default(),
         }
+    }
+
+    /// Counts handled RPCs and open sessions in `in_flight` (for the shutdown drain).
+    pub fn with_in_flight(mut self, in_flight: InFlight) -> Self {
+        self.in_flight = in_flight;
+        self
     }
 
     /// Records Act steps and stage timings in `metrics` (instead of a private registry).
@@ -50,14 +86,20 @@ impl PolicyApi {
         self
     }
 
-    fn engine(&self) -> Result<&Engine, Status> {
+    /// The engine, and the in-flight guard the call holds while it runs.
+    fn engine(&self) -> Result<(&Engine, Busy), Status> {
         if *self.shutting_down.borrow() {
-            return Err(EngineError::Unavailable("the server is shutting down".into()).into());
+            return Err(EngineError::Unavailable(
+                "the server is shutting down; retry on another replica".into(),
+            )
+            .into());
         }
-        self.engine.get().ok_or_else(|| {
-            EngineError::Unavailable("the model is still loading; watch the health service".into())
-                .into()
-        })
+        let engine = self.engine.get().ok_or_else(|| {
+            Status::from(EngineError::Unavailable(
+                "the model is still loading; watch the health service".into(),
+            ))
+        })?;
+        Ok((engine, self.in_flight.enter()))
     }
 }
 
@@ -70,7 +112,7 @@ impl PolicyService for PolicyApi {
         request: Request<pb::GetInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
         let pb::GetInfoRequest {} = request.into_inner();
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         Ok(Response::new(convert::model_info(
             engine.info(),
             self.max_message_bytes,
@@ -82,7 +124,7 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<pb::PrefillRequest>,
     ) -> Result<Response<pb::PrefillResponse>, Status> {
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
         let valid = validate::prefill(request.into_inner(), engine.info())?;
         let out = engine.prefill(valid.observation, &caller).await?;
@@ -95,7 +137,7 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<pb::SampleRequest>,
     ) -> Result<Response<pb::SampleResponse>, Status> {
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
         let v = validate::sample(request.into_inner(), engine.info())?;
         let out = engine
@@ -110,7 +152,7 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<pb::CompareRequest>,
     ) -> Result<Response<pb::CompareResponse>, Status> {
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
         let v = validate::compare(request.into_inner(), engine.info())?;
         let out = engine
@@ -125,7 +167,7 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<pb::ActRequest>,
     ) -> Result<Response<pb::ActResponse>, Status> {
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
         let v = validate::act(request.into_inner(), engine.info())?;
         let mode = v.options.mode;
@@ -141,23 +183,30 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<Streaming<pb::ActRequest>>,
     ) -> Result<Response<Self::ControlStream>, Status> {
-        let engine = self.engine()?.clone();
+        let (engine, busy) = self.engine()?;
+        let engine = engine.clone();
         let caller = caller::of(&request)?;
         let caller = crate::engine::service::Caller {
             deadline: None,
             ..caller
         };
         let (tx, rx) = mpsc::channel(2);
+        let shutting_down = self.shutting_down.clone();
+        let hooks = control::Hooks::new(Arc::clone(&self.metrics));
         let span = tracing::info_span!("Control");
         tokio::spawn(
-            control::run(
-                engine,
-                caller,
-                request.into_inner(),
-                tx,
-                self.shutting_down.clone(),
-                control::Hooks::new(Arc::clone(&self.metrics)),
-            )
+            async move {
+                let _busy = busy;
+                control::run(
+                    engine,
+                    caller,
+                    request.into_inner(),
+                    tx,
+                    shutting_down,
+                    hooks,
+                )
+                .await;
+            }
             .instrument(span),
         );
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -168,7 +217,7 @@ impl PolicyService for PolicyApi {
         &self,
         request: Request<pb::ReleaseRequest>,
     ) -> Result<Response<pb::ReleaseResponse>, Status> {
-        let engine = self.engine()?;
+        let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
         let v = validate::release(request.into_inner())?;
         engine.release(&v.context_id, &caller).await?;
