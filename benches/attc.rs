@@ -12,8 +12,7 @@ use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::dtw::{dtw, DtwScratch};
 use vla_attc::engine::noise::seeded_noise;
 use vla_attc::engine::service::{
-    Caller,
-    ActOptions, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+    ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::engine::tournament::run_tournament;
 use vla_attc::model::critic::Critic;
@@ -129,12 +128,21 @@ fn model_benches(c: &mut Criterion) {
     let stream = 20;
     let mut us = Vec::with_capacity(stream);
     for i in 0..stream {
-        let p = rt.block_on(engine.prefill(observation(i), &Caller::default())).unwrap();
+        let p = rt
+            .block_on(engine.prefill(observation(i), &Caller::default()))
+            .unwrap();
         let s = rt
-            .block_on(engine.sample(&p.context_id, 2, 0, NoiseSpec::Seed(i as u64), &Caller::default()))
+            .block_on(engine.sample(
+                &p.context_id,
+                2,
+                0,
+                NoiseSpec::Seed(i as u64),
+                &Caller::default(),
+            ))
             .unwrap();
         us.push(s.uncertainty);
-        rt.block_on(engine.release(&p.context_id, &Caller::default())).unwrap();
+        rt.block_on(engine.release(&p.context_id, &Caller::default()))
+            .unwrap();
     }
     let calibration = Calibration::from_samples(&us, 10, "bench").unwrap();
     drop(engine);
@@ -176,7 +184,9 @@ fn model_benches(c: &mut Criterion) {
             opts.percentile = Some(80.0);
             opts.num_candidates = 16;
             opts.selector = Selector::Critic;
-            let out = rt.block_on(engine.act(observation(i), opts, &Caller::default())).unwrap();
+            let out = rt
+                .block_on(engine.act(observation(i), opts, &Caller::default()))
+                .unwrap();
             pre += out.timing.prefill_us;
             smp += out.timing.sample_us;
             crit += out.timing.critic_us;

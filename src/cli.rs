@@ -150,7 +150,12 @@ pub struct ServeArgs {
     )]
     pub auth_token_file: Option<PathBuf>,
     /// Seconds in-flight requests and open streams get to finish after SIGTERM / Ctrl-C.
-    #[arg(long, value_name = "SECONDS", default_value_t = 10.0, env = "VLA_ATTC_SHUTDOWN_GRACE")]
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 10.0,
+        env = "VLA_ATTC_SHUTDOWN_GRACE"
+    )]
     pub shutdown_grace: f64,
     /// A TOML file with `serve` settings: keys are the flag names (`queue-capacity = 8`,
     /// `listen = "0.0.0.0:50051"`). Precedence: command line, then `VLA_ATTC_*`, then this
@@ -296,8 +301,7 @@ impl Cli {
         // `serve` is the last subcommand, so its flags can follow the given ones.
         let mut all = args;
         all.extend(extra);
-        Cli::try_parse_from(all)
-            .with_context(|| format!("in --config {}", file.display()))
+        Cli::try_parse_from(all).with_context(|| format!("in --config {}", file.display()))
     }
 }
 
@@ -592,13 +596,19 @@ mod tests {
 
         std::fs::write(&file, "queue-capacity = 8\nno-such-flag = 1\n").unwrap();
         let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
-        assert!(format!("{e:#}").contains("unknown key `no-such-flag`"), "{e:#}");
+        assert!(
+            format!("{e:#}").contains("unknown key `no-such-flag`"),
+            "{e:#}"
+        );
         std::fs::write(&file, "queue-capacity = 0\n").unwrap();
         let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
         assert!(format!("{e:#}").contains("queue-capacity"), "{e:#}");
         std::fs::write(&file, "queue-capacity = [1]\n").unwrap();
         let e = Cli::try_parse_with_config(args(&[])).unwrap_err();
-        assert!(format!("{e:#}").contains("`queue-capacity` must be"), "{e:#}");
+        assert!(
+            format!("{e:#}").contains("`queue-capacity` must be"),
+            "{e:#}"
+        );
     }
 
     #[test]

@@ -536,7 +536,9 @@ async fn another_identity_gets_not_found_for_a_context() {
     let err = c.release(release(TOKEN_B)).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::NotFound, "{err:?}");
     c.sample(sample(TOKEN_A)).await.expect("the owner samples");
-    c.release(release(TOKEN_A)).await.expect("the owner releases");
+    c.release(release(TOKEN_A))
+        .await
+        .expect("the owner releases");
     let err = c.sample(sample(TOKEN_A)).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::NotFound, "{err:?}");
 }

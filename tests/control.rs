@@ -190,10 +190,7 @@ async fn eight_concurrent_streams_answer_in_order() {
                 assert!(resp.error.is_none(), "robot {r}: {:?}", resp.error);
                 assert_eq!(resp.superseded, 0, "closed loop: nothing superseded");
                 let chunk = resp.chunk.expect("chunk");
-                assert_eq!(
-                    chunk.values.len() as u32,
-                    chunk.horizon * chunk.action_dim
-                );
+                assert_eq!(chunk.values.len() as u32, chunk.horizon * chunk.action_dim);
                 chunks.push(chunk.values);
             }
             drop(tx);
@@ -236,10 +233,7 @@ async fn a_burst_is_superseded_not_queued() {
         superseded = resp.superseded;
         seqs.push(resp.sequence);
     }
-    assert!(
-        seqs.windows(2).all(|w| w[0] < w[1]),
-        "in order: {seqs:?}"
-    );
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "in order: {seqs:?}");
     assert_eq!(*seqs.last().unwrap(), burst, "the newest is always served");
     assert_eq!(
         seqs.len() as u64 + superseded,
@@ -303,7 +297,9 @@ async fn a_client_that_goes_away_frees_its_contexts() {
         c.sample(sample(&ids[0])).await.unwrap_err().code(),
         Code::NotFound
     );
-    c.sample(sample(&ids[2])).await.expect("newest kept context");
+    c.sample(sample(&ids[2]))
+        .await
+        .expect("newest kept context");
 
     // The robot disconnects while its step waits behind another robot's long one: the
     // step is skipped, never computed, and the contexts are freed at once.
@@ -311,13 +307,19 @@ async fn a_client_that_goes_away_frees_its_contexts() {
     let mut busy = client(s.addr).await;
     let li = i.clone();
     let long = tokio::spawn(async move { busy.act(long_step(&li, 1)).await });
-    until("the long job started", || engine.stats().worker.executed > before.executed || engine.stats().queue_depth == 0).await;
+    until("the long job started", || {
+        engine.stats().worker.executed > before.executed || engine.stats().queue_depth == 0
+    })
+    .await;
     tokio::time::sleep(Duration::from_millis(30)).await;
     tx.send(step(&i, 9)).await.expect("send");
     until("the step queued", || engine.stats().queue_depth == 1).await;
     drop((tx, rx));
     until("contexts freed", || engine.stats().contexts == 0).await;
-    assert!(!long.is_finished(), "the long job was too short for this test");
+    assert!(
+        !long.is_finished(),
+        "the long job was too short for this test"
+    );
     long.await.expect("join").expect("long Act");
     until("the abandoned step skipped", || {
         engine.stats().worker.skipped == before.skipped + 1
@@ -344,7 +346,11 @@ async fn shutdown_finishes_the_step_in_flight_then_ends_the_stream() {
     // New work is refused while the stream drains.
     let refused = c.act(step(&i, 8)).await.unwrap_err();
     assert_eq!(refused.code(), Code::Unavailable, "{refused:?}");
-    let resp = rx.message().await.expect("in-flight step").expect("response");
+    let resp = rx
+        .message()
+        .await
+        .expect("in-flight step")
+        .expect("response");
     assert_eq!(resp.sequence, 7);
     assert!(resp.chunk.is_some() && resp.error.is_none());
     let end = rx.message().await.unwrap_err();
@@ -396,6 +402,10 @@ async fn a_short_deadline_is_deadline_exceeded_and_the_job_is_skipped() {
     // A generous deadline works.
     let mut req = tonic::Request::new(step(&i, 4));
     req.set_timeout(Duration::from_secs(60));
-    client(s.addr).await.act(req).await.expect("Act within its deadline");
+    client(s.addr)
+        .await
+        .act(req)
+        .await
+        .expect("Act within its deadline");
     s.handle.shutdown().await.expect("shutdown");
 }

@@ -17,8 +17,7 @@ use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::service::{
-    Caller,
-    ActOptions, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+    ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::model::critic::Critic;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
@@ -120,7 +119,9 @@ async fn a_loaded_critic_leaves_the_policy_bit_identical() {
         let auto = |e: Engine| async move {
             let mut o = opts(ClutchMode::Auto, seed, 8, Selector::Default);
             o.threshold = Some(1e30);
-            e.act(observation(&e), o, &Caller::default()).await.expect("AUTO")
+            e.act(observation(&e), o, &Caller::default())
+                .await
+                .expect("AUTO")
         };
         let (x, y) = (auto(plain.clone()).await, auto(with.clone()).await);
         assert!(!x.deliberation.triggered && !y.deliberation.triggered);
@@ -147,7 +148,10 @@ async fn act_always_with_the_critic_runs_the_tournament() {
         let before = e.stats().worker.critic_context_builds;
         let mut o = opts(ClutchMode::Always, 9, n, selector);
         o.symmetric = symmetric;
-        let out = e.act(observation(&e), o, &Caller::default()).await.expect("ALWAYS CRITIC");
+        let out = e
+            .act(observation(&e), o, &Caller::default())
+            .await
+            .expect("ALWAYS CRITIC");
         let d = out.deliberation;
         assert!(d.triggered);
         assert_eq!(d.selector, Selector::Critic);

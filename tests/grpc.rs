@@ -17,8 +17,7 @@ use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::service::{
-    Caller,
-    ActOptions, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
+    ActOptions, Caller, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
 };
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
@@ -625,7 +624,11 @@ async fn demo_calibration_serves_auto_defaults() {
     let mut opts = ActOptions::new(ClutchMode::Auto, NoiseSpec::Seed(9));
     opts.num_candidates = 3;
     let out = engine
-        .act(engine_observation(&engine), opts.clone(), &Caller::default())
+        .act(
+            engine_observation(&engine),
+            opts.clone(),
+            &Caller::default(),
+        )
         .await
         .expect("AUTO with the default percentile");
     assert_eq!(out.deliberation.threshold, tau);
@@ -828,7 +831,10 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
 
     // A: a long job that occupies the worker.
     let (e, id) = (engine.clone(), ctx.clone());
-    let long = tokio::spawn(async move { e.sample(&id, 8, 20, NoiseSpec::Seed(1), &Caller::default()).await });
+    let long = tokio::spawn(async move {
+        e.sample(&id, 8, 20, NoiseSpec::Seed(1), &Caller::default())
+            .await
+    });
     // Give the worker time to take A off the queue; A itself runs far longer.
     tokio::time::sleep(Duration::from_millis(100)).await;
     while engine.stats().queue_depth > 0 {

@@ -329,6 +329,78 @@ async fn scrape_after_traffic_lists_every_spec_name() {
     );
     assert_eq!(value(&text, "vla_attc_contexts"), Some(0.0));
 
+    // A Control session: the sessions gauge while it is open, the interval between its
+    // responses, and a superseded observation of a burst.
+    let info = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let never_before = value(&text, "vla_attc_acts_total{mode=\"never\"}").unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let mut stream = c
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect("Control")
+        .into_inner();
+    for k in 1..=3u64 {
+        let mut req = act_req(
+            observation(&info),
+            pb::ClutchMode::Never,
+            pb::Clutch::default(),
+        );
+        req.sequence = k;
+        tx.send(req).await.expect("send");
+        let r = stream.message().await.expect("stream").expect("response");
+        assert_eq!(r.sequence, k);
+    }
+    let (_, _, text) = scrape(metrics_addr).await;
+    assert_eq!(value(&text, "vla_attc_sessions"), Some(1.0), "{text}");
+    assert_eq!(
+        value(&text, "vla_attc_control_interval_seconds_count"),
+        Some(2.0)
+    );
+    assert_eq!(
+        value(&text, "vla_attc_acts_total{mode=\"never\"}"),
+        Some(never_before + 3.0)
+    );
+    // A burst: the slow first step lets the next ones pile up; all but the newest of
+    // those waiting are superseded.
+    let slow = act_req(
+        observation(&info),
+        pb::ClutchMode::Always,
+        pb::Clutch {
+            num_candidates: 8,
+            num_steps: 20,
+            selector: pb::Selector::Medoid as i32,
+            ..Default::default()
+        },
+    );
+    tx.send(slow).await.expect("send");
+    for k in 10..14u64 {
+        let mut req = act_req(
+            observation(&info),
+            pb::ClutchMode::Never,
+            pb::Clutch::default(),
+        );
+        req.sequence = k;
+        tx.send(req).await.expect("send");
+    }
+    drop(tx);
+    let mut last = None;
+    while let Some(r) = stream.message().await.expect("stream") {
+        last = Some(r);
+    }
+    let last = last.expect("responses");
+    assert_eq!(last.sequence, 13);
+    let (_, _, text) = scrape(metrics_addr).await;
+    assert_eq!(value(&text, "vla_attc_sessions"), Some(0.0), "{text}");
+    assert_eq!(
+        value(&text, "vla_attc_superseded_total"),
+        Some(last.superseded as f64)
+    );
+    assert!(last.superseded >= 1, "{last:?}");
+
     handle.shutdown().await.expect("shutdown");
     assert!(
         std::net::TcpStream::connect_timeout(&metrics_addr, Duration::from_secs(1)).is_err(),

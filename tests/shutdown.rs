@@ -87,7 +87,11 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let mut c = PolicyServiceClient::new(channel.clone());
-    let info = c.get_info(pb::GetInfoRequest {}).await.expect("GetInfo").into_inner();
+    let info = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
     let side = 32u32;
     let observation = pb::Observation {
         images: info
@@ -97,7 +101,10 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
                 camera: camera.clone(),
                 height: side,
                 width: side,
-                pixels: Some(pb::image::Pixels::Rgb8(vec![90; (side * side * 3) as usize])),
+                pixels: Some(pb::image::Pixels::Rgb8(vec![
+                    90;
+                    (side * side * 3) as usize
+                ])),
             })
             .collect(),
         state: vec![0.0; info.state_dim as usize],
@@ -168,7 +175,10 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         if let Some(status) = server.0.try_wait().expect("wait") {
             break status;
         }
-        assert!(std::time::Instant::now() < deadline, "did not exit after SIGTERM");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "did not exit after SIGTERM"
+        );
         std::thread::sleep(Duration::from_millis(50));
     };
     assert_eq!(status.code(), Some(0), "exit status {status:?}");

@@ -904,9 +904,41 @@ async fn every_rule_answers_its_code_naming_the_field_and_neighbours_are_unharme
             served
         })
     };
-    // TODO(control): a Control-stream neighbour goes here once the Control RPC lands:
-    // one open `Control` session streaming good observations while the table runs, every
-    // response in order and none an error.
+    // A Control-stream neighbour: one open session streaming good observations closed
+    // loop while the table runs; every response in order and none an error.
+    let session = {
+        let stop = Arc::clone(&stop);
+        let i = i.clone();
+        let mut n = client(addr).await;
+        tokio::spawn(async move {
+            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            let mut responses = n
+                .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .expect("Control")
+                .into_inner();
+            let mut served = 0u64;
+            let mut seq = 1000u64;
+            while !stop.load(Ordering::Relaxed) {
+                let mut req = act_req(observation(&i), never(), None);
+                req.sequence = seq;
+                tx.send(req).await.expect("send");
+                let r = responses
+                    .message()
+                    .await
+                    .unwrap_or_else(|e| panic!("Control step {seq}: stream error {e:?}"))
+                    .expect("the stream ended early");
+                assert_eq!(r.sequence, seq, "Control step {seq}: order");
+                assert!(r.error.is_none(), "Control step {seq}: {:?}", r.error);
+                assert!(r.chunk.is_some(), "Control step {seq}: chunk");
+                served += 1;
+                seq += 1;
+            }
+            drop(tx);
+            assert!(responses.message().await.expect("clean end").is_none());
+            served
+        })
+    };
 
     let cases = cases(&i, &ctx, &released);
     assert!(cases.len() >= 30, "only {} cases", cases.len());
@@ -983,6 +1015,8 @@ async fn every_rule_answers_its_code_naming_the_field_and_neighbours_are_unharme
     stop.store(true, Ordering::Relaxed);
     let served = neighbour.await.expect("the neighbour panicked");
     assert!(served > 0, "the neighbour never got an Act served");
+    let steps = session.await.expect("the Control neighbour panicked");
+    assert!(steps > 0, "the Control neighbour was never served");
 
     handle.shutdown().await.expect("shutdown");
 }

@@ -77,7 +77,10 @@ mod tests {
         assert_eq!(parse_timeout("2M"), Some(Duration::from_secs(120)));
         assert_eq!(parse_timeout("1H"), Some(Duration::from_secs(3600)));
         assert_eq!(parse_timeout("250u"), Some(Duration::from_micros(250)));
-        assert_eq!(parse_timeout("99999999n"), Some(Duration::from_nanos(99_999_999)));
+        assert_eq!(
+            parse_timeout("99999999n"),
+            Some(Duration::from_nanos(99_999_999))
+        );
         for bad in ["", "m", "100", "123456789m", "1x", "-1m", "1.5S"] {
             assert_eq!(parse_timeout(bad), None, "{bad:?}");
         }

@@ -22,6 +22,7 @@ use std::time::Instant;
 
 use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
+use tracing::Instrument;
 
 use super::metrics::Metrics;
 use super::{convert, pb, validate};
@@ -92,7 +93,11 @@ pub async fn run(
         arrived: Notify::new(),
     });
     let _session = hooks.metrics.session_opened();
-    let _reader = AbortOnDrop(tokio::spawn(read(inbound, Arc::clone(&shared), hooks.clone())));
+    let _reader = AbortOnDrop(tokio::spawn(read(
+        inbound,
+        Arc::clone(&shared),
+        hooks.clone(),
+    )));
     let mut kept: VecDeque<String> = VecDeque::new();
     loop {
         let next = tokio::select! {
@@ -112,12 +117,21 @@ pub async fn run(
             break;
         };
         let sequence = req.sequence;
+        let step_span = tracing::debug_span!(
+            "step",
+            sequence,
+            mode = tracing::field::Empty,
+            deliberated = tracing::field::Empty
+        );
         let step = async {
             let v = validate::act(req, engine.info())?;
             let mode = v.options.mode;
+            step_span.record("mode", mode.as_str());
             let out = engine.act(v.observation, v.options, &caller).await?;
+            step_span.record("deliberated", out.deliberation.triggered);
             Ok::<_, Status>((mode, out))
-        };
+        }
+        .instrument(step_span.clone());
         let result = tokio::select! {
             r = step => r,
             // The client left: dropping the step abandons its worker job.

@@ -12,8 +12,8 @@ use std::sync::{Arc, OnceLock};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
-use tracing::Instrument;
 use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
 
 use super::metrics::Metrics;
 use super::pb::policy_service_server::PolicyService;
@@ -119,7 +119,7 @@ impl PolicyService for PolicyApi {
         )))
     }
 
-    #[tracing::instrument(name = "Prefill", skip_all)]
+    #[tracing::instrument(name = "Prefill", skip_all, fields(rpc = "Prefill"))]
     async fn prefill(
         &self,
         request: Request<pb::PrefillRequest>,
@@ -132,7 +132,7 @@ impl PolicyService for PolicyApi {
         Ok(Response::new(out.into()))
     }
 
-    #[tracing::instrument(name = "Sample", skip_all)]
+    #[tracing::instrument(name = "Sample", skip_all, fields(rpc = "Sample"))]
     async fn sample(
         &self,
         request: Request<pb::SampleRequest>,
@@ -147,7 +147,7 @@ impl PolicyService for PolicyApi {
         Ok(Response::new(out.into()))
     }
 
-    #[tracing::instrument(name = "Compare", skip_all)]
+    #[tracing::instrument(name = "Compare", skip_all, fields(rpc = "Compare"))]
     async fn compare(
         &self,
         request: Request<pb::CompareRequest>,
@@ -162,7 +162,11 @@ impl PolicyService for PolicyApi {
         Ok(Response::new(out.into()))
     }
 
-    #[tracing::instrument(name = "Act", skip_all)]
+    #[tracing::instrument(
+        name = "Act",
+        skip_all,
+        fields(rpc = "Act", sequence, mode, deliberated)
+    )]
     async fn act(
         &self,
         request: Request<pb::ActRequest>,
@@ -171,7 +175,11 @@ impl PolicyService for PolicyApi {
         let caller = caller::of(&request)?;
         let v = validate::act(request.into_inner(), engine.info())?;
         let mode = v.options.mode;
+        let span = tracing::Span::current();
+        span.record("sequence", v.sequence);
+        span.record("mode", mode.as_str());
         let out = engine.act(v.observation, v.options, &caller).await?;
+        span.record("deliberated", out.deliberation.triggered);
         self.metrics.record_act(mode, &out);
         Ok(Response::new(convert::act_response(out, v.sequence, 0)))
     }
@@ -193,7 +201,7 @@ impl PolicyService for PolicyApi {
         let (tx, rx) = mpsc::channel(2);
         let shutting_down = self.shutting_down.clone();
         let hooks = control::Hooks::new(Arc::clone(&self.metrics));
-        let span = tracing::info_span!("Control");
+        let span = tracing::info_span!("Control", rpc = "Control");
         tokio::spawn(
             async move {
                 let _busy = busy;
@@ -212,7 +220,7 @@ impl PolicyService for PolicyApi {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    #[tracing::instrument(name = "Release", skip_all)]
+    #[tracing::instrument(name = "Release", skip_all, fields(rpc = "Release"))]
     async fn release(
         &self,
         request: Request<pb::ReleaseRequest>,

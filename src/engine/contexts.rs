@@ -147,7 +147,11 @@ impl<T> ContextStore<T> {
     /// owner's.
     pub fn remove(&mut self, id: &str, owner: Option<&Arc<str>>, now: Instant) -> bool {
         self.expire(now);
-        if self.entries.get(id).is_none_or(|e| e.owner.as_ref() != owner) {
+        if self
+            .entries
+            .get(id)
+            .is_none_or(|e| e.owner.as_ref() != owner)
+        {
             return false;
         }
         let Some(entry) = self.entries.remove(id) else {
@@ -245,7 +249,9 @@ mod tests {
     fn unknown_and_released_ids_are_not_found() {
         let mut s = store(1000);
         let now = Instant::now();
-        assert!(s.get("00000000000000000000000000000000", None, now).is_none());
+        assert!(s
+            .get("00000000000000000000000000000000", None, now)
+            .is_none());
         let id = s.insert(Arc::new(1), 10, None, now).unwrap();
         assert!(s.remove(&id, None, now));
         assert!(!s.remove(&id, None, now));

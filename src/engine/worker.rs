@@ -552,7 +552,15 @@ fn execute(m: Model<'_>, cmd: Command, queue_us: u64, deadline: Option<Instant>)
             }
             let gone = || reply.is_closed() || passed(deadline);
             let result = guarded(stats, || {
-                act(m, &prefilled.ctx, steps, noise, plan, prefilled.stages, &gone)
+                act(
+                    m,
+                    &prefilled.ctx,
+                    steps,
+                    noise,
+                    plan,
+                    prefilled.stages,
+                    &gone,
+                )
             });
             if let Err(EngineError::DeadlineExceeded(_)) = result {
                 tracing::debug!("caller gone or deadline passed after two samples; act abandoned");
