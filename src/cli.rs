@@ -444,7 +444,6 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                     .with_context(|| format!("--metrics-listen {addr} is not an address"))?,
             ),
         },
-        ..ServerConfig::default()
     };
     let listener = TcpListener::bind(&listen)
         .await
