@@ -55,13 +55,24 @@ pub enum Command {
 pub struct ServeArgs {
     /// LeRobot checkpoint directory (config.json, model.safetensors, processor files).
     /// Without it the server makes and serves a tiny demo model with RANDOM weights.
-    #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "DIR",
+        env = "VLA_ATTC_MODEL"
+    )]
     pub model: Option<PathBuf>,
     /// A tokenizer.json to use instead of the one in the model directory.
-    #[arg(long, value_name = "FILE", env = "VLA_ATTC_TOKENIZER")]
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_TOKENIZER"
+    )]
     pub tokenizer: Option<PathBuf>,
     /// gRPC listen address; port 0 picks a free port (the bound address is logged).
     #[arg(
+        help_heading = "Network",
         long,
         value_name = "ADDR",
         default_value = "0.0.0.0:50051",
@@ -71,6 +82,7 @@ pub struct ServeArgs {
     /// Prometheus `GET /metrics` listen address; port 0 picks a free port (the bound address
     /// is logged); `off` serves no metrics.
     #[arg(
+        help_heading = "Network",
         long,
         value_name = "ADDR",
         default_value = "0.0.0.0:9090",
@@ -78,31 +90,42 @@ pub struct ServeArgs {
     )]
     pub metrics_listen: String,
     /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
-    #[arg(long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_QUEUE_CAPACITY")]
     pub queue_capacity: u32,
     /// Milliseconds a prefilled context lives after its last use.
-    #[arg(long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..),
+    #[arg(help_heading = "Limits", long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..),
           env = "VLA_ATTC_CONTEXT_TTL_MS")]
     pub context_ttl_ms: u64,
     /// Bytes all prefilled contexts may hold together; the least recently used are evicted.
-    #[arg(long, value_name = "BYTES", default_value_t = 4 << 30, env = "VLA_ATTC_CONTEXT_BUDGET_BYTES")]
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 4 << 30, env = "VLA_ATTC_CONTEXT_BUDGET_BYTES")]
     pub context_budget_bytes: u64,
     /// Largest gRPC request or response message, in bytes.
-    #[arg(long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
           env = "VLA_ATTC_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: u32,
     /// Clutch calibration file (written by `vla-attc calibrate`); needed for percentiles.
     /// Without it and without --model, a demo calibration is computed at start.
-    #[arg(long, value_name = "FILE", env = "VLA_ATTC_CALIBRATION")]
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_CALIBRATION"
+    )]
     pub calibration: Option<PathBuf>,
     /// Relative Action Critic directory (config.json + model.safetensors) made for --model;
     /// enables the CRITIC selector and Compare. Without it and without --model, a random
     /// demo critic is made at start.
-    #[arg(long, value_name = "DIR", env = "VLA_ATTC_CRITIC")]
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "DIR",
+        env = "VLA_ATTC_CRITIC"
+    )]
     pub critic: Option<PathBuf>,
     /// Percentile of the calibration that AUTO uses when a request names none (0..=100).
     #[arg(
+        help_heading = "Clutch and critic",
         long,
         value_name = "P",
         default_value_t = 80.0,
@@ -110,7 +133,12 @@ pub struct ServeArgs {
     )]
     pub default_percentile: f32,
     /// Threshold AUTO uses when neither the request nor a calibration gives one (>= 0).
-    #[arg(long, value_name = "U", env = "VLA_ATTC_DEFAULT_THRESHOLD")]
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "U",
+        env = "VLA_ATTC_DEFAULT_THRESHOLD"
+    )]
     pub default_threshold: Option<f32>,
     /// Serve TLS with this certificate chain (PEM, leaf first); needs --tls-key.
     #[arg(
@@ -151,6 +179,7 @@ pub struct ServeArgs {
     pub auth_token_file: Option<PathBuf>,
     /// Seconds in-flight requests and open streams get to finish after SIGTERM / Ctrl-C.
     #[arg(
+        help_heading = "Operation",
         long,
         value_name = "SECONDS",
         default_value_t = 10.0,
@@ -160,7 +189,12 @@ pub struct ServeArgs {
     /// A TOML file with `serve` settings: keys are the flag names (`queue-capacity = 8`,
     /// `listen = "0.0.0.0:50051"`). Precedence: command line, then `VLA_ATTC_*`, then this
     /// file, then the defaults.
-    #[arg(long, value_name = "FILE", env = "VLA_ATTC_CONFIG")]
+    #[arg(
+        help_heading = "Operation",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_CONFIG"
+    )]
     pub config: Option<PathBuf>,
 }
 
