@@ -15,16 +15,16 @@ use rcgen::{
 use tokio::net::TcpListener;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::Code;
-use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 
 use vla_attc::api::auth::{AuthTokens, TlsFiles, INVALID_TOKEN, MISSING_TOKEN};
 use vla_attc::api::pb;
 use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle, SERVICE_NAME};
+use vla_attc::api::server::{self, ServerConfig, ServerHandle};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+
+mod common;
+use common::serve::{observation, wait_serving_on as wait_serving};
 
 const TOKEN_A: &str = "alpha-token-0123456789";
 const TOKEN_B: &str = "beta-token-9876543210";
@@ -182,34 +182,6 @@ async fn connect(addr: SocketAddr, tls: Option<ClientTlsConfig>) -> Channel {
         .expect("connect")
 }
 
-/// Waits for SERVING over `channel`, without a token: health is open to probes.
-async fn wait_serving(channel: Channel) {
-    let mut health = HealthClient::new(channel);
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    loop {
-        let mut all = true;
-        for service in ["", SERVICE_NAME] {
-            let status = health
-                .check(HealthCheckRequest {
-                    service: service.into(),
-                })
-                .await
-                .expect("health check without a token")
-                .into_inner()
-                .status;
-            all &= status == ServingStatus::Serving as i32;
-        }
-        if all {
-            return;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "server never became SERVING"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
 fn with_token<T>(msg: T, token: Option<&str>) -> tonic::Request<T> {
     let mut req = tonic::Request::new(msg);
     if let Some(t) = token {
@@ -231,32 +203,6 @@ async fn get_info(
     )
     .await
     .map(tonic::Response::into_inner)
-}
-
-/// An observation with a deterministic pattern for every camera.
-fn observation(info: &pb::ModelInfo) -> pb::Observation {
-    let side = 32u32;
-    let images = info
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(k, camera)| pb::Image {
-            camera: camera.clone(),
-            height: side,
-            width: side,
-            pixels: Some(pb::image::Pixels::Rgb8(
-                (0..side * side * 3)
-                    .map(|i| ((i as usize * 7 + k * 31) % 256) as u8)
-                    .collect(),
-            )),
-        })
-        .collect();
-    pb::Observation {
-        images,
-        state: (0..info.state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
-        instruction: "pick up the red cube".into(),
-        token_ids: vec![],
-    }
 }
 
 fn act_req(obs: pb::Observation) -> pb::ActRequest {

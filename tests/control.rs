@@ -11,15 +11,14 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Code;
-use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 use vla_attc::api::pb;
 use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::{self, ServerConfig, ServerHandle};
 use vla_attc::engine::service::EngineConfig;
-use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::model::{LoadOptions, Policy};
+
+mod common;
+use common::serve::{channel, observation_with, tiny_checkpoint, wait_serving};
 
 struct Server {
     handle: ServerHandle,
@@ -28,14 +27,7 @@ struct Server {
 }
 
 async fn start(config: ServerConfig) -> Server {
-    let dir = tempfile::tempdir().expect("tempdir");
-    write_checkpoint(&MakeTinyOptions {
-        kind: PolicyKind::Pi0,
-        preset: Preset::Tiny,
-        seed: 0,
-        out: dir.path().to_path_buf(),
-    })
-    .expect("make-tiny");
+    let dir = tiny_checkpoint();
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let path = dir.path().to_path_buf();
     let handle = server::start(listener, config, move || {
@@ -52,66 +44,17 @@ async fn start(config: ServerConfig) -> Server {
     }
 }
 
-async fn channel(addr: SocketAddr) -> Channel {
-    Channel::from_shared(format!("http://{addr}"))
-        .expect("uri")
-        .connect()
-        .await
-        .expect("connect")
-}
-
-async fn wait_serving(addr: SocketAddr) {
-    let mut health = HealthClient::new(channel(addr).await);
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    loop {
-        let status = health
-            .check(HealthCheckRequest { service: "".into() })
-            .await
-            .expect("health")
-            .into_inner()
-            .status;
-        if status == ServingStatus::Serving as i32 {
-            return;
-        }
-        assert!(tokio::time::Instant::now() < deadline, "never SERVING");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
 async fn client(addr: SocketAddr) -> PolicyServiceClient<Channel> {
     PolicyServiceClient::new(channel(addr).await)
-}
-
-fn observation(state_dim: usize, cameras: &[String], k: usize) -> pb::Observation {
-    let side = 32u32;
-    pb::Observation {
-        images: cameras
-            .iter()
-            .enumerate()
-            .map(|(c, camera)| pb::Image {
-                camera: camera.clone(),
-                height: side,
-                width: side,
-                pixels: Some(pb::image::Pixels::Rgb8(
-                    (0..side * side * 3)
-                        .map(|i| ((i as usize * 7 + c * 31 + k * 13) % 256) as u8)
-                        .collect(),
-                )),
-            })
-            .collect(),
-        state: (0..state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
-        instruction: "pick up the red cube".into(),
-        token_ids: vec![],
-    }
 }
 
 /// A NEVER step with `sequence`.
 fn step(info: &pb::ModelInfo, sequence: u64) -> pb::ActRequest {
     pb::ActRequest {
-        observation: Some(observation(
-            info.state_dim as usize,
-            &info.cameras,
+        observation: Some(observation_with(
+            info,
             sequence as usize,
+            "pick up the red cube",
         )),
         clutch: Some(pb::Clutch {
             mode: pb::ClutchMode::Never as i32,

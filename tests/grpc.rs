@@ -19,8 +19,10 @@ use vla_attc::engine::error::EngineError;
 use vla_attc::engine::service::{
     ActOptions, Caller, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
 };
-use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
+use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
+
+mod common;
+use common::serve::{channel, observation, tiny_checkpoint, wait_serving};
 
 const CAMERA_PREFIX: &str = "observation.images.";
 
@@ -28,18 +30,6 @@ const CAMERA_PREFIX: &str = "observation.images.";
 struct Shared {
     addr: SocketAddr,
     dir: std::path::PathBuf,
-}
-
-fn tiny_checkpoint() -> tempfile::TempDir {
-    let dir = tempfile::tempdir().expect("tempdir");
-    write_checkpoint(&MakeTinyOptions {
-        kind: PolicyKind::Pi0,
-        preset: Preset::Tiny,
-        seed: 0,
-        out: dir.path().to_path_buf(),
-    })
-    .expect("make-tiny");
-    dir
 }
 
 fn shared() -> &'static Shared {
@@ -73,41 +63,6 @@ fn shared() -> &'static Shared {
     })
 }
 
-async fn channel(addr: SocketAddr) -> Channel {
-    Channel::from_shared(format!("http://{addr}"))
-        .expect("uri")
-        .connect()
-        .await
-        .expect("connect")
-}
-
-async fn wait_serving(addr: SocketAddr) {
-    let mut health = HealthClient::new(channel(addr).await);
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    loop {
-        let mut all = true;
-        for service in ["", SERVICE_NAME] {
-            let status = health
-                .check(HealthCheckRequest {
-                    service: service.into(),
-                })
-                .await
-                .expect("health check")
-                .into_inner()
-                .status;
-            all &= status == ServingStatus::Serving as i32;
-        }
-        if all {
-            return;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "server never became SERVING"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
 async fn client() -> PolicyServiceClient<Channel> {
     let addr = shared().addr;
     wait_serving(addr).await;
@@ -119,32 +74,6 @@ async fn info(c: &mut PolicyServiceClient<Channel>) -> pb::ModelInfo {
         .await
         .expect("GetInfo")
         .into_inner()
-}
-
-/// An observation with a deterministic pattern for every camera.
-fn observation(info: &pb::ModelInfo) -> pb::Observation {
-    let side = 32u32;
-    let images = info
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(k, camera)| pb::Image {
-            camera: camera.clone(),
-            height: side,
-            width: side,
-            pixels: Some(pb::image::Pixels::Rgb8(
-                (0..side * side * 3)
-                    .map(|i| ((i as usize * 7 + k * 31) % 256) as u8)
-                    .collect(),
-            )),
-        })
-        .collect();
-    pb::Observation {
-        images,
-        state: (0..info.state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
-        instruction: "pick up the red cube".into(),
-        token_ids: vec![],
-    }
 }
 
 fn sample_req(id: &str, n: u32, seed: Option<u64>) -> pb::SampleRequest {
@@ -568,9 +497,9 @@ async fn act_clutch_preconditions_and_limits() {
 }
 
 /// Without a critic, Compare is FAILED_PRECONDITION (checked before the context, so even a
-/// valid context gets it); Control is not built yet.
+/// valid context gets it).
 #[tokio::test]
-async fn compare_needs_a_critic_and_control_is_unimplemented() {
+async fn compare_needs_a_critic() {
     let mut c = client().await;
     let i = info(&mut c).await;
     let p = prefill(&mut c, observation(&i)).await;
@@ -594,11 +523,6 @@ async fn compare_needs_a_critic_and_control_is_unimplemented() {
         assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
         assert!(err.message().contains("--critic"), "{}", err.message());
     }
-    let err = c
-        .control(tokio_stream::iter(Vec::<pb::ActRequest>::new()))
-        .await
-        .unwrap_err();
-    assert_eq!(err.code(), Code::Unimplemented);
 }
 
 /// The demo calibration: computed at start, reported by the engine, and used by AUTO's

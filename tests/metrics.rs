@@ -12,87 +12,22 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::Code;
-use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 
 use vla_attc::api::metrics::SPEC_NAMES;
 use vla_attc::api::pb;
 use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
-use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::api::server::{self, ServerConfig};
+use vla_attc::model::{LoadOptions, Policy};
+
+mod common;
+use common::serve::{channel, tiny_checkpoint, wait_serving};
+
+fn observation(info: &pb::ModelInfo) -> pb::Observation {
+    common::serve::observation_with(info, 0, INSTRUCTION)
+}
 
 /// Sent as the instruction; must never show up in a scrape.
 const INSTRUCTION: &str = "metrics-test: pick up the secret-marker cube";
-
-fn tiny_checkpoint() -> tempfile::TempDir {
-    let dir = tempfile::tempdir().expect("tempdir");
-    write_checkpoint(&MakeTinyOptions {
-        kind: PolicyKind::Pi0,
-        preset: Preset::Tiny,
-        seed: 0,
-        out: dir.path().to_path_buf(),
-    })
-    .expect("make-tiny");
-    dir
-}
-
-async fn channel(addr: SocketAddr) -> Channel {
-    Channel::from_shared(format!("http://{addr}"))
-        .expect("uri")
-        .connect()
-        .await
-        .expect("connect")
-}
-
-async fn wait_serving(addr: SocketAddr) {
-    let mut health = HealthClient::new(channel(addr).await);
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    loop {
-        let status = health
-            .check(HealthCheckRequest {
-                service: SERVICE_NAME.into(),
-            })
-            .await
-            .expect("health check")
-            .into_inner()
-            .status;
-        if status == ServingStatus::Serving as i32 {
-            return;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "server never became SERVING"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
-fn observation(info: &pb::ModelInfo) -> pb::Observation {
-    let side = 32u32;
-    let images = info
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(k, camera)| pb::Image {
-            camera: camera.clone(),
-            height: side,
-            width: side,
-            pixels: Some(pb::image::Pixels::Rgb8(
-                (0..side * side * 3)
-                    .map(|i| ((i as usize * 7 + k * 31) % 256) as u8)
-                    .collect(),
-            )),
-        })
-        .collect();
-    pb::Observation {
-        images,
-        state: (0..info.state_dim).map(|i| 0.1 * i as f32 - 0.3).collect(),
-        instruction: INSTRUCTION.into(),
-        token_ids: vec![],
-    }
-}
 
 fn act_req(obs: pb::Observation, mode: pb::ClutchMode, clutch: pb::Clutch) -> pb::ActRequest {
     pb::ActRequest {

@@ -49,8 +49,9 @@ pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
 }
 
 /// Parses a gRPC `TimeoutValue TimeoutUnit` (e.g. `100m`, `5S`).
-fn parse_timeout(s: &str) -> Option<Duration> {
-    let (digits, unit) = s.split_at(s.len().checked_sub(1)?);
+pub(crate) fn parse_timeout(s: &str) -> Option<Duration> {
+    let split = s.len().checked_sub(1)?;
+    let (digits, unit) = (s.get(..split)?, s.get(split..)?);
     if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
         return None;
     }
@@ -81,7 +82,7 @@ mod tests {
             parse_timeout("99999999n"),
             Some(Duration::from_nanos(99_999_999))
         );
-        for bad in ["", "m", "100", "123456789m", "1x", "-1m", "1.5S"] {
+        for bad in ["", "m", "100", "123456789m", "1x", "-1m", "1.5S", "1é"] {
             assert_eq!(parse_timeout(bad), None, "{bad:?}");
         }
     }

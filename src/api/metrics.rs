@@ -507,24 +507,9 @@ fn code_of(headers: &http::HeaderMap) -> Option<usize> {
     Some(code)
 }
 
-/// The `grpc-timeout` header: 1..=8 digits and a unit (H, M, S, m, u, n).
+/// The `grpc-timeout` header, parsed as [`super::caller`] does.
 fn grpc_timeout(headers: &http::HeaderMap) -> Option<Duration> {
-    let v = headers.get("grpc-timeout")?.to_str().ok()?;
-    let split = v.len().checked_sub(1)?;
-    let (digits, unit) = (v.get(..split)?, v.get(split..)?);
-    if digits.is_empty() || digits.len() > 8 {
-        return None;
-    }
-    let n: u64 = digits.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n * 3600),
-        "M" => Duration::from_secs(n * 60),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
+    super::caller::parse_timeout(headers.get("grpc-timeout")?.to_str().ok()?)
 }
 
 /// One PolicyService call in flight; records itself exactly once, at [`Call::finish`] or,

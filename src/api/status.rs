@@ -17,7 +17,6 @@ impl From<EngineError> for Status {
             EngineError::NotFound(m) => Status::not_found(m),
             EngineError::ResourceExhausted(m) => Status::resource_exhausted(m),
             EngineError::FailedPrecondition(m) => Status::failed_precondition(m),
-            EngineError::Unimplemented(m) => Status::unimplemented(m),
             EngineError::DeadlineExceeded(m) => Status::deadline_exceeded(m),
             EngineError::Unavailable(m) => Status::unavailable(m),
             EngineError::Internal(m) => {
@@ -50,7 +49,6 @@ mod tests {
                 EngineError::FailedPrecondition("x".into()),
                 Code::FailedPrecondition,
             ),
-            (EngineError::Unimplemented("x".into()), Code::Unimplemented),
             (
                 EngineError::DeadlineExceeded("x".into()),
                 Code::DeadlineExceeded,

@@ -23,9 +23,6 @@ pub enum EngineError {
     /// The loaded artifacts cannot serve the request (no critic, no calibration).
     #[error("{0}")]
     FailedPrecondition(String),
-    /// A feature that is not built yet.
-    #[error("{0}")]
-    Unimplemented(String),
     /// The caller's deadline passed before the work was done; the work was skipped.
     #[error("{0}")]
     DeadlineExceeded(String),
@@ -45,7 +42,6 @@ impl EngineError {
             EngineError::NotFound(_) => "not_found",
             EngineError::ResourceExhausted(_) => "resource_exhausted",
             EngineError::FailedPrecondition(_) => "failed_precondition",
-            EngineError::Unimplemented(_) => "unimplemented",
             EngineError::DeadlineExceeded(_) => "deadline_exceeded",
             EngineError::Unavailable(_) => "unavailable",
             EngineError::Internal(_) => "internal",

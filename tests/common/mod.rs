@@ -5,6 +5,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
+
+pub mod serve;
 use vla_attc::model::{Pixels, RawImage, RawObservation};
 
 pub fn fixture_dir(kind: &str) -> PathBuf {
