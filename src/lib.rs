@@ -3,5 +3,6 @@
 
 pub mod api;
 pub mod cli;
+pub mod dataset;
 pub mod engine;
 pub mod model;
