@@ -262,7 +262,7 @@ fn truncated_parquet_is_an_error_naming_the_file() {
 }
 
 #[test]
-fn corrupted_image_bytes_error_not_panic() {
+fn garbage_data_file_and_missing_meta_file_are_errors() {
     // Garbage in place of the whole data file: an error, never a panic.
     let (_tmp, dir) = copy_fixture();
     std::fs::write(
@@ -324,4 +324,42 @@ fn video_feature_without_ffmpeg_names_the_feature() {
     assert!(ds
         .image(0, "observation.images.left_wrist_0_rgb", true)
         .is_ok());
+}
+
+#[test]
+fn inconsistent_episode_ranges_are_refused() {
+    use arrow_array::{Array, Int64Array, RecordBatch};
+    let (_tmp, dir) = copy_fixture();
+    let p = dir.join("meta/episodes/chunk-000/file-000.parquet");
+    let f = std::fs::File::open(&p).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    let schema = batches[0].schema();
+    let idx = schema.index_of("dataset_to_index").unwrap();
+    let mut out = Vec::new();
+    for b in &batches {
+        let mut cols = b.columns().to_vec();
+        let col = cols[idx].as_any().downcast_ref::<Int64Array>().unwrap();
+        // Every range one frame longer than the episode's length.
+        let v: Vec<i64> = col.values().iter().map(|x| x + 1).collect();
+        cols[idx] = std::sync::Arc::new(Int64Array::from(v));
+        out.push(RecordBatch::try_new(schema.clone(), cols).unwrap());
+    }
+    let mut w =
+        parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&p).unwrap(), schema, None)
+            .unwrap();
+    for b in &out {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+    let e = Dataset::open(&dir).err().unwrap();
+    assert!(matches!(e, DatasetError::Invalid { .. }), "{e}");
+    assert!(e.to_string().contains("episode 0"), "{e}");
+    assert!(
+        e.to_string().contains("file-000.parquet") || e.to_string().contains("meta/episodes"),
+        "{e}"
+    );
 }

@@ -154,6 +154,8 @@ struct Row {
     frame_index: usize,
     timestamp: f64,
     task_index: Option<i64>,
+    /// Position of its episode in `Dataset::episodes`.
+    ep: usize,
 }
 
 /// An open LeRobot dataset.
@@ -336,9 +338,7 @@ impl Dataset {
         let mut pairs: Vec<(i64, i64)> = episodes.iter().filter_map(|e| e.data_file).collect();
         pairs.sort();
         pairs.dedup();
-        let data_files: Vec<PathBuf> = if pairs.len() == episodes.len()
-            || (!pairs.is_empty() && episodes.iter().all(|e| e.data_file.is_some()))
-        {
+        let data_files: Vec<PathBuf> = if episodes.iter().all(|e| e.data_file.is_some()) {
             pairs
                 .iter()
                 .map(|(c, f)| {
@@ -438,6 +438,7 @@ impl Dataset {
                     frame_index: nonneg(frame_index[r], "frame_index")?,
                     timestamp: timestamp[r],
                     task_index: task_index.as_ref().map(|t| t[r]),
+                    ep: usize::MAX,
                 });
             }
         }
@@ -466,9 +467,10 @@ impl Dataset {
             sorted_rows.extend(rows[i].take());
         }
         self.rows = sorted_rows;
-        // Every episode's range must lie inside the data and agree with its length.
+        // Every episode's range must lie inside the data, agree with its length and hold
+        // only its own frames; every frame must lie in an episode.
         let meta = self.root.join("meta/episodes");
-        for e in &self.episodes {
+        for (p, e) in self.episodes.iter().enumerate() {
             if e.dataset_to_index < e.dataset_from_index
                 || e.dataset_to_index - e.dataset_from_index != e.length
                 || e.dataset_to_index > self.rows.len()
@@ -485,6 +487,28 @@ impl Dataset {
                     ),
                 ));
             }
+            for i in e.dataset_from_index..e.dataset_to_index {
+                let row = &mut self.rows[i];
+                if row.episode != e.episode_index {
+                    return Err(invalid(
+                        &meta,
+                        format!(
+                            "episode {} spans frame {i}, whose episode_index is {}",
+                            e.episode_index, row.episode
+                        ),
+                    ));
+                }
+                row.ep = p;
+            }
+        }
+        if let Some(r) = self.rows.iter().find(|r| r.ep == usize::MAX) {
+            return Err(invalid(
+                &meta,
+                format!(
+                    "frame {} (episode {}) is in no episode's range",
+                    r.index, r.episode
+                ),
+            ));
         }
         Ok(())
     }
@@ -558,21 +582,7 @@ impl Dataset {
     /// The episode that holds frame `i`.
     pub fn episode_of(&self, i: usize) -> Result<&Episode> {
         self.check(i)?;
-        let ep = self.rows[i].episode;
-        self.episodes
-            .iter()
-            .find(|e| e.episode_index == ep)
-            .or_else(|| {
-                self.episodes
-                    .iter()
-                    .find(|e| (e.dataset_from_index..e.dataset_to_index).contains(&i))
-            })
-            .ok_or_else(|| {
-                invalid(
-                    &self.root.join("meta/episodes"),
-                    format!("frame {i} belongs to episode {ep}, which the episode files lack"),
-                )
-            })
+        Ok(&self.episodes[self.rows[i].ep])
     }
 
     /// Frame `i` with every image decoded to HWC RGB8.
@@ -823,7 +833,9 @@ fn read_episodes(path: &Path, video_keys: &[String]) -> Result<Vec<Episode>> {
     let tasks = columns::string_lists(path, "tasks", &columns::column(path, &b, "tasks")?)?;
     let chunk = opt_ints("data/chunk_index")?;
     let file = opt_ints("data/file_index")?;
-    let mut videos: Vec<(String, Vec<i64>, Vec<i64>, Vec<f64>)> = Vec::new();
+    // Per video feature: (key, chunk per row, file per row, from_timestamp per row).
+    type VideoColumns = (String, Vec<i64>, Vec<i64>, Vec<f64>);
+    let mut videos: Vec<VideoColumns> = Vec::new();
     for k in video_keys {
         let c = format!("videos/{k}/chunk_index");
         let f = format!("videos/{k}/file_index");
