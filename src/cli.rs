@@ -89,6 +89,46 @@ pub struct ServeArgs {
         env = "VLA_ATTC_METRICS_LISTEN"
     )]
     pub metrics_listen: String,
+    /// Also serve openpi's websocket protocol (for `openpi-client`'s WebsocketClientPolicy)
+    /// on this address, with `GET /healthz`; port 0 picks a free port (logged as `openpi
+    /// listening on ADDR`).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "ADDR",
+        env = "VLA_ATTC_OPENPI_LISTEN"
+    )]
+    pub openpi_listen: Option<String>,
+    /// Which openpi observation keys feed the model: libero, droid or aloha.
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "PRESET",
+        default_value = "libero",
+        env = "VLA_ATTC_OPENPI_PRESET"
+    )]
+    pub openpi_preset: crate::openpi::Preset,
+    /// `OPENPI_KEY=CAMERA` pairs that replace the preset's cameras (repeat, or comma list).
+    #[arg(help_heading = "Network", long, value_name = "KEY=CAMERA", value_delimiter = ',',
+          value_parser = crate::openpi::parse_camera_override, env = "VLA_ATTC_OPENPI_CAMERA")]
+    pub openpi_camera: Vec<(String, String)>,
+    /// openpi keys concatenated into the state, replacing the preset's (repeat, or comma list).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "KEY",
+        value_delimiter = ',',
+        env = "VLA_ATTC_OPENPI_STATE"
+    )]
+    pub openpi_state: Vec<String>,
+    /// The openpi key of the instruction, replacing the preset's (`prompt`).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "KEY",
+        env = "VLA_ATTC_OPENPI_PROMPT"
+    )]
+    pub openpi_prompt: Option<String>,
     /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
     #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_QUEUE_CAPACITY")]
@@ -399,6 +439,11 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tokenizer,
         listen,
         metrics_listen,
+        openpi_listen,
+        openpi_preset,
+        openpi_camera,
+        openpi_state,
+        openpi_prompt,
         queue_capacity,
         context_ttl_ms,
         context_budget_bytes,
@@ -477,6 +522,22 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                     .and_then(|mut a| a.next())
                     .with_context(|| format!("--metrics-listen {addr} is not an address"))?,
             ),
+        },
+        openpi_listen: match openpi_listen {
+            None => None,
+            Some(addr) => Some(
+                tokio::net::lookup_host(addr.as_str())
+                    .await
+                    .ok()
+                    .and_then(|mut a| a.next())
+                    .with_context(|| format!("--openpi-listen {addr} is not an address"))?,
+            ),
+        },
+        openpi: crate::openpi::OpenpiOptions {
+            preset: openpi_preset,
+            cameras: openpi_camera,
+            state: openpi_state,
+            prompt: openpi_prompt,
         },
     };
     let listener = TcpListener::bind(&listen)
@@ -595,6 +656,33 @@ mod tests {
         assert_eq!(s.default_percentile, 80.0);
         assert!(s.default_threshold.is_none());
         assert!(s.critic.is_none());
+        assert!(s.openpi_listen.is_none());
+        assert_eq!(s.openpi_preset, crate::openpi::Preset::Libero);
+    }
+
+    #[test]
+    fn serve_openpi_flags() {
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "serve",
+            "--openpi-listen",
+            "127.0.0.1:0",
+            "--openpi-preset",
+            "aloha",
+            "--openpi-camera",
+            "images/top=base_0_rgb,wrist=left_wrist_0_rgb",
+            "--openpi-state",
+            "qpos",
+        ])
+        .unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!()
+        };
+        assert_eq!(s.openpi_listen.as_deref(), Some("127.0.0.1:0"));
+        assert_eq!(s.openpi_preset, crate::openpi::Preset::Aloha);
+        assert_eq!(s.openpi_camera.len(), 2);
+        assert_eq!(s.openpi_state, vec!["qpos".to_string()]);
+        assert!(Cli::try_parse_from(["vla-attc", "serve", "--openpi-preset", "x"]).is_err());
     }
 
     #[test]

@@ -5,3 +5,4 @@ pub mod api;
 pub mod cli;
 pub mod engine;
 pub mod model;
+pub mod openpi;

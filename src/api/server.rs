@@ -11,6 +11,8 @@
 //! - A model that fails to load or warm up stops the server with that error.
 //! - With `tls`, only TLS connections are served; with `auth`, every RPC except health
 //!   needs a bearer token ([`super::auth`]).
+//! - With `openpi_listen`, the openpi websocket protocol ([`crate::openpi`]) is served
+//!   there through the same engine, from start until shutdown begins.
 //! - With `metrics_listen`, `GET /metrics` is served there (see [`super::metrics`]) from
 //!   start until the gRPC server has stopped; every PolicyService RPC is recorded by the
 //!   one [`RequestMetricsLayer`].
@@ -56,6 +58,11 @@ pub struct ServerConfig {
     /// Where to serve Prometheus `GET /metrics` (port 0 picks a free port); `None`: no
     /// metrics listener.
     pub metrics_listen: Option<SocketAddr>,
+    /// Where to serve the openpi websocket protocol (port 0 picks a free port); `None`:
+    /// no openpi listener. See [`crate::openpi`].
+    pub openpi_listen: Option<SocketAddr>,
+    /// How the openpi endpoint maps observation keys to the model.
+    pub openpi: crate::openpi::OpenpiOptions,
 }
 
 impl Default for ServerConfig {
@@ -67,6 +74,8 @@ impl Default for ServerConfig {
             tls: None,
             auth: None,
             metrics_listen: None,
+            openpi_listen: None,
+            openpi: crate::openpi::OpenpiOptions::default(),
         }
     }
 }
@@ -78,6 +87,8 @@ pub enum ServeError {
     Listener(#[source] std::io::Error),
     #[error("cannot listen for metrics on {0}: {1}")]
     MetricsListener(SocketAddr, #[source] std::io::Error),
+    #[error("cannot listen for openpi clients on {0}: {1}")]
+    OpenpiListener(SocketAddr, #[source] std::io::Error),
     #[error("cannot build the reflection service: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("the model failed to start: {0}")]
@@ -105,6 +116,7 @@ impl Shutdown {
 pub struct ServerHandle {
     local_addr: SocketAddr,
     metrics_addr: Option<SocketAddr>,
+    openpi_addr: Option<SocketAddr>,
     shutdown: Shutdown,
     engine: Arc<OnceLock<Engine>>,
     task: JoinHandle<Result<(), ServeError>>,
@@ -119,6 +131,11 @@ impl ServerHandle {
     /// The address `GET /metrics` is served on, if any.
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics_addr
+    }
+
+    /// The address the openpi websocket protocol is served on, if any.
+    pub fn openpi_addr(&self) -> Option<SocketAddr> {
+        self.openpi_addr
     }
 
     /// The engine, once the model is loaded and warmed up.
@@ -175,6 +192,27 @@ where
         Some(addr) => {
             let (addr, task) = serve_metrics(addr, &metrics, &slot).await?;
             (Some(addr), Some(task))
+        }
+        None => (None, None),
+    };
+    let (openpi_addr, openpi_task) = match config.openpi_listen {
+        Some(addr) => {
+            let listener = TcpListener::bind(addr)
+                .await
+                .map_err(|e| ServeError::OpenpiListener(addr, e))?;
+            let bound = listener.local_addr().map_err(ServeError::Listener)?;
+            let task = crate::openpi::server::serve(
+                listener,
+                config.openpi.clone(),
+                Arc::clone(&slot),
+                shutdown_rx.clone(),
+                config.max_message_bytes,
+            );
+            tracing::info!(
+                preset = config.openpi.preset.as_str(),
+                "openpi listening on {bound}"
+            );
+            (Some(bound), Some(task))
         }
         None => (None, None),
     };
@@ -250,11 +288,21 @@ where
         if let Some(task) = metrics_task {
             task.stop().await;
         }
+        if let Some(mut task) = openpi_task {
+            // It stopped accepting at shutdown; give it a moment, then let it go.
+            if tokio::time::timeout(Duration::from_secs(1), &mut task)
+                .await
+                .is_err()
+            {
+                task.abort();
+            }
+        }
         result
     });
     Ok(ServerHandle {
         local_addr,
         metrics_addr,
+        openpi_addr,
         shutdown,
         engine: slot,
         task,

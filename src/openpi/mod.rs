@@ -1,0 +1,674 @@
+//! The openpi front end: a websocket endpoint speaking the protocol of openpi's
+//! `WebsocketPolicyServer`, so robots running `openpi-client` (`WebsocketClientPolicy`)
+//! can use this server unchanged.
+//!
+//! Protocol: on connect one binary msgpack frame of metadata; then lockstep, one binary
+//! msgpack-numpy observation in, one msgpack response out (`actions` `[H, action_dim]`
+//! `<f4`, `policy_timing`, `server_timing`, `deliberation`). An error is a text frame
+//! with the message and the connection stays usable. `GET /healthz` on the same port.
+//!
+//! Invariants: like `api`, this is a front end over [`crate::engine::service::Engine`]:
+//! it decodes and validates into [`RawObservation`] + [`ActOptions`] (every rule names the
+//! openpi key) and calls `Engine::act` through the same queue as gRPC. Inference runs in a
+//! spawned task, so the socket keeps answering pings while the model works.
+
+pub mod codec;
+pub mod server;
+
+use std::collections::HashMap;
+
+use rmpv::Value;
+
+use crate::engine::service::{ActOptions, ClutchMode, EngineInfo, NoiseSpec, Selector};
+use crate::model::{Pixels, RawImage, RawObservation};
+use codec::{err, CodecError};
+
+/// Observation layouts of openpi's example environments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Preset {
+    /// `observation/image`, `observation/wrist_image`, `observation/state`, `prompt`.
+    #[default]
+    Libero,
+    /// `observation/exterior_image_1_left`, `observation/wrist_image_left`,
+    /// `observation/joint_position` + `observation/gripper_position`, `prompt`.
+    Droid,
+    /// `images/{cam_high,cam_left_wrist,cam_right_wrist}` (CHW), `state`, `prompt`.
+    Aloha,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "libero" => Ok(Preset::Libero),
+            "droid" => Ok(Preset::Droid),
+            "aloha" => Ok(Preset::Aloha),
+            other => Err(format!(
+                "unknown openpi preset `{other}` (expected libero, droid or aloha)"
+            )),
+        }
+    }
+}
+
+impl Preset {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Preset::Libero => "libero",
+            Preset::Droid => "droid",
+            Preset::Aloha => "aloha",
+        }
+    }
+
+    /// The preset's key mapping (cameras map to the checkpoint's cameras in order).
+    pub fn mapping(&self) -> Mapping {
+        let s = |v: &[&str]| v.iter().map(|k| k.to_string()).collect::<Vec<_>>();
+        let (cameras, state) = match self {
+            Preset::Libero => (
+                s(&["observation/image", "observation/wrist_image"]),
+                s(&["observation/state"]),
+            ),
+            Preset::Droid => (
+                s(&[
+                    "observation/exterior_image_1_left",
+                    "observation/wrist_image_left",
+                ]),
+                s(&["observation/joint_position", "observation/gripper_position"]),
+            ),
+            Preset::Aloha => (
+                s(&[
+                    "images/cam_high",
+                    "images/cam_left_wrist",
+                    "images/cam_right_wrist",
+                ]),
+                s(&["state"]),
+            ),
+        };
+        Mapping {
+            cameras: cameras.into_iter().map(|k| (k, None)).collect(),
+            state,
+            prompt: "prompt".into(),
+        }
+    }
+}
+
+/// Which openpi observation keys feed the checkpoint's cameras, state and prompt. A key
+/// is looked up as a flat key first (`observation/image`), then as a path through nested
+/// maps split at `/` (`images` -> `cam_high`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mapping {
+    /// `(openpi key, checkpoint camera)`; `None` = the checkpoint's camera at the same
+    /// position (keys past the checkpoint's camera count are ignored).
+    pub cameras: Vec<(String, Option<String>)>,
+    /// Keys whose values are concatenated, in order, into the state.
+    pub state: Vec<String>,
+    pub prompt: String,
+}
+
+/// How the openpi endpoint maps observations and what clutch a connection gets.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct OpenpiOptions {
+    pub preset: Preset,
+    /// Replaces the preset's cameras when non-empty: `(openpi key, checkpoint camera)`.
+    pub cameras: Vec<(String, String)>,
+    /// Replaces the preset's state keys when non-empty.
+    pub state: Vec<String>,
+    /// Replaces the preset's prompt key.
+    pub prompt: Option<String>,
+}
+
+impl OpenpiOptions {
+    /// The preset with the overrides applied.
+    pub fn mapping(&self) -> Mapping {
+        let mut m = self.preset.mapping();
+        if !self.cameras.is_empty() {
+            m.cameras = self
+                .cameras
+                .iter()
+                .map(|(k, c)| (k.clone(), Some(c.clone())))
+                .collect();
+        }
+        if !self.state.is_empty() {
+            m.state = self.state.clone();
+        }
+        if let Some(p) = &self.prompt {
+            m.prompt = p.clone();
+        }
+        m
+    }
+}
+
+/// Parses `KEY=CAMERA` (for `--openpi-camera`).
+pub fn parse_camera_override(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((k, c)) if !k.is_empty() && !c.is_empty() => Ok((k.to_string(), c.to_string())),
+        _ => Err(format!("expected OPENPI_KEY=CAMERA, got `{s}`")),
+    }
+}
+
+/// The clutch of one connection: from its query string over the server defaults.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConnClutch {
+    pub mode: ClutchMode,
+    pub threshold: Option<f32>,
+    pub percentile: Option<f32>,
+    pub num_candidates: usize,
+    pub num_steps: usize,
+    pub selector: Selector,
+    pub symmetric: bool,
+    pub seed: Option<u64>,
+}
+
+impl Default for ConnClutch {
+    fn default() -> Self {
+        ConnClutch {
+            mode: ClutchMode::Auto,
+            threshold: None,
+            percentile: None,
+            num_candidates: 0,
+            num_steps: 0,
+            selector: Selector::Default,
+            symmetric: false,
+            seed: None,
+        }
+    }
+}
+
+impl ConnClutch {
+    /// Parses `mode`, `threshold`, `percentile`, `num_candidates`, `num_steps`,
+    /// `selector`, `symmetric` and `seed` from a query string's pairs; unknown keys are an
+    /// error (a typo would otherwise silently run the default).
+    pub fn from_query(query: &HashMap<String, String>, info: &EngineInfo) -> Result<Self, String> {
+        let mut c = ConnClutch::default();
+        for (k, v) in query {
+            let bad = |rule: &str| format!("query {k}={v}: {rule}");
+            match k.as_str() {
+                "mode" => {
+                    c.mode = match v.to_ascii_lowercase().as_str() {
+                        "auto" => ClutchMode::Auto,
+                        "never" => ClutchMode::Never,
+                        "always" => ClutchMode::Always,
+                        _ => return Err(bad("must be auto, never or always")),
+                    }
+                }
+                "threshold" => {
+                    let t: f32 = v.parse().map_err(|_| bad("must be a number"))?;
+                    if !(t.is_finite() && t >= 0.0) {
+                        return Err(bad("must be finite and >= 0"));
+                    }
+                    c.threshold = Some(t);
+                }
+                "percentile" => {
+                    let p: f32 = v.parse().map_err(|_| bad("must be a number"))?;
+                    if !(0.0..=100.0).contains(&p) {
+                        return Err(bad("must be in 0..=100"));
+                    }
+                    c.percentile = Some(p);
+                }
+                "num_candidates" => {
+                    let n: usize = v.parse().map_err(|_| bad("must be an integer"))?;
+                    let max = info.limits.max_candidates;
+                    if n == 1 || n > max {
+                        return Err(bad(&format!("must be in 2..={max} (0 = default)")));
+                    }
+                    c.num_candidates = n;
+                }
+                "num_steps" => {
+                    let n: usize = v.parse().map_err(|_| bad("must be an integer"))?;
+                    let max = info.limits.max_steps;
+                    if n > max {
+                        return Err(bad(&format!("must be in 1..={max} (0 = default)")));
+                    }
+                    c.num_steps = n;
+                }
+                "selector" => {
+                    c.selector = match v.to_ascii_lowercase().as_str() {
+                        "default" => Selector::Default,
+                        "critic" => Selector::Critic,
+                        "medoid" => Selector::Medoid,
+                        _ => return Err(bad("must be default, critic or medoid")),
+                    }
+                }
+                "symmetric" => {
+                    c.symmetric = match v.as_str() {
+                        "true" | "1" => true,
+                        "false" | "0" => false,
+                        _ => return Err(bad("must be true or false")),
+                    }
+                }
+                "seed" => c.seed = Some(v.parse().map_err(|_| bad("must be an integer"))?),
+                _ => {
+                    return Err(format!(
+                        "unknown query key `{k}` (known: mode, threshold, percentile, \
+                         num_candidates, num_steps, selector, symmetric, seed)"
+                    ))
+                }
+            }
+        }
+        Ok(c)
+    }
+
+    /// The options of one Act, with `seed` from the observation over the connection's.
+    pub fn options(&self, seed: Option<u64>) -> ActOptions {
+        ActOptions {
+            mode: self.mode,
+            threshold: self.threshold,
+            percentile: self.percentile,
+            num_candidates: self.num_candidates,
+            selector: self.selector,
+            symmetric: self.symmetric,
+            steps: self.num_steps,
+            noise: NoiseSpec::seed_or_random(seed.or(self.seed)),
+            keep_context: false,
+        }
+    }
+}
+
+/// Looks `path` up in `map`: the flat key first, then nested maps split at `/`.
+fn lookup<'a>(map: &'a [(Value, Value)], path: &str) -> Option<&'a Value> {
+    if let Some(v) = codec::get(map, path) {
+        return Some(v);
+    }
+    let mut from = 0;
+    while let Some(i) = path[from..].find('/') {
+        let (head, rest) = (&path[..from + i], &path[from + i + 1..]);
+        if let Some(Value::Map(inner)) = codec::get(map, head) {
+            if let Some(v) = lookup(inner, rest) {
+                return Some(v);
+            }
+        }
+        from += i + 1;
+    }
+    None
+}
+
+/// One decoded observation: what the engine needs and the request's seed, if any.
+#[derive(Debug, Clone)]
+pub struct Decoded {
+    pub observation: RawObservation,
+    pub seed: Option<u64>,
+}
+
+/// Decodes and validates one openpi observation frame against the model and the limits.
+pub fn decode_observation(
+    frame: &[u8],
+    mapping: &Mapping,
+    info: &EngineInfo,
+) -> Result<Decoded, CodecError> {
+    let v = codec::decode(frame)?;
+    let Value::Map(map) = &v else {
+        return Err(err("observation", "must be a msgpack map"));
+    };
+    let p = &info.policy;
+    let mut images = Vec::new();
+    let mut seen = Vec::new();
+    for (i, (key, camera)) in mapping.cameras.iter().enumerate() {
+        let camera = match camera {
+            Some(c) => {
+                if !p.cameras.contains(c) {
+                    return Err(err(
+                        key.as_str(),
+                        format!(
+                            "mapped to camera {c:?}, which the model lacks (cameras: {:?})",
+                            p.cameras
+                        ),
+                    ));
+                }
+                c.clone()
+            }
+            None => match p.cameras.get(i) {
+                Some(c) => c.clone(),
+                None => continue,
+            },
+        };
+        let Some(value) = lookup(map, key) else {
+            continue;
+        };
+        if seen.contains(&camera) {
+            return Err(err(
+                key.as_str(),
+                format!("camera {camera:?} is fed by more than one key"),
+            ));
+        }
+        seen.push(camera.clone());
+        images.push(image(key, camera, value, info)?);
+    }
+    if images.is_empty() {
+        let keys: Vec<&str> = mapping.cameras.iter().map(|(k, _)| k.as_str()).collect();
+        return Err(err(
+            "observation",
+            format!("no image: expected at least one of {keys:?}"),
+        ));
+    }
+    let mut state = Vec::new();
+    for key in &mapping.state {
+        let value = lookup(map, key).ok_or_else(|| err(key.as_str(), "is required (the state)"))?;
+        state.extend(codec::numbers(key, value)?);
+    }
+    if state.len() != p.state_dim {
+        return Err(err(
+            mapping.state.join(" + "),
+            format!(
+                "must hold state_dim = {} values, got {}",
+                p.state_dim,
+                state.len()
+            ),
+        ));
+    }
+    if let Some(i) = state
+        .iter()
+        .position(|v| !(v.is_finite() && v.abs() <= f64::from(f32::MAX)))
+    {
+        return Err(err(format!("state[{i}]"), "must be finite"));
+    }
+    let instruction = match lookup(map, &mapping.prompt) {
+        Some(v) => codec::string(&mapping.prompt, v)?,
+        None => String::new(),
+    };
+    let max = info.limits.max_instruction_bytes;
+    if instruction.len() > max {
+        return Err(err(
+            mapping.prompt.as_str(),
+            format!("must be at most {max} bytes, got {}", instruction.len()),
+        ));
+    }
+    let seed = match codec::get(map, "seed") {
+        None | Some(Value::Nil) => None,
+        Some(v) => Some(
+            codec::npgeneric(v)
+                .unwrap_or(v)
+                .as_u64()
+                .ok_or_else(|| err("seed", "must be an integer >= 0"))?,
+        ),
+    };
+    Ok(Decoded {
+        observation: RawObservation {
+            images,
+            state: state.into_iter().map(|v| v as f32).collect(),
+            instruction,
+            token_ids: Vec::new(),
+        },
+        seed,
+    })
+}
+
+/// A uint8 image (HWC, or CHW when the last dim is not 3 and the first is) -> rgb8 HWC.
+/// Float images in [0, 1] are scaled to 0..255.
+fn image(key: &str, camera: String, v: &Value, info: &EngineInfo) -> Result<RawImage, CodecError> {
+    let a = codec::ndarray(key, v)?
+        .ok_or_else(|| err(key, "must be a msgpack-numpy array (uint8 HWC or CHW)"))?;
+    let (chw, h, w) = match a.shape.as_slice() {
+        [h, w, 3] => (false, *h, *w),
+        [3, h, w] => (true, *h, *w),
+        other => {
+            return Err(err(
+                key,
+                format!("must have shape [H, W, 3] or [3, H, W], got {other:?}"),
+            ))
+        }
+    };
+    let max = info.limits.max_image_side as usize;
+    if !(1..=max).contains(&h) || !(1..=max).contains(&w) {
+        return Err(err(
+            key,
+            format!("image sides must be in 1..={max}, got {h}x{w} (height x width)"),
+        ));
+    }
+    let bytes: Vec<u8> = match a.dtype {
+        codec::Dtype::U8 => a.data,
+        codec::Dtype::F32 | codec::Dtype::F64 => {
+            let f = a.to_f64();
+            if let Some(i) = f.iter().position(|x| !(0.0..=1.0).contains(x)) {
+                return Err(err(
+                    key,
+                    format!("a float image must be in [0, 1], element {i} is {}", f[i]),
+                ));
+            }
+            f.into_iter().map(|x| (x * 255.0).round() as u8).collect()
+        }
+        d => {
+            return Err(err(
+                key,
+                format!("must be uint8 (or float in [0, 1]), got {}", d.as_str()),
+            ))
+        }
+    };
+    let data = if chw {
+        let mut out = vec![0u8; h * w * 3];
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    out[(y * w + x) * 3 + c] = bytes[(c * h + y) * w + x];
+                }
+            }
+        }
+        out
+    } else {
+        bytes
+    };
+    // Sides were checked against max_image_side (<= u32 range by type).
+    Ok(RawImage {
+        camera,
+        pixels: Pixels::Rgb8 {
+            height: h as u32,
+            width: w as u32,
+            data,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+    use crate::engine::service::{ClutchSettings, Limits};
+    use crate::model::{PolicyInfo, PolicyKind};
+
+    fn info() -> EngineInfo {
+        EngineInfo {
+            policy: PolicyInfo {
+                kind: PolicyKind::Pi0,
+                cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
+                state_dim: 8,
+                action_dim: 7,
+                horizon: 50,
+                max_state_dim: 32,
+                max_action_dim: 32,
+                default_steps: 10,
+                image_size: 224,
+                vocab_size: 1024,
+                tokenizer_max_length: 48,
+            },
+            critic_loaded: false,
+            calibration_loaded: false,
+            default_clutch: ClutchSettings {
+                mode: ClutchMode::Auto,
+                threshold: None,
+                percentile: None,
+                num_candidates: 16,
+                num_steps: 10,
+                selector: Selector::Medoid,
+                symmetric: false,
+            },
+            limits: Limits::default(),
+            context_ttl: Duration::from_secs(30),
+        }
+    }
+
+    fn u8_image(shape: &[usize], fill: impl Fn(usize) -> u8) -> Value {
+        let n: usize = shape.iter().product();
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (
+                Value::Binary(b"data".to_vec()),
+                Value::Binary((0..n).map(fill).collect()),
+            ),
+            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+            ),
+        ])
+    }
+
+    fn f64_array(v: &[f64]) -> Value {
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (
+                Value::Binary(b"data".to_vec()),
+                Value::Binary(v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            ),
+            (Value::Binary(b"dtype".to_vec()), Value::from("<f8")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(vec![Value::from(v.len() as u64)]),
+            ),
+        ])
+    }
+
+    #[test]
+    fn libero_observation_maps_to_cameras_state_and_prompt() {
+        let frame = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[4, 5, 3], |i| i as u8)),
+            ("observation/wrist_image", u8_image(&[4, 5, 3], |_| 9)),
+            ("observation/state", f64_array(&[0.5; 8])),
+            ("prompt", Value::from("pick up the cube")),
+            ("seed", Value::from(7)),
+        ]));
+        let d = decode_observation(&frame, &Preset::Libero.mapping(), &info()).unwrap();
+        assert_eq!(d.seed, Some(7));
+        let o = d.observation;
+        assert_eq!(o.instruction, "pick up the cube");
+        assert_eq!(o.state, vec![0.5; 8]);
+        assert_eq!(o.images.len(), 2);
+        assert_eq!(o.images[0].camera, "base_0_rgb");
+        assert_eq!(o.images[1].camera, "left_wrist_0_rgb");
+        let Pixels::Rgb8 {
+            height,
+            width,
+            data,
+        } = &o.images[0].pixels
+        else {
+            panic!()
+        };
+        assert_eq!((*height, *width), (4, 5));
+        assert_eq!(data[7], 7);
+    }
+
+    #[test]
+    fn droid_state_is_concatenated_and_aloha_images_are_chw_in_a_nested_map() {
+        let frame = codec::encode(&codec::map(vec![
+            (
+                "observation/exterior_image_1_left",
+                u8_image(&[2, 2, 3], |_| 1),
+            ),
+            ("observation/joint_position", f64_array(&[0.1; 7])),
+            ("observation/gripper_position", f64_array(&[1.0])),
+        ]));
+        let d = decode_observation(&frame, &Preset::Droid.mapping(), &info()).unwrap();
+        assert_eq!(d.observation.images.len(), 1);
+        assert_eq!(d.observation.state.len(), 8);
+        assert_eq!(d.observation.state[7], 1.0);
+        assert_eq!(d.observation.instruction, "");
+
+        // CHW [3, 2, 2]: channel c holds value c*10 + pixel.
+        let images = codec::map(vec![
+            (
+                "cam_high",
+                u8_image(&[3, 2, 2], |i| (i / 4 * 10 + i % 4) as u8),
+            ),
+            ("cam_left_wrist", u8_image(&[2, 2, 3], |_| 5)),
+            ("cam_right_wrist", u8_image(&[2, 2, 3], |_| 6)),
+        ]);
+        let frame = codec::encode(&codec::map(vec![
+            ("images", images),
+            ("state", f64_array(&[0.0; 8])),
+            ("prompt", Value::from("fold")),
+        ]));
+        let d = decode_observation(&frame, &Preset::Aloha.mapping(), &info()).unwrap();
+        // The model has two cameras: the third key is ignored.
+        assert_eq!(d.observation.images.len(), 2);
+        let Pixels::Rgb8 { data, .. } = &d.observation.images[0].pixels else {
+            panic!()
+        };
+        // HWC pixel 1 = (c0: 1, c1: 11, c2: 21).
+        assert_eq!(&data[3..6], &[1, 11, 21]);
+    }
+
+    #[test]
+    fn bad_observations_name_the_key() {
+        let m = Preset::Libero.mapping();
+        let e = decode_observation(b"\x92\x01", &m, &info()).unwrap_err();
+        assert_eq!(e.field, "frame");
+        let e = decode_observation(&codec::encode(&Value::from(3)), &m, &info()).unwrap_err();
+        assert_eq!(e.field, "observation");
+        let no_image = codec::encode(&codec::map(vec![(
+            "observation/state",
+            f64_array(&[0.0; 8]),
+        )]));
+        let e = decode_observation(&no_image, &m, &info()).unwrap_err();
+        assert!(e.rule.contains("no image"), "{e}");
+        let short_state = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            ("observation/state", f64_array(&[0.0; 3])),
+        ]));
+        let e = decode_observation(&short_state, &m, &info()).unwrap_err();
+        assert_eq!(e.field, "observation/state");
+        let bad_shape = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 4], |_| 0)),
+            ("observation/state", f64_array(&[0.0; 8])),
+        ]));
+        let e = decode_observation(&bad_shape, &m, &info()).unwrap_err();
+        assert_eq!(e.field, "observation/image");
+        let nan = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            ("observation/state", f64_array(&[f64::NAN; 8])),
+        ]));
+        assert_eq!(
+            decode_observation(&nan, &m, &info()).unwrap_err().field,
+            "state[0]"
+        );
+    }
+
+    #[test]
+    fn overrides_replace_the_preset_and_query_sets_the_clutch() {
+        let o = OpenpiOptions {
+            preset: Preset::Libero,
+            cameras: vec![("top".into(), "left_wrist_0_rgb".into())],
+            state: vec!["qpos".into()],
+            prompt: Some("task".into()),
+        };
+        let m = o.mapping();
+        assert_eq!(
+            m.cameras,
+            vec![("top".into(), Some("left_wrist_0_rgb".into()))]
+        );
+        assert_eq!(m.state, vec!["qpos".to_string()]);
+        assert_eq!(m.prompt, "task");
+        assert_eq!(
+            parse_camera_override("a/b=cam").unwrap(),
+            ("a/b".into(), "cam".into())
+        );
+        assert!(parse_camera_override("nope").is_err());
+
+        let q: HashMap<String, String> = [
+            ("mode", "always"),
+            ("percentile", "80"),
+            ("num_candidates", "8"),
+            ("seed", "3"),
+        ]
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        let c = ConnClutch::from_query(&q, &info()).unwrap();
+        assert_eq!(c.mode, ClutchMode::Always);
+        assert_eq!(c.percentile, Some(80.0));
+        assert_eq!(c.num_candidates, 8);
+        assert_eq!(c.options(None).noise, NoiseSpec::Seed(3));
+        assert_eq!(c.options(Some(9)).noise, NoiseSpec::Seed(9));
+        for bad in [("mode", "sometimes"), ("num_candidates", "1"), ("x", "1")] {
+            let q = HashMap::from([(bad.0.to_string(), bad.1.to_string())]);
+            assert!(ConnClutch::from_query(&q, &info()).is_err(), "{bad:?}");
+        }
+    }
+}

@@ -1,0 +1,396 @@
+//! The openpi websocket listener: `GET /healthz`, and a websocket on any other path whose
+//! query string sets the connection's clutch (`?mode=auto&percentile=80&num_candidates=8`).
+//!
+//! Invariants:
+//! - The first frame of a connection is the metadata (binary msgpack); a connection made
+//!   while the model loads gets a text frame saying so and is closed (1013, try again).
+//! - Lockstep: each binary observation gets exactly one answer, in order: a binary
+//!   msgpack response or a text frame with the error; after an error the connection goes
+//!   on. Observations sent before their predecessor's answer wait (at most
+//!   [`MAX_PENDING`]; more get a text error each).
+//! - Inference runs in a spawned task; the socket task keeps reading, so pings are
+//!   answered while the model works. A closed connection abandons its step (the engine
+//!   skips work whose caller is gone).
+//! - Shutdown: no new connections; each connection answers the step in flight, then
+//!   closes with 1001 (going away).
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use rmpv::Value;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+use super::codec::{self, map};
+use super::{decode_observation, ConnClutch, Mapping, OpenpiOptions};
+use crate::engine::service::{ActOutput, Caller, ClutchMode, Engine, EngineInfo, Selector};
+
+/// Observations a connection may send ahead of its answers.
+pub const MAX_PENDING: usize = 4;
+
+struct Shared {
+    engine: Arc<OnceLock<Engine>>,
+    options: OpenpiOptions,
+    mapping: Mapping,
+    shutdown: watch::Receiver<bool>,
+    max_message_bytes: usize,
+}
+
+/// Serves the openpi protocol on `listener` until `shutdown` turns true.
+pub fn serve(
+    listener: TcpListener,
+    options: OpenpiOptions,
+    engine: Arc<OnceLock<Engine>>,
+    shutdown: watch::Receiver<bool>,
+    max_message_bytes: usize,
+) -> JoinHandle<std::io::Result<()>> {
+    let mapping = options.mapping();
+    let shared = Arc::new(Shared {
+        engine,
+        options,
+        mapping,
+        shutdown: shutdown.clone(),
+        max_message_bytes,
+    });
+    let app = axum::Router::new()
+        .route("/healthz", axum::routing::get(healthz))
+        .fallback(upgrade)
+        .with_state(shared);
+    let mut stop = shutdown;
+    tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                let _ = stop.wait_for(|down| *down).await;
+            })
+            .await
+    })
+}
+
+async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
+    if *shared.shutdown.borrow() {
+        (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response()
+    } else if shared.engine.get().is_some() {
+        (StatusCode::OK, "OK\n").into_response()
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "loading\n").into_response()
+    }
+}
+
+async fn upgrade(
+    State(shared): State<Arc<Shared>>,
+    Query(query): Query<HashMap<String, String>>,
+    ws: WebSocketUpgrade,
+) -> Response {
+    let max = shared.max_message_bytes;
+    ws.max_message_size(max)
+        .max_frame_size(max)
+        .on_upgrade(move |socket| session(socket, shared, query))
+}
+
+fn text(s: impl Into<String>) -> Message {
+    let s: String = s.into();
+    Message::Text(s.into())
+}
+
+async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
+    let _ = socket
+        .send(Message::Close(Some(CloseFrame {
+            code,
+            reason: reason.to_string().into(),
+        })))
+        .await;
+}
+
+/// What a spawned step hands back: the response without `server_timing`, or the error.
+struct Step {
+    result: Result<Vec<(&'static str, Value)>, String>,
+    infer: Duration,
+    received: Instant,
+}
+
+async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<String, String>) {
+    let Some(engine) = shared.engine.get().cloned() else {
+        let _ = socket
+            .send(text(
+                "the model is still loading; reconnect when GET /healthz answers 200",
+            ))
+            .await;
+        close(&mut socket, 1013, "model loading").await;
+        return;
+    };
+    let clutch = match ConnClutch::from_query(&query, engine.info()) {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = socket.send(text(e)).await;
+            close(&mut socket, 1008, "bad query string").await;
+            return;
+        }
+    };
+    let meta = metadata(engine.info(), &clutch, &shared);
+    if socket
+        .send(Message::Binary(codec::encode(&meta).into()))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    tracing::debug!("openpi connection opened");
+    let clutch = Arc::new(clutch);
+    let mut shutdown = shared.shutdown.clone();
+    let mut pending: VecDeque<(axum::body::Bytes, Instant)> = VecDeque::new();
+    let mut in_flight: Option<JoinHandle<Step>> = None;
+    let mut prev_total: Option<Duration> = None;
+    let mut closing = *shutdown.borrow();
+    loop {
+        if in_flight.is_none() {
+            if closing {
+                close(&mut socket, 1001, "server shutting down").await;
+                return;
+            }
+            if let Some((frame, received)) = pending.pop_front() {
+                in_flight = Some(spawn_step(
+                    engine.clone(),
+                    Arc::clone(&shared),
+                    Arc::clone(&clutch),
+                    frame,
+                    received,
+                ));
+            }
+        }
+        tokio::select! {
+            changed = shutdown.changed(), if !closing => {
+                if changed.is_err() || *shutdown.borrow() {
+                    closing = true;
+                    pending.clear();
+                }
+            }
+            step = async { in_flight.as_mut().expect("guarded").await }, if in_flight.is_some() => {
+                in_flight = None;
+                let msg = match step {
+                    Ok(Step { result: Ok(mut entries), infer, received }) => {
+                        let mut timing = vec![("infer_ms", Value::F64(ms(infer)))];
+                        if let Some(prev) = prev_total {
+                            timing.push(("prev_total_ms", Value::F64(ms(prev))));
+                        }
+                        entries.push(("server_timing", map(timing)));
+                        let bytes = codec::encode(&map(entries));
+                        let sent = socket.send(Message::Binary(bytes.into())).await;
+                        prev_total = Some(received.elapsed());
+                        sent
+                    }
+                    Ok(Step { result: Err(e), .. }) => socket.send(text(e)).await,
+                    Err(e) => socket.send(text(format!("internal error: the step failed: {e}"))).await,
+                };
+                if msg.is_err() {
+                    return;
+                }
+            }
+            msg = socket.recv() => match msg {
+                Some(Ok(Message::Binary(frame))) => {
+                    if closing {
+                        continue;
+                    }
+                    if pending.len() >= MAX_PENDING {
+                        let e = format!(
+                            "too many observations ahead of their answers (at most {MAX_PENDING}): \
+                             the openpi protocol is lockstep, wait for each response"
+                        );
+                        if socket.send(text(e)).await.is_err() {
+                            break;
+                        }
+                    } else {
+                        pending.push_back((frame, Instant::now()));
+                    }
+                }
+                Some(Ok(Message::Text(_))) => {
+                    let e = "expected a binary msgpack frame (an observation), got a text frame";
+                    if socket.send(text(e)).await.is_err() {
+                        break;
+                    }
+                }
+                // Pings are answered by the websocket layer as it reads.
+                Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
+                Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
+            },
+        }
+    }
+    // The client is gone: abandon the step (the engine skips work nobody will read).
+    if let Some(task) = in_flight {
+        task.abort();
+    }
+    tracing::debug!("openpi connection closed");
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1000.0
+}
+
+fn spawn_step(
+    engine: Engine,
+    shared: Arc<Shared>,
+    clutch: Arc<ConnClutch>,
+    frame: axum::body::Bytes,
+    received: Instant,
+) -> JoinHandle<Step> {
+    tokio::spawn(async move {
+        let start = Instant::now();
+        let result = match decode_observation(&frame, &shared.mapping, engine.info()) {
+            Err(e) => Err(format!("invalid observation: {e}")),
+            Ok(d) => {
+                let opts = clutch.options(d.seed);
+                match engine.act(d.observation, opts, &Caller::default()).await {
+                    Ok(out) => Ok(response(engine.info(), &out)),
+                    Err(e) => Err(format!("{} error: {e}", e.kind())),
+                }
+            }
+        };
+        Step {
+            result,
+            infer: start.elapsed(),
+            received,
+        }
+    })
+}
+
+fn mode_str(m: ClutchMode) -> &'static str {
+    m.as_str()
+}
+
+fn selector_str(s: Selector) -> &'static str {
+    match s {
+        Selector::Default => "default",
+        Selector::Critic => "critic",
+        Selector::Medoid => "medoid",
+    }
+}
+
+fn opt_f32(v: Option<f32>) -> Value {
+    v.map_or(Value::Nil, |v| Value::F64(f64::from(v)))
+}
+
+fn response(info: &EngineInfo, out: &ActOutput) -> Vec<(&'static str, Value)> {
+    let c = &out.chunk;
+    debug_assert_eq!(c.action_dim, info.policy.action_dim);
+    let t = &out.timing;
+    let us = |v: u64| Value::F64(v as f64 / 1000.0);
+    let d = &out.deliberation;
+    vec![
+        (
+            "actions",
+            codec::f32_array(&[c.horizon, c.action_dim], c.chunk(0)),
+        ),
+        (
+            "policy_timing",
+            map(vec![
+                ("infer_ms", us(t.total_us)),
+                ("queue_ms", us(t.queue_us)),
+                ("prefill_ms", us(t.prefill_us)),
+                ("sample_ms", us(t.sample_us)),
+                ("critic_ms", us(t.critic_us)),
+            ]),
+        ),
+        (
+            "deliberation",
+            map(vec![
+                ("triggered", Value::Boolean(d.triggered)),
+                ("uncertainty", Value::F64(f64::from(d.uncertainty))),
+                ("threshold", Value::F64(f64::from(d.threshold))),
+                ("candidates", Value::from(d.candidates as u64)),
+                ("rounds", Value::from(d.rounds as u64)),
+                ("comparisons", Value::from(d.comparisons as u64)),
+                ("winner", Value::from(d.winner as u64)),
+                ("selector", Value::from(selector_str(d.selector))),
+            ]),
+        ),
+    ]
+}
+
+fn clutch_map(
+    mode: ClutchMode,
+    threshold: Option<f32>,
+    percentile: Option<f32>,
+    num_candidates: usize,
+    num_steps: usize,
+    selector: Selector,
+    symmetric: bool,
+) -> Value {
+    map(vec![
+        ("mode", Value::from(mode_str(mode))),
+        ("threshold", opt_f32(threshold)),
+        ("percentile", opt_f32(percentile)),
+        ("num_candidates", Value::from(num_candidates as u64)),
+        ("num_steps", Value::from(num_steps as u64)),
+        ("selector", Value::from(selector_str(selector))),
+        ("symmetric", Value::Boolean(symmetric)),
+    ])
+}
+
+fn metadata(info: &EngineInfo, clutch: &ConnClutch, shared: &Shared) -> Value {
+    let p = &info.policy;
+    let d = &info.default_clutch;
+    let strs = |v: &[String]| Value::Array(v.iter().map(|s| Value::from(s.as_str())).collect());
+    let keys: Vec<String> = shared
+        .mapping
+        .cameras
+        .iter()
+        .map(|(k, _)| k.clone())
+        .collect();
+    let or0 = |v: usize, d: usize| if v == 0 { d } else { v };
+    map(vec![
+        ("server", Value::from("vla-attc")),
+        ("version", Value::from(env!("CARGO_PKG_VERSION"))),
+        ("model_type", Value::from(p.kind.as_str())),
+        ("cameras", strs(&p.cameras)),
+        ("state_dim", Value::from(p.state_dim as u64)),
+        ("action_dim", Value::from(p.action_dim as u64)),
+        ("action_horizon", Value::from(p.horizon as u64)),
+        ("horizon", Value::from(p.horizon as u64)),
+        ("max_action_dim", Value::from(p.max_action_dim as u64)),
+        ("default_steps", Value::from(p.default_steps as u64)),
+        ("image_size", Value::from(p.image_size as u64)),
+        ("critic_loaded", Value::Boolean(info.critic_loaded)),
+        (
+            "calibration_loaded",
+            Value::Boolean(info.calibration_loaded),
+        ),
+        (
+            "default_clutch",
+            clutch_map(
+                d.mode,
+                d.threshold,
+                d.percentile,
+                d.num_candidates,
+                d.num_steps,
+                d.selector,
+                d.symmetric,
+            ),
+        ),
+        (
+            "clutch",
+            clutch_map(
+                clutch.mode,
+                clutch.threshold.or(d.threshold),
+                clutch.percentile.or(d.percentile),
+                or0(clutch.num_candidates, d.num_candidates),
+                or0(clutch.num_steps, d.num_steps),
+                clutch.selector,
+                clutch.symmetric,
+            ),
+        ),
+        ("openpi_preset", Value::from(shared.options.preset.as_str())),
+        (
+            "observation_keys",
+            map(vec![
+                ("images", strs(&keys)),
+                ("state", strs(&shared.mapping.state)),
+                ("prompt", Value::from(shared.mapping.prompt.as_str())),
+            ]),
+        ),
+    ])
+}

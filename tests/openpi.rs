@@ -1,0 +1,456 @@
+//! The openpi websocket endpoint (`serve --openpi-listen`), over a real loopback socket
+//! with the tiny checkpoint: metadata on connect, LIBERO-shaped msgpack-numpy
+//! observations, the same actions as gRPC Act for the same seed, errors as text frames
+//! on a connection that stays usable, pings answered while the model works, concurrent
+//! connections, and `GET /healthz`.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::{connect_async, MaybeTlsStream, WebSocketStream};
+use tonic::transport::Channel;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+use vla_attc::api::pb;
+use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
+use vla_attc::api::server::{self, ServerConfig, ServerHandle};
+use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
+use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::openpi::codec;
+
+type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
+
+struct Server {
+    handle: ServerHandle,
+    grpc: SocketAddr,
+    openpi: SocketAddr,
+    _dir: tempfile::TempDir,
+}
+
+async fn start() -> Server {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_checkpoint(&MakeTinyOptions {
+        kind: PolicyKind::Pi0,
+        preset: Preset::Tiny,
+        seed: 0,
+        out: dir.path().to_path_buf(),
+    })
+    .expect("make-tiny");
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let path = dir.path().to_path_buf();
+    let config = ServerConfig {
+        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
+        ..ServerConfig::default()
+    };
+    let handle = server::start(listener, config, move || {
+        Policy::load(&path, &LoadOptions::default())
+    })
+    .await
+    .expect("server start");
+    let grpc = handle.local_addr();
+    let openpi = handle.openpi_addr().expect("openpi address");
+    let channel = Channel::from_shared(format!("http://{grpc}"))
+        .unwrap()
+        .connect()
+        .await
+        .expect("connect");
+    let mut health = HealthClient::new(channel);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let status = health
+            .check(HealthCheckRequest { service: "".into() })
+            .await
+            .expect("health")
+            .into_inner()
+            .status;
+        if status == ServingStatus::Serving as i32 {
+            break;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "never SERVING");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    Server {
+        handle,
+        grpc,
+        openpi,
+        _dir: dir,
+    }
+}
+
+const SIDE: usize = 32;
+const STATE: [f32; 8] = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6, 0.7, 1.0];
+
+fn pixels(k: usize, cam: usize) -> Vec<u8> {
+    (0..SIDE * SIDE * 3)
+        .map(|i| ((i * 7 + cam * 31 + k * 13) % 256) as u8)
+        .collect()
+}
+
+fn bin_key(s: &str) -> Value {
+    Value::Binary(s.as_bytes().to_vec())
+}
+
+/// A msgpack-numpy array as openpi's packer writes it (bin marker keys).
+fn nd(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
+    Value::Map(vec![
+        (bin_key("__ndarray__"), Value::Boolean(true)),
+        (bin_key("data"), Value::Binary(data)),
+        (bin_key("dtype"), Value::from(dtype)),
+        (
+            bin_key("shape"),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+/// A LIBERO observation (openpi's examples/libero keys).
+fn libero(k: usize, seed: Option<u64>) -> Vec<u8> {
+    let mut entries = vec![
+        (
+            "observation/image",
+            nd("|u1", &[SIDE, SIDE, 3], pixels(k, 0)),
+        ),
+        (
+            "observation/wrist_image",
+            nd("|u1", &[SIDE, SIDE, 3], pixels(k, 1)),
+        ),
+        (
+            "observation/state",
+            nd(
+                "<f4",
+                &[8],
+                STATE.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ),
+        ),
+        ("prompt", Value::from("pick up the red cube")),
+    ];
+    if let Some(s) = seed {
+        entries.push(("seed", Value::from(s)));
+    }
+    codec::encode(&codec::map(entries))
+}
+
+async fn connect(addr: SocketAddr, query: &str) -> (Ws, Value) {
+    let (mut ws, _) = connect_async(format!("ws://{addr}/{query}"))
+        .await
+        .expect("websocket connect");
+    let meta = match next(&mut ws).await {
+        Message::Binary(b) => codec::decode(&b).expect("metadata msgpack"),
+        other => panic!("metadata must be a binary frame, got {other:?}"),
+    };
+    (ws, meta)
+}
+
+async fn next(ws: &mut Ws) -> Message {
+    tokio::time::timeout(Duration::from_secs(120), ws.next())
+        .await
+        .expect("a frame in time")
+        .expect("the connection is open")
+        .expect("a frame")
+}
+
+fn field<'a>(v: &'a Value, key: &str) -> &'a Value {
+    let Value::Map(m) = v else {
+        panic!("not a map: {v:?}")
+    };
+    codec::get(m, key).unwrap_or_else(|| panic!("no key {key} in {v:?}"))
+}
+
+/// Sends one observation; returns the response map.
+async fn infer(ws: &mut Ws, frame: Vec<u8>) -> Value {
+    ws.send(Message::Binary(frame.into())).await.expect("send");
+    match next(ws).await {
+        Message::Binary(b) => codec::decode(&b).expect("response msgpack"),
+        Message::Text(t) => panic!("error from the server: {t}"),
+        other => panic!("unexpected frame {other:?}"),
+    }
+}
+
+/// The `[H, D]` actions of a response, flattened.
+fn actions(resp: &Value, horizon: usize, dim: usize) -> Vec<f32> {
+    let a = codec::ndarray("actions", field(resp, "actions"))
+        .expect("actions decode")
+        .expect("actions is an ndarray");
+    assert_eq!(a.dtype, codec::Dtype::F32);
+    assert_eq!(a.shape, vec![horizon, dim]);
+    a.to_f32()
+}
+
+fn grpc_act(k: usize, seed: u64, clutch: pb::Clutch, cameras: &[String]) -> pb::ActRequest {
+    pb::ActRequest {
+        observation: Some(pb::Observation {
+            images: cameras
+                .iter()
+                .enumerate()
+                .map(|(c, camera)| pb::Image {
+                    camera: camera.clone(),
+                    height: SIDE as u32,
+                    width: SIDE as u32,
+                    pixels: Some(pb::image::Pixels::Rgb8(pixels(k, c))),
+                })
+                .collect(),
+            state: STATE.to_vec(),
+            instruction: "pick up the red cube".into(),
+            token_ids: vec![],
+        }),
+        clutch: Some(clutch),
+        seed: Some(seed),
+        noise: None,
+        sequence: 0,
+        keep_context: false,
+    }
+}
+
+async fn grpc(addr: SocketAddr) -> PolicyServiceClient<Channel> {
+    PolicyServiceClient::new(
+        Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .expect("connect"),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metadata_actions_and_parity_with_grpc_act() {
+    let s = start().await;
+    let mut g = grpc(s.grpc).await;
+    let info = g
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let (h, d) = (info.horizon as usize, info.action_dim as usize);
+
+    let (mut ws, meta) = connect(s.openpi, "?mode=never&seed=5").await;
+    assert_eq!(field(&meta, "model_type").as_str(), Some("pi0"));
+    assert_eq!(field(&meta, "action_dim").as_u64(), Some(d as u64));
+    assert_eq!(field(&meta, "horizon").as_u64(), Some(h as u64));
+    let cams = field(&meta, "cameras").as_array().expect("cameras");
+    assert_eq!(cams.len(), info.cameras.len());
+    assert_eq!(
+        field(field(&meta, "clutch"), "mode").as_str(),
+        Some("never")
+    );
+    let _ = field(&meta, "default_clutch");
+
+    // The connection's seed (query string), then a per-observation seed.
+    let r1 = infer(&mut ws, libero(0, None)).await;
+    let a1 = actions(&r1, h, d);
+    assert!(
+        field(field(&r1, "policy_timing"), "infer_ms")
+            .as_f64()
+            .unwrap()
+            >= 0.0
+    );
+    let st = field(&r1, "server_timing");
+    assert!(field(st, "infer_ms").as_f64().unwrap() >= 0.0);
+    let Value::Map(st_map) = st else { panic!() };
+    assert!(
+        codec::get(st_map, "prev_total_ms").is_none(),
+        "no prev_total_ms in the first response"
+    );
+    assert_eq!(
+        field(field(&r1, "deliberation"), "triggered").as_bool(),
+        Some(false)
+    );
+    let r2 = infer(&mut ws, libero(0, Some(9))).await;
+    assert!(field(field(&r2, "server_timing"), "prev_total_ms")
+        .as_f64()
+        .is_some());
+    let a2 = actions(&r2, h, d);
+
+    let never = pb::Clutch {
+        mode: pb::ClutchMode::Never as i32,
+        ..Default::default()
+    };
+    for (seed, got) in [(5, &a1), (9, &a2)] {
+        let want = g
+            .act(grpc_act(0, seed, never.clone(), &info.cameras))
+            .await
+            .expect("Act")
+            .into_inner()
+            .chunk
+            .expect("chunk")
+            .values;
+        assert_eq!(&want, got, "seed {seed}: openpi and gRPC Act differ");
+    }
+    assert_ne!(a1, a2, "different seeds, different actions");
+
+    // Deliberation (ALWAYS, medoid: no critic in this server) matches too.
+    let (mut ws, _) = connect(
+        s.openpi,
+        "?mode=always&num_candidates=4&selector=medoid&seed=3",
+    )
+    .await;
+    let r = infer(&mut ws, libero(1, None)).await;
+    let del = field(&r, "deliberation");
+    assert_eq!(field(del, "triggered").as_bool(), Some(true));
+    assert_eq!(field(del, "candidates").as_u64(), Some(4));
+    let always = pb::Clutch {
+        mode: pb::ClutchMode::Always as i32,
+        num_candidates: 4,
+        selector: pb::Selector::Medoid as i32,
+        ..Default::default()
+    };
+    let want = g
+        .act(grpc_act(1, 3, always, &info.cameras))
+        .await
+        .expect("Act")
+        .into_inner();
+    assert_eq!(want.chunk.expect("chunk").values, actions(&r, h, d));
+    assert_eq!(
+        field(del, "winner").as_u64(),
+        Some(u64::from(want.deliberation.expect("deliberation").winner))
+    );
+    s.handle.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn errors_are_text_frames_and_the_connection_goes_on() {
+    let s = start().await;
+    let (mut ws, _) = connect(s.openpi, "?mode=never").await;
+    let bad: Vec<Vec<u8>> = vec![
+        vec![0x92, 0x01],                                               // not msgpack
+        codec::encode(&Value::from(3)),                                 // not a map
+        codec::encode(&codec::map(vec![("prompt", Value::from("x"))])), // no image
+        codec::encode(&codec::map(vec![
+            ("observation/image", nd("|u1", &[2, 2, 3], vec![0; 5])),
+            ("observation/state", nd("<f4", &[8], vec![0; 32])),
+        ])), // data does not fit the shape
+    ];
+    for frame in bad {
+        ws.send(Message::Binary(frame.into())).await.expect("send");
+        match next(&mut ws).await {
+            Message::Text(t) => assert!(t.contains("invalid observation"), "{t}"),
+            other => panic!("expected a text error, got {other:?}"),
+        }
+    }
+    ws.send(Message::Text("hello".into())).await.expect("send");
+    assert!(matches!(next(&mut ws).await, Message::Text(_)));
+    // Still usable.
+    let r = infer(&mut ws, libero(0, Some(1))).await;
+    let _ = field(&r, "actions");
+
+    // An engine error (AUTO without a calibration or threshold) is a text frame too.
+    let (mut auto, _) = connect(s.openpi, "?mode=auto").await;
+    auto.send(Message::Binary(libero(0, Some(1)).into()))
+        .await
+        .expect("send");
+    match next(&mut auto).await {
+        Message::Text(t) => assert!(t.contains("failed_precondition"), "{t}"),
+        other => panic!("expected a text error, got {other:?}"),
+    }
+    let (mut auto, _) = connect(s.openpi, "?mode=auto&threshold=0.5").await;
+    let _ = infer(&mut auto, libero(0, Some(1))).await;
+
+    // A bad query string is refused with a text frame, then a close.
+    let (mut q, _) = connect_async(format!("ws://{}/?mode=sometimes", s.openpi))
+        .await
+        .expect("connect");
+    assert!(matches!(next(&mut q).await, Message::Text(_)));
+    s.handle.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pings_while_working_two_clients_and_healthz() {
+    let s = start().await;
+    // Slow steps (16 candidates, 50 Euler steps): a ping sent after the observation is
+    // answered before the response.
+    let query = "?mode=always&num_candidates=16&num_steps=50&selector=medoid&seed=2";
+    let (mut ws, _) = connect(s.openpi, query).await;
+    ws.send(Message::Binary(libero(0, None).into()))
+        .await
+        .expect("send");
+    ws.send(Message::Ping(b"are you there".to_vec().into()))
+        .await
+        .expect("ping");
+    match next(&mut ws).await {
+        Message::Pong(p) => assert_eq!(&p[..], b"are you there"),
+        other => panic!("the pong must come before the response, got {other:?}"),
+    }
+    assert!(matches!(next(&mut ws).await, Message::Binary(_)));
+
+    // Two clients at once, each with its own seed, get what they get alone.
+    let (mut a, _) = connect(s.openpi, "?mode=never&seed=11").await;
+    let (mut b, _) = connect(s.openpi, "?mode=never&seed=12").await;
+    let alone_a = actions(&infer(&mut a, libero(2, None)).await, 50, 7);
+    let alone_b = actions(&infer(&mut b, libero(3, None)).await, 50, 7);
+    let (ra, rb) = tokio::join!(
+        async {
+            let mut out = Vec::new();
+            for _ in 0..3 {
+                out.push(actions(&infer(&mut a, libero(2, None)).await, 50, 7));
+            }
+            out
+        },
+        async {
+            let mut out = Vec::new();
+            for _ in 0..3 {
+                out.push(actions(&infer(&mut b, libero(3, None)).await, 50, 7));
+            }
+            out
+        }
+    );
+    assert!(ra.iter().all(|x| *x == alone_a));
+    assert!(rb.iter().all(|x| *x == alone_b));
+
+    // GET /healthz on the same port.
+    let mut tcp = TcpStream::connect(s.openpi).await.expect("tcp");
+    tcp.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        .await
+        .expect("write");
+    let mut buf = Vec::new();
+    tcp.read_to_end(&mut buf).await.expect("read");
+    let text = String::from_utf8_lossy(&buf);
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+
+    // Shutdown closes open connections with 1001 (going away).
+    s.handle.shutdown().await.expect("shutdown");
+    match tokio::time::timeout(Duration::from_secs(10), a.next()).await {
+        Ok(Some(Ok(Message::Close(Some(f))))) => assert_eq!(u16::from(f.code), 1001),
+        Ok(other) => {
+            // A close without a frame, or the stream ending, is an ending too.
+            assert!(!matches!(other, Some(Ok(Message::Binary(_)))), "{other:?}");
+        }
+        Err(_) => panic!("the connection stayed open after shutdown"),
+    }
+}
+
+/// For `scripts/openpi-client-check.sh`: the gRPC Act actions of the Python check's
+/// observation (frame `VLA_ATTC_FRAME`, default 0) with seed `VLA_ATTC_SEED` (default 5)
+/// and the server's default clutch, from the running server at `VLA_ATTC_GRPC_ADDR`,
+/// written as JSON to `VLA_ATTC_ACT_JSON`.
+#[tokio::test]
+#[ignore = "needs a running server; run by scripts/openpi-client-check.sh"]
+async fn emit_grpc_act_json() {
+    let env = |k: &str| std::env::var(k).unwrap_or_else(|_| panic!("{k} is required"));
+    let addr: SocketAddr = env("VLA_ATTC_GRPC_ADDR").parse().expect("an address");
+    let seed: u64 = std::env::var("VLA_ATTC_SEED").map_or(5, |s| s.parse().expect("seed"));
+    let frame: usize = std::env::var("VLA_ATTC_FRAME").map_or(0, |s| s.parse().expect("frame"));
+    let mut g = grpc(addr).await;
+    let info = g
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let chunk = g
+        .act(grpc_act(frame, seed, pb::Clutch::default(), &info.cameras))
+        .await
+        .expect("Act")
+        .into_inner()
+        .chunk
+        .expect("chunk");
+    let json = serde_json::json!({
+        "horizon": chunk.horizon,
+        "action_dim": chunk.action_dim,
+        "values": chunk.values,
+    });
+    std::fs::write(env("VLA_ATTC_ACT_JSON"), json.to_string()).expect("write the JSON");
+}
