@@ -272,7 +272,7 @@ async fn metadata_actions_and_parity_with_grpc_act() {
     };
     for (seed, got) in [(5, &a1), (9, &a2)] {
         let want = g
-            .act(grpc_act(0, seed, never.clone(), &info.cameras))
+            .act(grpc_act(0, seed, never, &info.cameras))
             .await
             .expect("Act")
             .into_inner()
