@@ -29,10 +29,10 @@ echo "== build"
 cargo build --bin vla-attc
 cargo test --no-run --test openpi >/dev/null 2>&1 || cargo test --no-run --test openpi
 
-echo "== serve (demo model) with --openpi-listen"
+echo "== serve (the tiny LeRobot fixture tests/fixtures/lerobot/tiny_pi0) with --openpi-listen"
 log="$work/serve.log"
 "$target/debug/vla-attc" serve --listen 127.0.0.1:0 --metrics-listen off \
-  --openpi-listen 127.0.0.1:0 >"$log" 2>&1 &
+  --openpi-listen 127.0.0.1:0 --model tests/fixtures/lerobot/tiny_pi0 --default-threshold 1000000 >"$log" 2>&1 &
 server_pid=$!
 strip() { sed -e 's/\x1b\[[0-9;]*m//g' "$log"; }
 openpi_addr=""
