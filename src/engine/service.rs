@@ -346,6 +346,43 @@ struct Inner {
     default_threshold: Option<f32>,
 }
 
+impl EngineInfo {
+    /// A PI0-shaped description (cameras `base_0_rgb`, `left_wrist_0_rgb`; state 8,
+    /// actions 7, horizon 50, 224 px, 10 steps, MEDOID) with default limits and no model
+    /// behind it: for testing the layers above the engine.
+    #[doc(hidden)]
+    pub fn example_pi0(vocab_size: usize) -> EngineInfo {
+        EngineInfo {
+            policy: PolicyInfo {
+                kind: crate::model::PolicyKind::Pi0,
+                cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
+                state_dim: 8,
+                action_dim: 7,
+                horizon: 50,
+                max_state_dim: 32,
+                max_action_dim: 32,
+                default_steps: 10,
+                image_size: 224,
+                vocab_size,
+                tokenizer_max_length: 48,
+            },
+            critic_loaded: false,
+            calibration_loaded: false,
+            default_clutch: ClutchSettings {
+                mode: ClutchMode::Auto,
+                threshold: None,
+                percentile: None,
+                num_candidates: 16,
+                num_steps: 10,
+                selector: Selector::Medoid,
+                symmetric: false,
+            },
+            limits: Limits::default(),
+            context_ttl: Duration::from_secs(30),
+        }
+    }
+}
+
 /// The engine handle; cheap to clone. The model thread stops when the last clone drops.
 #[derive(Clone)]
 pub struct Engine {

@@ -458,41 +458,11 @@ fn image(key: &str, camera: String, v: &Value, info: &EngineInfo) -> Result<RawI
 
 #[cfg(test)]
 mod tests {
-    use std::time::Duration;
 
     use super::*;
-    use crate::engine::service::{ClutchSettings, Limits};
-    use crate::model::{PolicyInfo, PolicyKind};
 
     fn info() -> EngineInfo {
-        EngineInfo {
-            policy: PolicyInfo {
-                kind: PolicyKind::Pi0,
-                cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
-                state_dim: 8,
-                action_dim: 7,
-                horizon: 50,
-                max_state_dim: 32,
-                max_action_dim: 32,
-                default_steps: 10,
-                image_size: 224,
-                vocab_size: 1024,
-                tokenizer_max_length: 48,
-            },
-            critic_loaded: false,
-            calibration_loaded: false,
-            default_clutch: ClutchSettings {
-                mode: ClutchMode::Auto,
-                threshold: None,
-                percentile: None,
-                num_candidates: 16,
-                num_steps: 10,
-                selector: Selector::Medoid,
-                symmetric: false,
-            },
-            limits: Limits::default(),
-            context_ttl: Duration::from_secs(30),
-        }
+        EngineInfo::example_pi0(1024)
     }
 
     fn u8_image(shape: &[usize], fill: impl Fn(usize) -> u8) -> Value {
