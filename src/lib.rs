@@ -5,5 +5,6 @@ pub mod api;
 pub mod cli;
 pub mod dataset;
 pub mod engine;
+pub mod loadtest;
 pub mod model;
 pub mod openpi;

@@ -19,7 +19,10 @@ use crate::engine::calibration::Calibration;
 use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
 use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
-use crate::model::{LoadOptions, Policy, PolicyKind};
+use crate::model::{LoadOptions, ModelError, Policy, PolicyKind};
+
+mod load;
+pub use load::{DemoArgs, LoadtestArgs, ModeArg, SelectorArg, TrafficArgs};
 
 /// gRPC inference server for PI0 / PI0.5 robot policies with adaptive test-time compute.
 #[derive(Debug, Parser)]
@@ -48,6 +51,12 @@ pub enum Command {
     /// Write a random checkpoint in the LeRobot layout (with --critic: a random critic for
     /// the checkpoint in --model).
     MakeTiny(MakeTinyArgs),
+    /// Simulated robots (Control streams) against a server: control frequency, latency
+    /// percentiles, deliberation rate, superseded observations, errors and reconnects.
+    Loadtest(load::LoadtestArgs),
+    /// The embedded demo server and simulated robots in one process, for a fixed time:
+    /// prints the live and the final control-frequency / deliberation table.
+    Demo(load::DemoArgs),
 }
 
 /// Flags of `serve`.
@@ -383,14 +392,9 @@ impl Cli {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     init_logging(cli.log_format);
     match cli.command {
-        Command::Serve(args) => {
-            let runtime = tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .thread_name("vla-attc-io")
-                .build()
-                .context("cannot start the async runtime")?;
-            runtime.block_on(serve(args))
-        }
+        Command::Serve(args) => runtime()?.block_on(serve(args)),
+        Command::Loadtest(args) => runtime()?.block_on(load::loadtest(args)),
+        Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::MakeTiny(args) if args.critic => {
             let Some(model) = &args.model else {
                 anyhow::bail!("make-tiny --critic needs --model BASE_DIR");
@@ -415,6 +419,34 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("vla-attc-io")
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// The loader of the embedded demo model: a tiny PI0 checkpoint with random weights (seed
+/// 0) written to a temporary directory, loaded, and the directory deleted.
+pub fn demo_model() -> anyhow::Result<impl FnOnce() -> Result<Policy, ModelError> + Send + 'static>
+{
+    let dir = tempfile::Builder::new()
+        .prefix("vla-attc-demo-")
+        .tempdir()
+        .context("cannot make a temporary directory for the demo model")?;
+    Ok(move || {
+        make_tiny::write_checkpoint(&MakeTinyOptions {
+            kind: PolicyKind::Pi0,
+            preset: Preset::Tiny,
+            seed: 0,
+            out: dir.path().to_path_buf(),
+        })?;
+        // `dir` is dropped (deleted) once the weights are in memory.
+        Policy::load(dir.path(), &LoadOptions::default())
+    })
 }
 
 fn init_logging(format: LogFormat) {
@@ -550,27 +582,12 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             server::start(listener, config, move || Policy::load(&dir, &opts)).await?
         }
         None => {
-            let dir = tempfile::Builder::new()
-                .prefix("vla-attc-demo-")
-                .tempdir()
-                .context("cannot make a temporary directory for the demo model")?;
             tracing::warn!(
                 "DEMO MODEL: no --model given, so this server makes and serves a tiny PI0 \
-                 checkpoint with RANDOM weights (in {}). Its actions are meaningless; pass \
-                 --model DIR to serve a real policy.",
-                dir.path().display()
+                 checkpoint with RANDOM weights. Its actions are meaningless; pass --model \
+                 DIR to serve a real policy."
             );
-            server::start(listener, config, move || {
-                make_tiny::write_checkpoint(&MakeTinyOptions {
-                    kind: PolicyKind::Pi0,
-                    preset: Preset::Tiny,
-                    seed: 0,
-                    out: dir.path().to_path_buf(),
-                })?;
-                // `dir` is dropped (deleted) once the weights are in memory.
-                Policy::load(dir.path(), &opts)
-            })
-            .await?
+            server::start(listener, config, demo_model()?).await?
         }
     };
     let trigger = handle.shutdown_trigger();

@@ -1,0 +1,511 @@
+//! `loadtest` and `demo`: flags, and turning them into a [`crate::loadtest::Plan`].
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use clap::{Args, ValueEnum};
+use tokio::net::TcpListener;
+
+use crate::api::pb;
+use crate::api::server::{self, ServerConfig};
+use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
+use crate::loadtest::connect::{ClientTls, Target};
+use crate::loadtest::report::Report;
+use crate::loadtest::{self, LiveSink, Plan, SourceSpec};
+
+/// A clutch mode on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    Auto,
+    Never,
+    Always,
+}
+
+impl From<ModeArg> for pb::ClutchMode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Auto => pb::ClutchMode::Auto,
+            ModeArg::Never => pb::ClutchMode::Never,
+            ModeArg::Always => pb::ClutchMode::Always,
+        }
+    }
+}
+
+/// A selector on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SelectorArg {
+    Default,
+    Critic,
+    Medoid,
+}
+
+/// Flags of `loadtest` and `demo` that shape the traffic.
+#[derive(Debug, Args)]
+pub struct TrafficArgs {
+    /// Observations per second each robot sends (open loop: on schedule, answered or not).
+    #[arg(
+        help_heading = "Traffic",
+        long,
+        value_name = "F",
+        default_value_t = 10.0,
+        env = "VLA_ATTC_HZ"
+    )]
+    pub hz: f64,
+    /// Send the next observation only when the previous one is answered (ignores --hz).
+    #[arg(help_heading = "Traffic", long, env = "VLA_ATTC_CLOSED_LOOP")]
+    pub closed_loop: bool,
+    /// Stop each robot after this many observations per run.
+    #[arg(
+        help_heading = "Traffic",
+        long,
+        value_name = "N",
+        env = "VLA_ATTC_MAX_STEPS"
+    )]
+    pub max_steps: Option<u64>,
+    /// Base seed of the requests' noise (each robot and step gets its own).
+    #[arg(
+        help_heading = "Traffic",
+        long,
+        value_name = "S",
+        default_value_t = 0,
+        env = "VLA_ATTC_SEED"
+    )]
+    pub seed: u64,
+    /// After the sending time, how long to wait for the last answers.
+    #[arg(
+        help_heading = "Traffic",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 60.0,
+        env = "VLA_ATTC_DRAIN_TIMEOUT"
+    )]
+    pub drain_timeout: f64,
+    /// The clutch percentile (AUTO; via the server's calibration).
+    #[arg(
+        help_heading = "Clutch",
+        long,
+        value_name = "P",
+        env = "VLA_ATTC_PERCENTILE"
+    )]
+    pub percentile: Option<f32>,
+    /// The clutch threshold on the DTW uncertainty (AUTO; wins over --percentile).
+    #[arg(
+        help_heading = "Clutch",
+        long,
+        value_name = "U",
+        env = "VLA_ATTC_THRESHOLD"
+    )]
+    pub threshold: Option<f32>,
+    /// Candidates when deliberating (0 = the server's default).
+    #[arg(
+        help_heading = "Clutch",
+        long,
+        value_name = "N",
+        default_value_t = 0,
+        env = "VLA_ATTC_CANDIDATES"
+    )]
+    pub candidates: u32,
+    /// Euler steps per chunk (0 = the server's default).
+    #[arg(
+        help_heading = "Clutch",
+        long,
+        value_name = "N",
+        default_value_t = 0,
+        env = "VLA_ATTC_STEPS"
+    )]
+    pub steps: u32,
+    /// How a deliberating step picks its chunk.
+    #[arg(help_heading = "Clutch", long, value_enum, default_value_t = SelectorArg::Default, env = "VLA_ATTC_SELECTOR")]
+    pub selector: SelectorArg,
+    /// Use the symmetric critic.
+    #[arg(help_heading = "Clutch", long, env = "VLA_ATTC_SYMMETRIC")]
+    pub symmetric: bool,
+    /// Write the report as JSON here.
+    #[arg(
+        help_heading = "Report",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_JSON"
+    )]
+    pub json: Option<PathBuf>,
+    /// Also print a row per robot.
+    #[arg(help_heading = "Report", long, env = "VLA_ATTC_PER_ROBOT")]
+    pub per_robot: bool,
+    /// Seconds between live lines (0: none).
+    #[arg(
+        help_heading = "Report",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 1.0,
+        env = "VLA_ATTC_LIVE_INTERVAL"
+    )]
+    pub live_interval: f64,
+}
+
+/// Flags of `loadtest`.
+#[derive(Debug, Args)]
+pub struct LoadtestArgs {
+    /// The server: `http://HOST:PORT`, `https://HOST:PORT` or `HOST:PORT`.
+    #[arg(
+        long,
+        value_name = "URL",
+        default_value = "http://127.0.0.1:50051",
+        env = "VLA_ATTC_TARGET"
+    )]
+    pub target: String,
+    /// Simulated robots (one Control stream and connection each); a list runs each count.
+    #[arg(
+        long,
+        value_name = "K",
+        value_delimiter = ',',
+        default_value = "1",
+        env = "VLA_ATTC_ROBOTS"
+    )]
+    pub robots: Vec<usize>,
+    /// Clutch modes; a list runs each mode for every robot count.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "auto",
+        env = "VLA_ATTC_MODE"
+    )]
+    pub mode: Vec<ModeArg>,
+    /// Sending time of each run, seconds.
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 10.0,
+        env = "VLA_ATTC_DURATION"
+    )]
+    pub duration: f64,
+    #[command(flatten)]
+    pub traffic: TrafficArgs,
+    /// Send frames of this LeRobot dataset instead of synthetic observations.
+    #[arg(
+        help_heading = "Observations",
+        long,
+        value_name = "DIR",
+        env = "VLA_ATTC_DATASET"
+    )]
+    pub dataset: Option<PathBuf>,
+    /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`.
+    #[arg(
+        help_heading = "Observations",
+        long,
+        value_name = "FEATURE=NAME",
+        env = "VLA_ATTC_RENAME"
+    )]
+    pub rename: Vec<String>,
+    /// Dataset frames to load (spread over the dataset) and cycle through.
+    #[arg(
+        help_heading = "Observations",
+        long,
+        value_name = "N",
+        default_value_t = 256,
+        env = "VLA_ATTC_DATASET_FRAMES"
+    )]
+    pub dataset_frames: usize,
+    /// Instruction of the synthetic observations.
+    #[arg(
+        help_heading = "Observations",
+        long,
+        value_name = "TEXT",
+        default_value = "pick up the red block",
+        env = "VLA_ATTC_INSTRUCTION"
+    )]
+    pub instruction: String,
+    /// How long to wait for the server to answer GetInfo at the start, seconds.
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 60.0,
+        env = "VLA_ATTC_WAIT"
+    )]
+    pub wait: f64,
+    /// PEM CA certificate of the server (TLS).
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_TLS_CA"
+    )]
+    pub tls_ca: Option<PathBuf>,
+    /// PEM client certificate, for a server with --tls-client-ca (mTLS).
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "FILE",
+        requires = "tls_key",
+        env = "VLA_ATTC_TLS_CERT"
+    )]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM key of --tls-cert.
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "FILE",
+        requires = "tls_cert",
+        env = "VLA_ATTC_TLS_KEY"
+    )]
+    pub tls_key: Option<PathBuf>,
+    /// Name to check the server certificate against (default: the target's host).
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "NAME",
+        env = "VLA_ATTC_TLS_DOMAIN"
+    )]
+    pub tls_domain: Option<String>,
+    /// A file whose first line is the bearer token (for a server with --auth-token-file).
+    #[arg(
+        help_heading = "Connection",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_TOKEN_FILE"
+    )]
+    pub token_file: Option<PathBuf>,
+}
+
+/// Flags of `demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Simulated robots.
+    #[arg(
+        long,
+        value_name = "K",
+        value_delimiter = ',',
+        default_value = "4",
+        env = "VLA_ATTC_ROBOTS"
+    )]
+    pub robots: Vec<usize>,
+    /// Clutch modes, run one after the other.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "never,auto,always",
+        env = "VLA_ATTC_MODE"
+    )]
+    pub mode: Vec<ModeArg>,
+    /// Sending time of each mode, seconds.
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 5.0,
+        env = "VLA_ATTC_DURATION"
+    )]
+    pub duration: f64,
+    #[command(flatten)]
+    pub traffic: TrafficArgs,
+    /// gRPC address of the demo server (port 0 picks a free port).
+    #[arg(
+        long,
+        value_name = "ADDR",
+        default_value = "127.0.0.1:0",
+        env = "VLA_ATTC_LISTEN"
+    )]
+    pub listen: String,
+    /// Prometheus `GET /metrics` address while the demo runs (port 0 picks a free port).
+    #[arg(
+        long,
+        value_name = "ADDR",
+        default_value = "127.0.0.1:0",
+        env = "VLA_ATTC_METRICS_LISTEN"
+    )]
+    pub metrics_listen: String,
+}
+
+fn seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        s.is_finite() && (0.0..=86_400.0 * 7.0).contains(&s),
+        "--{flag} must be finite and in 0..=604800 seconds, got {s}"
+    );
+    Ok(Duration::from_secs_f64(s))
+}
+
+fn plan(
+    robots: &[usize],
+    modes: &[ModeArg],
+    duration: f64,
+    t: &TrafficArgs,
+    wait: Duration,
+) -> anyhow::Result<Plan> {
+    if let Some(p) = t.percentile {
+        anyhow::ensure!(
+            (0.0..=100.0).contains(&p),
+            "--percentile must be in 0..=100, got {p}"
+        );
+    }
+    if let Some(u) = t.threshold {
+        anyhow::ensure!(
+            u.is_finite() && u >= 0.0,
+            "--threshold must be finite and >= 0, got {u}"
+        );
+    }
+    anyhow::ensure!(
+        t.hz.is_finite() && t.hz > 0.0 && t.hz <= 10_000.0,
+        "--hz must be in (0, 10000], got {}",
+        t.hz
+    );
+    Ok(Plan {
+        robots: robots.to_vec(),
+        modes: modes.iter().map(|&m| m.into()).collect(),
+        hz: (!t.closed_loop).then_some(t.hz),
+        duration: seconds("duration", duration)?,
+        max_steps: t.max_steps,
+        clutch: pb::Clutch {
+            mode: 0,
+            threshold: t.threshold,
+            percentile: t.percentile,
+            num_candidates: t.candidates,
+            num_steps: t.steps,
+            selector: match t.selector {
+                SelectorArg::Default => pb::Selector::Default,
+                SelectorArg::Critic => pb::Selector::Critic,
+                SelectorArg::Medoid => pb::Selector::Medoid,
+            } as i32,
+            symmetric: t.symmetric,
+        },
+        seed: t.seed,
+        drain_timeout: seconds("drain-timeout", t.drain_timeout)?,
+        wait_ready: wait,
+        live_every: (t.live_interval > 0.0)
+            .then(|| seconds("live-interval", t.live_interval))
+            .transpose()?,
+        ..Plan::default()
+    })
+}
+
+/// Prints the final table and writes `--json`.
+fn finish(report: &Report, t: &TrafficArgs) -> anyhow::Result<()> {
+    println!("{}", report.table(t.per_robot));
+    if let Some(path) = &t.json {
+        let json = serde_json::to_string_pretty(report).expect("the report serializes");
+        std::fs::write(path, json + "\n")
+            .with_context(|| format!("cannot write --json {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `vla-attc loadtest`.
+pub async fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
+    let token = match &args.token_file {
+        Some(path) => Some(
+            std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read --token-file {}", path.display()))?
+                .lines()
+                .next()
+                .unwrap_or("")
+                .to_string(),
+        ),
+        None => None,
+    };
+    let tls = ClientTls {
+        ca: args.tls_ca.clone(),
+        cert: args.tls_cert.clone(),
+        key: args.tls_key.clone(),
+        domain: args.tls_domain.clone(),
+    };
+    let target = Target::new(&args.target, &tls, token, Duration::from_secs(2))?;
+    let plan = plan(
+        &args.robots,
+        &args.mode,
+        args.duration,
+        &args.traffic,
+        seconds("wait", args.wait)?,
+    )?;
+    let source = match &args.dataset {
+        Some(dir) => SourceSpec::Dataset {
+            dir: dir.clone(),
+            renames: args.rename.clone(),
+            max_frames: args.dataset_frames.max(1),
+        },
+        None => SourceSpec::Synthetic {
+            instruction: args.instruction.clone(),
+        },
+    };
+    let sink: LiveSink = Arc::new(|line: &str| eprintln!("{line}"));
+    let report = loadtest::run(target, source, &plan, Some(sink)).await?;
+    finish(&report, &args.traffic)
+}
+
+/// `vla-attc demo`: the embedded demo server (random tiny PI0, random critic, start-up
+/// calibration, metrics listener) and simulated robots in one process.
+pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let plan = plan(
+        &args.robots,
+        &args.mode,
+        args.duration,
+        &args.traffic,
+        Duration::from_secs(300),
+    )?;
+    let metrics_listen = tokio::net::lookup_host(args.metrics_listen.as_str())
+        .await
+        .ok()
+        .and_then(|mut a| a.next())
+        .with_context(|| format!("--metrics-listen {} is not an address", args.metrics_listen))?;
+    let config = ServerConfig {
+        engine: EngineConfig {
+            demo_calibration: Some(DemoCalibration::default()),
+            critic: Some(CriticSource::Random {
+                d_model: 64,
+                seed: 0,
+            }),
+            default_percentile: Some(80.0),
+            ..EngineConfig::default()
+        },
+        metrics_listen: Some(metrics_listen),
+        shutdown_grace: Duration::from_secs(5),
+        ..ServerConfig::default()
+    };
+    let listener = TcpListener::bind(&args.listen)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.listen))?;
+    let handle = server::start(listener, config, super::demo_model()?).await?;
+    let addr = handle.local_addr();
+    println!(
+        "vla-attc demo: a tiny PI0 with RANDOM weights (actions are meaningless), a random \
+         critic and a start-up calibration, served on {addr}"
+    );
+    if let Some(m) = handle.metrics_addr() {
+        println!("metrics while it runs: http://{m}/metrics");
+    }
+    println!(
+        "{} x {} mode(s) x {:.0} s, {}\n",
+        plan.robots
+            .iter()
+            .map(|r| format!("{r} robots"))
+            .collect::<Vec<_>>()
+            .join(" / "),
+        plan.modes.len(),
+        plan.duration.as_secs_f64(),
+        match plan.hz {
+            Some(hz) => format!("{hz} Hz per robot, open loop"),
+            None => "closed loop".into(),
+        }
+    );
+    let target = Target::new(
+        &format!("http://{addr}"),
+        &ClientTls::default(),
+        None,
+        Duration::from_secs(2),
+    )?;
+    let sink: LiveSink = Arc::new(|line: &str| println!("{line}"));
+    let result = loadtest::run(
+        target,
+        SourceSpec::Synthetic {
+            instruction: "pick up the red block".into(),
+        },
+        &plan,
+        Some(sink),
+    )
+    .await;
+    handle.shutdown().await?;
+    let report = result?;
+    println!();
+    finish(&report, &args.traffic)
+}

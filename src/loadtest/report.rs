@@ -1,0 +1,492 @@
+//! What a load test counts, and how it is reported: per-robot counters, the merged run
+//! report (hdrhistogram latencies), the text table and the JSON file.
+//!
+//! Invariant: for every robot and run, `sent = answered + superseded + errors`. An
+//! observation sent on a stream that broke before it was answered (and that the server did
+//! not report superseded) is an error with the code the stream ended with.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+use serde::Serialize;
+
+/// Latencies are recorded in microseconds, 1 us .. 1 h, 3 significant digits.
+pub fn new_histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("valid histogram bounds")
+}
+
+/// One simulated robot's counts.
+#[derive(Debug, Clone)]
+pub struct RobotStats {
+    pub robot: usize,
+    /// Observations put on a stream.
+    pub sent: u64,
+    /// Observations answered with a chunk.
+    pub answered: u64,
+    /// Observations the server dropped for a newer one (its running count per stream).
+    pub superseded: u64,
+    /// Observations not served, by gRPC status code name: in-band step errors, and those
+    /// in flight when their stream broke.
+    pub errors: BTreeMap<String, u64>,
+    /// Streams that broke and connection attempts that failed, by code name.
+    pub stream_errors: BTreeMap<String, u64>,
+    /// The last message of each code in `errors` and `stream_errors`.
+    pub last_error_message: BTreeMap<String, String>,
+    /// Streams opened again after a failure.
+    pub reconnects: u64,
+    /// Answered observations whose step deliberated.
+    pub deliberated: u64,
+    /// Send -> answer, microseconds (answered observations only).
+    pub latency_us: Histogram<u64>,
+    /// From the run's start to this robot's last answer (or its end).
+    pub elapsed: Duration,
+    /// First and last error, since the run's start.
+    pub error_window: Option<(Duration, Duration)>,
+}
+
+impl RobotStats {
+    pub fn new(robot: usize) -> RobotStats {
+        RobotStats {
+            robot,
+            sent: 0,
+            answered: 0,
+            superseded: 0,
+            errors: BTreeMap::new(),
+            stream_errors: BTreeMap::new(),
+            last_error_message: BTreeMap::new(),
+            reconnects: 0,
+            deliberated: 0,
+            latency_us: new_histogram(),
+            elapsed: Duration::ZERO,
+            error_window: None,
+        }
+    }
+
+    pub fn errors_total(&self) -> u64 {
+        self.errors.values().sum()
+    }
+
+    /// Counts `n` unserved observations with `code` at `at` (since the run's start).
+    pub fn add_errors(&mut self, code: &str, n: u64, at: Duration) {
+        if n == 0 {
+            return;
+        }
+        *self.errors.entry(code.to_string()).or_default() += n;
+        self.error_window = Some(match self.error_window {
+            None => (at, at),
+            Some((first, last)) => (first.min(at), last.max(at)),
+        });
+    }
+
+    /// Answered observations per second over this robot's time.
+    pub fn achieved_hz(&self) -> f64 {
+        rate(self.answered, self.elapsed)
+    }
+}
+
+fn rate(n: u64, over: Duration) -> f64 {
+    let s = over.as_secs_f64();
+    if s > 0.0 {
+        n as f64 / s
+    } else {
+        0.0
+    }
+}
+
+/// Latency percentiles in milliseconds.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Latency {
+    pub count: u64,
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    pub mean_ms: f64,
+}
+
+impl Latency {
+    pub fn of(h: &Histogram<u64>) -> Latency {
+        let ms = |us: u64| us as f64 / 1000.0;
+        if h.is_empty() {
+            return Latency {
+                count: 0,
+                p50_ms: 0.0,
+                p90_ms: 0.0,
+                p99_ms: 0.0,
+                max_ms: 0.0,
+                mean_ms: 0.0,
+            };
+        }
+        Latency {
+            count: h.len(),
+            p50_ms: ms(h.value_at_quantile(0.50)),
+            p90_ms: ms(h.value_at_quantile(0.90)),
+            p99_ms: ms(h.value_at_quantile(0.99)),
+            max_ms: ms(h.max()),
+            mean_ms: h.mean() / 1000.0,
+        }
+    }
+}
+
+/// One robot in the JSON report.
+#[derive(Debug, Clone, Serialize)]
+pub struct RobotReport {
+    pub robot: usize,
+    pub sent: u64,
+    pub answered: u64,
+    pub superseded: u64,
+    pub errors: u64,
+    pub reconnects: u64,
+    pub achieved_hz: f64,
+    pub elapsed_s: f64,
+    pub latency: Latency,
+}
+
+/// Min / mean / max over the robots.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Spread {
+    pub min: f64,
+    pub mean: f64,
+    pub max: f64,
+}
+
+impl Spread {
+    fn of(values: impl Iterator<Item = f64>) -> Spread {
+        let v: Vec<f64> = values.collect();
+        if v.is_empty() {
+            return Spread {
+                min: 0.0,
+                mean: 0.0,
+                max: 0.0,
+            };
+        }
+        Spread {
+            min: v.iter().cloned().fold(f64::INFINITY, f64::min),
+            mean: v.iter().sum::<f64>() / v.len() as f64,
+            max: v.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        }
+    }
+}
+
+/// One run (a robot count and a clutch mode) of a load test.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub robots: usize,
+    /// `auto`, `never` or `always`.
+    pub mode: String,
+    /// The per-robot send rate asked for; `None` for closed loop.
+    pub target_hz: Option<f64>,
+    pub closed_loop: bool,
+    /// The sending time asked for.
+    pub duration_s: f64,
+    /// From the start until the last robot finished (sending time plus the drain).
+    pub elapsed_s: f64,
+    pub sent: u64,
+    pub answered: u64,
+    pub superseded: u64,
+    pub errors: u64,
+    pub errors_by_code: BTreeMap<String, u64>,
+    pub stream_errors_by_code: BTreeMap<String, u64>,
+    /// The last message seen for each code.
+    pub last_error_message: BTreeMap<String, String>,
+    pub reconnects: u64,
+    /// Answered observations per second, all robots together.
+    pub achieved_hz: f64,
+    /// Answered observations per second of each robot over its own time.
+    pub achieved_hz_per_robot: Spread,
+    /// Observations sent per second, all robots together.
+    pub sent_hz: f64,
+    pub latency: Latency,
+    /// Deliberating steps / answered steps.
+    pub deliberation_rate: f64,
+    /// First and last error in seconds since the start, over all robots.
+    pub error_window_s: Option<(f64, f64)>,
+    pub per_robot: Vec<RobotReport>,
+}
+
+impl RunReport {
+    /// Merges the robots' counts.
+    pub fn new(
+        mode: &str,
+        target_hz: Option<f64>,
+        duration: Duration,
+        elapsed: Duration,
+        robots: &[RobotStats],
+    ) -> RunReport {
+        let mut latency = new_histogram();
+        let mut errors_by_code = BTreeMap::new();
+        let mut stream_errors_by_code = BTreeMap::new();
+        let mut last_error_message = BTreeMap::new();
+        let mut window: Option<(Duration, Duration)> = None;
+        for r in robots {
+            latency
+                .add(&r.latency_us)
+                .expect("histograms with the same bounds");
+            for (code, n) in &r.errors {
+                *errors_by_code.entry(code.clone()).or_insert(0) += n;
+            }
+            for (code, n) in &r.stream_errors {
+                *stream_errors_by_code.entry(code.clone()).or_insert(0) += n;
+            }
+            last_error_message.extend(r.last_error_message.clone());
+            if let Some((a, b)) = r.error_window {
+                window = Some(match window {
+                    None => (a, b),
+                    Some((x, y)) => (x.min(a), y.max(b)),
+                });
+            }
+        }
+        let sum = |f: fn(&RobotStats) -> u64| robots.iter().map(f).sum::<u64>();
+        let answered = sum(|r| r.answered);
+        let deliberated = sum(|r| r.deliberated);
+        RunReport {
+            robots: robots.len(),
+            mode: mode.to_string(),
+            target_hz,
+            closed_loop: target_hz.is_none(),
+            duration_s: duration.as_secs_f64(),
+            elapsed_s: elapsed.as_secs_f64(),
+            sent: sum(|r| r.sent),
+            answered,
+            superseded: sum(|r| r.superseded),
+            errors: sum(RobotStats::errors_total),
+            errors_by_code,
+            stream_errors_by_code,
+            last_error_message,
+            reconnects: sum(|r| r.reconnects),
+            achieved_hz: rate(answered, elapsed),
+            achieved_hz_per_robot: Spread::of(robots.iter().map(RobotStats::achieved_hz)),
+            sent_hz: rate(sum(|r| r.sent), elapsed),
+            latency: Latency::of(&latency),
+            deliberation_rate: if answered > 0 {
+                deliberated as f64 / answered as f64
+            } else {
+                0.0
+            },
+            error_window_s: window.map(|(a, b)| (a.as_secs_f64(), b.as_secs_f64())),
+            per_robot: robots
+                .iter()
+                .map(|r| RobotReport {
+                    robot: r.robot,
+                    sent: r.sent,
+                    answered: r.answered,
+                    superseded: r.superseded,
+                    errors: r.errors_total(),
+                    reconnects: r.reconnects,
+                    achieved_hz: r.achieved_hz(),
+                    elapsed_s: r.elapsed.as_secs_f64(),
+                    latency: Latency::of(&r.latency_us),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// A whole load test: the target and every run, as written by `--json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub target: String,
+    pub model_type: String,
+    pub cameras: Vec<String>,
+    /// `synthetic` or the dataset directory.
+    pub observations: String,
+    pub runs: Vec<RunReport>,
+}
+
+const HEADER: [&str; 14] = [
+    "robots",
+    "mode",
+    "target Hz",
+    "achieved Hz",
+    "per robot Hz (min/mean/max)",
+    "p50 ms",
+    "p90 ms",
+    "p99 ms",
+    "max ms",
+    "deliberated",
+    "sent",
+    "answered",
+    "superseded",
+    "errors (reconnects)",
+];
+
+impl Report {
+    /// The final table: one row per run, and with `per_robot` a row per robot under it.
+    pub fn table(&self, per_robot: bool) -> String {
+        let mut rows: Vec<Vec<String>> = vec![HEADER.iter().map(|s| s.to_string()).collect()];
+        for run in &self.runs {
+            let target = match run.target_hz {
+                Some(hz) => format!("{hz:.1}"),
+                None => "closed".into(),
+            };
+            let s = &run.achieved_hz_per_robot;
+            rows.push(vec![
+                run.robots.to_string(),
+                run.mode.clone(),
+                target,
+                format!("{:.2}", run.achieved_hz),
+                format!("{:.2} / {:.2} / {:.2}", s.min, s.mean, s.max),
+                format!("{:.1}", run.latency.p50_ms),
+                format!("{:.1}", run.latency.p90_ms),
+                format!("{:.1}", run.latency.p99_ms),
+                format!("{:.1}", run.latency.max_ms),
+                format!("{:.1}%", 100.0 * run.deliberation_rate),
+                run.sent.to_string(),
+                run.answered.to_string(),
+                run.superseded.to_string(),
+                format!("{} ({})", run.errors, run.reconnects),
+            ]);
+            if per_robot {
+                for r in &run.per_robot {
+                    rows.push(vec![
+                        format!("  #{}", r.robot),
+                        String::new(),
+                        String::new(),
+                        format!("{:.2}", r.achieved_hz),
+                        String::new(),
+                        format!("{:.1}", r.latency.p50_ms),
+                        format!("{:.1}", r.latency.p90_ms),
+                        format!("{:.1}", r.latency.p99_ms),
+                        format!("{:.1}", r.latency.max_ms),
+                        String::new(),
+                        r.sent.to_string(),
+                        r.answered.to_string(),
+                        r.superseded.to_string(),
+                        format!("{} ({})", r.errors, r.reconnects),
+                    ]);
+                }
+            }
+        }
+        let mut out = render(&rows);
+        for run in &self.runs {
+            if !run.errors_by_code.is_empty() || !run.stream_errors_by_code.is_empty() {
+                let _ = writeln!(
+                    out,
+                    "{} robots, {}: errors by code {:?}; broken streams / failed connects by code {:?}",
+                    run.robots, run.mode, run.errors_by_code, run.stream_errors_by_code
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Columns padded to their widest cell, separated by two spaces.
+fn render(rows: &[Vec<String>]) -> String {
+    let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
+    let width: Vec<usize> = (0..cols)
+        .map(|c| {
+            rows.iter()
+                .filter_map(|r| r.get(c))
+                .map(|s| s.chars().count())
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let mut out = String::new();
+    for row in rows {
+        let line: Vec<String> = row
+            .iter()
+            .enumerate()
+            .map(|(c, cell)| format!("{cell:>w$}", w = width[c]))
+            .collect();
+        let _ = writeln!(out, "{}", line.join("  ").trim_end());
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn robot(id: usize, answered: u64, superseded: u64, errors: u64, secs: u64) -> RobotStats {
+        let mut r = RobotStats::new(id);
+        r.sent = answered + superseded + errors;
+        r.answered = answered;
+        r.superseded = superseded;
+        r.deliberated = answered / 2;
+        r.add_errors("UNAVAILABLE", errors, Duration::from_secs(secs));
+        for i in 0..answered {
+            r.latency_us.record(1000 * (i + 1)).unwrap();
+        }
+        r.elapsed = Duration::from_secs(10);
+        r
+    }
+
+    #[test]
+    fn a_run_sums_its_robots_and_keeps_the_error_window() {
+        let rs = [robot(0, 20, 3, 2, 4), robot(1, 10, 0, 1, 6)];
+        let run = RunReport::new(
+            "auto",
+            Some(5.0),
+            Duration::from_secs(8),
+            Duration::from_secs(10),
+            &rs,
+        );
+        assert_eq!(run.sent, 36);
+        assert_eq!(run.sent, run.answered + run.superseded + run.errors);
+        assert_eq!(run.errors_by_code["UNAVAILABLE"], 3);
+        assert_eq!(run.achieved_hz, 3.0);
+        assert_eq!(run.achieved_hz_per_robot.min, 1.0);
+        assert_eq!(run.achieved_hz_per_robot.max, 2.0);
+        assert_eq!(run.deliberation_rate, 15.0 / 30.0);
+        assert_eq!(run.error_window_s, Some((4.0, 6.0)));
+        assert_eq!(run.latency.count, 30);
+        // 1..=20 ms and 1..=10 ms: the median of the 30 is 8 ms.
+        assert!((run.latency.p50_ms - 8.0).abs() < 0.01, "{:?}", run.latency);
+        assert!(
+            (run.latency.max_ms - 20.0).abs() < 0.02,
+            "{:?}",
+            run.latency
+        );
+    }
+
+    #[test]
+    fn the_table_has_a_row_per_run_and_names_error_codes() {
+        let report = Report {
+            target: "http://x".into(),
+            model_type: "pi0".into(),
+            cameras: vec![],
+            observations: "synthetic".into(),
+            runs: vec![
+                RunReport::new(
+                    "never",
+                    Some(10.0),
+                    Duration::from_secs(5),
+                    Duration::from_secs(5),
+                    &[robot(0, 5, 0, 0, 0)],
+                ),
+                RunReport::new(
+                    "always",
+                    None,
+                    Duration::from_secs(5),
+                    Duration::from_secs(10),
+                    &[robot(0, 5, 0, 2, 1), robot(1, 5, 0, 0, 0)],
+                ),
+            ],
+        };
+        let t = report.table(true);
+        let lines: Vec<&str> = t.lines().collect();
+        assert!(lines[0].contains("achieved Hz"), "{t}");
+        assert!(
+            lines[1].contains("never") && lines[1].contains("10.0"),
+            "{t}"
+        );
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("always") && l.contains("closed")),
+            "{t}"
+        );
+        assert!(t.contains("\"UNAVAILABLE\": 2"), "{t}");
+        assert_eq!(
+            lines
+                .iter()
+                .filter(|l| l.trim_start().starts_with('#'))
+                .count(),
+            3
+        );
+    }
+}

@@ -1,0 +1,407 @@
+//! One simulated robot: a `Control` stream sending observations at a fixed rate (open
+//! loop) or one after each answer (closed loop), reconnecting with jittered exponential
+//! backoff when its stream or connection breaks.
+//!
+//! Invariants:
+//! - Every observation put on a stream ends in exactly one of `answered`, `superseded`
+//!   (the server's running count on that stream) or `errors` (an in-band step error, or in
+//!   flight when the stream broke, with the code it broke with).
+//! - Sending stops at the run's end or after `max_steps`; the stream is then half-closed
+//!   and drained (the server answers the newest unserved observation and ends the
+//!   stream) for at most `drain_timeout`.
+//! - A robot never waits past `duration + drain_timeout` plus one connect/open timeout.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+use rand::Rng as _;
+use tokio::sync::mpsc;
+use tokio::time::{Instant, Interval, MissedTickBehavior};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+
+use super::connect::Target;
+use super::report::{new_histogram, RobotStats};
+use super::source::Source;
+use crate::api::metrics::CODES;
+use crate::api::pb;
+use crate::api::pb::policy_service_client::PolicyServiceClient;
+
+/// What every robot of a run does.
+#[derive(Debug, Clone)]
+pub struct RobotPlan {
+    /// Robots in the run (they start at spread-out observations).
+    pub robots: usize,
+    /// Time between observations; `None`: closed loop.
+    pub period: Option<Duration>,
+    pub duration: Duration,
+    pub max_steps: Option<u64>,
+    pub clutch: pb::Clutch,
+    pub seed: u64,
+    pub drain_timeout: Duration,
+    /// First and largest reconnect delay.
+    pub backoff: (Duration, Duration),
+    /// Limit for opening a stream on a new connection.
+    pub open_timeout: Duration,
+}
+
+/// Counters all robots of a run add to, read by the live table.
+pub struct Live {
+    pub sent: AtomicU64,
+    pub answered: AtomicU64,
+    pub superseded: AtomicU64,
+    pub errors: AtomicU64,
+    pub reconnects: AtomicU64,
+    pub deliberated: AtomicU64,
+    /// Latencies since the live table last took them.
+    pub latency_us: Mutex<Histogram<u64>>,
+}
+
+impl Default for Live {
+    fn default() -> Self {
+        Live {
+            sent: AtomicU64::new(0),
+            answered: AtomicU64::new(0),
+            superseded: AtomicU64::new(0),
+            errors: AtomicU64::new(0),
+            reconnects: AtomicU64::new(0),
+            deliberated: AtomicU64::new(0),
+            latency_us: Mutex::new(new_histogram()),
+        }
+    }
+}
+
+impl Live {
+    /// Takes the latencies recorded since the last call.
+    pub fn take_latency(&self) -> Histogram<u64> {
+        let mut h = self
+            .latency_us
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        let out = h.clone();
+        h.reset();
+        out
+    }
+}
+
+fn code_name(code: i32) -> &'static str {
+    usize::try_from(code)
+        .ok()
+        .and_then(|c| CODES.get(c).copied())
+        .unwrap_or("UNKNOWN")
+}
+
+/// The seed of robot `robot`'s step `seq` (distinct per robot and step, reproducible).
+fn step_seed(seed: u64, robot: usize, seq: u64) -> u64 {
+    seed ^ ((robot as u64) << 40) ^ seq
+}
+
+/// How a stream ended.
+enum End {
+    /// Sending is over and the stream was drained.
+    Finished,
+    /// The stream broke while the robot still had time: reconnect.
+    Broken,
+}
+
+/// Per-stream accounting.
+#[derive(Default)]
+struct Segment {
+    sent: u64,
+    /// Responses (chunks and in-band errors).
+    served: u64,
+    /// The server's running superseded count on this stream.
+    superseded: u64,
+}
+
+struct Robot {
+    id: usize,
+    plan: Arc<RobotPlan>,
+    target: Arc<Target>,
+    source: Arc<Source>,
+    live: Arc<Live>,
+    t0: Instant,
+    stop_sending: Instant,
+    next_seq: u64,
+    stats: RobotStats,
+}
+
+/// Runs robot `id` from `t0` until its plan is done; returns its counts.
+pub async fn run(
+    id: usize,
+    plan: Arc<RobotPlan>,
+    target: Arc<Target>,
+    source: Arc<Source>,
+    live: Arc<Live>,
+    t0: Instant,
+) -> RobotStats {
+    let stop_sending = t0 + plan.duration;
+    let mut robot = Robot {
+        id,
+        plan,
+        target,
+        source,
+        live,
+        t0,
+        stop_sending,
+        next_seq: 0,
+        stats: RobotStats::new(id),
+    };
+    robot.run().await;
+    robot.stats.elapsed = robot.t0.elapsed();
+    robot.stats
+}
+
+impl Robot {
+    fn sending_over(&self) -> bool {
+        Instant::now() >= self.stop_sending
+            || self.plan.max_steps.is_some_and(|m| self.next_seq >= m)
+    }
+
+    fn since_start(&self) -> Duration {
+        self.t0.elapsed()
+    }
+
+    fn stream_error(&mut self, code: &str, message: &str) {
+        *self
+            .stats
+            .stream_errors
+            .entry(code.to_string())
+            .or_default() += 1;
+        self.stats
+            .last_error_message
+            .insert(code.to_string(), message.to_string());
+    }
+
+    async fn run(&mut self) {
+        let (first, max) = self.plan.backoff;
+        let mut delay = first;
+        let mut failed = false;
+        while !self.sending_over() {
+            if failed {
+                // Full jitter in [delay/2, delay], never past the end of sending.
+                let jittered = delay.mul_f64(rand::rng().random_range(0.5..=1.0));
+                let wake = (Instant::now() + jittered).min(self.stop_sending);
+                tokio::time::sleep_until(wake).await;
+                delay = (delay * 2).min(max);
+                if self.sending_over() {
+                    break;
+                }
+            }
+            let client =
+                match tokio::time::timeout(self.plan.open_timeout, self.target.connect()).await {
+                    Ok(Ok(c)) => c,
+                    Ok(Err(status)) => {
+                        self.stream_error(code_name(status.code() as i32), status.message());
+                        failed = true;
+                        continue;
+                    }
+                    Err(_) => {
+                        self.stream_error("DEADLINE_EXCEEDED", "connecting timed out");
+                        failed = true;
+                        continue;
+                    }
+                };
+            let answered_before = self.stats.answered;
+            match self.stream(client, failed).await {
+                End::Finished => break,
+                End::Broken => {
+                    if self.stats.answered > answered_before {
+                        delay = first;
+                    }
+                    failed = true;
+                }
+            }
+        }
+    }
+
+    /// One Control stream, from opening it to its end.
+    async fn stream(&mut self, mut client: PolicyServiceClient<Channel>, reconnect: bool) -> End {
+        let (tx, rx) = mpsc::channel::<pb::ActRequest>(8);
+        let call = client.control(self.target.request(ReceiverStream::new(rx)));
+        let mut inbound = match tokio::time::timeout(self.plan.open_timeout, call).await {
+            Ok(Ok(response)) => response.into_inner(),
+            Ok(Err(status)) => {
+                self.stream_error(code_name(status.code() as i32), status.message());
+                return End::Broken;
+            }
+            Err(_) => {
+                self.stream_error("DEADLINE_EXCEEDED", "opening the stream timed out");
+                return End::Broken;
+            }
+        };
+        if reconnect {
+            self.stats.reconnects += 1;
+            self.live.reconnects.fetch_add(1, Ordering::Relaxed);
+        }
+        let mut tx = Some(tx);
+        let mut seg = Segment::default();
+        let mut pending: VecDeque<(u64, Instant)> = VecDeque::new();
+        let mut ticker = self.plan.period.map(|p| {
+            let mut i = tokio::time::interval(p);
+            i.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            i
+        });
+        let closed_loop = ticker.is_none();
+        let mut may_send = true;
+        let mut drain_until: Option<Instant> = None;
+        if self.sending_over() {
+            tx = None;
+            drain_until = Some(Instant::now() + self.plan.drain_timeout);
+        }
+        loop {
+            let sending = tx.is_some();
+            tokio::select! {
+                biased;
+                msg = inbound.message() => match msg {
+                    Ok(Some(resp)) => {
+                        self.on_response(resp, &mut pending, &mut seg);
+                        may_send = true;
+                    }
+                    Ok(None) if !sending => {
+                        self.close(&seg, "LOST");
+                        return End::Finished;
+                    }
+                    Ok(None) => {
+                        // Only shutdown ends a stream, and it says UNAVAILABLE.
+                        self.close(&seg, "UNAVAILABLE");
+                        self.stream_error("UNAVAILABLE", "the server ended the stream");
+                        return End::Broken;
+                    }
+                    Err(status) => {
+                        let code = code_name(status.code() as i32);
+                        self.close(&seg, code);
+                        self.stream_error(code, status.message());
+                        return if sending { End::Broken } else { End::Finished };
+                    }
+                },
+                _ = tick(&mut ticker), if sending && !closed_loop => {
+                    self.send(tx.as_ref(), &mut pending, &mut seg).await;
+                }
+                _ = std::future::ready(()), if sending && closed_loop && may_send => {
+                    may_send = false;
+                    self.send(tx.as_ref(), &mut pending, &mut seg).await;
+                }
+                _ = tokio::time::sleep_until(self.stop_sending), if sending => {}
+                _ = sleep_until_opt(drain_until), if drain_until.is_some() => {
+                    // The server did not answer in time: what is left is lost to the robot.
+                    self.close(&seg, "DEADLINE_EXCEEDED");
+                    return End::Finished;
+                }
+            }
+            if tx.is_some() && self.sending_over() {
+                // Half-close: the server answers the newest unserved one and ends the stream.
+                tx = None;
+                drain_until = Some(Instant::now() + self.plan.drain_timeout);
+            }
+        }
+    }
+
+    async fn send(
+        &mut self,
+        tx: Option<&mpsc::Sender<pb::ActRequest>>,
+        pending: &mut VecDeque<(u64, Instant)>,
+        seg: &mut Segment,
+    ) {
+        let Some(tx) = tx else { return };
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let req = pb::ActRequest {
+            observation: Some(self.source.observation(self.id, self.plan.robots, seq)),
+            clutch: Some(self.plan.clutch.clone()),
+            seed: Some(step_seed(self.plan.seed, self.id, seq)),
+            noise: None,
+            sequence: seq,
+            keep_context: false,
+        };
+        let at = Instant::now();
+        // The stream reads eagerly; a send that cannot go out within a second means it is
+        // broken, which the receiving side reports.
+        match tokio::time::timeout(Duration::from_secs(1), tx.send(req)).await {
+            Ok(Ok(())) => {
+                pending.push_back((seq, at));
+                seg.sent += 1;
+                self.stats.sent += 1;
+                self.live.sent.fetch_add(1, Ordering::Relaxed);
+            }
+            _ => {}
+        }
+    }
+
+    fn on_response(
+        &mut self,
+        resp: pb::ActResponse,
+        pending: &mut VecDeque<(u64, Instant)>,
+        seg: &mut Segment,
+    ) {
+        let mut sent_at = None;
+        while let Some(&(s, t)) = pending.front() {
+            if s > resp.sequence {
+                break;
+            }
+            pending.pop_front();
+            if s == resp.sequence {
+                sent_at = Some(t);
+                break;
+            }
+        }
+        seg.served += 1;
+        let newly = resp.superseded.saturating_sub(seg.superseded);
+        seg.superseded = seg.superseded.max(resp.superseded);
+        self.stats.superseded += newly;
+        self.live.superseded.fetch_add(newly, Ordering::Relaxed);
+        if let Some(err) = resp.error {
+            let at = self.since_start();
+            self.stats.add_errors(code_name(err.code), 1, at);
+            self.stats
+                .last_error_message
+                .insert(code_name(err.code).to_string(), err.message);
+            self.live.errors.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        self.stats.answered += 1;
+        self.live.answered.fetch_add(1, Ordering::Relaxed);
+        if resp.deliberation.is_some_and(|d| d.triggered) {
+            self.stats.deliberated += 1;
+            self.live.deliberated.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Some(t) = sent_at {
+            let us = t.elapsed().as_micros().clamp(1, u64::MAX as u128) as u64;
+            let _ = self.stats.latency_us.record(us);
+            let _ = self
+                .live
+                .latency_us
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .record(us);
+        }
+    }
+
+    /// Counts what this stream sent but neither answered nor reported superseded as
+    /// errors with `code`.
+    fn close(&mut self, seg: &Segment, code: &str) {
+        let unaccounted = seg.sent.saturating_sub(seg.served + seg.superseded);
+        let at = self.since_start();
+        self.stats.add_errors(code, unaccounted, at);
+        self.live.errors.fetch_add(unaccounted, Ordering::Relaxed);
+    }
+}
+
+async fn tick(ticker: &mut Option<Interval>) {
+    match ticker {
+        Some(t) => {
+            t.tick().await;
+        }
+        None => std::future::pending().await,
+    }
+}
+
+async fn sleep_until_opt(at: Option<Instant>) {
+    match at {
+        Some(at) => tokio::time::sleep_until(at).await,
+        None => std::future::pending().await,
+    }
+}
