@@ -224,7 +224,6 @@ async fn a_killed_server_shows_up_as_errors_and_reconnects() {
     // listens; then a new server takes the same port.
     tokio::time::sleep(Duration::from_secs(2)).await;
     first.shutdown().await.unwrap();
-    let down_at = std::time::Instant::now();
     tokio::time::sleep(Duration::from_secs(1)).await;
     let second = start_on(TcpListener::bind(addr).await.unwrap(), &dir, 0).await;
     eprintln!(
@@ -251,8 +250,7 @@ async fn a_killed_server_shows_up_as_errors_and_reconnects() {
     for r in &run.per_robot {
         assert!(r.reconnects >= 1, "every robot reconnected: {r:#?}");
     }
-    // Answers came from the second server too: more than the first one could have given
-    // before it went away would not prove that; its own act counter does.
+    // The robots were served by the second server after reconnecting: its own counter.
     let acts = scrape_value(
         second.metrics_addr().unwrap(),
         "vla_attc_acts_total",
@@ -266,6 +264,5 @@ async fn a_killed_server_shows_up_as_errors_and_reconnects() {
     if let Some((first_err, last_err)) = run.error_window_s {
         assert!(first_err >= 1.5 && last_err <= 11.0, "{run:#?}");
     }
-    let _ = down_at;
     second.shutdown().await.unwrap();
 }

@@ -187,7 +187,7 @@ async fn run_one(
         max_steps: plan.max_steps,
         clutch: pb::Clutch {
             mode: mode as i32,
-            ..plan.clutch.clone()
+            ..plan.clutch
         },
         seed: plan.seed,
         drain_timeout: plan.drain_timeout,

@@ -311,7 +311,7 @@ impl Robot {
         self.next_seq += 1;
         let req = pb::ActRequest {
             observation: Some(self.source.observation(self.id, self.plan.robots, seq)),
-            clutch: Some(self.plan.clutch.clone()),
+            clutch: Some(self.plan.clutch),
             seed: Some(step_seed(self.plan.seed, self.id, seq)),
             noise: None,
             sequence: seq,
@@ -320,14 +320,11 @@ impl Robot {
         let at = Instant::now();
         // The stream reads eagerly; a send that cannot go out within a second means it is
         // broken, which the receiving side reports.
-        match tokio::time::timeout(Duration::from_secs(1), tx.send(req)).await {
-            Ok(Ok(())) => {
-                pending.push_back((seq, at));
-                seg.sent += 1;
-                self.stats.sent += 1;
-                self.live.sent.fetch_add(1, Ordering::Relaxed);
-            }
-            _ => {}
+        if let Ok(Ok(())) = tokio::time::timeout(Duration::from_secs(1), tx.send(req)).await {
+            pending.push_back((seq, at));
+            seg.sent += 1;
+            self.stats.sent += 1;
+            self.live.sent.fetch_add(1, Ordering::Relaxed);
         }
     }
 
