@@ -226,10 +226,6 @@ async fn a_killed_server_shows_up_as_errors_and_reconnects() {
     first.shutdown().await.unwrap();
     tokio::time::sleep(Duration::from_secs(1)).await;
     let second = start_on(TcpListener::bind(addr).await.unwrap(), &dir, 0).await;
-    eprintln!(
-        "second serving {:?} after the first went down",
-        down_at.elapsed()
-    );
     let report = test.await.unwrap().unwrap();
     let run = &report.runs[0];
     assert_counts_add_up(run);
