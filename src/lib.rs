@@ -5,6 +5,7 @@ pub mod api;
 pub mod cli;
 pub mod dataset;
 pub mod engine;
+pub mod jobs;
 pub mod loadtest;
 pub mod model;
 pub mod openpi;

@@ -21,6 +21,7 @@ use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, ModelError, Policy, PolicyKind};
 
+mod jobs;
 mod load;
 pub use load::{DemoArgs, LoadtestArgs, ModeArg, SelectorArg, TrafficArgs};
 
@@ -54,6 +55,9 @@ pub enum Command {
     /// Simulated robots (Control streams) against a server: control frequency, latency
     /// percentiles, deliberation rate, superseded observations, errors and reconnects.
     Loadtest(load::LoadtestArgs),
+    /// Measure the clutch's uncertainty (DTW of two samples) on dataset frames and write
+    /// the calibration file `serve --calibration` loads (101 percentiles).
+    Calibrate(jobs::CalibrateArgs),
     /// The embedded demo server and simulated robots in one process, for a fixed time:
     /// prints the live and the final control-frequency / deliberation table.
     Demo(load::DemoArgs),
@@ -394,6 +398,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => runtime()?.block_on(serve(args)),
         Command::Loadtest(args) => runtime()?.block_on(load::loadtest(args)),
+        Command::Calibrate(args) => runtime()?.block_on(jobs::calibrate(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::MakeTiny(args) if args.critic => {
             let Some(model) = &args.model else {
@@ -619,7 +624,7 @@ fn security_tls(
 }
 
 /// Resolves on Ctrl-C or SIGTERM.
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     let ctrl_c = async {
         if let Err(e) = tokio::signal::ctrl_c().await {
             tracing::warn!("cannot listen for Ctrl-C: {e}");

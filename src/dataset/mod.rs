@@ -626,6 +626,32 @@ impl Dataset {
         Ok(f)
     }
 
+    /// Frame `i` as a policy observation: each `(feature, camera)` of `cameras` (from
+    /// [`FeatureMap::resolve_cameras`]) as stored (PNG/JPEG; video frames decoded), the
+    /// raw state and the frame's task as the instruction.
+    pub fn observation(
+        &self,
+        i: usize,
+        cameras: &[(String, String)],
+    ) -> Result<crate::model::RawObservation> {
+        let frame = self.frame_no_images(i)?;
+        let images = cameras
+            .iter()
+            .map(|(feature, camera)| {
+                Ok(crate::model::RawImage {
+                    camera: camera.clone(),
+                    pixels: self.image(i, feature, false)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(crate::model::RawObservation {
+            images,
+            state: frame.state,
+            instruction: frame.task,
+            token_ids: Vec::new(),
+        })
+    }
+
     /// One image feature of frame `i`: decoded (`Pixels::Rgb8`) or as stored (`Pixels::Encoded`).
     pub fn image(&self, i: usize, feature: &str, decode: bool) -> Result<Pixels> {
         self.check(i)?;

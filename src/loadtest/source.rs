@@ -7,7 +7,7 @@ use anyhow::Context as _;
 
 use crate::api::pb;
 use crate::dataset::{Dataset, FeatureMap};
-use crate::model::Pixels;
+use crate::model::{Pixels, RawObservation};
 
 /// A fixed set of observations, cycled through by every robot from its own offset.
 #[derive(Debug, Clone)]
@@ -85,39 +85,7 @@ impl Source {
             .resolve_cameras(&info.cameras, &ds.image_features())?;
         let n = max_frames.clamp(1, ds.len());
         let observations = (0..n)
-            .map(|k| {
-                let i = k * ds.len() / n;
-                let frame = ds.frame_no_images(i)?;
-                let images = cameras
-                    .iter()
-                    .map(|(feature, camera)| {
-                        Ok(match ds.image(i, feature, false)? {
-                            Pixels::Encoded(bytes) => pb::Image {
-                                camera: camera.clone(),
-                                height: 0,
-                                width: 0,
-                                pixels: Some(pb::image::Pixels::Encoded(bytes)),
-                            },
-                            Pixels::Rgb8 {
-                                height,
-                                width,
-                                data,
-                            } => pb::Image {
-                                camera: camera.clone(),
-                                height,
-                                width,
-                                pixels: Some(pb::image::Pixels::Rgb8(data)),
-                            },
-                        })
-                    })
-                    .collect::<crate::dataset::Result<Vec<_>>>()?;
-                Ok(pb::Observation {
-                    images,
-                    state: frame.state,
-                    instruction: frame.task,
-                    token_ids: vec![],
-                })
-            })
+            .map(|k| ds.observation(k * ds.len() / n, &cameras).map(to_proto))
             .collect::<crate::dataset::Result<Vec<_>>>()
             .with_context(|| format!("cannot read frames of {}", dir.display()))?;
         Ok(Source {
@@ -140,5 +108,35 @@ impl Source {
         let n = self.observations.len();
         let offset = robot * n / robots.max(1);
         self.observations[(offset + step as usize) % n].clone()
+    }
+}
+
+fn to_proto(obs: RawObservation) -> pb::Observation {
+    pb::Observation {
+        images: obs
+            .images
+            .into_iter()
+            .map(|img| match img.pixels {
+                Pixels::Encoded(bytes) => pb::Image {
+                    camera: img.camera,
+                    height: 0,
+                    width: 0,
+                    pixels: Some(pb::image::Pixels::Encoded(bytes)),
+                },
+                Pixels::Rgb8 {
+                    height,
+                    width,
+                    data,
+                } => pb::Image {
+                    camera: img.camera,
+                    height,
+                    width,
+                    pixels: Some(pb::image::Pixels::Rgb8(data)),
+                },
+            })
+            .collect(),
+        state: obs.state,
+        instruction: obs.instruction,
+        token_ids: obs.token_ids,
     }
 }

@@ -1,0 +1,151 @@
+//! `vla-attc calibrate`: the distribution of the clutch's uncertainty `U_t` on a dataset.
+//!
+//! For each chosen frame: one prefill, two samples with `steps` Euler steps from a seeded
+//! noise, their DTW on the normalized real action dims (exactly the value AUTO compares
+//! with its threshold), then the 101 percentiles of all of them (SPEC section 8).
+//!
+//! Invariant: the same model, dataset, frames, steps and seed give the same file.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context as _;
+use serde::Serialize;
+
+use super::Interrupt;
+use crate::dataset::{Dataset, FeatureMap};
+use crate::engine::calibration::Calibration;
+use crate::engine::service::{
+    ActOptions, Caller, ClutchMode, Engine, EngineConfig, NoiseSpec, Selector,
+};
+use crate::model::{LoadOptions, Policy};
+
+/// What to calibrate.
+#[derive(Debug, Clone)]
+pub struct CalibrateOptions {
+    pub model: PathBuf,
+    pub tokenizer: Option<PathBuf>,
+    pub dataset: PathBuf,
+    /// `dataset_feature=checkpoint_name` renames.
+    pub renames: Vec<String>,
+    pub out: PathBuf,
+    /// Frames to use, spread evenly over the dataset; `None`: every frame.
+    pub frames: Option<usize>,
+    /// Euler steps per sample; `None`: the model's default.
+    pub steps: Option<usize>,
+    pub seed: u64,
+}
+
+/// The machine-readable summary of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrateSummary {
+    pub out: PathBuf,
+    pub model: String,
+    pub frames: usize,
+    pub frames_planned: usize,
+    pub interrupted: bool,
+    pub steps: u32,
+    pub p50: f32,
+    pub p80: f32,
+    pub p90: f32,
+    pub seconds: f64,
+}
+
+/// Frame indices: `n` spread evenly over `len` (all when `n >= len`).
+pub fn spread(len: usize, n: Option<usize>) -> Vec<usize> {
+    let n = n.unwrap_or(len).min(len);
+    (0..n).map(|k| k * len / n.max(1)).collect()
+}
+
+/// The model's identity in output files: its directory and weights hash.
+pub fn model_identity(dir: &Path) -> anyhow::Result<String> {
+    let hash = super::model_hash(dir)
+        .with_context(|| format!("cannot read {}/model.safetensors", dir.display()))?;
+    Ok(format!("{} ({hash})", dir.display()))
+}
+
+/// Runs the calibration and writes `opts.out`; on interrupt, writes what was measured.
+pub async fn run(opts: &CalibrateOptions, stop: &Interrupt) -> anyhow::Result<CalibrateSummary> {
+    let start = Instant::now();
+    let model = model_identity(&opts.model)?;
+    let map = FeatureMap::parse(&opts.renames).context("bad --rename")?;
+    let dataset = Dataset::open_with(&opts.dataset, map)
+        .with_context(|| format!("cannot open the dataset {}", opts.dataset.display()))?;
+    anyhow::ensure!(
+        !dataset.is_empty(),
+        "the dataset {} has no frames",
+        opts.dataset.display()
+    );
+    let (dir, load) = (
+        opts.model.clone(),
+        LoadOptions {
+            tokenizer: opts.tokenizer.clone(),
+        },
+    );
+    let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
+        .await
+        .with_context(|| format!("cannot load the model {}", opts.model.display()))?;
+    let info = engine.info().policy.clone();
+    anyhow::ensure!(
+        dataset.state_dim() == info.state_dim,
+        "the dataset's state feature `{}` has {} values, the model's state_dim is {} (pick \
+         another with --rename FEATURE=state)",
+        dataset.feature_map().state,
+        dataset.state_dim(),
+        info.state_dim
+    );
+    let cameras = dataset
+        .feature_map()
+        .resolve_cameras(&info.cameras, &dataset.image_features())?;
+    let steps = opts.steps.unwrap_or(info.default_steps);
+    let frames = spread(dataset.len(), opts.frames);
+    let bar = super::progress(frames.len() as u64, "calibrate");
+    let mut values = Vec::with_capacity(frames.len());
+    for (k, &i) in frames.iter().enumerate() {
+        if stop.is_set() {
+            break;
+        }
+        let obs = dataset
+            .observation(i, &cameras)
+            .with_context(|| format!("frame {i}"))?;
+        let acted = engine
+            .act(
+                obs,
+                ActOptions {
+                    num_candidates: 2,
+                    selector: Selector::Medoid,
+                    steps,
+                    ..ActOptions::new(
+                        ClutchMode::Always,
+                        NoiseSpec::Seed(opts.seed.wrapping_add(k as u64)),
+                    )
+                },
+                &Caller::default(),
+            )
+            .await
+            .with_context(|| format!("frame {i}"))?;
+        values.push(acted.deliberation.uncertainty);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    anyhow::ensure!(
+        !values.is_empty(),
+        "interrupted before the first frame: nothing written"
+    );
+    let steps = u32::try_from(steps).unwrap_or(u32::MAX);
+    let cal = Calibration::from_samples(&values, steps, model.clone())?;
+    cal.save(&opts.out)
+        .with_context(|| format!("cannot write {}", opts.out.display()))?;
+    Ok(CalibrateSummary {
+        out: opts.out.clone(),
+        model,
+        frames: values.len(),
+        frames_planned: frames.len(),
+        interrupted: values.len() < frames.len(),
+        steps,
+        p50: cal.threshold_at(50.0),
+        p80: cal.threshold_at(80.0),
+        p90: cal.threshold_at(90.0),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,75 @@
+//! Offline jobs over a checkpoint and a LeRobot dataset (`calibrate`, ...): they drive the
+//! [`crate::engine::service::Engine`] in-process, never the network.
+//!
+//! Shared here: a Ctrl-C flag (a job stops at the next frame and keeps what it has done),
+//! progress bars, and the identity of a base model (directory and a hash of its weights).
+
+pub mod calibrate;
+
+use std::io::Read as _;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use sha2::{Digest as _, Sha256};
+
+/// Set once Ctrl-C (or SIGTERM) arrives; jobs poll it between units of work.
+#[derive(Clone, Default)]
+pub struct Interrupt(Arc<AtomicBool>);
+
+impl Interrupt {
+    /// A flag set by the first Ctrl-C / SIGTERM (needs a tokio runtime).
+    pub fn on_signals() -> Interrupt {
+        let flag = Interrupt::default();
+        let set = flag.clone();
+        tokio::spawn(async move {
+            crate::cli::shutdown_signal().await;
+            tracing::warn!("interrupted: stopping after the current step and keeping what is done");
+            set.trigger();
+        });
+        flag
+    }
+
+    pub fn trigger(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+
+    pub fn is_set(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg:>12} [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, eta {eta})",
+        )
+        .expect("a valid progress template"),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// `sha256:<hex>` of a checkpoint's `model.safetensors`.
+pub fn model_hash(dir: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(dir.join("model.safetensors"))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    let digest = hasher.finalize();
+    Ok(format!(
+        "sha256:{}",
+        digest
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect::<String>()
+    ))
+}
