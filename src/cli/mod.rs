@@ -58,6 +58,9 @@ pub enum Command {
     /// Measure the clutch's uncertainty (DTW of two samples) on dataset frames and write
     /// the calibration file `serve --calibration` loads (101 percentiles).
     Calibrate(jobs::CalibrateArgs),
+    /// Make preference pairs from a dataset: expert vs few-step and many-step vs few-step
+    /// chunks (and mirrored), as safetensors shards with a manifest.
+    Curate(jobs::CurateArgs),
     /// The embedded demo server and simulated robots in one process, for a fixed time:
     /// prints the live and the final control-frequency / deliberation table.
     Demo(load::DemoArgs),
@@ -399,6 +402,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => runtime()?.block_on(serve(args)),
         Command::Loadtest(args) => runtime()?.block_on(load::loadtest(args)),
         Command::Calibrate(args) => runtime()?.block_on(jobs::calibrate(args)),
+        Command::Curate(args) => runtime()?.block_on(jobs::curate(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::MakeTiny(args) if args.critic => {
             let Some(model) = &args.model else {

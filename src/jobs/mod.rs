@@ -5,6 +5,7 @@
 //! progress bars, and the identity of a base model (directory and a hash of its weights).
 
 pub mod calibrate;
+pub mod curate;
 
 use std::io::Read as _;
 use std::path::Path;
