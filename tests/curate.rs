@@ -171,7 +171,11 @@ async fn curated_pairs_have_the_counts_labels_mirrors_expert_and_mixture() {
     }
     seen_frames.dedup();
     assert_eq!(seen_frames, m.frames);
-    assert_eq!(padded_frames, 4 * 2, "4 padded frames, 2 mixture elements each");
+    assert_eq!(
+        padded_frames,
+        4 * 2,
+        "4 padded frames, 2 mixture elements each"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -61,6 +61,11 @@ pub enum Command {
     /// Make preference pairs from a dataset: expert vs few-step and many-step vs few-step
     /// chunks (and mirrored), as safetensors shards with a manifest.
     Curate(jobs::CurateArgs),
+    /// Train the Relative Action Critic on curated pairs (base model frozen): focal loss,
+    /// AdamW, checkpoints, --resume, held-out pairwise accuracy.
+    TrainCritic(jobs::TrainCriticArgs),
+    /// Score a critic on curated pairs (pairwise accuracy by pair type) and in tournaments.
+    EvalCritic(jobs::EvalCriticArgs),
     /// The embedded demo server and simulated robots in one process, for a fixed time:
     /// prints the live and the final control-frequency / deliberation table.
     Demo(load::DemoArgs),
@@ -403,6 +408,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Loadtest(args) => runtime()?.block_on(load::loadtest(args)),
         Command::Calibrate(args) => runtime()?.block_on(jobs::calibrate(args)),
         Command::Curate(args) => runtime()?.block_on(jobs::curate(args)),
+        Command::TrainCritic(args) => runtime()?.block_on(jobs::train_critic(args)),
+        Command::EvalCritic(args) => runtime()?.block_on(jobs::eval_critic(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::MakeTiny(args) if args.critic => {
             let Some(model) = &args.model else {

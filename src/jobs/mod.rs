@@ -6,6 +6,7 @@
 
 pub mod calibrate;
 pub mod curate;
+pub mod train;
 
 use std::io::Read as _;
 use std::path::Path;

@@ -1,9 +1,11 @@
 //! What a load test counts, and how it is reported: per-robot counters, the merged run
 //! report (hdrhistogram latencies), the text table and the JSON file.
 //!
-//! Invariant: for every robot and run, `sent = answered + superseded + errors`. An
-//! observation sent on a stream that broke before it was answered (and that the server did
-//! not report superseded) is an error with the code the stream ended with.
+//! Invariant: for every robot and run, `sent = answered + superseded + errors`. When a
+//! stream breaks (or its drain times out), of the observations the server neither answered
+//! nor reported superseded, the two newest (the most it could still hold: the step in
+//! flight and the newest waiting) are errors with the code the stream ended with, and the
+//! older ones count as superseded (the server had dropped them for a newer one).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -4,8 +4,10 @@
 //!
 //! Invariants:
 //! - Every observation put on a stream ends in exactly one of `answered`, `superseded`
-//!   (the server's running count on that stream) or `errors` (an in-band step error, or in
-//!   flight when the stream broke, with the code it broke with).
+//!   (the server's running count on that stream, plus, when a stream breaks or its drain
+//!   times out, the unanswered ones older than the two the server could still hold) or
+//!   `errors` (an in-band step error, or one of those at most two per broken stream, with
+//!   the code it broke with).
 //! - Sending stops at the run's end or after `max_steps`; the stream is then half-closed
 //!   and drained (the server answers the newest unserved observation and ends the
 //!   stream) for at most `drain_timeout`.
@@ -377,13 +379,25 @@ impl Robot {
         }
     }
 
-    /// Counts what this stream sent but neither answered nor reported superseded as
-    /// errors with `code`.
+    /// Settles what this stream sent but the server neither answered nor reported
+    /// superseded, when the stream ends with `code`. The server holds at most two of them
+    /// (the step in flight and the newest one waiting); every older one it had already
+    /// dropped for a newer one, so those count as superseded and at most two as errors. A
+    /// stream that ended cleanly with observations unaccounted for (`LOST`: a server that
+    /// breaks the protocol) counts them all as errors.
     fn close(&mut self, seg: &Segment, code: &str) {
         let unaccounted = seg.sent.saturating_sub(seg.served + seg.superseded);
+        let lost = if code == "LOST" {
+            unaccounted
+        } else {
+            unaccounted.min(2)
+        };
+        let dropped = unaccounted - lost;
+        self.stats.superseded += dropped;
+        self.live.superseded.fetch_add(dropped, Ordering::Relaxed);
         let at = self.since_start();
-        self.stats.add_errors(code, unaccounted, at);
-        self.live.errors.fetch_add(unaccounted, Ordering::Relaxed);
+        self.stats.add_errors(code, lost, at);
+        self.live.errors.fetch_add(lost, Ordering::Relaxed);
     }
 }
 

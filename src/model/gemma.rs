@@ -214,8 +214,15 @@ impl Gemma {
         let q = split_heads(&qkv.narrow(2, 0, h * hd)?, b, t, h, hd)?;
         let k = split_heads(&qkv.narrow(2, h * hd, kv * hd)?, b, t, kv, hd)?;
         let v = split_heads(&qkv.narrow(2, (h + kv) * hd, kv * hd)?, b, t, kv, hd)?;
-        let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
-        let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
+        // The fused rope has no backward pass; see `GemmaRmsNorm::forward`.
+        type Rope = fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>;
+        let rope: Rope = if q.track_op() || k.track_op() {
+            candle_nn::rotary_emb::rope_slow
+        } else {
+            candle_nn::rotary_emb::rope
+        };
+        let q = rope(&q, cos, sin)?;
+        let k = rope(&k, cos, sin)?;
         // For the Gemma head dims (16, 64, 256) hd^-1/2 is a power of two, so scaling q
         // instead of the scores (as HF does) is exact; for other dims it differs by rounding
         // only.

@@ -75,6 +75,11 @@ impl GemmaRmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // candle's fused kernel has no backward pass: tensors that carry gradients (the
+        // critic's queries in training) take the composed ops.
+        if x.track_op() || self.scale.track_op() {
+            return Ok(candle_nn::ops::rms_norm_slow(x, &self.scale, self.eps)?);
+        }
         Ok(candle_nn::ops::rms_norm(x, &self.scale, self.eps)?)
     }
 }
@@ -141,6 +146,11 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() || self.w.track_op() || self.b.track_op() {
+            return Ok(candle_nn::ops::layer_norm_slow(
+                x, &self.w, &self.b, self.eps,
+            )?);
+        }
         Ok(candle_nn::ops::layer_norm(x, &self.w, &self.b, self.eps)?)
     }
 }
