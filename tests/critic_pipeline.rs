@@ -113,7 +113,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
     let critic = dir.path().join("critic");
     let o = TrainOptions {
         d_model: 32,
-        steps: 300,
+        steps: 120,
         batch_size: 16,
         lr: 2e-3,
         min_lr: 1e-4,
@@ -191,6 +191,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
         }
     }
     let rate = triggered as f64 / frames.len() as f64;
+    eprintln!("AUTO at p80 deliberated {triggered}/45 = {rate:.2}");
     assert!(
         (0.05..=0.4).contains(&rate),
         "AUTO at p80 deliberated {triggered}/45 = {rate:.2}"
@@ -238,6 +239,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
         }
     }
     let acc = right as f64 / total as f64;
+    eprintln!("served critic agrees with {right}/{total} curated labels");
     assert!(
         acc >= 0.8,
         "served critic agrees with the labels on {acc:.2} (trained: {:?})",

@@ -136,7 +136,10 @@ pub struct TrainSummary {
     /// from where this run started.
     pub query_grad_norm_max: f64,
     pub query_change: f64,
+    /// The whole run, and the optimizer steps alone (no loading, prefills or evaluation).
     pub seconds: f64,
+    pub train_seconds: f64,
+    /// Pairs per second of `train_seconds`.
     pub pairs_per_second: f64,
     pub log: Vec<LogPoint>,
     pub evals: Vec<(usize, Accuracy)>,
@@ -674,7 +677,9 @@ pub fn run(o: &TrainOptions, stop: &Interrupt) -> anyhow::Result<TrainSummary> {
     let pd = params.cfg.max_action_dim;
     let mut step = first_step;
     let mut interrupted = false;
+    let mut train_seconds = 0f64;
     while step < o.steps {
+        let step_start = Instant::now();
         if stop.is_set() {
             interrupted = true;
             break;
@@ -732,6 +737,7 @@ pub fn run(o: &TrainOptions, stop: &Interrupt) -> anyhow::Result<TrainSummary> {
         anyhow::ensure!(l.is_finite(), "the loss is {l} at step {step}");
         losses.push(l);
         step += 1;
+        train_seconds += step_start.elapsed().as_secs_f64();
         bar.inc(1);
         if step % (o.steps / 100).max(1) == 0 || step == o.steps {
             log.push(LogPoint {
@@ -808,7 +814,9 @@ pub fn run(o: &TrainOptions, stop: &Interrupt) -> anyhow::Result<TrainSummary> {
         query_grad_norm_max,
         query_change,
         seconds,
-        pairs_per_second: (step - first_step) as f64 * o.batch_size as f64 / seconds.max(1e-9),
+        train_seconds,
+        pairs_per_second: (step - first_step) as f64 * o.batch_size as f64
+            / train_seconds.max(1e-9),
         log,
         evals,
     };
