@@ -105,6 +105,26 @@ async fn training_lifts_heldout_accuracy_and_moves_the_queries() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["steps"], 120);
+
+    // eval-critic: pairwise accuracy by type, and tournaments over 4 good (10 steps) and 4
+    // bad (3 steps) candidates from independent noises. (Curated pairs share their noise;
+    // on this random-weight model the critic does not carry that over to independent
+    // draws, so the rate is reported, not bounded, here.)
+    let (m, o, p) = (fixture("tiny_pi0"), out.clone(), pairs.clone());
+    let e = tokio::task::spawn_blocking(move || train::evaluate_critic(&m, None, &o, &p, 8, 6, 0))
+        .await
+        .unwrap()
+        .unwrap();
+    eprintln!("eval-critic: {e:?}");
+    assert_eq!(e.pairs.pairs, 192);
+    assert!(e.pairs.accuracy >= 0.8, "{e:?}");
+    assert_eq!(e.pairs.by_type.len(), 2);
+    assert_eq!((e.tournament_frames, e.tournament_candidates), (6, 8));
+    let wins = e.tournament_good_rate * 6.0;
+    assert!(
+        (wins - wins.round()).abs() < 1e-9 && (0.0..=6.0).contains(&wins),
+        "{e:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
