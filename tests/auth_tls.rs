@@ -92,6 +92,8 @@ fn pki() -> Pki {
         ("ca.pem", &ca_pem),
         ("server.pem", &server_cert),
         ("server.key", &server_key),
+        ("client.pem", &client_cert),
+        ("client.key", &client_key),
     ] {
         std::fs::write(dir.path().join(name), pem).expect("write pem");
     }
@@ -487,4 +489,44 @@ async fn another_identity_gets_not_found_for_a_context() {
         .expect("the owner releases");
     let err = c.sample(sample(TOKEN_A)).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::NotFound, "{err:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_load_tester_speaks_mtls_and_bearer_tokens() {
+    use vla_attc::loadtest::connect::{ClientTls, Target};
+    use vla_attc::loadtest::{self, Plan, SourceSpec};
+    let pki = pki();
+    let server = start(Some(pki.tls_files(true)), Some(tokens())).await;
+    let addr = server.handle.local_addr();
+    let tls = ClientTls {
+        ca: Some(pki.path("ca.pem")),
+        cert: Some(pki.path("client.pem")),
+        key: Some(pki.path("client.key")),
+        domain: Some("localhost".into()),
+    };
+    let target = |token: &str| {
+        Target::new(&format!("https://{addr}"), &tls, Some(token.into()), STEP).unwrap()
+    };
+    let plan = Plan {
+        modes: vec![pb::ClutchMode::Never],
+        hz: None,
+        max_steps: Some(2),
+        duration: Duration::from_secs(120),
+        wait_ready: Duration::from_secs(300),
+        live_every: None,
+        ..Plan::default()
+    };
+    let source = || SourceSpec::Synthetic {
+        instruction: "pick up the red cube".into(),
+    };
+    let report = loadtest::run(target(TOKEN_A), source(), &plan, None)
+        .await
+        .unwrap();
+    let run = &report.runs[0];
+    assert_eq!((run.sent, run.answered, run.errors), (2, 2, 0), "{run:#?}");
+    assert!(report.target.starts_with("https://"));
+    let e = loadtest::run(target("not-a-token"), source(), &plan, None)
+        .await
+        .unwrap_err();
+    assert!(format!("{e:#}").contains("UNAUTHENTICATED"), "{e:#}");
 }
