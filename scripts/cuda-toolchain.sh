@@ -20,7 +20,9 @@ mkdir -p "$dir"
 dir="$(cd "$dir" && pwd)"
 venv="$dir/venv"
 cap="${CUDA_COMPUTE_CAP:-90}"
-cuda="13.*"
+# cudarc 0.19 (candle 0.11) knows CUDA up to 13.4; 13.0 needs the oldest 13.x driver (580).
+# Every wheel is pinned, nvvm (cicc) too: a newer cicc writes PTX the older ptxas refuses.
+cuda="13.0.*"
 
 [ -x "$venv/bin/pip" ] || python3 -m venv "$venv" >&2
 root="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/nvidia/cu13"
@@ -28,7 +30,7 @@ if [ ! -x "$root/bin/nvcc" ]; then
   "$venv/bin/pip" install -q --disable-pip-version-check \
     "nvidia-cuda-nvcc==$cuda" "nvidia-cuda-crt==$cuda" "nvidia-cuda-runtime==$cuda" \
     "nvidia-cuda-cccl==$cuda" "nvidia-cuda-nvrtc==$cuda" "nvidia-cublas==$cuda" \
-    "nvidia-curand" >&2
+    "nvidia-nvvm==$cuda" "nvidia-curand" >&2
 fi
 # Unversioned names for the linker (the wheels ship only libX.so.N).
 for f in "$root"/lib/lib*.so.*; do
