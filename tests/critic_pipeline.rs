@@ -18,44 +18,15 @@ use vla_attc::jobs::calibrate::{self, CalibrateOptions};
 use vla_attc::jobs::curate::{self, CurateOptions};
 use vla_attc::jobs::train::{self, PairSet, TrainOptions};
 use vla_attc::jobs::Interrupt;
+use vla_attc::loadtest::source::to_proto;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind};
+use vla_attc::model::{LoadOptions, Policy, PolicyKind};
 
 mod common;
 use common::serve::{channel, wait_serving};
 
 fn dataset() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/tiny_dataset")
-}
-
-fn to_proto(obs: vla_attc::model::RawObservation) -> pb::Observation {
-    pb::Observation {
-        images: obs
-            .images
-            .into_iter()
-            .map(|i| match i.pixels {
-                Pixels::Encoded(bytes) => pb::Image {
-                    camera: i.camera,
-                    height: 0,
-                    width: 0,
-                    pixels: Some(pb::image::Pixels::Encoded(bytes)),
-                },
-                Pixels::Rgb8 {
-                    height,
-                    width,
-                    data,
-                } => pb::Image {
-                    camera: i.camera,
-                    height,
-                    width,
-                    pixels: Some(pb::image::Pixels::Rgb8(data)),
-                },
-            })
-            .collect(),
-        state: obs.state,
-        instruction: obs.instruction,
-        token_ids: vec![],
-    }
 }
 
 fn chunk(values: &[f32], h: usize, d: usize) -> pb::Chunk {

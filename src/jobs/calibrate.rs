@@ -13,12 +13,8 @@ use anyhow::Context as _;
 use serde::Serialize;
 
 use super::Interrupt;
-use crate::dataset::{Dataset, FeatureMap};
 use crate::engine::calibration::Calibration;
-use crate::engine::service::{
-    ActOptions, Caller, ClutchMode, Engine, EngineConfig, NoiseSpec, Selector,
-};
-use crate::model::{LoadOptions, Policy};
+use crate::engine::service::{ActOptions, Caller, ClutchMode, NoiseSpec, Selector};
 
 /// What to calibrate.
 #[derive(Debug, Clone)]
@@ -68,35 +64,19 @@ pub fn model_identity(dir: &Path) -> anyhow::Result<String> {
 pub async fn run(opts: &CalibrateOptions, stop: &Interrupt) -> anyhow::Result<CalibrateSummary> {
     let start = Instant::now();
     let model = model_identity(&opts.model)?;
-    let map = FeatureMap::parse(&opts.renames).context("bad --rename")?;
-    let dataset = Dataset::open_with(&opts.dataset, map)
-        .with_context(|| format!("cannot open the dataset {}", opts.dataset.display()))?;
-    anyhow::ensure!(
-        !dataset.is_empty(),
-        "the dataset {} has no frames",
-        opts.dataset.display()
-    );
-    let (dir, load) = (
-        opts.model.clone(),
-        LoadOptions {
-            tokenizer: opts.tokenizer.clone(),
-        },
-    );
-    let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
-        .await
-        .with_context(|| format!("cannot load the model {}", opts.model.display()))?;
-    let info = engine.info().policy.clone();
-    anyhow::ensure!(
-        dataset.state_dim() == info.state_dim,
-        "the dataset's state feature `{}` has {} values, the model's state_dim is {} (pick \
-         another with --rename FEATURE=state)",
-        dataset.feature_map().state,
-        dataset.state_dim(),
-        info.state_dim
-    );
-    let cameras = dataset
-        .feature_map()
-        .resolve_cameras(&info.cameras, &dataset.image_features())?;
+    let super::Opened {
+        engine,
+        info,
+        dataset,
+        cameras,
+    } = super::open(
+        &opts.model,
+        opts.tokenizer.clone(),
+        &opts.dataset,
+        &opts.renames,
+        false,
+    )
+    .await?;
     let steps = opts.steps.unwrap_or(info.default_steps);
     let frames = spread(dataset.len(), opts.frames);
     let bar = super::progress(frames.len() as u64, "calibrate");

@@ -30,10 +30,8 @@ use serde::{Deserialize, Serialize};
 
 use super::calibrate::spread;
 use super::Interrupt;
-use crate::dataset::{Dataset, FeatureMap};
-use crate::engine::service::{Caller, Engine, EngineConfig, NoiseSpec};
+use crate::engine::service::{Caller, NoiseSpec};
 use crate::model::processor::Normalizers;
-use crate::model::{LoadOptions, Policy};
 
 /// The mixture of the paper: `<10, 3>` and `<9, 2>`.
 pub const DEFAULT_MIXTURE: [(usize, usize); 2] = [(10, 3), (9, 2)];
@@ -254,41 +252,19 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
     anyhow::ensure!(opts.shard_frames >= 1, "--shard-frames must be at least 1");
     let hash = super::model_hash(&opts.model)
         .with_context(|| format!("cannot read {}/model.safetensors", opts.model.display()))?;
-    let map = FeatureMap::parse(&opts.renames).context("bad --rename")?;
-    let dataset = Dataset::open_with(&opts.dataset, map)
-        .with_context(|| format!("cannot open the dataset {}", opts.dataset.display()))?;
-    anyhow::ensure!(
-        !dataset.is_empty(),
-        "the dataset {} has no frames",
-        opts.dataset.display()
-    );
-    let (dir, load) = (
-        opts.model.clone(),
-        LoadOptions {
-            tokenizer: opts.tokenizer.clone(),
-        },
-    );
-    let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
-        .await
-        .with_context(|| format!("cannot load the model {}", opts.model.display()))?;
-    let info = engine.info().policy.clone();
-    anyhow::ensure!(
-        dataset.state_dim() == info.state_dim,
-        "the dataset's state feature `{}` has {} values, the model's state_dim is {}",
-        dataset.feature_map().state,
-        dataset.state_dim(),
-        info.state_dim
-    );
-    anyhow::ensure!(
-        dataset.action_dim() == info.action_dim,
-        "the dataset's action feature `{}` has {} values, the model's action_dim is {}",
-        dataset.feature_map().action,
-        dataset.action_dim(),
-        info.action_dim
-    );
-    let cameras = dataset
-        .feature_map()
-        .resolve_cameras(&info.cameras, &dataset.image_features())?;
+    let super::Opened {
+        engine,
+        info,
+        dataset,
+        cameras,
+    } = super::open(
+        &opts.model,
+        opts.tokenizer.clone(),
+        &opts.dataset,
+        &opts.renames,
+        true,
+    )
+    .await?;
     let norms = Normalizers::load(&opts.model, info.state_dim, info.action_dim)
         .with_context(|| format!("cannot load the normalizers of {}", opts.model.display()))?;
     let (h, d) = (info.horizon, info.action_dim);

@@ -9,11 +9,75 @@ pub mod curate;
 pub mod train;
 
 use std::io::Read as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+use anyhow::Context as _;
 use sha2::{Digest as _, Sha256};
+
+use crate::dataset::{Dataset, FeatureMap};
+use crate::engine::service::{Engine, EngineConfig};
+use crate::model::{LoadOptions, Policy, PolicyInfo};
+
+/// A checkpoint served by an in-process engine and a dataset that fits it.
+pub struct Opened {
+    pub engine: Engine,
+    pub info: PolicyInfo,
+    pub dataset: Dataset,
+    /// `(dataset feature, camera)` for every camera of the model, in its order.
+    pub cameras: Vec<(String, String)>,
+}
+
+/// Opens the dataset in `dataset` (with `renames`), starts an engine on the checkpoint in
+/// `model`, and checks that the dataset has frames and that its state (and, with
+/// `need_actions`, its action) feature and cameras fit the model; errors name the feature.
+pub async fn open(
+    model: &Path,
+    tokenizer: Option<PathBuf>,
+    dataset: &Path,
+    renames: &[String],
+    need_actions: bool,
+) -> anyhow::Result<Opened> {
+    let map = FeatureMap::parse(renames).context("bad --rename")?;
+    let ds = Dataset::open_with(dataset, map)
+        .with_context(|| format!("cannot open the dataset {}", dataset.display()))?;
+    anyhow::ensure!(
+        !ds.is_empty(),
+        "the dataset {} has no frames",
+        dataset.display()
+    );
+    let (dir, load) = (model.to_path_buf(), LoadOptions { tokenizer });
+    let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
+        .await
+        .with_context(|| format!("cannot load the model {}", model.display()))?;
+    let info = engine.info().policy.clone();
+    anyhow::ensure!(
+        ds.state_dim() == info.state_dim,
+        "the dataset's state feature `{}` has {} values, the model's state_dim is {} (pick \
+         another with --rename FEATURE=state)",
+        ds.feature_map().state,
+        ds.state_dim(),
+        info.state_dim
+    );
+    anyhow::ensure!(
+        !need_actions || ds.action_dim() == info.action_dim,
+        "the dataset's action feature `{}` has {} values, the model's action_dim is {} (pick \
+         another with --rename FEATURE=action)",
+        ds.feature_map().action,
+        ds.action_dim(),
+        info.action_dim
+    );
+    let cameras = ds
+        .feature_map()
+        .resolve_cameras(&info.cameras, &ds.image_features())?;
+    Ok(Opened {
+        engine,
+        info,
+        dataset: ds,
+        cameras,
+    })
+}
 
 /// Set once Ctrl-C (or SIGTERM) arrives; jobs poll it between units of work.
 #[derive(Clone, Default)]

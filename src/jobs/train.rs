@@ -22,6 +22,7 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use candle_core::{DType, Device, Tensor, Var};
+use rand::seq::SliceRandom as _;
 use rand::{Rng as _, SeedableRng as _};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -484,10 +485,7 @@ pub fn split_frames(frames: &[usize], holdout: f64, seed: u64) -> (Vec<usize>, V
     f.sort_unstable();
     f.dedup();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F4A3);
-    for i in (1..f.len()).rev() {
-        let j = rng.random_range(0..=i);
-        f.swap(i, j);
-    }
+    f.shuffle(&mut rng);
     let mut n = (holdout * f.len() as f64).round() as usize;
     if holdout > 0.0 && f.len() >= 2 {
         n = n.clamp(1, f.len() - 1);
@@ -692,10 +690,7 @@ pub fn run(o: &TrainOptions, stop: &Interrupt) -> anyhow::Result<TrainSummary> {
         while batch.len() < o.batch_size {
             let frame = train_frames[rng.random_range(0..train_frames.len())];
             let mut own = train_by_frame[&frame].clone();
-            for i in (1..own.len()).rev() {
-                let j = rng.random_range(0..=i);
-                own.swap(i, j);
-            }
+            own.shuffle(&mut rng);
             own.truncate(o.batch_size - batch.len());
             batch.extend(own);
         }
@@ -910,10 +905,7 @@ pub fn evaluate_critic(
             .map(|i| (true, i))
             .chain((0..candidates - half).map(|i| (false, i)))
             .collect();
-        for i in (1..order.len()).rev() {
-            let j = rng.random_range(0..=i);
-            order.swap(i, j);
-        }
+        order.shuffle(&mut rng);
         let chunk = |&(g, i): &(bool, usize)| -> Vec<f32> {
             let src = if g { &good } else { &bad };
             let padded = &src[i * h * pd..(i + 1) * h * pd];

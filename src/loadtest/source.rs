@@ -111,7 +111,8 @@ impl Source {
     }
 }
 
-fn to_proto(obs: RawObservation) -> pb::Observation {
+/// A domain observation as the proto message a client sends.
+pub fn to_proto(obs: RawObservation) -> pb::Observation {
     pb::Observation {
         images: obs
             .images
