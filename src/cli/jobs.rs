@@ -9,10 +9,10 @@ use crate::jobs::curate::{self, CurateOptions};
 use crate::jobs::train::{self, TrainOptions};
 use crate::jobs::Interrupt;
 
-/// Flags of `calibrate`.
+/// The checkpoint and the dataset of `calibrate` and `curate`.
 #[derive(Debug, Args)]
-pub struct CalibrateArgs {
-    /// LeRobot checkpoint directory.
+pub struct ModelDatasetArgs {
+    /// LeRobot checkpoint directory (the base model).
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
     pub model: PathBuf,
     /// A tokenizer.json to use instead of the one in the model directory.
@@ -24,6 +24,13 @@ pub struct CalibrateArgs {
     /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`.
     #[arg(long, value_name = "FEATURE=NAME", env = "VLA_ATTC_RENAME")]
     pub rename: Vec<String>,
+}
+
+/// Flags of `calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    pub input: ModelDatasetArgs,
     /// The calibration JSON to write.
     #[arg(long, value_name = "FILE", env = "VLA_ATTC_OUT")]
     pub out: PathBuf,
@@ -41,10 +48,10 @@ pub struct CalibrateArgs {
 /// `vla-attc calibrate`: the calibration file, and a JSON summary line on stdout.
 pub async fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
     let opts = CalibrateOptions {
-        model: args.model,
-        tokenizer: args.tokenizer,
-        dataset: args.dataset,
-        renames: args.rename,
+        model: args.input.model,
+        tokenizer: args.input.tokenizer,
+        dataset: args.input.dataset,
+        renames: args.input.rename,
         out: args.out,
         frames: args.frames.map(|n| n as usize),
         steps: args.steps.map(|n| n as usize),
@@ -86,18 +93,8 @@ fn parse_mix(s: &str) -> Result<(usize, usize), String> {
 /// Flags of `curate`.
 #[derive(Debug, Args)]
 pub struct CurateArgs {
-    /// LeRobot checkpoint directory (the base model, frozen).
-    #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
-    pub model: PathBuf,
-    /// A tokenizer.json to use instead of the one in the model directory.
-    #[arg(long, value_name = "FILE", env = "VLA_ATTC_TOKENIZER")]
-    pub tokenizer: Option<PathBuf>,
-    /// LeRobot dataset directory (format v3.0) with the expert actions.
-    #[arg(long, value_name = "DIR", env = "VLA_ATTC_DATASET")]
-    pub dataset: PathBuf,
-    /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`.
-    #[arg(long, value_name = "FEATURE=NAME", env = "VLA_ATTC_RENAME")]
-    pub rename: Vec<String>,
+    #[command(flatten)]
+    pub input: ModelDatasetArgs,
     /// Output directory (shards + manifest.json); a run there with the same settings continues.
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_OUT")]
     pub out: PathBuf,
@@ -119,10 +116,10 @@ pub struct CurateArgs {
 /// `vla-attc curate`: the pair shards and manifest, and a JSON summary line on stdout.
 pub async fn curate(args: CurateArgs) -> anyhow::Result<()> {
     let opts = CurateOptions {
-        model: args.model,
-        tokenizer: args.tokenizer,
-        dataset: args.dataset,
-        renames: args.rename,
+        model: args.input.model,
+        tokenizer: args.input.tokenizer,
+        dataset: args.input.dataset,
+        renames: args.input.rename,
         out: args.out,
         frames: args.frames.map(|n| n as usize),
         mixture: args.mixture,
