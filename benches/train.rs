@@ -32,6 +32,7 @@ fn setup(preset: Preset, dir: &Path) -> (PathBuf, PathBuf) {
         &CurateOptions {
             model: model.clone(),
             tokenizer: None,
+            placement: Default::default(),
             dataset: PathBuf::from(env!("CARGO_MANIFEST_DIR"))
                 .join("tests/fixtures/lerobot/tiny_dataset"),
             renames: vec![],

@@ -10,8 +10,10 @@
 # which serves as CUDA_HOME. (The CUDA 12 `nvidia-cuda-nvcc-cu12` wheel has only ptxas.)
 # CUDA_COMPUTE_CAP (default 90: H100) is the GPU generation candle's kernels are compiled
 # for: without a GPU here nvidia-smi cannot tell. The driver library libcuda.so is not in
-# any wheel: it comes with the GPU driver, so binaries link only where a driver (or its
-# stub) is installed; the library and its kernels compile anywhere.
+# any wheel (it comes with the GPU driver), so the script writes a link-time stub, as the
+# CUDA toolkit's lib64/stubs does: one empty function per driver entry point that cudarc
+# declares, with the soname libcuda.so.1. It is put on LIBRARY_PATH only (the linker), never
+# on LD_LIBRARY_PATH: at run time the machine's real driver library is loaded.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -41,12 +43,27 @@ done
 [ -e "$root/lib64" ] || ln -s lib "$root/lib64"
 "$root/bin/nvcc" --version >&2
 
+# The libcuda.so link stub, from the entry points of the cudarc version in Cargo.lock.
+stubs="$root/lib/stubs"
+if [ ! -e "$stubs/libcuda.so" ]; then
+  manifest="$(cargo metadata --format-version 1 --features cuda 2>/dev/null | "$venv/bin/python" -c '
+import json, sys
+pkgs = json.load(sys.stdin)["packages"]
+print(next(p["manifest_path"] for p in pkgs if p["name"] == "cudarc"))')"
+  sys_rs="$(dirname "$manifest")/src/driver/sys/mod.rs"
+  mkdir -p "$stubs"
+  grep -o 'pub unsafe fn cu[A-Za-z0-9_]*' "$sys_rs" | awk '{print "void " $4 "(void) {}"}' \
+    | sort -u > "$stubs/libcuda_stub.c"
+  cc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$stubs/libcuda.so" "$stubs/libcuda_stub.c"
+  echo "libcuda.so link stub: $(wc -l < "$stubs/libcuda_stub.c") driver entry points from $sys_rs" >&2
+fi
+
 cat <<ENV
 export CUDA_ROOT="$root"
 export CUDA_PATH="$root"
 export CUDA_HOME="$root"
 export CUDA_COMPUTE_CAP="$cap"
 export PATH="$root/bin:\$PATH"
-export LIBRARY_PATH="$root/lib\${LIBRARY_PATH:+:\$LIBRARY_PATH}"
+export LIBRARY_PATH="$root/lib:$stubs\${LIBRARY_PATH:+:\$LIBRARY_PATH}"
 export LD_LIBRARY_PATH="$root/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
 ENV

@@ -22,6 +22,7 @@ fn options(out: PathBuf, frames: usize, seed: u64) -> CalibrateOptions {
     CalibrateOptions {
         model: fixture("tiny_pi0"),
         tokenizer: None,
+        placement: Default::default(),
         dataset: fixture("tiny_dataset"),
         renames: vec![],
         out,

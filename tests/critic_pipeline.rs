@@ -53,6 +53,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
         &CalibrateOptions {
             model: model.clone(),
             tokenizer: None,
+            placement: Default::default(),
             dataset: dataset(),
             renames: vec![],
             out: cal_path.clone(),
@@ -69,6 +70,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
         &CurateOptions {
             model: model.clone(),
             tokenizer: None,
+            placement: Default::default(),
             dataset: dataset(),
             renames: vec![],
             out: pairs.clone(),

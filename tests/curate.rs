@@ -24,6 +24,7 @@ fn options(out: &Path, seed: u64) -> CurateOptions {
     CurateOptions {
         model: fixture("tiny_pi0"),
         tokenizer: None,
+        placement: Default::default(),
         dataset: fixture("tiny_dataset"),
         renames: vec![],
         out: out.to_path_buf(),

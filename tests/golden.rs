@@ -6,7 +6,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::{fixture_dir, max_abs_diff, Golden};
-use vla_attc::model::{LoadOptions, Policy};
+use vla_attc::model::{LoadOptions, Placement, Policy, Precision};
 
 const TOL: f32 = 1e-4;
 
@@ -116,4 +116,39 @@ fn pi0_with_a_missing_camera_matches_lerobot() {
 #[test]
 fn pi05_with_a_missing_camera_matches_lerobot() {
     check("tiny_pi05_missing_cam");
+}
+
+// `parity` (the command gpu-check.sh runs on a GPU) on the CPU in f32: every row and the
+// shared-prefix case inside 1e-4 of LeRobot, and a wrong golden fails the report.
+#[test]
+fn the_parity_report_holds_f32_to_1e_4() {
+    for kind in ["tiny_pi0", "tiny_pi05"] {
+        let r = vla_attc::jobs::parity::run(&fixture_dir(kind), Placement::default()).unwrap();
+        eprintln!("{}", r.table());
+        assert!(r.passed, "{kind}: {}", r.table());
+        assert_eq!(r.cases.len(), 3, "2 rows + the shared-prefix case");
+        assert!(r.cases.iter().all(|c| c.max_abs < 1e-4 && c.values > 0));
+    }
+}
+
+// bf16 under LeRobot's mixed rule (the VLM and expert matrices in bf16), run on the CPU
+// here because no GPU is: the same code path `--device cuda --dtype bf16` takes, held to
+// the bf16 budget (5e-2 max, 1e-2 mean) against LeRobot's f32 goldens. It must also differ
+// from f32 (else the dtype was never applied).
+#[test]
+fn bf16_stays_inside_the_bf16_budget() {
+    for kind in ["tiny_pi0", "tiny_pi05"] {
+        let placement = Placement {
+            device: Device::Cpu,
+            precision: Precision::Bf16,
+        };
+        let r = vla_attc::jobs::parity::run(&fixture_dir(kind), placement).unwrap();
+        eprintln!("{}", r.table());
+        assert!(r.passed, "{kind}: {}", r.table());
+        assert!(
+            r.cases.iter().any(|c| c.max_abs > 1e-4),
+            "{kind}: bf16 gave f32's numbers: {}",
+            r.table()
+        );
+    }
 }

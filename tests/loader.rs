@@ -235,11 +235,13 @@ fn an_explicit_tokenizer_file_is_used_and_a_missing_one_is_an_error() {
     assert!(err.contains("token_ids"), "{err}");
     let opts = LoadOptions {
         tokenizer: Some(moved),
+        ..LoadOptions::default()
     };
     let p = Policy::load(dir.path(), &opts).unwrap();
     assert!(max_abs_diff(&actions(&p), &golden_actions()) < 1e-4);
     let opts = LoadOptions {
         tokenizer: Some(dir.path().join("nope.json")),
+        ..LoadOptions::default()
     };
     assert!(Policy::load(dir.path(), &opts)
         .err()

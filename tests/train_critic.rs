@@ -23,6 +23,7 @@ async fn pairs(dir: &Path) -> PathBuf {
         &CurateOptions {
             model: fixture("tiny_pi0"),
             tokenizer: None,
+            placement: Default::default(),
             dataset: fixture("tiny_dataset"),
             renames: vec![],
             out: out.clone(),

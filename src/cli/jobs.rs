@@ -24,6 +24,8 @@ pub struct ModelDatasetArgs {
     /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`.
     #[arg(long, value_name = "FEATURE=NAME", env = "VLA_ATTC_RENAME")]
     pub rename: Vec<String>,
+    #[command(flatten)]
+    pub placement: super::PlacementArgs,
 }
 
 /// Flags of `calibrate`.
@@ -50,6 +52,7 @@ pub async fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
     let opts = CalibrateOptions {
         model: args.input.model,
         tokenizer: args.input.tokenizer,
+        placement: args.input.placement.resolve()?,
         dataset: args.input.dataset,
         renames: args.input.rename,
         out: args.out,
@@ -118,6 +121,7 @@ pub async fn curate(args: CurateArgs) -> anyhow::Result<()> {
     let opts = CurateOptions {
         model: args.input.model,
         tokenizer: args.input.tokenizer,
+        placement: args.input.placement.resolve()?,
         dataset: args.input.dataset,
         renames: args.input.rename,
         out: args.out,

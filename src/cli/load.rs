@@ -465,7 +465,12 @@ pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let listener = TcpListener::bind(&args.listen)
         .await
         .with_context(|| format!("cannot listen on {}", args.listen))?;
-    let handle = server::start(listener, config, super::demo_model()?).await?;
+    let handle = server::start(
+        listener,
+        config,
+        super::demo_model(crate::model::Placement::default())?,
+    )
+    .await?;
     let addr = handle.local_addr();
     println!(
         "vla-attc demo: a tiny PI0 with RANDOM weights (actions are meaningless), a random \

@@ -19,7 +19,7 @@ use crate::engine::calibration::Calibration;
 use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
 use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
-use crate::model::{LoadOptions, ModelError, Policy, PolicyKind};
+use crate::model::{LoadOptions, ModelError, Placement, Policy, PolicyKind, Precision};
 
 mod jobs;
 mod load;
@@ -66,6 +66,9 @@ pub enum Command {
     TrainCritic(jobs::TrainCriticArgs),
     /// Score a critic on curated pairs (pairwise accuracy by pair type) and in tournaments.
     EvalCritic(jobs::EvalCriticArgs),
+    /// Run a checkpoint's LeRobot golden cases (golden_io.safetensors beside the weights) on
+    /// --device / --dtype and report max and mean |ours - LeRobot|; exits 1 over budget.
+    Parity(ParityArgs),
     /// The embedded demo server and simulated robots in one process, for a fixed time:
     /// prints the live and the final control-frequency / deliberation table.
     Demo(load::DemoArgs),
@@ -91,6 +94,8 @@ pub struct ServeArgs {
         env = "VLA_ATTC_TOKENIZER"
     )]
     pub tokenizer: Option<PathBuf>,
+    #[command(flatten)]
+    pub placement: PlacementArgs,
     /// gRPC listen address; port 0 picks a free port (the bound address is logged).
     #[arg(
         help_heading = "Network",
@@ -273,6 +278,8 @@ pub enum PresetArg {
     Tiny,
     /// PI0 proportions at 1/4 width and 1/3 depth: the performance yardstick.
     Bench,
+    /// The real PI0 shapes (~3.5B parameters, a 7 GB bf16 file): for GPU timing.
+    Full,
 }
 
 /// Flags of `make-tiny`.
@@ -316,6 +323,7 @@ impl From<PresetArg> for Preset {
         match p {
             PresetArg::Tiny => Preset::Tiny,
             PresetArg::Bench => Preset::Bench,
+            PresetArg::Full => Preset::Full,
         }
     }
 }
@@ -411,6 +419,21 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainCritic(args) => runtime()?.block_on(jobs::train_critic(args)),
         Command::EvalCritic(args) => runtime()?.block_on(jobs::eval_critic(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
+        Command::Parity(args) => {
+            let report = crate::jobs::parity::run(&args.model, args.placement.resolve()?)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{}", report.table());
+            }
+            anyhow::ensure!(
+                report.passed,
+                "parity: over the budget (max {:.0e}, mean {:.0e})",
+                report.budget_max,
+                report.budget_mean
+            );
+            Ok(())
+        }
         Command::MakeTiny(args) if args.critic => {
             let Some(model) = &args.model else {
                 anyhow::bail!("make-tiny --critic needs --model BASE_DIR");
@@ -437,6 +460,63 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// Flags of `parity`.
+#[derive(Debug, Args)]
+pub struct ParityArgs {
+    /// Checkpoint directory holding golden_io.safetensors and golden_meta.json.
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub placement: PlacementArgs,
+    /// One JSON object instead of the table.
+    #[arg(long, env = "VLA_ATTC_JSON")]
+    pub json: bool,
+}
+
+/// Where the model runs: `--device` and `--dtype`, resolved once at start.
+#[derive(Debug, Clone, Args)]
+pub struct PlacementArgs {
+    /// Device the model runs on: cpu, cuda or cuda:N (CUDA needs a build with
+    /// `--features cuda`). The sampling noise is drawn on the host either way, so a seed
+    /// gives the same samples on every device.
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "DEVICE",
+        default_value = "cpu",
+        env = "VLA_ATTC_DEVICE"
+    )]
+    pub device: String,
+    /// Compute dtype: f32, or bf16 on a CUDA device (LeRobot's mixed rule: the VLM and
+    /// expert matrices in bf16; SigLIP, the projector, norms and the small projections f32).
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "DTYPE",
+        default_value = "f32",
+        env = "VLA_ATTC_DTYPE"
+    )]
+    pub dtype: String,
+}
+
+impl PlacementArgs {
+    /// Opens the device and checks the dtype against it; logs the result once.
+    pub fn resolve(&self) -> anyhow::Result<Placement> {
+        let precision = Precision::parse(&self.dtype)?;
+        let device = Placement::device(&self.device)?;
+        if device.is_cpu() && precision != Precision::F32 {
+            anyhow::bail!(
+                "--dtype {}: on CPU the model computes in f32 whatever the checkpoint stores; \
+                 bf16 is for --device cuda[:N]",
+                self.dtype
+            );
+        }
+        let placement = Placement { device, precision };
+        tracing::info!(placement = %placement.describe(), "model placement");
+        Ok(placement)
+    }
+}
+
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -447,8 +527,9 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 
 /// The loader of the embedded demo model: a tiny PI0 checkpoint with random weights (seed
 /// 0) written to a temporary directory, loaded, and the directory deleted.
-pub fn demo_model() -> anyhow::Result<impl FnOnce() -> Result<Policy, ModelError> + Send + 'static>
-{
+pub fn demo_model(
+    placement: Placement,
+) -> anyhow::Result<impl FnOnce() -> Result<Policy, ModelError> + Send + 'static> {
     let dir = tempfile::Builder::new()
         .prefix("vla-attc-demo-")
         .tempdir()
@@ -461,7 +542,13 @@ pub fn demo_model() -> anyhow::Result<impl FnOnce() -> Result<Policy, ModelError
             out: dir.path().to_path_buf(),
         })?;
         // `dir` is dropped (deleted) once the weights are in memory.
-        Policy::load(dir.path(), &LoadOptions::default())
+        Policy::load(
+            dir.path(),
+            &LoadOptions {
+                tokenizer: None,
+                placement,
+            },
+        )
     })
 }
 
@@ -485,6 +572,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let ServeArgs {
         model,
         tokenizer,
+        placement,
         listen,
         metrics_listen,
         openpi_listen,
@@ -591,7 +679,11 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let listener = TcpListener::bind(&listen)
         .await
         .with_context(|| format!("cannot listen on {listen}"))?;
-    let opts = LoadOptions { tokenizer };
+    let placement = placement.resolve()?;
+    let opts = LoadOptions {
+        tokenizer,
+        placement: placement.clone(),
+    };
     let handle = match model {
         Some(dir) => {
             tracing::info!("loading the model from {}", dir.display());
@@ -603,7 +695,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                  checkpoint with RANDOM weights. Its actions are meaningless; pass --model \
                  DIR to serve a real policy."
             );
-            server::start(listener, config, demo_model()?).await?
+            server::start(listener, config, demo_model(placement)?).await?
         }
     };
     let trigger = handle.shutdown_trigger();

@@ -21,6 +21,8 @@ use crate::engine::service::{ActOptions, Caller, ClutchMode, NoiseSpec, Selector
 pub struct CalibrateOptions {
     pub model: PathBuf,
     pub tokenizer: Option<PathBuf>,
+    /// Device and precision of the model.
+    pub placement: crate::model::Placement,
     pub dataset: PathBuf,
     /// `dataset_feature=checkpoint_name` renames.
     pub renames: Vec<String>,
@@ -71,7 +73,10 @@ pub async fn run(opts: &CalibrateOptions, stop: &Interrupt) -> anyhow::Result<Ca
         cameras,
     } = super::open(
         &opts.model,
-        opts.tokenizer.clone(),
+        crate::model::LoadOptions {
+            tokenizer: opts.tokenizer.clone(),
+            placement: opts.placement.clone(),
+        },
         &opts.dataset,
         &opts.renames,
         false,

@@ -48,6 +48,8 @@ pub const GOOD_BAD: i64 = 1;
 pub struct CurateOptions {
     pub model: PathBuf,
     pub tokenizer: Option<PathBuf>,
+    /// Device and precision of the model.
+    pub placement: crate::model::Placement,
     pub dataset: PathBuf,
     pub renames: Vec<String>,
     pub out: PathBuf,
@@ -259,7 +261,10 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
         cameras,
     } = super::open(
         &opts.model,
-        opts.tokenizer.clone(),
+        crate::model::LoadOptions {
+            tokenizer: opts.tokenizer.clone(),
+            placement: opts.placement.clone(),
+        },
         &opts.dataset,
         &opts.renames,
         true,

@@ -6,10 +6,11 @@
 
 pub mod calibrate;
 pub mod curate;
+pub mod parity;
 pub mod train;
 
 use std::io::Read as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -34,7 +35,7 @@ pub struct Opened {
 /// `need_actions`, its action) feature and cameras fit the model; errors name the feature.
 pub async fn open(
     model: &Path,
-    tokenizer: Option<PathBuf>,
+    load: LoadOptions,
     dataset: &Path,
     renames: &[String],
     need_actions: bool,
@@ -47,7 +48,7 @@ pub async fn open(
         "the dataset {} has no frames",
         dataset.display()
     );
-    let (dir, load) = (model.to_path_buf(), LoadOptions { tokenizer });
+    let dir = model.to_path_buf();
     let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
         .await
         .with_context(|| format!("cannot load the model {}", model.display()))?;

@@ -271,8 +271,14 @@ impl Frames {
             m.base_model,
             m.base_model_hash
         );
-        let policy = Policy::load(model, &LoadOptions { tokenizer })
-            .with_context(|| format!("cannot load the model {}", model.display()))?;
+        let policy = Policy::load(
+            model,
+            &LoadOptions {
+                tokenizer,
+                ..LoadOptions::default()
+            },
+        )
+        .with_context(|| format!("cannot load the model {}", model.display()))?;
         let dataset = Dataset::open_with(&m.dataset, FeatureMap::parse(&m.renames)?)
             .with_context(|| format!("cannot open the pairs' dataset {}", m.dataset.display()))?;
         let cameras = dataset

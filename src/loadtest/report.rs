@@ -42,6 +42,9 @@ pub struct RobotStats {
     pub deliberated: u64,
     /// Send -> answer, microseconds (answered observations only).
     pub latency_us: Histogram<u64>,
+    /// Sums over answered steps of the server's own `Timing`: prefill, sample, critic and
+    /// total microseconds.
+    pub server_us: [u64; 4],
     /// From the run's start to this robot's last answer (or its end).
     pub elapsed: Duration,
     /// First and last error, since the run's start.
@@ -61,6 +64,7 @@ impl RobotStats {
             reconnects: 0,
             deliberated: 0,
             latency_us: new_histogram(),
+            server_us: [0; 4],
             elapsed: Duration::ZERO,
             error_window: None,
         }
@@ -203,9 +207,21 @@ pub struct RunReport {
     pub latency: Latency,
     /// Deliberating steps / answered steps.
     pub deliberation_rate: f64,
+    /// Mean over answered steps of the server's own timing, in ms: where a step's time went
+    /// (the rest of the latency is queueing and the network).
+    pub server_ms: ServerSplit,
     /// First and last error in seconds since the start, over all robots.
     pub error_window_s: Option<(f64, f64)>,
     pub per_robot: Vec<RobotReport>,
+}
+
+/// Mean milliseconds per answered step, as the server measured them.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct ServerSplit {
+    pub prefill_ms: f64,
+    pub sample_ms: f64,
+    pub critic_ms: f64,
+    pub total_ms: f64,
 }
 
 impl RunReport {
@@ -267,6 +283,22 @@ impl RunReport {
             } else {
                 0.0
             },
+            server_ms: {
+                let mean = |i: usize| {
+                    let us: u64 = robots.iter().map(|r| r.server_us[i]).sum();
+                    if answered > 0 {
+                        us as f64 / answered as f64 / 1e3
+                    } else {
+                        0.0
+                    }
+                };
+                ServerSplit {
+                    prefill_ms: mean(0),
+                    sample_ms: mean(1),
+                    critic_ms: mean(2),
+                    total_ms: mean(3),
+                }
+            },
             error_window_s: window.map(|(a, b)| (a.as_secs_f64(), b.as_secs_f64())),
             per_robot: robots
                 .iter()
@@ -297,7 +329,7 @@ pub struct Report {
     pub runs: Vec<RunReport>,
 }
 
-const HEADER: [&str; 14] = [
+const HEADER: [&str; 15] = [
     "robots",
     "mode",
     "target Hz",
@@ -312,6 +344,7 @@ const HEADER: [&str; 14] = [
     "answered",
     "superseded",
     "errors (reconnects)",
+    "server ms prefill/sample/critic",
 ];
 
 impl Report {
@@ -339,6 +372,10 @@ impl Report {
                 run.answered.to_string(),
                 run.superseded.to_string(),
                 format!("{} ({})", run.errors, run.reconnects),
+                format!(
+                    "{:.1} / {:.1} / {:.1}",
+                    run.server_ms.prefill_ms, run.server_ms.sample_ms, run.server_ms.critic_ms
+                ),
             ]);
             if per_robot {
                 for r in &run.per_robot {
@@ -357,6 +394,7 @@ impl Report {
                         r.answered.to_string(),
                         r.superseded.to_string(),
                         format!("{} ({})", r.errors, r.reconnects),
+                        String::new(),
                     ]);
                 }
             }

@@ -363,6 +363,16 @@ impl Robot {
         }
         self.stats.answered += 1;
         self.live.answered.fetch_add(1, Ordering::Relaxed);
+        if let Some(t) = &resp.timing {
+            for (sum, us) in self.stats.server_us.iter_mut().zip([
+                t.prefill_us,
+                t.sample_us,
+                t.critic_us,
+                t.total_us,
+            ]) {
+                *sum += us;
+            }
+        }
         if resp.deliberation.is_some_and(|d| d.triggered) {
             self.stats.deliberated += 1;
             self.live.deliberated.fetch_add(1, Ordering::Relaxed);

@@ -228,7 +228,12 @@ impl Critic {
         let cfg: CriticConfig = super::config::read_json(&dir.join("config.json"))?;
         let path = dir.join("model.safetensors");
         cfg.check_against(policy, &dir.join("config.json"))?;
-        let w = Weights::load(&path)?;
+        // The critic is small: f32 on the policy's device whatever the policy's precision.
+        let placement = crate::model::Placement {
+            device: policy.placement().device.clone(),
+            precision: crate::model::Precision::F32,
+        };
+        let w = Weights::load_on(&path, &placement)?;
         Self::from_weights(cfg, &w)
     }
 
@@ -325,7 +330,7 @@ impl Critic {
         for (dst, src) in out.chunks_exact_mut(pd).zip(x.chunks_exact(ad)) {
             dst[..ad].copy_from_slice(src);
         }
-        Ok(Tensor::from_vec(out, (n, h * pd), &Device::Cpu)?)
+        Ok(Tensor::from_vec(out, (n, h * pd), self.queries.device())?)
     }
 
     /// Raw logits for pairs: `a` and `b` are `[n, H, action_dim]` normalized actions.

@@ -4,7 +4,7 @@
 //! The prefix K/V cache is an explicit immutable value ([`KvCache`]): the expert reads it
 //! for all N samples through stride-0 broadcasts, never copying it N times.
 
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
 
 use super::config::GemmaDims;
 use super::layers::{
@@ -25,7 +25,7 @@ impl KvCache {
     pub fn byte_size(&self) -> usize {
         self.layers
             .iter()
-            .map(|(k, v)| (k.elem_count() + v.elem_count()) * 4)
+            .map(|(k, v)| (k.elem_count() + v.elem_count()) * k.dtype().size_in_bytes())
             .sum()
     }
 }
@@ -71,7 +71,7 @@ impl Norm {
 fn gated_residual(x: &Tensor, y: &Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
     Ok(match gate {
         None => (x + y)?,
-        Some(g) => (x + y.broadcast_mul(g)?)?,
+        Some(g) => (x + y.broadcast_mul(&g.to_dtype(y.dtype())?)?)?,
     })
 }
 
@@ -92,11 +92,14 @@ pub struct StepModulation {
     final_norm: Option<Modulation>,
 }
 
-/// One Gemma stack.
+/// One Gemma stack. Its hidden states, matrices and K/V cache are in `dtype` (f32, or bf16
+/// under the mixed rule); norms and softmax compute in f32.
 pub struct Gemma {
     pub dims: GemmaDims,
     layers: Vec<Layer>,
     final_norm: Norm,
+    device: Device,
+    dtype: DType,
 }
 
 /// Attention of `q` `[B, Hq, T, hd]` (RoPE applied, already scaled) over the optional shared
@@ -119,22 +122,32 @@ fn attend(
         let qj = q.narrow(1, j * g, g)?.reshape((b, g * t, hd))?;
         let ksj = ks.narrow(1, j, 1)?.squeeze(1)?;
         let vsj = vs.narrow(1, j, 1)?.squeeze(1)?;
-        let mut own = qj.matmul(&ksj.t()?)?;
+        // Scores, mask and softmax in f32 (as HF's eager attention); probabilities back in
+        // the values' dtype for the products.
+        let mut own = qj.matmul(&ksj.t()?)?.to_dtype(DType::F32)?;
         if let Some(bias) = bias {
             let bias = bias.repeat((g, 1))?;
             own = own.broadcast_add(&bias)?;
         }
         let out = match prefix {
-            None => softmax(&own)?.matmul(&vsj)?,
+            None => softmax(&own)?.to_dtype(vsj.dtype())?.matmul(&vsj)?,
             Some((kp, vp)) => {
                 let p = kp.dim(1)?;
-                let kpj = kp.get(j)?.t()?.broadcast_as((b, hd, p))?;
-                let vpj = vp.get(j)?.broadcast_as((b, p, hd))?;
-                let pre = qj.matmul(&kpj)?;
+                // Every sample reads the same prefix keys and values: fold the batch into
+                // the rows, one gemm each for the scores and the shared-V product.
+                let rows = qj.reshape((b * g * t, hd))?;
+                let pre = rows
+                    .matmul(&kp.get(j)?.t()?)?
+                    .reshape((b, g * t, p))?
+                    .to_dtype(DType::F32)?;
                 let (probs_p, probs_s) = super::kernels::joint_softmax(&pre, &own)?;
-                // Both parts are contiguous: the shared-V product folds into one gemm.
-                let out_p = probs_p.matmul(&vpj)?;
-                let out_s = probs_s.matmul(&vsj)?;
+                let dt = vsj.dtype();
+                let out_p = probs_p
+                    .to_dtype(dt)?
+                    .reshape((b * g * t, p))?
+                    .matmul(&vp.get(j)?)?
+                    .reshape((b, g * t, hd))?;
+                let out_s = probs_s.to_dtype(dt)?.matmul(&vsj)?;
                 (out_p + out_s)?
             }
         };
@@ -181,11 +194,30 @@ impl Gemma {
                 down: Linear::load(w, &format!("{l}.mlp.down_proj"), dims.mlp, d, false)?,
             });
         }
+        let dtype = layers.first().map(|l| l.qkv.dtype()).unwrap_or(DType::F32);
         Ok(Gemma {
             dims: dims.clone(),
             layers,
             final_norm: Norm::load(w, &format!("{prefix}.norm"), d, adaptive)?,
+            device: w.placement().device.clone(),
+            dtype,
         })
+    }
+
+    fn rope(&self, start: usize, len: usize) -> Result<(Tensor, Tensor)> {
+        rope_tables(
+            start,
+            len,
+            self.dims.head_dim,
+            ROPE_THETA,
+            &self.device,
+            self.dtype,
+        )
+    }
+
+    /// The dtype of the hidden states and the K/V cache.
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
 
     /// Computes every layer's adaptive-norm modulation from the time condition `[width]`.
@@ -255,8 +287,8 @@ impl Gemma {
     /// layer's attention output and MLP, which nothing reads, are skipped.
     pub fn prefill(&self, x: &Tensor, keep_hidden: bool) -> Result<(KvCache, Vec<Tensor>)> {
         let p = x.dim(0)?;
-        let (cos, sin) = rope_tables(0, p, self.dims.head_dim, ROPE_THETA)?;
-        let mut x = x.unsqueeze(0)?;
+        let (cos, sin) = self.rope(0, p)?;
+        let mut x = x.unsqueeze(0)?.to_dtype(self.dtype)?;
         let mut cache = Vec::with_capacity(self.layers.len());
         let mut hidden = Vec::new();
         let last = self.layers.len() - 1;
@@ -295,8 +327,8 @@ impl Gemma {
         mut on_layer: impl FnMut(&Tensor),
     ) -> Result<Tensor> {
         let t = x.dim(1)?;
-        let (cos, sin) = rope_tables(start, t, self.dims.head_dim, ROPE_THETA)?;
-        let mut x = x.clone();
+        let (cos, sin) = self.rope(start, t)?;
+        let mut x = x.to_dtype(self.dtype)?;
         for (i, l) in self.layers.iter().enumerate() {
             let (m1, m2) = match m {
                 Some(m) => (m.layers[i].0.as_ref(), m.layers[i].1.as_ref()),

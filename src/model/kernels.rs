@@ -332,8 +332,8 @@ pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<(Tensor, Tensor)> {
         let pb = b.dim(candle_core::D::Minus1)?;
         let p = softmax_last_dim(&Tensor::cat(&[a, b], candle_core::D::Minus1)?)?;
         Ok((
-            p.narrow(candle_core::D::Minus1, 0, pa)?,
-            p.narrow(candle_core::D::Minus1, pa, pb)?,
+            p.narrow(candle_core::D::Minus1, 0, pa)?.contiguous()?,
+            p.narrow(candle_core::D::Minus1, pa, pb)?.contiguous()?,
         ))
     }
 }

@@ -1,8 +1,10 @@
 //! Shared building blocks: linear layers with pre-transposed weights, Gemma RMSNorm
-//! (`x * rsqrt(mean(x^2) + eps) * (1 + w)`, f32), adaptive RMSNorm, LayerNorm, RoPE tables
-//! and the sin-cos time embedding (computed in f64 like LeRobot).
+//! (`x * rsqrt(mean(x^2) + eps) * (1 + w)`, computed in f32 whatever the hidden dtype),
+//! adaptive RMSNorm, LayerNorm, RoPE tables and the sin-cos time embedding (computed in f64
+//! like LeRobot). A linear layer multiplies in its weight's dtype and casts its input to
+//! it, which is how the mixed bf16 rule of [`super::placement`] flows through the model.
 
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
 
 use super::weights::Weights;
 use super::Result;
@@ -41,11 +43,16 @@ impl Linear {
         })
     }
 
+    /// The dtype it multiplies in.
+    pub fn dtype(&self) -> DType {
+        self.wt.dtype()
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
         let input = dims[dims.len() - 1];
         let rows = x.elem_count() / input;
-        let x2 = x.reshape((rows, input))?;
+        let x2 = x.reshape((rows, input))?.to_dtype(self.wt.dtype())?;
         let mut y = x2.matmul(&self.wt)?;
         if let Some(b) = &self.b {
             y = y.broadcast_add(b)?;
@@ -74,13 +81,17 @@ impl GemmaRmsNorm {
         })
     }
 
+    /// Normalizes in f32 and returns `x`'s dtype.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let xf = x.to_dtype(DType::F32)?;
         // candle's fused kernel has no backward pass: tensors that carry gradients (the
         // critic's queries in training) take the composed ops.
-        if x.track_op() || self.scale.track_op() {
-            return Ok(candle_nn::ops::rms_norm_slow(x, &self.scale, self.eps)?);
-        }
-        Ok(candle_nn::ops::rms_norm(x, &self.scale, self.eps)?)
+        let y = if xf.track_op() || self.scale.track_op() {
+            candle_nn::ops::rms_norm_slow(&xf, &self.scale, self.eps)?
+        } else {
+            candle_nn::ops::rms_norm(&xf, &self.scale, self.eps)?
+        };
+        Ok(y.to_dtype(x.dtype())?)
     }
 }
 
@@ -105,7 +116,7 @@ impl AdaRmsNorm {
     pub fn load(w: &Weights, key: &str, dim: usize, cond_dim: usize) -> Result<Self> {
         Ok(AdaRmsNorm {
             dense: Linear::load(w, &format!("{key}.dense"), cond_dim, 3 * dim, true)?,
-            ones: Tensor::ones(dim, candle_core::DType::F32, &candle_core::Device::Cpu)?,
+            ones: Tensor::ones(dim, DType::F32, &w.placement().device)?,
             dim,
         })
     }
@@ -120,11 +131,13 @@ impl AdaRmsNorm {
         })
     }
 
+    /// Normalizes and modulates in f32 and returns `x`'s dtype.
     pub fn forward(&self, x: &Tensor, m: &Modulation) -> Result<Tensor> {
-        let normed = candle_nn::ops::rms_norm(x, &self.ones, GEMMA_EPS)?;
+        let normed = candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &self.ones, GEMMA_EPS)?;
         Ok(normed
             .broadcast_mul(&m.one_plus_scale)?
-            .broadcast_add(&m.shift)?)
+            .broadcast_add(&m.shift)?
+            .to_dtype(x.dtype())?)
     }
 }
 
@@ -156,12 +169,15 @@ impl LayerNorm {
 }
 
 /// RoPE cos/sin tables `[len, head_dim/2]` for positions `start..start+len`, computed in
-/// f32 as HF Gemma does (`inv_freq = 1 / theta^(2i/d)`, `freq = pos * inv_freq`).
+/// f32 as HF Gemma does (`inv_freq = 1 / theta^(2i/d)`, `freq = pos * inv_freq`), then cast
+/// to `dtype` (HF casts them to the hidden states' dtype) on `dev`.
 pub fn rope_tables(
     start: usize,
     len: usize,
     head_dim: usize,
     theta: f32,
+    dev: &Device,
+    dtype: DType,
 ) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     let inv: Vec<f32> = (0..half)
@@ -176,10 +192,9 @@ pub fn rope_tables(
             sin.push(a.sin());
         }
     }
-    let dev = candle_core::Device::Cpu;
     Ok((
-        Tensor::from_vec(cos, (len, half), &dev)?,
-        Tensor::from_vec(sin, (len, half), &dev)?,
+        Tensor::from_vec(cos, (len, half), dev)?.to_dtype(dtype)?,
+        Tensor::from_vec(sin, (len, half), dev)?.to_dtype(dtype)?,
     ))
 }
 
@@ -204,8 +219,14 @@ fn linspace01(n: usize) -> Vec<f64> {
 }
 
 /// The sin-cos embedding of a flow time `t` (already rounded to f32, as LeRobot's time
-/// tensor is) with `dim` features, computed in f64 and returned as f32 `[dim]`.
-pub fn sincos_time(t: f32, dim: usize, min_period: f64, max_period: f64) -> Result<Tensor> {
+/// tensor is) with `dim` features, computed in f64 and returned as f32 `[dim]` on `dev`.
+pub fn sincos_time(
+    t: f32,
+    dim: usize,
+    min_period: f64,
+    max_period: f64,
+    dev: &Device,
+) -> Result<Tensor> {
     let frac = linspace01(dim / 2);
     let ratio = max_period / min_period;
     let mut v = vec![0f32; dim];
@@ -216,7 +237,7 @@ pub fn sincos_time(t: f32, dim: usize, min_period: f64, max_period: f64) -> Resu
         v[i] = x.sin() as f32;
         v[dim / 2 + i] = x.cos() as f32;
     }
-    Ok(Tensor::from_vec(v, dim, &candle_core::Device::Cpu)?)
+    Ok(Tensor::from_vec(v, dim, dev)?)
 }
 
 /// Splits `[rows, heads*hd]` into `[batch, heads, seq, hd]` (contiguous).
@@ -238,9 +259,10 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
     Ok(x.transpose(1, 2)?.contiguous()?.reshape((b * s, h * hd))?)
 }
 
-/// Softmax over the last dim in f32.
+/// Softmax over the last dim, computed in f32; returns `x`'s dtype.
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    Ok(super::kernels::softmax_last_dim(x)?)
+    let p = super::kernels::softmax_last_dim(&x.to_dtype(DType::F32)?)?;
+    Ok(p.to_dtype(x.dtype())?)
 }
 
 /// `gelu_tanh(x[.., :m]) * x[.., m:]` for `x` `[.., 2m]` (Gemma's GeGLU on stacked

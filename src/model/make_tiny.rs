@@ -24,6 +24,10 @@ pub enum Preset {
     Tiny,
     /// PI0 proportions at 1/4 width and 1/3 depth (SPEC section 7): the performance yardstick.
     Bench,
+    /// The real PI0 shapes (SigLIP So400m, Gemma 2B VLM, Gemma 300M expert, the full
+    /// 257152-token vocabulary; about 3.5B parameters) with random weights, stored as
+    /// bf16 (7 GB): for GPU timing, not for this repository's tests.
+    Full,
 }
 
 impl std::str::FromStr for Preset {
@@ -32,7 +36,10 @@ impl std::str::FromStr for Preset {
         match s {
             "tiny" => Ok(Preset::Tiny),
             "bench" => Ok(Preset::Bench),
-            other => Err(format!("unknown preset `{other}` (expected tiny or bench)")),
+            "full" => Ok(Preset::Full),
+            other => Err(format!(
+                "unknown preset `{other}` (expected tiny, bench or full)"
+            )),
         }
     }
 }
@@ -78,6 +85,15 @@ fn dims(preset: Preset, kind: PolicyKind) -> Dims {
             heads: 8,
             vocab: 1024,
             variant: "bench",
+            max_len,
+        },
+        Preset::Full => Dims {
+            vis: (1152, 27, 4304, 16),
+            vlm: (2048, 18, 16384, 256),
+            exp: (1024, 18, 4096, 256),
+            heads: 8,
+            vocab: 257_152,
+            variant: "gemma_2b",
             max_len,
         },
     }
@@ -314,6 +330,12 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
         g.linear("action_time_mlp_in", ew, 2 * ew)?;
         g.linear("action_time_mlp_out", ew, ew)?;
     }
+    if opts.preset == Preset::Full {
+        // Halves the file (7 GB); the loader converts per --dtype.
+        for t in g.map.values_mut() {
+            *t = t.to_dtype(candle_core::DType::BF16)?;
+        }
+    }
     save(&g.map, &out.join("model.safetensors"))?;
 
     // Normalization stats, as LeRobot's processors store them.
@@ -396,7 +418,7 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
             "output_features": {"action": {"type": "ACTION", "shape": [ACTION_DIM]}},
             "device": "cpu",
             "paligemma_variant": d.variant,
-            "action_expert_variant": d.variant,
+            "action_expert_variant": if d.variant == "gemma_2b" { "gemma_300m" } else { d.variant },
             "dtype": "float32",
             "chunk_size": 50,
             "n_action_steps": 50,

@@ -85,6 +85,8 @@ pub mod image;
 mod kernels;
 pub mod layers;
 pub mod make_tiny;
+pub mod placement;
+pub use placement::{Placement, Precision};
 pub mod processor;
 pub mod siglip;
 pub mod weights;

@@ -14,6 +14,7 @@ use super::config::{keys, ArchConfig, LeRobotConfig, Sidecar};
 use super::gemma::{Gemma, KvCache};
 use super::image;
 use super::layers::{sincos_time, Linear};
+use super::placement::Placement;
 use super::processor::{build_prompt, Normalizers, PromptTokenizer};
 use super::siglip::Siglip;
 use super::weights::Weights;
@@ -27,6 +28,8 @@ pub const MASK_VALUE: f32 = -2.381_976_3e38;
 pub struct LoadOptions {
     /// A `tokenizer.json` to use instead of the one in the checkpoint directory.
     pub tokenizer: Option<PathBuf>,
+    /// Device and precision (default: CPU, f32).
+    pub placement: Placement,
 }
 
 /// An observation after preprocessing: what `prefill` consumes.
@@ -62,7 +65,7 @@ impl PrefixContext {
             + self
                 .hidden
                 .iter()
-                .map(|h| h.elem_count() * 4)
+                .map(|h| h.elem_count() * h.dtype().size_in_bytes())
                 .sum::<usize>()
             + self.state.elem_count() * 4
     }
@@ -113,9 +116,10 @@ pub struct Policy {
     norms: Normalizers,
     tokenizer: Option<PromptTokenizer>,
     fingerprint: String,
+    placement: Placement,
 }
 
-fn block_mask(ar: &[bool]) -> Result<Tensor> {
+fn block_mask(ar: &[bool], dev: &Device) -> Result<Tensor> {
     // big_vision: token i may attend j iff cumsum(ar)[j] <= cumsum(ar)[i].
     let cum: Vec<u32> = ar
         .iter()
@@ -133,7 +137,7 @@ fn block_mask(ar: &[bool]) -> Result<Tensor> {
             }
         }
     }
-    Ok(Tensor::from_vec(m, (n, n), &Device::Cpu)?)
+    Ok(Tensor::from_vec(m, (n, n), dev)?)
 }
 
 impl Policy {
@@ -141,7 +145,7 @@ impl Policy {
     pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Self> {
         let cfg = LeRobotConfig::load(dir)?;
         let sidecar = Sidecar::load(dir)?;
-        let weights = Weights::load(&dir.join("model.safetensors"))?;
+        let weights = Weights::load_on(&dir.join("model.safetensors"), &opts.placement)?;
         Self::from_parts(dir, &cfg, sidecar.as_ref(), &weights, opts)
     }
 
@@ -213,7 +217,10 @@ impl Policy {
                 mlp_in: Linear::load(w, "action_time_mlp_in", 2 * ew, ew, true)?,
                 mlp_out: Linear::load(w, "action_time_mlp_out", ew, ew, true)?,
                 // ar = [1, 1, 0, ...]: the state token, then the action block.
-                suffix_bias: block_mask(&(0..=arch.horizon).map(|i| i < 2).collect::<Vec<_>>())?,
+                suffix_bias: block_mask(
+                    &(0..=arch.horizon).map(|i| i < 2).collect::<Vec<_>>(),
+                    &w.placement().device,
+                )?,
             },
             PolicyKind::Pi05 => Head::Pi05 {
                 time_in: Linear::load(w, "time_mlp_in", ew, ew, true)?,
@@ -266,7 +273,17 @@ impl Policy {
             norms,
             tokenizer,
             fingerprint: w.fingerprint(),
+            placement: w.placement().clone(),
         })
+    }
+
+    /// The device and precision this policy computes on.
+    pub fn placement(&self) -> &Placement {
+        &self.placement
+    }
+
+    fn device(&self) -> &Device {
+        &self.placement.device
     }
 
     pub fn info(&self) -> &PolicyInfo {
@@ -401,9 +418,9 @@ impl Policy {
         if obs.tokens.is_empty() {
             return Ok(img);
         }
-        let ids = Tensor::new(obs.tokens.as_slice(), &Device::Cpu)?;
+        let ids = Tensor::new(obs.tokens.as_slice(), self.device())?;
         let lang = (self.embed.index_select(&ids, 0)? * self.embed_scale)?;
-        Ok(Tensor::cat(&[&img, &lang], 0)?)
+        Ok(Tensor::cat(&[&img.to_dtype(lang.dtype())?, &lang], 0)?)
     }
 
     /// Runs SigLIP and the VLM once over the prefix.
@@ -424,7 +441,7 @@ impl Policy {
         state.resize(self.info.max_state_dim, 0.0);
         Ok(PrefixContext {
             cache,
-            state: Tensor::from_vec(state, self.info.max_state_dim, &Device::Cpu)?,
+            state: Tensor::from_vec(state, self.info.max_state_dim, self.device())?,
             hidden,
         })
     }
@@ -444,7 +461,13 @@ impl Policy {
     pub fn velocity(&self, ctx: &PrefixContext, x: &Tensor, t: f32) -> Result<Tensor> {
         let (n, h, _) = x.dims3()?;
         let ew = self.arch.expert.width;
-        let temb = sincos_time(t, ew, self.arch.min_period, self.arch.max_period)?;
+        let temb = sincos_time(
+            t,
+            ew,
+            self.arch.min_period,
+            self.arch.max_period,
+            self.device(),
+        )?;
         let actions = self.action_in.forward(x)?;
         let p = ctx.cache.len;
         let out = match &self.head {
@@ -497,7 +520,8 @@ impl Policy {
         if steps == 0 {
             return Err(ModelError::invalid("num_steps", "must be at least 1"));
         }
-        let mut x = Tensor::from_slice(noise, (n, h, d), &Device::Cpu)?;
+        // The noise comes from the host, so every device draws the same samples.
+        let mut x = Tensor::from_slice(noise, (n, h, d), self.device())?;
         // LeRobot: dt = -1/steps; t = 1 + k*dt (a Python float, then an f32 tensor).
         let dt = -1.0f64 / steps as f64;
         let dt32 = dt as f32 as f64;

@@ -1,7 +1,7 @@
 //! SigLIP vision tower + PaliGemma's multi-modal projector: images `[C, 3, S, S]` in
 //! `[-1, 1]` -> `[C, num_patches, vlm_width]` image tokens (not scaled).
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 
 use super::config::{keys, VisionDims};
 use super::layers::{gelu_tanh, merge_heads, softmax, split_heads, LayerNorm, Linear};
@@ -100,7 +100,7 @@ impl Siglip {
         Ok(Tensor::from_vec(
             out,
             (images.len() * g * g, row),
-            &Device::Cpu,
+            self.pos.device(),
         )?)
     }
 

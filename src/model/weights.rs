@@ -3,13 +3,16 @@
 //!
 //! Fallbacks (SPEC section 2): keys may lack the `model.` prefix; a missing
 //! `language_model.embed_tokens` is taken from `paligemma.lm_head.weight`; both `lm_head`s
-//! are otherwise skipped; F32, BF16 and F16 storage all become f32 (CPU computes in f32).
+//! are otherwise skipped. Whatever the storage dtype (F32, BF16, F16), each tensor is held
+//! in the dtype its [`Placement`] rule gives (f32 unless `--dtype bf16` picks it for the
+//! VLM and expert matrices) on the placement's device.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
+use super::placement::Placement;
 use super::{ModelError, Result};
 
 const EMBED_KEY: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
@@ -19,11 +22,17 @@ const LM_HEAD_KEY: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 pub struct Weights {
     map: HashMap<String, Tensor>,
     path: PathBuf,
+    placement: Placement,
 }
 
 impl Weights {
-    /// Reads a safetensors file and normalizes its keys and dtypes.
+    /// Reads a safetensors file into f32 CPU tensors.
     pub fn load(path: &Path) -> Result<Self> {
+        Self::load_on(path, &Placement::default())
+    }
+
+    /// Reads a safetensors file, normalizes its keys and places each tensor.
+    pub fn load_on(path: &Path, placement: &Placement) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
             path: path.to_path_buf(),
             source,
@@ -34,11 +43,20 @@ impl Weights {
                 msg: format!("not a readable safetensors file: {e}"),
             }
         })?;
-        Self::from_tensors(raw, path)
+        Self::from_tensors_on(raw, path, placement)
     }
 
-    /// Builds from already loaded tensors (keys with or without the `model.` prefix).
+    /// Builds f32 CPU weights from already loaded tensors (keys with or without `model.`).
     pub fn from_tensors(raw: HashMap<String, Tensor>, path: &Path) -> Result<Self> {
+        Self::from_tensors_on(raw, path, &Placement::default())
+    }
+
+    /// Builds from already loaded tensors, placed by `placement`.
+    pub fn from_tensors_on(
+        raw: HashMap<String, Tensor>,
+        path: &Path,
+        placement: &Placement,
+    ) -> Result<Self> {
         let mut map = HashMap::with_capacity(raw.len());
         let mut lm_head = None;
         for (key, t) in raw {
@@ -46,16 +64,18 @@ impl Weights {
                 .strip_prefix("model.")
                 .map(str::to_string)
                 .unwrap_or(key);
-            let t = match t.dtype() {
-                DType::F32 => t,
-                DType::BF16 | DType::F16 | DType::F64 => t.to_dtype(DType::F32)?,
-                other => {
-                    return Err(ModelError::Checkpoint {
-                        path: path.to_path_buf(),
-                        msg: format!("tensor `{key}` has dtype {other:?}; expected F32 or BF16"),
-                    })
-                }
-            };
+            if !matches!(
+                t.dtype(),
+                DType::F32 | DType::BF16 | DType::F16 | DType::F64
+            ) {
+                return Err(ModelError::Checkpoint {
+                    path: path.to_path_buf(),
+                    msg: format!(
+                        "tensor `{key}` has dtype {:?}; expected F32 or BF16",
+                        t.dtype()
+                    ),
+                });
+            }
             if key == LM_HEAD_KEY {
                 lm_head = Some(t);
             } else if !key.ends_with("lm_head.weight") {
@@ -67,10 +87,21 @@ impl Weights {
                 map.insert(EMBED_KEY.to_string(), t);
             }
         }
+        for (key, t) in map.iter_mut() {
+            *t = t
+                .to_dtype(placement.dtype_of(key))?
+                .to_device(&placement.device)?;
+        }
         Ok(Weights {
             map,
             path: path.to_path_buf(),
+            placement: placement.clone(),
         })
+    }
+
+    /// Where these tensors live.
+    pub fn placement(&self) -> &Placement {
+        &self.placement
     }
 
     /// The file these weights came from.

@@ -1,13 +1,12 @@
 //! Helpers shared by the integration tests: the LeRobot golden fixtures.
 #![allow(dead_code)]
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 
 pub mod serve;
-use vla_attc::model::{Pixels, RawImage, RawObservation};
+use vla_attc::model::RawObservation;
 
 pub fn fixture_dir(kind: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -15,81 +14,31 @@ pub fn fixture_dir(kind: &str) -> PathBuf {
         .join(kind)
 }
 
-/// The golden tensors and metadata of one fixture.
-pub struct Golden {
-    pub t: HashMap<String, Tensor>,
-    pub meta: serde_json::Value,
-}
+/// The golden tensors and metadata of one fixture (the library's reader; a missing key
+/// or file panics the test).
+pub struct Golden(pub vla_attc::jobs::parity::Golden);
 
 impl Golden {
     pub fn load(kind: &str) -> Self {
-        let dir = fixture_dir(kind);
-        let t = candle_core::safetensors::load(dir.join("golden_io.safetensors"), &Device::Cpu)
-            .unwrap();
-        let meta: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("golden_meta.json")).unwrap())
-                .unwrap();
-        Golden { t, meta }
+        Golden(vla_attc::jobs::parity::Golden::load(&fixture_dir(kind)).unwrap())
     }
 
     pub fn get(&self, key: &str) -> &Tensor {
-        self.t
-            .get(key)
-            .unwrap_or_else(|| panic!("golden key {key}"))
+        self.0.get(key).unwrap()
     }
 
     /// Row `b` of a golden tensor, flattened to f32.
     pub fn row_f32(&self, key: &str, b: usize) -> Vec<f32> {
-        self.get(key)
-            .get(b)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
+        self.0.row_f32(key, b).unwrap()
     }
 
     pub fn row_i64(&self, key: &str, b: usize) -> Vec<i64> {
-        self.get(key)
-            .get(b)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<i64>()
-            .unwrap()
+        self.0.row_i64(key, b).unwrap()
     }
 
     /// Batch row `b` as a client would send it: uint8 HWC images, raw state, the task.
     pub fn observation(&self, b: usize) -> RawObservation {
-        let mut images = Vec::new();
-        for cam in self.meta["cameras"]["present"].as_array().unwrap() {
-            let key = cam.as_str().unwrap();
-            let chw = self.row_f32(&format!("in.{key}"), b);
-            let (h, w) = (224usize, 224usize);
-            let mut data = vec![0u8; h * w * 3];
-            for c in 0..3 {
-                for y in 0..h {
-                    for x in 0..w {
-                        data[(y * w + x) * 3 + c] =
-                            (chw[(c * h + y) * w + x] * 255.0).round() as u8;
-                    }
-                }
-            }
-            images.push(RawImage {
-                camera: key.strip_prefix("observation.images.").unwrap().to_string(),
-                pixels: Pixels::Rgb8 {
-                    height: h as u32,
-                    width: w as u32,
-                    data,
-                },
-            });
-        }
-        RawObservation {
-            images,
-            state: self.row_f32("in.state_raw", b),
-            instruction: self.meta["tasks"][b].as_str().unwrap().to_string(),
-            token_ids: vec![],
-        }
+        self.0.observation(b).unwrap()
     }
 }
 
