@@ -885,6 +885,52 @@ mod tests {
     }
 
     #[test]
+    fn device_and_dtype_resolve_once_with_errors_naming_the_flag() {
+        let placement = |extra: &[&str]| {
+            let mut argv = vec!["vla-attc", "serve"];
+            argv.extend_from_slice(extra);
+            let Command::Serve(s) = Cli::try_parse_from(argv).unwrap().command else {
+                panic!()
+            };
+            s.placement.resolve()
+        };
+        let p = placement(&[]).unwrap();
+        assert!(p.device.is_cpu());
+        assert_eq!(p.precision, Precision::F32);
+        let e = placement(&["--dtype", "bf16"]).unwrap_err().to_string();
+        assert!(e.contains("--dtype bf16") && e.contains("f32"), "{e}");
+        let e = placement(&["--dtype", "f16"]).unwrap_err().to_string();
+        assert!(e.contains("--dtype") && e.contains("f32, bf16"), "{e}");
+        let e = placement(&["--device", "tpu"]).unwrap_err().to_string();
+        assert!(e.contains("--device") && e.contains("cuda:N"), "{e}");
+        if !candle_core::utils::cuda_is_available() {
+            let e = placement(&["--device", "cuda:0"]).unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+        // The jobs take the same flags.
+        let cli = Cli::try_parse_from([
+            "vla-attc",
+            "calibrate",
+            "--model",
+            "/m",
+            "--dataset",
+            "/d",
+            "--out",
+            "/o",
+            "--device",
+            "cuda:1",
+            "--dtype",
+            "bf16",
+        ])
+        .unwrap();
+        let Command::Calibrate(c) = cli.command else {
+            panic!()
+        };
+        assert_eq!(c.input.placement.device, "cuda:1");
+        assert_eq!(c.input.placement.dtype, "bf16");
+    }
+
+    #[test]
     fn serve_clutch_flags() {
         let cli = Cli::try_parse_from([
             "vla-attc",
