@@ -21,7 +21,8 @@ fn exp(x: f32) -> f32 {
     // x86-64 and would stop the loop from vectorizing.
     const MAGIC: f32 = 12_582_912.0;
     let x = x.clamp(-87.336_54, 88.376_26);
-    let n = (x * LOG2E + MAGIC) - MAGIC;
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
     // e^r on [-ln2/2, ln2/2] (Cephes expf coefficients).
     let p = 1.987_569_1e-4f32;
@@ -31,8 +32,12 @@ fn exp(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
-    // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
-    let bits = ((n as i32 + 127) as u32) << 23;
+    // 2^n through the exponent bits; n is in [-126, 127] after the clamp. The integer n is
+    // read from t's mantissa bits (t - MAGIC is exact, |n| < 2^22, one ulp of t is 1):
+    // `n as i32` gives the same value, but Rust's saturating float->int cast kept the
+    // loops from vectorizing (one lane at a time with NaN checks).
+    let ni = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
+    let bits = (ni.wrapping_add(127) as u32) << 23;
     y * f32::from_bits(bits)
 }
 
@@ -111,7 +116,11 @@ fn joint_softmax_rows(oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: 
             *o = exp(v - max);
         }
         let inv = 1.0 / (lane_sum(oa) + lane_sum(ob));
-        for o in oa.iter_mut().chain(ob.iter_mut()) {
+        // Two loops: a chained iterator does not vectorize.
+        for o in oa.iter_mut() {
+            *o *= inv;
+        }
+        for o in ob.iter_mut() {
             *o *= inv;
         }
     }
@@ -352,6 +361,35 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    // The integer exponent read from the mantissa bits equals the old `n as i32` everywhere
+    // in the clamped range, so `exp` is bit-identical to its previous form.
+    #[test]
+    fn exp_is_bit_identical_to_the_float_to_int_form() {
+        fn exp_cast(x: f32) -> f32 {
+            const LOG2E: f32 = std::f32::consts::LOG2_E;
+            const MAGIC: f32 = 12_582_912.0;
+            let x = x.clamp(-87.336_54, 88.376_26);
+            let n = (x * LOG2E + MAGIC) - MAGIC;
+            let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+            let p = 1.987_569_1e-4f32;
+            let p = p * r + 1.398_199_9e-3;
+            let p = p * r + 8.333_452e-3;
+            let p = p * r + 4.166_579_6e-2;
+            let p = p * r + 1.666_666_5e-1;
+            let p = p * r + 0.5;
+            let y = p * r * r + r + 1.0;
+            y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+        }
+        let mut x = -100.0f32;
+        while x < 100.0 {
+            assert_eq!(exp(x).to_bits(), exp_cast(x).to_bits(), "x = {x}");
+            x += 0.000_731;
+        }
+        for x in [f32::MIN, -87.336_54, -0.0, 0.0, 88.376_26, f32::MAX] {
+            assert_eq!(exp(x).to_bits(), exp_cast(x).to_bits(), "x = {x}");
+        }
+    }
 
     #[test]
     fn exp_matches_libm() {
