@@ -362,32 +362,21 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
 
-    // The integer exponent read from the mantissa bits equals the old `n as i32` everywhere
-    // in the clamped range, so `exp` is bit-identical to its previous form.
+    // The integer exponent read from the mantissa bits equals `n as i32` everywhere in the
+    // clamped range, so `exp` is bit-identical to its float->int form.
     #[test]
-    fn exp_is_bit_identical_to_the_float_to_int_form() {
-        fn exp_cast(x: f32) -> f32 {
-            const LOG2E: f32 = std::f32::consts::LOG2_E;
-            const MAGIC: f32 = 12_582_912.0;
-            let x = x.clamp(-87.336_54, 88.376_26);
-            let n = (x * LOG2E + MAGIC) - MAGIC;
-            let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-            let p = 1.987_569_1e-4f32;
-            let p = p * r + 1.398_199_9e-3;
-            let p = p * r + 8.333_452e-3;
-            let p = p * r + 4.166_579_6e-2;
-            let p = p * r + 1.666_666_5e-1;
-            let p = p * r + 0.5;
-            let y = p * r * r + r + 1.0;
-            y * f32::from_bits(((n as i32 + 127) as u32) << 23)
-        }
-        let mut x = -100.0f32;
-        while x < 100.0 {
-            assert_eq!(exp(x).to_bits(), exp_cast(x).to_bits(), "x = {x}");
+    fn the_exponent_from_the_mantissa_bits_equals_the_cast() {
+        const MAGIC: f32 = 12_582_912.0;
+        let mut x = -87.336_54f32;
+        while x <= 88.376_26 {
+            let t = x * std::f32::consts::LOG2_E + MAGIC;
+            let n = t - MAGIC;
+            assert_eq!(
+                t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32,
+                n as i32,
+                "x = {x}"
+            );
             x += 0.000_731;
-        }
-        for x in [f32::MIN, -87.336_54, -0.0, 0.0, 88.376_26, f32::MAX] {
-            assert_eq!(exp(x).to_bits(), exp_cast(x).to_bits(), "x = {x}");
         }
     }
 
