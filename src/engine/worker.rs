@@ -190,9 +190,10 @@ pub(crate) enum Pick {
 pub(crate) enum ActPlan {
     /// One chunk (noise row 0).
     Single,
-    /// Two chunks (rows 0..2); if their DTW exceeds `threshold` (or always when it is
-    /// `None`) draw rows `2..candidates` of the same noise on the same context and pick
-    /// among all `candidates` with `pick`.
+    /// Two chunks (rows 0..2); if their DTW exceeds `threshold`, draw rows
+    /// `2..candidates` of the same noise on the same context and pick among all
+    /// `candidates` with `pick`. With no threshold (ALWAYS) rows `0..candidates` are one
+    /// draw.
     Deliberate {
         threshold: Option<f32>,
         candidates: usize,
@@ -727,8 +728,8 @@ fn sample(
 }
 
 /// The clutch on one prefilled context (SPEC section 4): the first draw is rows 0..k of
-/// the noise (k = 1 or 2), a deliberation draws rows k..N of the same noise, so the first
-/// chunks are exactly what a NEVER act or a plain Sample with the same seed gives.
+/// the noise (k = 1 or 2; N for ALWAYS), a deliberation draws rows k..N of the same noise,
+/// so the first chunks are what a NEVER act or a plain Sample with the same seed gives.
 fn act(
     m: Model<'_>,
     stored: &StoredContext,
@@ -746,6 +747,14 @@ fn act(
     let len = h * ad;
     let (first, total) = match plan {
         ActPlan::Single => (1, 1),
+        // ALWAYS: no decision waits on the first two, so all N rows are one batch (one
+        // pass over the expert's weights per step instead of two); rows 0 and 1 still
+        // give the uncertainty.
+        ActPlan::Deliberate {
+            threshold: None,
+            candidates,
+            ..
+        } => (candidates.max(2), candidates.max(2)),
         ActPlan::Deliberate { candidates, .. } => (2, candidates.max(2)),
     };
     let mut source = NoiseSource::new(noise, total, h, d)?;
