@@ -122,33 +122,36 @@ fn attend(
         let qj = q.narrow(1, j * g, g)?.reshape((b, g * t, hd))?;
         let ksj = ks.narrow(1, j, 1)?.squeeze(1)?;
         let vsj = vs.narrow(1, j, 1)?.squeeze(1)?;
-        // Scores, mask and softmax in f32 (as HF's eager attention); probabilities back in
-        // the values' dtype for the products.
-        let mut own = qj.matmul(&ksj.t()?)?.to_dtype(DType::F32)?;
-        if let Some(bias) = bias {
-            let bias = bias.repeat((g, 1))?;
-            own = own.broadcast_add(&bias)?;
-        }
         let out = match prefix {
-            None => softmax(&own)?.to_dtype(vsj.dtype())?.matmul(&vsj)?,
+            None => softmax(&own_scores(&qj, &ksj, bias, g)?)?
+                .to_dtype(vsj.dtype())?
+                .matmul(&vsj)?,
             Some((kp, vp)) => {
-                let p = kp.dim(1)?;
-                // Every sample reads the same prefix keys and values: fold the batch into
-                // the rows, one gemm each for the scores and the shared-V product.
-                let rows = qj.reshape((b * g * t, hd))?;
-                let pre = rows
-                    .matmul(&kp.get(j)?.t()?)?
-                    .reshape((b, g * t, p))?
-                    .to_dtype(DType::F32)?;
-                let (probs_p, probs_s) = super::kernels::joint_softmax(&pre, &own)?;
-                let dt = vsj.dtype();
-                let out_p = probs_p
-                    .to_dtype(dt)?
-                    .reshape((b * g * t, p))?
-                    .matmul(&vp.get(j)?)?
-                    .reshape((b, g * t, hd))?;
-                let out_s = probs_s.to_dtype(dt)?.matmul(&vsj)?;
-                (out_p + out_s)?
+                let (kp, vp) = (kp.get(j)?, vp.get(j)?);
+                match super::kernels::prefix_attention(&qj, &kp, &vp, &ksj, &vsj, bias)? {
+                    Some(out) => out,
+                    None => {
+                        let own = own_scores(&qj, &ksj, bias, g)?;
+                        let p = kp.dim(0)?;
+                        // Every sample reads the same prefix keys and values: fold the
+                        // batch into the rows, one gemm each for the scores and the
+                        // shared-V product.
+                        let rows = qj.reshape((b * g * t, hd))?;
+                        let pre = rows
+                            .matmul(&kp.t()?)?
+                            .reshape((b, g * t, p))?
+                            .to_dtype(DType::F32)?;
+                        let (probs_p, probs_s) = super::kernels::joint_softmax(&pre, &own)?;
+                        let dt = vsj.dtype();
+                        let out_p = probs_p
+                            .to_dtype(dt)?
+                            .reshape((b * g * t, p))?
+                            .matmul(&vp)?
+                            .reshape((b, g * t, hd))?;
+                        let out_s = probs_s.to_dtype(dt)?.matmul(&vsj)?;
+                        (out_p + out_s)?
+                    }
+                }
             }
         };
         outs.push(out.reshape((b, g, t, hd))?);
@@ -157,6 +160,16 @@ fn attend(
         outs.pop().expect("one head group")
     } else {
         Tensor::cat(&outs, 1)?
+    })
+}
+
+/// The scores of query rows `qj` `[B, g*T, hd]` against their own keys `ksj` `[B, T, hd]`,
+/// in f32 (as HF's eager attention), plus the `[T, T]` mask repeated over the `g` heads.
+fn own_scores(qj: &Tensor, ksj: &Tensor, bias: Option<&Tensor>, g: usize) -> Result<Tensor> {
+    let own = qj.matmul(&ksj.t()?)?.to_dtype(DType::F32)?;
+    Ok(match bias {
+        Some(bias) => own.broadcast_add(&bias.repeat((g, 1))?)?,
+        None => own,
     })
 }
 

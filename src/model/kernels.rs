@@ -8,7 +8,9 @@
 //! `0.5 * (1 + tanh(z)) = 1 / (1 + exp(-2z))`. Both stay within ~1e-7 relative of libm,
 //! far inside the 1e-4 parity budget (the golden tests check it end to end).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use std::cell::RefCell;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 /// e^x for f32, branch-free (x clamped to the finite range).
@@ -126,6 +128,22 @@ fn joint_softmax_rows(oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: 
     }
 }
 
+/// Softmax of each `dim`-wide row of `x`, in place (the same arithmetic as
+/// [`softmax_rows`]).
+#[inline(always)]
+fn softmax_rows_in_place(x: &mut [f32], dim: usize) {
+    for row in x.chunks_exact_mut(dim) {
+        let max = lane_max(row);
+        for v in row.iter_mut() {
+            *v = exp(*v - max);
+        }
+        let inv = 1.0 / lane_sum(row);
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
 #[inline(always)]
 fn softmax_rows(o: &mut [f32], x: &[f32], dim: usize) {
     for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
@@ -174,6 +192,7 @@ macro_rules! multiversion {
 multiversion!(gelu_dispatch => gelu_slice(o: &mut [f32], x: &[f32]));
 multiversion!(geglu_dispatch => geglu_rows(o: &mut [f32], x: &[f32], m: usize));
 multiversion!(softmax_dispatch => softmax_rows(o: &mut [f32], x: &[f32], dim: usize));
+multiversion!(softmax_in_place_dispatch => softmax_rows_in_place(x: &mut [f32], dim: usize));
 multiversion!(joint_dispatch => joint_softmax_rows(
     oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize
 ));
@@ -347,6 +366,232 @@ pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<(Tensor, Tensor)> {
     }
 }
 
+/// Query rows per work item of [`prefix_attention`]: their scores against the prefix and
+/// their own keys (`rows x (P + T)` f32, ~156 KB at P + T = 611) stay in the core's cache
+/// from the first product to the second instead of going through memory as a whole
+/// `[B*rows, P]` matrix and its probabilities.
+const ATTENTION_ROWS: usize = 64;
+
+thread_local! {
+    /// One scores block per thread, reused by every work item and call.
+    static SCORES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The f32 values of a contiguous CPU tensor.
+fn cpu_f32<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
+    match s {
+        Storage::Cpu(c) => contiguous(c, l),
+        _ => None,
+    }
+    .ok_or_else(|| candle_core::Error::Msg("prefix attention: contiguous CPU f32 only".into()))
+}
+
+/// `softmax(q [kp; ks]^T + [0, bias]) [vp; vs]` for each sample: attention of query rows
+/// `q` `[B, R, hd]` (already scaled) over a shared prefix `kp`, `vp` `[P, hd]` followed by
+/// each sample's own keys `ks`, `vs` `[B, T, hd]`; `bias` `[T, T]` masks the own keys, row
+/// `i` of a sample using bias row `i % T` (rows are query heads times tokens, head-major).
+/// Returns `[B, R, hd]`.
+///
+/// Fused per block of [`ATTENTION_ROWS`] rows: two gemms into one cached scores block, the
+/// bias, an in-place softmax, two gemms out. Same arithmetic as the unfused ops (one
+/// softmax over all `P + T` keys) up to summation order. `None` off the CPU f32 fast path
+/// (other devices and dtypes, tensors that carry gradients): the caller composes ops.
+pub fn prefix_attention(
+    q: &Tensor,
+    kp: &Tensor,
+    vp: &Tensor,
+    ks: &Tensor,
+    vs: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    if ![q, kp, vp, ks, vs].into_iter().all(fast_path) || bias.is_some_and(|b| !fast_path(b)) {
+        return Ok(None);
+    }
+    let (b, r, hd) = q.dims3()?;
+    let (p, t) = (kp.dim(0)?, ks.dim(1)?);
+    let shape_err = || {
+        candle_core::Error::Msg(format!(
+            "prefix attention: q {:?}, prefix k {:?} v {:?}, own k {:?} v {:?}, bias {:?}",
+            q.dims(),
+            kp.dims(),
+            vp.dims(),
+            ks.dims(),
+            vs.dims(),
+            bias.map(|b| b.dims().to_vec())
+        ))
+    };
+    if kp.dims() != [p, hd]
+        || vp.dims() != [p, hd]
+        || ks.dims() != [b, t, hd]
+        || vs.dims() != [b, t, hd]
+        || bias.is_some_and(|x| x.dims() != [t, t])
+    {
+        return Err(shape_err());
+    }
+    let (q, kp, vp, ks, vs) = (
+        q.contiguous()?,
+        kp.contiguous()?,
+        vp.contiguous()?,
+        ks.contiguous()?,
+        vs.contiguous()?,
+    );
+    let bias = bias.map(|x| x.contiguous()).transpose()?;
+    let (qs, ql) = q.storage_and_layout();
+    let (kps, kpl) = kp.storage_and_layout();
+    let (vps, vpl) = vp.storage_and_layout();
+    let (kss, ksl) = ks.storage_and_layout();
+    let (vss, vsl) = vs.storage_and_layout();
+    let (qv, kpv, vpv) = (cpu_f32(&qs, ql)?, cpu_f32(&kps, kpl)?, cpu_f32(&vps, vpl)?);
+    let (ksv, vsv) = (cpu_f32(&kss, ksl)?, cpu_f32(&vss, vsl)?);
+    let bias_guard = bias.as_ref().map(|x| x.storage_and_layout());
+    let biasv = match &bias_guard {
+        Some((s, l)) => Some(cpu_f32(s, l)?),
+        None => None,
+    };
+    let mut out = vec![0f32; b * r * hd];
+    if r * hd > 0 {
+        out.par_chunks_mut(r * hd).enumerate().for_each(|(bi, o)| {
+            let own = AttentionKeys {
+                kp: kpv,
+                vp: vpv,
+                ks: &ksv[bi * t * hd..(bi + 1) * t * hd],
+                vs: &vsv[bi * t * hd..(bi + 1) * t * hd],
+                bias: biasv,
+                hd,
+            };
+            o.par_chunks_mut(ATTENTION_ROWS * hd)
+                .enumerate()
+                .for_each(|(blk, ob)| {
+                    let r0 = blk * ATTENTION_ROWS;
+                    let rows = ob.len() / hd;
+                    let qb = &qv[(bi * r + r0) * hd..(bi * r + r0 + rows) * hd];
+                    attention_block(ob, qb, r0, &own);
+                });
+        });
+    }
+    Ok(Some(Tensor::from_vec(out, (b, r, hd), q.device())?))
+}
+
+/// What one sample's query rows attend to: the shared prefix and its own keys.
+struct AttentionKeys<'a> {
+    kp: &'a [f32],
+    vp: &'a [f32],
+    ks: &'a [f32],
+    vs: &'a [f32],
+    bias: Option<&'a [f32]>,
+    hd: usize,
+}
+
+/// One block of `q.len() / hd` query rows starting at row `r0` of its sample.
+fn attention_block(o: &mut [f32], q: &[f32], r0: usize, k: &AttentionKeys<'_>) {
+    let hd = k.hd;
+    let (rows, p, t) = (q.len() / hd, k.kp.len() / hd, k.ks.len() / hd);
+    let w = p + t;
+    // The pointer arithmetic below stays inside these lengths.
+    assert!(
+        o.len() == rows * hd
+            && k.vp.len() == p * hd
+            && k.vs.len() == t * hd
+            && k.bias.is_none_or(|b| b.len() == t * t)
+    );
+    SCORES.with_borrow_mut(|s| {
+        s.resize(rows * w, 0.0);
+        let s = &mut s[..rows * w];
+        let rm = |ptr: *const f32, rs: usize| View { ptr, rs, cs: 1 };
+        // k^T, read through strides.
+        let tr = |ptr: *const f32| View { ptr, rs: 1, cs: hd };
+        // SAFETY: every view lies inside its slice (lengths checked above) with the strides
+        // of the slice's row-major layout; the destinations do not overlap the inputs.
+        unsafe {
+            // s[:, :P] = q kp^T and s[:, P:] = q ks^T.
+            let sp = s.as_mut_ptr();
+            matmul_into(
+                sp,
+                w,
+                false,
+                (rows, p, hd),
+                rm(q.as_ptr(), hd),
+                tr(k.kp.as_ptr()),
+            );
+            let (sv, qv) = (sp.add(p), rm(q.as_ptr(), hd));
+            matmul_into(sv, w, false, (rows, t, hd), qv, tr(k.ks.as_ptr()));
+        }
+        if let Some(bias) = k.bias {
+            for (i, row) in s.chunks_exact_mut(w).enumerate() {
+                let tok = (r0 + i) % t;
+                for (v, &m) in row[p..].iter_mut().zip(&bias[tok * t..(tok + 1) * t]) {
+                    *v += m;
+                }
+            }
+        }
+        softmax_in_place_dispatch(s, w);
+        // SAFETY: as above; `o` is `[rows, hd]`.
+        unsafe {
+            // o = probs[:, :P] vp, then o += probs[:, P:] vs.
+            let (op, sp) = (o.as_mut_ptr(), s.as_ptr());
+            matmul_into(
+                op,
+                hd,
+                false,
+                (rows, hd, p),
+                rm(sp, w),
+                rm(k.vp.as_ptr(), hd),
+            );
+            let (ps, vs) = (rm(sp.add(p), w), rm(k.vs.as_ptr(), hd));
+            matmul_into(op, hd, true, (rows, hd, t), ps, vs);
+        }
+    });
+}
+
+/// A read-only f32 matrix: element `(i, j)` at `ptr + i*rs + j*cs`.
+#[derive(Clone, Copy)]
+struct View {
+    ptr: *const f32,
+    rs: usize,
+    cs: usize,
+}
+
+/// `dst = lhs rhs`, or `dst += lhs rhs` with `accumulate`, for `(m, n, k)`; `dst` is
+/// row-major with row stride `dst_rs`. One thread (the callers split the work).
+///
+/// # Safety
+/// Every element the shapes and strides address must lie inside a live allocation, and
+/// `dst` must not overlap `lhs` or `rhs`.
+unsafe fn matmul_into(
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    (m, n, k): (usize, usize, usize),
+    lhs: View,
+    rhs: View,
+) {
+    let i = |x: usize| x as isize;
+    // SAFETY: forwarded to the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            i(dst_rs),
+            accumulate,
+            lhs.ptr,
+            i(lhs.cs),
+            i(lhs.rs),
+            rhs.ptr,
+            i(rhs.cs),
+            i(rhs.rs),
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
 /// Softmax over the last dimension, in f32.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if fast_path(x) {
@@ -391,6 +636,80 @@ mod tests {
         }
         assert!(worst < 4e-7, "worst relative error {worst}");
         assert_eq!(exp(-1000.0), exp(-87.336_54));
+    }
+
+    /// The fused prefix attention equals one softmax over the concatenated keys, composed
+    /// from candle's ops, for shapes that do not fill the row blocks evenly.
+    #[test]
+    fn prefix_attention_equals_attention_over_the_concatenated_keys() {
+        let dev = candle_core::Device::Cpu;
+        let (b, g, t, p, hd) = (3, 5, 7, 131, 16);
+        let r = g * t; // 35 rows per sample; with 150 below, blocks of 64 end part-full.
+        for (rows, masked) in [(r, true), (r, false), (150, false)] {
+            let q = Tensor::randn(0f32, 0.5, (b, rows, hd), &dev).unwrap();
+            let kp = Tensor::randn(0f32, 1.0, (p, hd), &dev).unwrap();
+            let vp = Tensor::randn(0f32, 1.0, (p, hd), &dev).unwrap();
+            let ks = Tensor::randn(0f32, 1.0, (b, t, hd), &dev).unwrap();
+            let vs = Tensor::randn(0f32, 1.0, (b, t, hd), &dev).unwrap();
+            // A causal-style mask: token i sees own keys 0..=i.
+            let mask: Vec<f32> = (0..t * t)
+                .map(|k| if k % t <= k / t { 0.0 } else { -2.3819763e38 })
+                .collect();
+            let bias = Tensor::from_vec(mask, (t, t), &dev).unwrap();
+            let bias = masked.then_some(&bias);
+            if bias.is_some() && rows % t != 0 {
+                continue;
+            }
+            let got = prefix_attention(&q, &kp, &vp, &ks, &vs, bias)
+                .unwrap()
+                .expect("CPU f32 takes the fused path");
+
+            let keys = Tensor::cat(
+                &[&kp.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap(), &ks],
+                1,
+            )
+            .unwrap();
+            let vals = Tensor::cat(
+                &[&vp.unsqueeze(0).unwrap().repeat((b, 1, 1)).unwrap(), &vs],
+                1,
+            )
+            .unwrap();
+            let mut scores = q.matmul(&keys.t().unwrap()).unwrap();
+            if let Some(bias) = bias {
+                let full = Tensor::cat(
+                    &[
+                        &Tensor::zeros((t, p), candle_core::DType::F32, &dev).unwrap(),
+                        bias,
+                    ],
+                    1,
+                )
+                .unwrap()
+                .repeat((g, 1))
+                .unwrap();
+                scores = scores.broadcast_add(&full).unwrap();
+            }
+            let want = candle_nn::ops::softmax_last_dim(&scores)
+                .unwrap()
+                .matmul(&vals)
+                .unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let e = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(e < 1e-5, "rows {rows}, masked {masked}: off by {e}");
+        }
+        // Off the fast path (here: a dtype it does not take) the caller composes ops.
+        let q16 = Tensor::zeros((1, 4, hd), candle_core::DType::BF16, &dev).unwrap();
+        let k = Tensor::zeros((p, hd), candle_core::DType::BF16, &dev).unwrap();
+        let own = Tensor::zeros((1, 4, hd), candle_core::DType::BF16, &dev).unwrap();
+        assert!(prefix_attention(&q16, &k, &k, &own, &own, None)
+            .unwrap()
+            .is_none());
     }
 
     #[test]
