@@ -366,11 +366,11 @@ pub fn joint_softmax(a: &Tensor, b: &Tensor) -> Result<(Tensor, Tensor)> {
     }
 }
 
-/// Query rows per work item of [`prefix_attention`]: their scores against the prefix and
-/// their own keys (`rows x (P + T)` f32, ~156 KB at P + T = 611) stay in the core's cache
-/// from the first product to the second instead of going through memory as a whole
-/// `[B*rows, P]` matrix and its probabilities.
-const ATTENTION_ROWS: usize = 64;
+/// The most query rows per work item of [`prefix_attention`]: their scores against the
+/// prefix and their own keys (`rows x (P + T)` f32, ~625 KB at P + T = 611) stay in the
+/// core's L2 cache from the first product to the second instead of going through memory as
+/// a whole `[B*rows, P]` matrix and its probabilities.
+const ATTENTION_ROWS: usize = 256;
 
 thread_local! {
     /// One scores block per thread, reused by every work item and call.
@@ -392,7 +392,7 @@ fn cpu_f32<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
 /// `i` of a sample using bias row `i % T` (rows are query heads times tokens, head-major).
 /// Returns `[B, R, hd]`.
 ///
-/// Fused per block of [`ATTENTION_ROWS`] rows: two gemms into one cached scores block, the
+/// Fused per block of at most [`ATTENTION_ROWS`] rows: two gemms into one cached scores block, the
 /// bias, an in-place softmax, two gemms out. Same arithmetic as the unfused ops (one
 /// softmax over all `P + T` keys) up to summation order. `None` off the CPU f32 fast path
 /// (other devices and dtypes, tensors that carry gradients): the caller composes ops.
@@ -449,6 +449,13 @@ pub fn prefix_attention(
         None => None,
     };
     let mut out = vec![0f32; b * r * hd];
+    // Equal blocks of at most ATTENTION_ROWS rows, at least two per thread over the batch.
+    let threads = rayon::current_num_threads().max(1);
+    let blocks = r
+        .div_ceil(ATTENTION_ROWS)
+        .max((2 * threads).div_ceil(b.max(1)))
+        .max(1);
+    let block_rows = r.div_ceil(blocks).max(1);
     if r * hd > 0 {
         out.par_chunks_mut(r * hd).enumerate().for_each(|(bi, o)| {
             let own = AttentionKeys {
@@ -459,10 +466,10 @@ pub fn prefix_attention(
                 bias: biasv,
                 hd,
             };
-            o.par_chunks_mut(ATTENTION_ROWS * hd)
+            o.par_chunks_mut(block_rows * hd)
                 .enumerate()
                 .for_each(|(blk, ob)| {
-                    let r0 = blk * ATTENTION_ROWS;
+                    let r0 = blk * block_rows;
                     let rows = ob.len() / hd;
                     let qb = &qv[(bi * r + r0) * hd..(bi * r + r0 + rows) * hd];
                     attention_block(ob, qb, r0, &own);
