@@ -4,8 +4,10 @@
 //!   when auth is off); contexts are bound to it.
 //! - The deadline comes from the `grpc-timeout` header, counted from [`ReceivedAt`] (set
 //!   by the outermost layer of our stack, when the request arrived) and shortened by a
-//!   small margin: tonic's own timeout fires at the exact deadline and answers CANCELLED,
-//!   so ours must fire first for the client to see DEADLINE_EXCEEDED.
+//!   margin: tonic's own timeout fires at the exact deadline and answers CANCELLED, so ours
+//!   must fire first for the client to see DEADLINE_EXCEEDED, and the answer must still
+//!   reach a client whose clock started before ours, from a server whose timer may wake
+//!   late while the model keeps every core busy (2 ms was too little on 2 busy cores).
 
 use std::time::{Duration, Instant};
 
@@ -24,8 +26,13 @@ pub fn stamp<B>(mut req: http::Request<B>) -> http::Request<B> {
     req
 }
 
-/// How much earlier than the client's deadline our work stops (see the module docs).
-const MARGIN: Duration = Duration::from_millis(2);
+/// How much earlier than the client's deadline our work stops (see the module docs): a
+/// tenth of the timeout, at least 2 ms and at most 50 ms (never over half the timeout).
+fn margin(timeout: Duration) -> Duration {
+    (timeout / 10)
+        .clamp(Duration::from_millis(2), Duration::from_millis(50))
+        .min(timeout / 2)
+}
 
 /// The caller of `req`; an unparsable `grpc-timeout` is INVALID_ARGUMENT.
 pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
@@ -42,7 +49,7 @@ pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
                     "grpc-timeout: must be 1 to 8 digits and a unit of H, M, S, m, u or n",
                 )
             })?;
-            Some(received + timeout.saturating_sub(MARGIN.min(timeout / 2)))
+            Some(received + timeout.saturating_sub(margin(timeout)))
         }
     };
     Ok(Caller { owner, deadline })
@@ -96,7 +103,7 @@ mod tests {
             .insert("grpc-timeout", "100m".parse().unwrap());
         req.extensions_mut().insert(Identity("alice".into()));
         let c = of(&req).unwrap();
-        assert_eq!(c.deadline, Some(t0 + Duration::from_millis(98)));
+        assert_eq!(c.deadline, Some(t0 + Duration::from_millis(90)));
         assert_eq!(c.owner.as_deref(), Some("alice"));
 
         let mut bad = Request::new(());
@@ -106,5 +113,18 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert!(e.message().starts_with("grpc-timeout"));
         assert_eq!(of(&Request::new(())).unwrap(), Caller::default());
+    }
+
+    #[test]
+    fn the_margin_is_a_tenth_within_2_to_50_ms_and_at_most_half() {
+        let ms = Duration::from_millis;
+        for (timeout, want) in [
+            (ms(100), ms(10)),
+            (ms(10), ms(2)),
+            (ms(3), Duration::from_micros(1500)),
+            (ms(5000), ms(50)),
+        ] {
+            assert_eq!(margin(timeout), want, "{timeout:?}");
+        }
     }
 }
