@@ -1,7 +1,8 @@
-//! CPU kernels for the two elementwise hot spots of the model, GELU (tanh form) and the
-//! last-dim softmax: branch-free loops over contiguous f32 that the compiler vectorizes,
-//! split across threads. candle's own ops call libm `tanhf`/`expf` per element, which
-//! dominated prefill and sampling time. Other devices and dtypes use candle's ops.
+//! CPU kernels for the model's hot spots: GELU (tanh form) and the last-dim softmax as
+//! branch-free loops over contiguous f32 that the compiler vectorizes, split across threads
+//! (candle's own ops call libm `tanhf`/`expf` per element, which dominated prefill and
+//! sampling time), and the expert's attention over the shared prefix fused per block of
+//! query rows ([`prefix_attention`]). Other devices and dtypes use candle's ops.
 //!
 //! Accuracy: `exp` below is a Cephes-style range reduction with a degree-6 polynomial
 //! (about 1 ulp on the reduced range); GELU uses the identity
@@ -392,9 +393,9 @@ fn cpu_f32<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
 /// `i` of a sample using bias row `i % T` (rows are query heads times tokens, head-major).
 /// Returns `[B, R, hd]`.
 ///
-/// Fused per block of at most [`ATTENTION_ROWS`] rows: two gemms into one cached scores block, the
-/// bias, an in-place softmax, two gemms out. Same arithmetic as the unfused ops (one
-/// softmax over all `P + T` keys) up to summation order. `None` off the CPU f32 fast path
+/// Fused per block of at most [`ATTENTION_ROWS`] rows: two gemms into one cached scores
+/// block, the bias, an in-place softmax, two gemms out. Same arithmetic as the unfused ops
+/// (one softmax over all `P + T` keys) up to summation order. `None` off the CPU f32 fast path
 /// (other devices and dtypes, tensors that carry gradients): the caller composes ops.
 pub fn prefix_attention(
     q: &Tensor,
@@ -523,7 +524,7 @@ fn attention_block(o: &mut [f32], q: &[f32], r0: usize, k: &AttentionKeys<'_>) {
             let (sv, qv) = (sp.add(p), rm(q.as_ptr(), hd));
             matmul_into(sv, w, false, (rows, t, hd), qv, tr(k.ks.as_ptr()));
         }
-        if let Some(bias) = k.bias {
+        if let Some(bias) = k.bias.filter(|_| t > 0) {
             for (i, row) in s.chunks_exact_mut(w).enumerate() {
                 let tok = (r0 + i) % t;
                 for (v, &m) in row[p..].iter_mut().zip(&bias[tok * t..(tok + 1) * t]) {
