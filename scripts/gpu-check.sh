@@ -32,6 +32,14 @@ if [ "${1:-}" = "--build" ]; then
   strip gpu/vla-attc
   grep -qxF '/gpu/' .git/info/exclude 2>/dev/null || echo '/gpu/' >> .git/info/exclude
   ls -la gpu/vla-attc
+  # The device tool carries at most 64 MiB: the tracked tree (~23 MB) plus this binary.
+  size=$(stat -c %s gpu/vla-attc)
+  tree=$(git ls-files -z | xargs -0 stat -c %s | awk '{s+=$1} END {print s}')
+  echo "binary $((size / 1048576)) MiB + tracked tree $((tree / 1048576)) MiB (the carry limit is 64 MiB)"
+  if [ $((size + tree)) -gt $((64 * 1048576)) ]; then
+    echo "too big to carry: ship less (e.g. build candle without its gguf kernels) before the run" >&2
+    exit 1
+  fi
   exit 0
 fi
 
