@@ -454,8 +454,7 @@ pub fn prefix_attention(
     let threads = rayon::current_num_threads().max(1);
     let blocks = r
         .div_ceil(ATTENTION_ROWS)
-        .max((2 * threads).div_ceil(b.max(1)))
-        .max(1);
+        .max((2 * threads).div_ceil(b.max(1)));
     let block_rows = r.div_ceil(blocks).max(1);
     if r * hd > 0 {
         out.par_chunks_mut(r * hd).enumerate().for_each(|(bi, o)| {
@@ -615,6 +614,17 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     // The integer exponent read from the mantissa bits equals `n as i32` everywhere in the
     // clamped range, so `exp` is bit-identical to its float->int form.
     #[test]
@@ -701,14 +711,7 @@ mod tests {
                 .matmul(&vals)
                 .unwrap();
             assert_eq!(got.dims(), want.dims());
-            let e = (got - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let e = max_abs_diff(&got, &want);
             assert!(e < 1e-5, "rows {rows}, masked {masked}: off by {e}");
         }
         // Off the fast path (here: a dtype it does not take) the caller composes ops.
@@ -732,26 +735,12 @@ mod tests {
         let gg = geglu(&x.narrow(1, 0, 128).unwrap()).unwrap();
         let want =
             (x.narrow(1, 0, 64).unwrap().gelu().unwrap() * x.narrow(1, 64, 64).unwrap()).unwrap();
-        let e = (gg - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let e = max_abs_diff(&gg, &want);
         assert!(e < 1e-5, "geglu off by {e}");
         let (a, b) = (x.narrow(1, 0, 100).unwrap(), x.narrow(1, 100, 29).unwrap());
         let (ja, jb) = joint_softmax(&a, &b).unwrap();
         let j = Tensor::cat(&[&ja, &jb], 1).unwrap();
-        let e = (j - candle_nn::ops::softmax_last_dim(&x).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let e = max_abs_diff(&j, &candle_nn::ops::softmax_last_dim(&x).unwrap());
         assert!(e < 1e-6, "joint softmax off by {e}");
         let d = (softmax_last_dim(&x).unwrap() - candle_nn::ops::softmax_last_dim(&x).unwrap())
             .unwrap()
