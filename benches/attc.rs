@@ -11,7 +11,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::dtw::{dtw, DtwScratch};
 use vla_attc::engine::noise::seeded_noise;
-use vla_attc::engine::service::{
+use vla_attc::engine::{
     ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::engine::tournament::run_tournament;

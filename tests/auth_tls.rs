@@ -16,10 +16,11 @@ use tokio::net::TcpListener;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::Code;
 
-use vla_attc::api::auth::{AuthTokens, TlsFiles, INVALID_TOKEN, MISSING_TOKEN};
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle};
+use vla_attc::api::auth::{INVALID_TOKEN, MISSING_TOKEN};
+use vla_attc::auth::{AuthTokens, TlsFiles};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
 

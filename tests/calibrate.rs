@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::calibration::Calibration;
-use vla_attc::engine::service::{Caller, Engine, EngineConfig, NoiseSpec};
+use vla_attc::engine::{Caller, Engine, EngineConfig, NoiseSpec};
 use vla_attc::jobs::calibrate::{self, spread, CalibrateOptions};
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::{LoadOptions, Policy};

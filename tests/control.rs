@@ -11,10 +11,10 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Code;
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle};
-use vla_attc::engine::service::EngineConfig;
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
+use vla_attc::engine::EngineConfig;
 use vla_attc::model::{LoadOptions, Policy};
 
 mod common;

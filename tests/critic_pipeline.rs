@@ -8,12 +8,12 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::calibration::Calibration;
-use vla_attc::engine::service::{CriticSource, EngineConfig};
+use vla_attc::engine::{CriticSource, EngineConfig};
 use vla_attc::jobs::calibrate::{self, CalibrateOptions};
 use vla_attc::jobs::curate::{self, CurateOptions};
 use vla_attc::jobs::train::{self, PairSet, TrainOptions};

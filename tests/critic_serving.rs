@@ -12,11 +12,11 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::Code;
 
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
-use vla_attc::engine::service::{
+use vla_attc::engine::{
     ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
 };
 use vla_attc::model::critic::Critic;

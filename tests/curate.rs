@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use vla_attc::dataset::{Dataset, FeatureMap};
-use vla_attc::engine::service::{Caller, Engine, EngineConfig, NoiseSpec};
+use vla_attc::engine::{Caller, Engine, EngineConfig, NoiseSpec};
 use vla_attc::jobs::curate::{self, noise_seed, CurateOptions, Manifest, EXPERT_BAD, GOOD_BAD};
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::processor::Normalizers;

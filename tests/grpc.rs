@@ -12,11 +12,12 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, SERVICE_NAME};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::api::server::SERVICE_NAME;
+use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::engine::error::EngineError;
-use vla_attc::engine::service::{
+use vla_attc::engine::{
     ActOptions, Caller, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
 };
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};

@@ -7,9 +7,9 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use vla_attc::api::pb;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle};
-use vla_attc::engine::service::{CriticSource, DemoCalibration, EngineConfig};
+use vla_attc::proto as pb;
+use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
+use vla_attc::engine::{CriticSource, DemoCalibration, EngineConfig};
 use vla_attc::loadtest::connect::{ClientTls, Target};
 use vla_attc::loadtest::report::{Report, RunReport};
 use vla_attc::loadtest::{self, Plan, SourceSpec};

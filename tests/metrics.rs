@@ -14,9 +14,9 @@ use tonic::transport::Channel;
 use tonic::Code;
 
 use vla_attc::api::metrics::SPEC_NAMES;
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::model::{LoadOptions, Policy};
 
 mod common;

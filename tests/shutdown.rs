@@ -14,8 +14,8 @@ use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 /// Kills the child if the test fails half-way.
 struct Server(Child);

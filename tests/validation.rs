@@ -15,10 +15,10 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::{Code, Status};
 
-use vla_attc::api::pb;
-use vla_attc::api::pb::policy_service_client::PolicyServiceClient;
-use vla_attc::api::server::{self, ServerConfig, ServerHandle};
-use vla_attc::engine::service::{CriticSource, EngineConfig};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
+use vla_attc::engine::{CriticSource, EngineConfig};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
 

@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 use tonic::{Request, Status};
 
 use super::auth::Identity;
-use crate::engine::service::Caller;
+use crate::engine::Caller;
+use crate::telemetry::Frontend;
 
 /// When the request reached the server (a request extension).
 #[derive(Debug, Clone, Copy)]
@@ -52,7 +53,11 @@ pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
             Some(received + timeout.saturating_sub(margin(timeout)))
         }
     };
-    Ok(Caller { owner, deadline })
+    Ok(Caller {
+        owner,
+        deadline,
+        frontend: Frontend::Grpc,
+    })
 }
 
 /// Parses a gRPC `TimeoutValue TimeoutUnit` (e.g. `100m`, `5S`).

@@ -24,9 +24,9 @@ use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
 use tracing::Instrument;
 
-use super::metrics::Metrics;
 use super::{convert, pb, validate};
-use crate::engine::service::{ActOutput, Caller, ClutchMode, Engine};
+use crate::engine::{Caller, ContextId, Engine};
+use crate::telemetry::Metrics;
 
 /// Kept contexts a session holds at most; older ones are released as new ones come.
 pub const KEPT_PER_SESSION: usize = 2;
@@ -98,11 +98,11 @@ pub async fn run(
         Arc::clone(&shared),
         hooks.clone(),
     )));
-    let mut kept: VecDeque<String> = VecDeque::new();
+    let mut kept: VecDeque<ContextId> = VecDeque::new();
     loop {
         let next = tokio::select! {
             biased;
-            () = shutdown(&mut shutting_down) => {
+            () = crate::shutdown::begun(&mut shutting_down) => {
                 let _ = out
                     .send(Err(Status::unavailable(
                         "the server is shutting down; reconnect to another replica",
@@ -124,12 +124,11 @@ pub async fn run(
             deliberated = tracing::field::Empty
         );
         let step = async {
-            let v = validate::act(req, engine.info())?;
-            let mode = v.options.mode;
-            step_span.record("mode", mode.as_str());
-            let out = engine.act(v.observation, v.options, &caller).await?;
+            let v = validate::act(req, &engine)?;
+            step_span.record("mode", v.request.clutch().mode.as_str());
+            let out = engine.act(v.request, &caller).await?;
             step_span.record("deliberated", out.deliberation.triggered);
-            Ok::<_, Status>((mode, out))
+            Ok::<_, Status>(out)
         }
         .instrument(step_span.clone());
         let result = tokio::select! {
@@ -138,10 +137,9 @@ pub async fn run(
             _ = out.closed() => break,
         };
         let response = match result {
-            Ok((mode, acted)) => {
-                hooks.acted(mode, &acted);
-                if let Some(id) = &acted.context_id {
-                    kept.push_back(id.clone());
+            Ok(acted) => {
+                if let Some(id) = acted.context_id.clone() {
+                    kept.push_back(id);
                     while kept.len() > KEPT_PER_SESSION {
                         if let Some(old) = kept.pop_front() {
                             let _ = engine.release(&old, &caller).await;
@@ -165,12 +163,6 @@ pub async fn run(
         // Already expired or evicted ones are simply gone.
         let _ = engine.release(&id, &caller).await;
     }
-}
-
-/// Resolves once shutdown has begun.
-async fn shutdown(rx: &mut watch::Receiver<bool>) {
-    // The borrowed value is dropped here, so the future stays `Send`.
-    let _ = rx.wait_for(|down| *down).await.map(|_| ());
 }
 
 /// Reads the client's requests into the mailbox until its side ends.
@@ -211,10 +203,6 @@ impl Hooks {
             metrics,
             last_response: Arc::new(Mutex::new(None)),
         }
-    }
-
-    fn acted(&self, mode: ClutchMode, out: &ActOutput) {
-        self.metrics.record_act(mode, out);
     }
 
     /// Records the time since the previous response of this session.

@@ -5,7 +5,7 @@
 //! the limits).
 
 use super::pb;
-use crate::engine::service::{
+use crate::engine::{
     ActOutput, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
     PrefillOutput, SampleOutput, Selector, Timing,
 };
@@ -199,7 +199,7 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
         timing: Some(timing.into()),
         sequence,
         superseded,
-        context_id: context_id.unwrap_or_default(),
+        context_id: context_id.map(|id| id.as_str().to_owned()).unwrap_or_default(),
         error: None,
     }
 }

@@ -6,7 +6,6 @@
 //! shutdown has begun, every RPC answers UNAVAILABLE.
 
 use std::pin::Pin;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use tokio::sync::{mpsc, watch};
@@ -15,38 +14,12 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::metrics::Metrics;
 use super::pb::policy_service_server::PolicyService;
 use super::{caller, control, convert, pb, validate};
 use crate::engine::error::EngineError;
-use crate::engine::service::Engine;
-
-/// Counts the RPCs being handled and the open Control sessions, so shutdown can wait
-/// for them before it closes connections. Cheap to clone.
-#[derive(Debug, Clone, Default)]
-pub struct InFlight(Arc<AtomicUsize>);
-
-impl InFlight {
-    /// Counts one until the guard drops.
-    pub fn enter(&self) -> Busy {
-        self.0.fetch_add(1, Ordering::SeqCst);
-        Busy(Arc::clone(&self.0))
-    }
-
-    /// How many are in flight now.
-    pub fn count(&self) -> usize {
-        self.0.load(Ordering::SeqCst)
-    }
-}
-
-/// One unit of [`InFlight`] work.
-pub struct Busy(Arc<AtomicUsize>);
-
-impl Drop for Busy {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::SeqCst);
-    }
-}
+use crate::engine::Engine;
+use crate::shutdown::{Busy, InFlight};
+use crate::telemetry::{Frontend, Metrics};
 
 /// The service implementation.
 pub struct PolicyApi {
@@ -59,31 +32,22 @@ pub struct PolicyApi {
 
 impl PolicyApi {
     /// A service that answers UNAVAILABLE until `engine` is set and while
-    /// `shutting_down` is true.
+    /// `shutting_down` is true; it counts handled RPCs and open sessions in `in_flight`
+    /// (for the shutdown drain) and records Control sessions in `metrics`.
     pub fn new(
         engine: Arc<OnceLock<Engine>>,
         shutting_down: watch::Receiver<bool>,
         max_message_bytes: usize,
+        metrics: Arc<Metrics>,
+        in_flight: InFlight,
     ) -> Self {
         PolicyApi {
             engine,
             shutting_down,
             max_message_bytes,
-            metrics: Metrics::new(""),
-            in_flight: InFlight::default(),
+            metrics,
+            in_flight,
         }
-    }
-
-    /// Counts handled RPCs and open sessions in `in_flight` (for the shutdown drain).
-    pub fn with_in_flight(mut self, in_flight: InFlight) -> Self {
-        self.in_flight = in_flight;
-        self
-    }
-
-    /// Records Act steps and stage timings in `metrics` (instead of a private registry).
-    pub fn with_metrics(mut self, metrics: Arc<Metrics>) -> Self {
-        self.metrics = metrics;
-        self
     }
 
     /// The engine, and the in-flight guard the call holds while it runs.
@@ -126,9 +90,8 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::PrefillResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let valid = validate::prefill(request.into_inner(), engine.info())?;
-        let out = engine.prefill(valid.observation, &caller).await?;
-        self.metrics.record_timing(&out.timing);
+        let req = validate::prefill(request.into_inner(), engine)?;
+        let out = engine.prefill(req, &caller).await?;
         Ok(Response::new(out.into()))
     }
 
@@ -139,11 +102,8 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::SampleResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let v = validate::sample(request.into_inner(), engine.info())?;
-        let out = engine
-            .sample(&v.context_id, v.num_samples, v.num_steps, v.noise, &caller)
-            .await?;
-        self.metrics.record_timing(&out.timing);
+        let req = validate::sample(request.into_inner(), engine)?;
+        let out = engine.sample(req, &caller).await?;
         Ok(Response::new(out.into()))
     }
 
@@ -154,11 +114,8 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::CompareResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let v = validate::compare(request.into_inner(), engine.info())?;
-        let out = engine
-            .compare(&v.context_id, v.pairs, v.symmetric, &caller)
-            .await?;
-        self.metrics.record_timing(&out.timing);
+        let req = validate::compare(request.into_inner(), engine)?;
+        let out = engine.compare(req, &caller).await?;
         Ok(Response::new(out.into()))
     }
 
@@ -173,14 +130,12 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::ActResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let v = validate::act(request.into_inner(), engine.info())?;
-        let mode = v.options.mode;
+        let v = validate::act(request.into_inner(), engine)?;
         let span = tracing::Span::current();
         span.record("sequence", v.sequence);
-        span.record("mode", mode.as_str());
-        let out = engine.act(v.observation, v.options, &caller).await?;
+        span.record("mode", v.request.clutch().mode.as_str());
+        let out = engine.act(v.request, &caller).await?;
         span.record("deliberated", out.deliberation.triggered);
-        self.metrics.record_act(mode, &out);
         Ok(Response::new(convert::act_response(out, v.sequence, 0)))
     }
 
@@ -194,8 +149,9 @@ impl PolicyService for PolicyApi {
         let (engine, busy) = self.engine()?;
         let engine = engine.clone();
         let caller = caller::of(&request)?;
-        let caller = crate::engine::service::Caller {
+        let caller = crate::engine::Caller {
             deadline: None,
+            frontend: Frontend::Control,
             ..caller
         };
         let (tx, rx) = mpsc::channel(2);
@@ -227,8 +183,8 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::ReleaseResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let v = validate::release(request.into_inner())?;
-        engine.release(&v.context_id, &caller).await?;
+        let id = validate::release(request.into_inner())?;
+        engine.release(&id, &caller).await?;
         Ok(Response::new(pb::ReleaseResponse {}))
     }
 }

@@ -8,9 +8,9 @@ use anyhow::Context as _;
 use clap::{Args, ValueEnum};
 use tokio::net::TcpListener;
 
-use crate::api::pb;
-use crate::api::server::{self, ServerConfig};
-use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
+use crate::proto as pb;
+use crate::cli::serve::{self as server, ServerConfig};
+use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
 use crate::loadtest::{self, LiveSink, Plan, SourceSpec};

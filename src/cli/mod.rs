@@ -13,15 +13,16 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use tokio::net::TcpListener;
 
-use crate::api::auth::{AuthTokens, TlsFiles};
-use crate::api::server::{self, ServerConfig};
+use crate::auth::{AuthTokens, TlsFiles};
+use crate::cli::serve::{self as server, ServerConfig};
 use crate::engine::calibration::Calibration;
-use crate::engine::service::{CriticSource, DemoCalibration, EngineConfig};
+use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, ModelError, Placement, Policy, PolicyKind, Precision};
 
 mod jobs;
+pub mod serve;
 mod load;
 pub use load::{DemoArgs, LoadtestArgs, ModeArg, SelectorArg, TrafficArgs};
 
@@ -700,7 +701,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let trigger = handle.shutdown_trigger();
     tokio::spawn(async move {
-        shutdown_signal().await;
+        crate::shutdown::signal().await;
         tracing::info!("shutdown signal received");
         trigger.trigger();
     });
@@ -723,34 +724,6 @@ fn security_tls(
         })),
         (None, None, None) => Ok(None),
         _ => anyhow::bail!("--tls-cert and --tls-key go together (and --tls-client-ca needs them)"),
-    }
-}
-
-/// Resolves on Ctrl-C or SIGTERM.
-pub(crate) async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::warn!("cannot listen for Ctrl-C: {e}");
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::warn!("cannot listen for SIGTERM: {e}");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = term => {}
     }
 }
 

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-pub use crate::model::Pixels;
+pub use crate::domain::Pixels;
 pub use error::{DatasetError, Result};
 pub use feature_map::FeatureMap;
 
@@ -633,18 +633,18 @@ impl Dataset {
         &self,
         i: usize,
         cameras: &[(String, String)],
-    ) -> Result<crate::model::RawObservation> {
+    ) -> Result<crate::domain::RawObservation> {
         let frame = self.frame_no_images(i)?;
         let images = cameras
             .iter()
             .map(|(feature, camera)| {
-                Ok(crate::model::RawImage {
+                Ok(crate::domain::RawImage {
                     camera: camera.clone(),
                     pixels: self.image(i, feature, false)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(crate::model::RawObservation {
+        Ok(crate::domain::RawObservation {
             images,
             state: frame.state,
             instruction: frame.task,

@@ -412,11 +412,13 @@ impl ThresholdError {
     }
 }
 
-fn valid_threshold(t: f32) -> bool {
+/// The threshold rule: finite and `>= 0`.
+pub fn valid_threshold(t: f32) -> bool {
     t.is_finite() && t >= 0.0
 }
 
-fn valid_percentile(p: f32) -> bool {
+/// The percentile rule: in `0..=100`.
+pub fn valid_percentile(p: f32) -> bool {
     (0.0..=100.0).contains(&p)
 }
 

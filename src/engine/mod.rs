@@ -1,10 +1,28 @@
-//! The paper's logic and the concurrency around the model.
+//! The paper's logic and the concurrency around the model: requests validated by their
+//! constructors ([`request`]), the [`Engine`] handle, the model worker and its queue, the
+//! clutch, DTW, the tournament, calibration and the context store.
 
 pub mod calibration;
+pub mod config;
 pub mod contexts;
+mod demo;
 pub mod dtw;
 pub mod error;
 pub mod noise;
+pub mod request;
 pub mod service;
 pub mod tournament;
+pub mod types;
 pub mod worker;
+
+pub use config::{CriticSource, DemoCalibration, EngineConfig};
+pub use error::EngineError;
+pub use request::{
+    ActRequest, ChunkInput, Clutch, ClutchOptions, CompareRequest, ContextId, Field, FieldNames,
+    NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
+};
+pub use service::Engine;
+pub use types::{
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation,
+    EngineInfo, EngineStats, Limits, PrefillOutput, SampleOutput, Selector, Timing,
+};

@@ -32,7 +32,8 @@ use tracing::Span;
 use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
-use super::service::{CriticSource, NoiseSpec};
+use super::config::CriticSource;
+use super::request::{Noise, Pick};
 use super::tournament::run_tournament;
 use crate::model::critic::{Critic, CriticContext};
 use crate::model::{ModelError, Policy, PolicyInfo, PrefixContext, RawObservation};
@@ -52,7 +53,7 @@ pub(crate) enum Command {
         ctx: Arc<StoredContext>,
         n: usize,
         steps: usize,
-        noise: NoiseSpec,
+        noise: Noise,
         reply: Reply<Sampled>,
     },
     /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
@@ -60,7 +61,7 @@ pub(crate) enum Command {
     Act {
         obs: RawObservation,
         steps: usize,
-        noise: NoiseSpec,
+        noise: Noise,
         plan: ActPlan,
         keep: bool,
         reply: Reply<Acted>,
@@ -174,15 +175,6 @@ pub(crate) struct Sampled {
 pub(crate) struct Compared {
     pub p: Vec<f32>,
     pub stages: Stages,
-}
-
-/// How a deliberating Act picks its winner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Pick {
-    /// The least summed DTW to the others.
-    Medoid,
-    /// The critic tournament (needs a loaded critic).
-    Critic { symmetric: bool },
 }
 
 /// What an Act job draws after its prefill.
@@ -702,13 +694,13 @@ fn sample(
     ctx: &PrefixContext,
     n: usize,
     steps: usize,
-    noise: NoiseSpec,
+    noise: Noise,
     mut stages: Stages,
 ) -> Result<Sampled, EngineError> {
     let start = Instant::now();
     let info = policy.info();
     let (h, ad) = (info.horizon, info.action_dim);
-    let noise = NoiseSource::new(noise, n, h, info.max_action_dim)?.next(n)?;
+    let noise = NoiseSource::new(noise, h, info.max_action_dim).next(n)?;
     let padded = policy.sample(ctx, &noise, n, steps)?;
     let normalized = policy.slice_actions(&padded, n);
     let actions = policy.unnormalize_actions(&normalized);
@@ -727,14 +719,14 @@ fn sample(
     })
 }
 
-/// The clutch on one prefilled context (SPEC section 4): the first draw is rows 0..k of
+/// The clutch on one prefilled context (`docs/CLUTCH.md#modes`): the first draw is rows 0..k of
 /// the noise (k = 1 or 2; N for ALWAYS), a deliberation draws rows k..N of the same noise,
 /// so the first chunks are what a NEVER act or a plain Sample with the same seed gives.
 fn act(
     m: Model<'_>,
     stored: &StoredContext,
     steps: usize,
-    noise: NoiseSpec,
+    noise: Noise,
     plan: ActPlan,
     mut stages: Stages,
     gone: &dyn Fn() -> bool,
@@ -757,7 +749,7 @@ fn act(
         } => (candidates.max(2), candidates.max(2)),
         ActPlan::Deliberate { candidates, .. } => (2, candidates.max(2)),
     };
-    let mut source = NoiseSource::new(noise, total, h, d)?;
+    let mut source = NoiseSource::new(noise, h, d);
     let draw = |source: &mut NoiseSource, n: usize| -> Result<Vec<f32>, EngineError> {
         let noise = source.next(n)?;
         let padded = policy.sample(ctx, &noise, n, steps)?;
@@ -821,30 +813,17 @@ fn act(
 }
 
 /// Noise handed out a few chunks at a time: a seeded stream continues where it left off,
-/// explicit noise is read row by row.
+/// explicit noise (validated to hold every row) is read row by row.
 enum NoiseSource {
     Stream(Box<NoiseStream>, usize, usize),
     Explicit(Vec<f32>, usize, usize),
 }
 
 impl NoiseSource {
-    fn new(noise: NoiseSpec, total: usize, h: usize, d: usize) -> Result<Self, EngineError> {
-        let row = h * d;
+    fn new(noise: Noise, h: usize, d: usize) -> Self {
         match noise {
-            NoiseSpec::Seed(seed) => {
-                Ok(NoiseSource::Stream(Box::new(NoiseStream::new(seed)), h, d))
-            }
-            NoiseSpec::Explicit(values) if values.len() == total * row => {
-                Ok(NoiseSource::Explicit(values, 0, row))
-            }
-            NoiseSpec::Explicit(values) => Err(EngineError::invalid(
-                "noise.values",
-                format!(
-                    "must hold count*horizon*dim = {total}*{h}*{d} = {} values, got {}",
-                    total * row,
-                    values.len()
-                ),
-            )),
+            Noise::Seed(seed) => NoiseSource::Stream(Box::new(NoiseStream::new(seed)), h, d),
+            Noise::Explicit(values) => NoiseSource::Explicit(values, 0, h * d),
         }
     }
 

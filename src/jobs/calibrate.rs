@@ -14,7 +14,8 @@ use serde::Serialize;
 
 use super::Interrupt;
 use crate::engine::calibration::Calibration;
-use crate::engine::service::{ActOptions, Caller, ClutchMode, NoiseSpec, Selector};
+use crate::engine::{ActRequest, Caller, ClutchMode, ClutchOptions, NoiseSpec, PlainNames, Selector};
+use crate::telemetry::Frontend;
 
 /// What to calibrate.
 #[derive(Debug, Clone)]
@@ -93,20 +94,17 @@ pub async fn run(opts: &CalibrateOptions, stop: &Interrupt) -> anyhow::Result<Ca
         let obs = dataset
             .observation(i, &cameras)
             .with_context(|| format!("frame {i}"))?;
+        let clutch = ClutchOptions {
+            num_candidates: 2,
+            selector: Selector::Medoid,
+            num_steps: steps,
+            ..ClutchOptions::mode(ClutchMode::Always)
+        };
+        let noise = NoiseSpec::Seed(opts.seed.wrapping_add(k as u64));
+        let req = ActRequest::new(obs, clutch, noise, false, &engine, &PlainNames)
+            .with_context(|| format!("frame {i}"))?;
         let acted = engine
-            .act(
-                obs,
-                ActOptions {
-                    num_candidates: 2,
-                    selector: Selector::Medoid,
-                    steps,
-                    ..ActOptions::new(
-                        ClutchMode::Always,
-                        NoiseSpec::Seed(opts.seed.wrapping_add(k as u64)),
-                    )
-                },
-                &Caller::default(),
-            )
+            .act(req, &Caller::of(Frontend::Job))
             .await
             .with_context(|| format!("frame {i}"))?;
         values.push(acted.deliberation.uncertainty);

@@ -30,7 +30,9 @@ use serde::{Deserialize, Serialize};
 
 use super::calibrate::spread;
 use super::Interrupt;
-use crate::engine::service::{Caller, NoiseSpec};
+use crate::engine::{
+    Caller, ContextId, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
+};
 use crate::model::processor::Normalizers;
 
 /// The mixture of the paper: `<10, 3>` and `<9, 2>`.
@@ -328,13 +330,13 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
             let expert = norms.action.normalize(&expert_raw);
             let pad: Vec<u8> = pad.iter().map(|&p| p as u8).collect();
             let no_pad = vec![0u8; h];
+            let obs = dataset
+                .observation(i, &cameras)
+                .with_context(|| format!("frame {i}"))?;
+            let req = PrefillRequest::new(obs, engine.info(), &PlainNames)
+                .with_context(|| format!("frame {i}"))?;
             let ctx = engine
-                .prefill(
-                    dataset
-                        .observation(i, &cameras)
-                        .with_context(|| format!("frame {i}"))?,
-                    &caller,
-                )
+                .prefill(req, &caller)
                 .await
                 .with_context(|| format!("frame {i}"))?;
             for (m, &(hi, lo)) in manifest.mixture.iter().enumerate() {
@@ -344,8 +346,16 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
                     let id = ctx.context_id.clone();
                     let caller = caller.clone();
                     async move {
+                        let req = SampleRequest::new(
+                            id,
+                            1,
+                            steps,
+                            NoiseSpec::Seed(noise),
+                            engine.info(),
+                            &PlainNames,
+                        )?;
                         engine
-                            .sample(&id, 1, steps, NoiseSpec::Seed(noise), &caller)
+                            .sample(req, &caller)
                             .await
                             .map(|s| s.normalized.values)
                     }
@@ -358,7 +368,9 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
                 cols.push(&good, &bad, 1.0, ep, i, GOOD_BAD, false, m, &no_pad);
                 cols.push(&bad, &good, 0.0, ep, i, GOOD_BAD, true, m, &no_pad);
             }
-            let _ = engine.release(&ctx.context_id, &caller).await;
+            if let Ok(id) = ContextId::new(ctx.context_id, &PlainNames) {
+                let _ = engine.release(&id, &caller).await;
+            }
             bar.inc(1);
         }
         if interrupted {

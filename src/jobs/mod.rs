@@ -1,5 +1,5 @@
 //! Offline jobs over a checkpoint and a LeRobot dataset (`calibrate`, ...): they drive the
-//! [`crate::engine::service::Engine`] in-process, never the network.
+//! [`crate::engine::Engine`] in-process, never the network.
 //!
 //! Shared here: a Ctrl-C flag (a job stops at the next frame and keeps what it has done),
 //! progress bars, and the identity of a base model (directory and a hash of its weights).
@@ -18,7 +18,7 @@ use anyhow::Context as _;
 use sha2::{Digest as _, Sha256};
 
 use crate::dataset::{Dataset, FeatureMap};
-use crate::engine::service::{Engine, EngineConfig};
+use crate::engine::{Engine, EngineConfig};
 use crate::model::{LoadOptions, Policy, PolicyInfo};
 
 /// A checkpoint served by an in-process engine and a dataset that fits it.
@@ -90,7 +90,7 @@ impl Interrupt {
         let flag = Interrupt::default();
         let set = flag.clone();
         tokio::spawn(async move {
-            crate::cli::shutdown_signal().await;
+            crate::shutdown::signal().await;
             tracing::warn!("interrupted: stopping after the current step and keeping what is done");
             set.trigger();
         });

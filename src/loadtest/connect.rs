@@ -8,7 +8,7 @@ use anyhow::Context as _;
 use tonic::metadata::{AsciiMetadataValue, MetadataValue};
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
-use crate::api::pb::policy_service_client::PolicyServiceClient;
+use crate::proto::policy_service_client::PolicyServiceClient;
 
 /// TLS settings of a client.
 #[derive(Debug, Clone, Default)]

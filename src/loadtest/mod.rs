@@ -24,7 +24,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use tokio::time::Instant;
 
-use crate::api::pb;
+use crate::proto as pb;
 use connect::Target;
 use report::{Latency, Report, RunReport};
 use robot::{Live, RobotPlan};
@@ -162,7 +162,7 @@ async fn get_info(target: &Target, wait: Duration) -> anyhow::Result<pb::ModelIn
             anyhow::bail!(
                 "GetInfo on {} failed: {} {}",
                 target.url(),
-                crate::api::metrics::CODES
+                crate::telemetry::CODES
                     .get(last.code() as usize)
                     .unwrap_or(&"UNKNOWN"),
                 last.message()

@@ -5,9 +5,9 @@ use std::path::Path;
 
 use anyhow::Context as _;
 
-use crate::api::pb;
+use crate::proto as pb;
 use crate::dataset::{Dataset, FeatureMap};
-use crate::model::{Pixels, RawObservation};
+use crate::domain::{Pixels, RawObservation};
 
 /// A fixed set of observations, cycled through by every robot from its own offset.
 #[derive(Debug, Clone)]

@@ -7,7 +7,7 @@
 //! `<f4`, `policy_timing`, `server_timing`, `deliberation`). An error is a text frame
 //! with the message and the connection stays usable. `GET /healthz` on the same port.
 //!
-//! Invariants: like `api`, this is a front end over [`crate::engine::service::Engine`]:
+//! Invariants: like `api`, this is a front end over [`crate::engine::Engine`]:
 //! it decodes and validates into [`RawObservation`] + [`ActOptions`] (every rule names the
 //! openpi key) and calls `Engine::act` through the same queue as gRPC. Inference runs in a
 //! spawned task, so the socket keeps answering pings while the model works.
@@ -19,8 +19,9 @@ use std::collections::HashMap;
 
 use rmpv::Value;
 
-use crate::engine::service::{ActOptions, ClutchMode, EngineInfo, NoiseSpec, Selector};
-use crate::model::{Pixels, RawImage, RawObservation};
+use crate::engine::request::plain_name;
+use crate::engine::{ClutchMode, ClutchOptions, EngineInfo, Field, FieldNames, Selector};
+use crate::domain::{Pixels, RawImage, RawObservation};
 use codec::{err, CodecError};
 
 /// Observation layouts of openpi's example environments.
@@ -137,91 +138,41 @@ impl OpenpiOptions {
     }
 }
 
-/// Parses `KEY=CAMERA` (for `--openpi-camera`).
-pub fn parse_camera_override(s: &str) -> Result<(String, String), String> {
-    match s.split_once('=') {
-        Some((k, c)) if !k.is_empty() && !c.is_empty() => Ok((k.to_string(), c.to_string())),
-        _ => Err(format!("expected OPENPI_KEY=CAMERA, got `{s}`")),
-    }
-}
-
-/// The clutch of one connection: from its query string over the server defaults.
-#[derive(Debug, Clone, PartialEq)]
+/// The clutch a connection asked for in its query string (`?mode=auto&percentile=80`),
+/// parsed but not yet validated: the engine's [`Clutch::new`] does that, naming the query
+/// keys ([`OpenpiNames`]). Without `mode` the server's default clutch applies.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ConnClutch {
-    pub mode: ClutchMode,
-    pub threshold: Option<f32>,
-    pub percentile: Option<f32>,
-    pub num_candidates: usize,
-    pub num_steps: usize,
-    pub selector: Selector,
-    pub symmetric: bool,
+    pub options: ClutchOptions,
     pub seed: Option<u64>,
-}
-
-impl Default for ConnClutch {
-    fn default() -> Self {
-        ConnClutch {
-            mode: ClutchMode::Auto,
-            threshold: None,
-            percentile: None,
-            num_candidates: 0,
-            num_steps: 0,
-            selector: Selector::Default,
-            symmetric: false,
-            seed: None,
-        }
-    }
 }
 
 impl ConnClutch {
     /// Parses `mode`, `threshold`, `percentile`, `num_candidates`, `num_steps`,
     /// `selector`, `symmetric` and `seed` from a query string's pairs; unknown keys are an
     /// error (a typo would otherwise silently run the default).
-    pub fn from_query(query: &HashMap<String, String>, info: &EngineInfo) -> Result<Self, String> {
+    pub fn from_query(query: &HashMap<String, String>) -> Result<Self, String> {
         let mut c = ConnClutch::default();
+        let o = &mut c.options;
         for (k, v) in query {
             let bad = |rule: &str| format!("query {k}={v}: {rule}");
+            let number = || v.parse::<f32>().map_err(|_| bad("must be a number"));
+            let integer = || v.parse::<usize>().map_err(|_| bad("must be an integer"));
             match k.as_str() {
                 "mode" => {
-                    c.mode = match v.to_ascii_lowercase().as_str() {
+                    o.mode = Some(match v.to_ascii_lowercase().as_str() {
                         "auto" => ClutchMode::Auto,
                         "never" => ClutchMode::Never,
                         "always" => ClutchMode::Always,
                         _ => return Err(bad("must be auto, never or always")),
-                    }
+                    })
                 }
-                "threshold" => {
-                    let t: f32 = v.parse().map_err(|_| bad("must be a number"))?;
-                    if !(t.is_finite() && t >= 0.0) {
-                        return Err(bad("must be finite and >= 0"));
-                    }
-                    c.threshold = Some(t);
-                }
-                "percentile" => {
-                    let p: f32 = v.parse().map_err(|_| bad("must be a number"))?;
-                    if !(0.0..=100.0).contains(&p) {
-                        return Err(bad("must be in 0..=100"));
-                    }
-                    c.percentile = Some(p);
-                }
-                "num_candidates" => {
-                    let n: usize = v.parse().map_err(|_| bad("must be an integer"))?;
-                    let max = info.limits.max_candidates;
-                    if n == 1 || n > max {
-                        return Err(bad(&format!("must be in 2..={max} (0 = default)")));
-                    }
-                    c.num_candidates = n;
-                }
-                "num_steps" => {
-                    let n: usize = v.parse().map_err(|_| bad("must be an integer"))?;
-                    let max = info.limits.max_steps;
-                    if n > max {
-                        return Err(bad(&format!("must be in 1..={max} (0 = default)")));
-                    }
-                    c.num_steps = n;
-                }
+                "threshold" => o.threshold = Some(number()?),
+                "percentile" => o.percentile = Some(number()?),
+                "num_candidates" => o.num_candidates = integer()?,
+                "num_steps" => o.num_steps = integer()?,
                 "selector" => {
-                    c.selector = match v.to_ascii_lowercase().as_str() {
+                    o.selector = match v.to_ascii_lowercase().as_str() {
                         "default" => Selector::Default,
                         "critic" => Selector::Critic,
                         "medoid" => Selector::Medoid,
@@ -229,7 +180,7 @@ impl ConnClutch {
                     }
                 }
                 "symmetric" => {
-                    c.symmetric = match v.as_str() {
+                    o.symmetric = match v.as_str() {
                         "true" | "1" => true,
                         "false" | "0" => false,
                         _ => return Err(bad("must be true or false")),
@@ -246,19 +197,37 @@ impl ConnClutch {
         }
         Ok(c)
     }
+}
 
-    /// The options of one Act, with `seed` from the observation over the connection's.
-    pub fn options(&self, seed: Option<u64>) -> ActOptions {
-        ActOptions {
-            mode: self.mode,
-            threshold: self.threshold,
-            percentile: self.percentile,
-            num_candidates: self.num_candidates,
-            selector: self.selector,
-            symmetric: self.symmetric,
-            steps: self.num_steps,
-            noise: NoiseSpec::seed_or_random(seed.or(self.seed)),
-            keep_context: false,
+/// How openpi clients see field names: clutch settings are query keys, observation parts
+/// the keys that fed them.
+#[derive(Debug, Clone, Default)]
+pub struct OpenpiNames {
+    /// The key of each image of the observation, in its order.
+    pub image_keys: Vec<String>,
+    /// The state keys, joined with ` + `.
+    pub state: String,
+    pub prompt: String,
+}
+
+impl FieldNames for OpenpiNames {
+    fn name(&self, field: Field) -> String {
+        match field {
+            Field::Images => "observation (images)".into(),
+            Field::Image { index, .. } => self
+                .image_keys
+                .get(index)
+                .cloned()
+                .unwrap_or_else(|| format!("image {index}")),
+            Field::State => self.state.clone(),
+            Field::StateValue(i) => format!("{}[{i}]", self.state),
+            Field::Instruction => self.prompt.clone(),
+            Field::Threshold
+            | Field::Percentile
+            | Field::NumCandidates
+            | Field::NumSteps
+            | Field::Selector => format!("query {}", plain_name(field)),
+            other => plain_name(other),
         }
     }
 }
@@ -281,14 +250,19 @@ fn lookup<'a>(map: &'a [(Value, Value)], path: &str) -> Option<&'a Value> {
     None
 }
 
-/// One decoded observation: what the engine needs and the request's seed, if any.
+/// One decoded observation (not yet validated: see [`crate::engine::Observation`]), the
+/// request's seed, if any, and the names of its parts.
 #[derive(Debug, Clone)]
 pub struct Decoded {
     pub observation: RawObservation,
     pub seed: Option<u64>,
+    pub names: OpenpiNames,
 }
 
-/// Decodes and validates one openpi observation frame against the model and the limits.
+/// Decodes one openpi observation frame into the model's terms: the mapped images, the
+/// concatenated state and the prompt. Only the msgpack-numpy encoding is checked here; the
+/// observation's rules are the engine's ([`crate::engine::Observation::new`] with
+/// [`Decoded::names`]).
 pub fn decode_observation(
     frame: &[u8],
     mapping: &Mapping,
@@ -300,21 +274,10 @@ pub fn decode_observation(
     };
     let p = &info.policy;
     let mut images = Vec::new();
-    let mut seen = Vec::new();
+    let mut image_keys = Vec::new();
     for (i, (key, camera)) in mapping.cameras.iter().enumerate() {
         let camera = match camera {
-            Some(c) => {
-                if !p.cameras.contains(c) {
-                    return Err(err(
-                        key.as_str(),
-                        format!(
-                            "mapped to camera {c:?}, which the model lacks (cameras: {:?})",
-                            p.cameras
-                        ),
-                    ));
-                }
-                c.clone()
-            }
+            Some(c) => c.clone(),
             None => match p.cameras.get(i) {
                 Some(c) => c.clone(),
                 None => continue,
@@ -323,54 +286,18 @@ pub fn decode_observation(
         let Some(value) = lookup(map, key) else {
             continue;
         };
-        if seen.contains(&camera) {
-            return Err(err(
-                key.as_str(),
-                format!("camera {camera:?} is fed by more than one key"),
-            ));
-        }
-        seen.push(camera.clone());
-        images.push(image(key, camera, value, info)?);
-    }
-    if images.is_empty() {
-        let keys: Vec<&str> = mapping.cameras.iter().map(|(k, _)| k.as_str()).collect();
-        return Err(err(
-            "observation",
-            format!("no image: expected at least one of {keys:?}"),
-        ));
+        images.push(image(key, camera, value)?);
+        image_keys.push(key.clone());
     }
     let mut state = Vec::new();
     for key in &mapping.state {
         let value = lookup(map, key).ok_or_else(|| err(key.as_str(), "is required (the state)"))?;
         state.extend(codec::numbers(key, value)?);
     }
-    if state.len() != p.state_dim {
-        return Err(err(
-            mapping.state.join(" + "),
-            format!(
-                "must hold state_dim = {} values, got {}",
-                p.state_dim,
-                state.len()
-            ),
-        ));
-    }
-    if let Some(i) = state
-        .iter()
-        .position(|v| !(v.is_finite() && v.abs() <= f64::from(f32::MAX)))
-    {
-        return Err(err(format!("state[{i}]"), "must be finite"));
-    }
     let instruction = match lookup(map, &mapping.prompt) {
         Some(v) => codec::string(&mapping.prompt, v)?,
         None => String::new(),
     };
-    let max = info.limits.max_instruction_bytes;
-    if instruction.len() > max {
-        return Err(err(
-            mapping.prompt.as_str(),
-            format!("must be at most {max} bytes, got {}", instruction.len()),
-        ));
-    }
     let seed = match codec::get(map, "seed") {
         None | Some(Value::Nil) => None,
         Some(v) => Some(
@@ -383,17 +310,23 @@ pub fn decode_observation(
     Ok(Decoded {
         observation: RawObservation {
             images,
+            // Out-of-range values become infinite: the engine's finiteness rule names them.
             state: state.into_iter().map(|v| v as f32).collect(),
             instruction,
             token_ids: Vec::new(),
         },
         seed,
+        names: OpenpiNames {
+            image_keys,
+            state: mapping.state.join(" + "),
+            prompt: mapping.prompt.clone(),
+        },
     })
 }
 
 /// A uint8 image (HWC, or CHW when the last dim is not 3 and the first is) -> rgb8 HWC.
 /// Float images in [0, 1] are scaled to 0..255.
-fn image(key: &str, camera: String, v: &Value, info: &EngineInfo) -> Result<RawImage, CodecError> {
+fn image(key: &str, camera: String, v: &Value) -> Result<RawImage, CodecError> {
     let a = codec::ndarray(key, v)?
         .ok_or_else(|| err(key, "must be a msgpack-numpy array (uint8 HWC or CHW)"))?;
     let (chw, h, w) = match a.shape.as_slice() {
@@ -406,13 +339,9 @@ fn image(key: &str, camera: String, v: &Value, info: &EngineInfo) -> Result<RawI
             ))
         }
     };
-    let max = info.limits.max_image_side as usize;
-    if !(1..=max).contains(&h) || !(1..=max).contains(&w) {
-        return Err(err(
-            key,
-            format!("image sides must be in 1..={max}, got {h}x{w} (height x width)"),
-        ));
-    }
+    let (Ok(height), Ok(width)) = (u32::try_from(h), u32::try_from(w)) else {
+        return Err(err(key, format!("image sides {h}x{w} are out of range")));
+    };
     let bytes: Vec<u8> = match a.dtype {
         codec::Dtype::U8 => a.data,
         codec::Dtype::F32 | codec::Dtype::F64 => {
@@ -445,12 +374,11 @@ fn image(key: &str, camera: String, v: &Value, info: &EngineInfo) -> Result<RawI
     } else {
         bytes
     };
-    // Sides were checked against max_image_side (<= u32 range by type).
     Ok(RawImage {
         camera,
         pixels: Pixels::Rgb8 {
-            height: h as u32,
-            width: w as u32,
+            height,
+            width,
             data,
         },
     })

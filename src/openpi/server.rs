@@ -11,25 +11,37 @@
 //! - Inference runs in a spawned task; the socket task keeps reading, so pings are
 //!   answered while the model works. A closed connection abandons its step (the engine
 //!   skips work whose caller is gone).
+//! - With auth on, a websocket upgrade needs `Authorization: Api-Key <token>` (what
+//!   openpi-client sends for `api_key`) or `Bearer <token>`, with the same tokens and
+//!   identities as gRPC; `GET /healthz` stays open. With TLS files it serves wss.
 //! - Shutdown: no new connections; each connection answers the step in flight, then
 //!   closes with 1001 (going away).
 
 use std::collections::{HashMap, VecDeque};
+use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
-use axum::http::StatusCode;
+use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use rmpv::Value;
-use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, watch};
+use tokio_rustls::server::TlsStream;
+use tokio_rustls::TlsAcceptor;
 use tokio::task::JoinHandle;
 
 use super::codec::{self, map};
-use super::{decode_observation, ConnClutch, Mapping, OpenpiOptions};
-use crate::engine::service::{ActOutput, Caller, ClutchMode, Engine, EngineInfo, Selector};
+use super::{decode_observation, ConnClutch, Mapping, OpenpiNames, OpenpiOptions};
+use crate::engine::request::Pick;
+use crate::engine::{
+    ActOutput, ActRequest, Caller, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
+    Observation, Selector,
+};
+use crate::auth::{credential, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT};
+use crate::telemetry::Frontend;
 
 /// Observations a connection may send ahead of its answers.
 pub const MAX_PENDING: usize = 4;
@@ -40,16 +52,44 @@ struct Shared {
     mapping: Mapping,
     shutdown: watch::Receiver<bool>,
     max_message_bytes: usize,
+    auth: Option<Arc<AuthTokens>>,
+}
+
+/// How the openpi endpoint runs.
+#[derive(Debug, Clone, Default)]
+pub struct OpenpiServerOptions {
+    /// Key mapping and preset.
+    pub options: OpenpiOptions,
+    /// Largest websocket message in bytes.
+    pub max_message_bytes: usize,
+    /// TLS (wss; with a client CA, mTLS); `None` serves plain ws.
+    pub tls: Option<TlsFiles>,
+    /// Accepted tokens (`Authorization: Api-Key <token>`, as openpi-client sends its
+    /// `api_key`, or `Bearer <token>`); `None` turns auth off. `GET /healthz` stays open.
+    pub auth: Option<Arc<AuthTokens>>,
+}
+
+/// Why the openpi endpoint could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenpiServeError {
+    #[error("openpi endpoint: {0}")]
+    Tls(#[from] TlsError),
 }
 
 /// Serves the openpi protocol on `listener` until `shutdown` turns true.
 pub fn serve(
     listener: TcpListener,
-    options: OpenpiOptions,
+    opts: OpenpiServerOptions,
     engine: Arc<OnceLock<Engine>>,
     shutdown: watch::Receiver<bool>,
-    max_message_bytes: usize,
-) -> JoinHandle<std::io::Result<()>> {
+) -> Result<JoinHandle<std::io::Result<()>>, OpenpiServeError> {
+    let OpenpiServerOptions {
+        options,
+        max_message_bytes,
+        tls,
+        auth,
+    } = opts;
+    let tls = tls.map(|files| files.server_config()).transpose()?;
     let mapping = options.mapping();
     let shared = Arc::new(Shared {
         engine,
@@ -57,19 +97,127 @@ pub fn serve(
         mapping,
         shutdown: shutdown.clone(),
         max_message_bytes,
+        auth,
     });
     let app = axum::Router::new()
         .route("/healthz", axum::routing::get(healthz))
         .fallback(upgrade)
         .with_state(shared);
     let mut stop = shutdown;
-    tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = stop.wait_for(|down| *down).await;
-            })
-            .await
-    })
+    let stopped = async move {
+        crate::shutdown::begun(&mut stop).await;
+    };
+    Ok(tokio::spawn(async move {
+        match tls {
+            None => {
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(stopped)
+                    .await
+            }
+            Some(config) => {
+                let listener = TlsListener::new(listener, config)?;
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(stopped)
+                    .await
+            }
+        }
+    }))
+}
+
+/// A listener that hands out connections once their TLS handshake is done. Handshakes run
+/// in their own tasks (at most [`TLS_HANDSHAKE_TIMEOUT`] each), so a slow or silent client
+/// never holds up the others.
+struct TlsListener {
+    ready: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
+    addr: SocketAddr,
+    accepting: AbortOnDrop,
+}
+
+/// Aborts the task when dropped.
+struct AbortOnDrop(JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+impl TlsListener {
+    fn new(listener: TcpListener, config: rustls::ServerConfig) -> std::io::Result<Self> {
+        let addr = listener.local_addr()?;
+        let acceptor = TlsAcceptor::from(Arc::new(config));
+        let (tx, ready) = mpsc::channel(16);
+        let accepting = tokio::spawn(async move {
+            loop {
+                let (tcp, peer) = match listener.accept().await {
+                    Ok(c) => c,
+                    Err(e) => {
+                        tracing::debug!("openpi accept failed: {e}");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                };
+                let _ = tcp.set_nodelay(true);
+                let acceptor = acceptor.clone();
+                let tx = tx.clone();
+                tokio::spawn(async move {
+                    match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
+                        Ok(Ok(tls)) => {
+                            let _ = tx.send((tls, peer)).await;
+                        }
+                        Ok(Err(e)) => tracing::debug!(%peer, "openpi TLS handshake failed: {e}"),
+                        Err(_) => tracing::debug!(%peer, "openpi TLS handshake timed out"),
+                    }
+                });
+            }
+        });
+        Ok(TlsListener {
+            ready,
+            addr,
+            accepting: AbortOnDrop(accepting),
+        })
+    }
+}
+
+impl axum::serve::Listener for TlsListener {
+    type Io = TlsStream<TcpStream>;
+    type Addr = SocketAddr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        match self.ready.recv().await {
+            Some(conn) => conn,
+            // The accepting task ended (it only does when aborted): no more connections.
+            None => {
+                let _ = &self.accepting;
+                std::future::pending().await
+            }
+        }
+    }
+
+    fn local_addr(&self) -> std::io::Result<Self::Addr> {
+        Ok(self.addr)
+    }
+}
+
+/// The identity of a websocket upgrade's token; the HTTP refusal without a valid one.
+fn authenticate(shared: &Shared, headers: &HeaderMap) -> Result<Option<Identity>, Response> {
+    let Some(tokens) = &shared.auth else {
+        return Ok(None);
+    };
+    let token = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| credential(v.as_bytes(), &[Scheme::ApiKey, Scheme::Bearer]));
+    let refuse = |msg: &str| (StatusCode::UNAUTHORIZED, format!("{msg}\n")).into_response();
+    match token {
+        None => Err(refuse(
+            "missing token: send `Authorization: Api-Key <token>` (openpi-client: api_key=...) \
+             or `Authorization: Bearer <token>`",
+        )),
+        Some(t) => match tokens.verify(t) {
+            Some(identity) => Ok(Some(identity)),
+            None => Err(refuse("invalid token")),
+        },
+    }
 }
 
 async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
@@ -85,12 +233,21 @@ async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
 async fn upgrade(
     State(shared): State<Arc<Shared>>,
     Query(query): Query<HashMap<String, String>>,
+    headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
+    let identity = match authenticate(&shared, &headers) {
+        Ok(identity) => identity,
+        Err(refused) => return refused,
+    };
+    let caller = Caller {
+        owner: identity.map(|i| i.0),
+        ..Caller::of(Frontend::Openpi)
+    };
     let max = shared.max_message_bytes;
     ws.max_message_size(max)
         .max_frame_size(max)
-        .on_upgrade(move |socket| session(socket, shared, query))
+        .on_upgrade(move |socket| session(socket, shared, query, caller))
 }
 
 fn text(s: impl Into<String>) -> Message {
@@ -114,7 +271,12 @@ struct Step {
     received: Instant,
 }
 
-async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<String, String>) {
+async fn session(
+    mut socket: WebSocket,
+    shared: Arc<Shared>,
+    query: HashMap<String, String>,
+    caller: Caller,
+) {
     let Some(engine) = shared.engine.get().cloned() else {
         let _ = socket
             .send(text(
@@ -124,7 +286,12 @@ async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<Stri
         close(&mut socket, 1013, "model loading").await;
         return;
     };
-    let clutch = match ConnClutch::from_query(&query, engine.info()) {
+    let clutch = ConnClutch::from_query(&query).and_then(|c| {
+        let valid = Clutch::new(c.options, &engine, &OpenpiNames::default())
+            .map_err(|e| format!("{} error: {e}", e.kind()))?;
+        Ok((valid, c.seed))
+    });
+    let (clutch, conn_seed) = match clutch {
         Ok(c) => c,
         Err(e) => {
             let _ = socket.send(text(e)).await;
@@ -133,6 +300,7 @@ async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<Stri
         }
     };
     let meta = metadata(engine.info(), &clutch, &shared);
+    let clutch = Arc::new((clutch, conn_seed));
     if socket
         .send(Message::Binary(codec::encode(&meta).into()))
         .await
@@ -141,7 +309,6 @@ async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<Stri
         return;
     }
     tracing::debug!("openpi connection opened");
-    let clutch = Arc::new(clutch);
     let mut shutdown = shared.shutdown.clone();
     let mut pending: VecDeque<(axum::body::Bytes, Instant)> = VecDeque::new();
     let mut in_flight: Option<JoinHandle<Step>> = None;
@@ -158,6 +325,7 @@ async fn session(mut socket: WebSocket, shared: Arc<Shared>, query: HashMap<Stri
                     engine.clone(),
                     Arc::clone(&shared),
                     Arc::clone(&clutch),
+                    caller.clone(),
                     frame,
                     received,
                 ));
@@ -234,7 +402,8 @@ fn ms(d: Duration) -> f64 {
 fn spawn_step(
     engine: Engine,
     shared: Arc<Shared>,
-    clutch: Arc<ConnClutch>,
+    clutch: Arc<(Clutch, Option<u64>)>,
+    caller: Caller,
     frame: axum::body::Bytes,
     received: Instant,
 ) -> JoinHandle<Step> {
@@ -243,10 +412,18 @@ fn spawn_step(
         let result = match decode_observation(&frame, &shared.mapping, engine.info()) {
             Err(e) => Err(format!("invalid observation: {e}")),
             Ok(d) => {
-                let opts = clutch.options(d.seed);
-                match engine.act(d.observation, opts, &Caller::default()).await {
-                    Ok(out) => Ok(response(engine.info(), &out)),
+                let (clutch, conn_seed) = *clutch;
+                let noise = NoiseSpec::seed_or_random(d.seed.or(conn_seed));
+                let info = engine.info();
+                let req = Observation::new(d.observation, info, &d.names).and_then(|obs| {
+                    ActRequest::with(obs, clutch, noise, false, info, &d.names)
+                });
+                match req {
                     Err(e) => Err(format!("{} error: {e}", e.kind())),
+                    Ok(req) => match engine.act(req, &caller).await {
+                        Ok(out) => Ok(response(info, &out)),
+                        Err(e) => Err(format!("{} error: {e}", e.kind())),
+                    },
                 }
             }
         };
@@ -331,7 +508,7 @@ fn clutch_map(
     ])
 }
 
-fn metadata(info: &EngineInfo, clutch: &ConnClutch, shared: &Shared) -> Value {
+fn metadata(info: &EngineInfo, clutch: &Clutch, shared: &Shared) -> Value {
     let p = &info.policy;
     let d = &info.default_clutch;
     let strs = |v: &[String]| Value::Array(v.iter().map(|s| Value::from(s.as_str())).collect());
@@ -341,7 +518,6 @@ fn metadata(info: &EngineInfo, clutch: &ConnClutch, shared: &Shared) -> Value {
         .iter()
         .map(|(k, _)| k.clone())
         .collect();
-    let or0 = |v: usize, d: usize| if v == 0 { d } else { v };
     map(vec![
         ("server", Value::from("vla-attc")),
         ("version", Value::from(env!("CARGO_PKG_VERSION"))),
@@ -371,16 +547,17 @@ fn metadata(info: &EngineInfo, clutch: &ConnClutch, shared: &Shared) -> Value {
                 d.symmetric,
             ),
         ),
+        // What this connection gets, resolved: AUTO's threshold is the one in use.
         (
             "clutch",
             clutch_map(
                 clutch.mode,
-                clutch.threshold.or(d.threshold),
-                clutch.percentile.or(d.percentile),
-                or0(clutch.num_candidates, d.num_candidates),
-                or0(clutch.num_steps, d.num_steps),
+                clutch.threshold,
+                None,
+                clutch.candidates,
+                clutch.steps,
                 clutch.selector,
-                clutch.symmetric,
+                matches!(clutch.pick, Pick::Critic { symmetric: true }),
             ),
         ),
         ("openpi_preset", Value::from(shared.options.preset.as_str())),

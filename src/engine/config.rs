@@ -1,0 +1,82 @@
+//! How an [`super::Engine`] starts: queue, contexts, limits, calibration, critic, metrics.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::calibration::Calibration;
+use super::types::Limits;
+use crate::telemetry::Metrics;
+
+/// Where the Relative Action Critic comes from (loaded on the model thread after the
+/// policy, for that policy).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CriticSource {
+    /// A critic directory (`config.json` + `model.safetensors`), `serve --critic DIR`.
+    Dir(PathBuf),
+    /// A random critic written for the loaded policy at start-up (the embedded demo model;
+    /// its preferences mean nothing).
+    Random { d_model: usize, seed: u64 },
+}
+
+/// How to start an [`Engine`].
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    /// Jobs that may wait for the model; more are refused with `ResourceExhausted`.
+    pub queue_capacity: usize,
+    /// How long a context lives after its last use.
+    pub context_ttl: Duration,
+    /// Bytes all contexts may hold together; the least recently used go first.
+    pub context_budget_bytes: usize,
+    pub limits: Limits,
+    /// The clutch calibration (`serve --calibration`); percentiles need one.
+    pub calibration: Option<Calibration>,
+    /// Without a calibration: compute one at start from synthetic observations (the
+    /// embedded demo model only; such a threshold means nothing for a real robot).
+    pub demo_calibration: Option<DemoCalibration>,
+    /// The percentile AUTO uses when the request names none (80 when `None`).
+    pub default_percentile: Option<f32>,
+    /// The threshold AUTO uses when neither the request nor a calibration gives one.
+    pub default_threshold: Option<f32>,
+    /// The critic, if any; a critic that fails to load fails the start.
+    pub critic: Option<CriticSource>,
+    /// Where the engine records its metrics (a private registry unless the server shares
+    /// its own).
+    pub metrics: Arc<Metrics>,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig {
+            queue_capacity: 64,
+            context_ttl: Duration::from_secs(30),
+            context_budget_bytes: 4 << 30,
+            limits: Limits::default(),
+            calibration: None,
+            demo_calibration: None,
+            default_percentile: None,
+            default_threshold: None,
+            critic: None,
+            metrics: Metrics::new(""),
+        }
+    }
+}
+
+/// A calibration computed at start from random observations: for each, two samples from
+/// one prefill and their DTW.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DemoCalibration {
+    pub observations: usize,
+    /// Seed of the random images, states and sampling noise.
+    pub seed: u64,
+}
+
+impl Default for DemoCalibration {
+    fn default() -> Self {
+        DemoCalibration {
+            observations: 16,
+            seed: 0,
+        }
+    }
+}
+

@@ -1,0 +1,886 @@
+//! The engine's request types and their validating constructors: the one owner of every
+//! input rule (shapes, limits, finiteness, known cameras, the clutch settings and the
+//! threshold order). Every front end (gRPC unary, Control, openpi, the offline jobs) builds
+//! its requests through these constructors, so the same bad input gets the same answer
+//! everywhere; each front end names the fields in its own terms through [`FieldNames`].
+//!
+//! Invariant: a value of a type here is within the model's shapes and the server's limits
+//! (`docs/API.md#limits`), so nothing past the constructors re-checks user input: a
+//! violation further down is a bug (`Internal`), never the client's fault.
+
+use std::io::Cursor;
+
+use super::calibration::{resolve_threshold, valid_percentile, valid_threshold, ThresholdError};
+use super::error::EngineError;
+use super::service::Engine;
+use super::types::{ClutchMode, EngineInfo, Selector};
+use crate::domain::{Pixels, RawImage, RawObservation};
+
+/// The part of a request a rule is about. Front ends render it with [`FieldNames`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Field {
+    /// The observation's image list as a whole.
+    Images,
+    /// Part of the `index`-th image of the observation (in the order given).
+    Image { index: usize, part: ImagePart },
+    /// The state vector as a whole.
+    State,
+    /// One state value.
+    StateValue(usize),
+    Instruction,
+    TokenId(usize),
+    Threshold,
+    Percentile,
+    NumCandidates,
+    NumSteps,
+    Selector,
+    Noise(NoisePart),
+    NumSamples,
+    ContextId,
+    /// The pair list of a Compare.
+    Pairs,
+    /// Part of chunk `a` (`b == false`) or `b` of pair `index`.
+    Pair { index: usize, b: bool, part: ChunkPart },
+}
+
+/// Which part of an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImagePart {
+    Camera,
+    Height,
+    Width,
+    /// Raw HWC RGB8 bytes.
+    Rgb8,
+    /// A JPEG or PNG file.
+    Encoded,
+    /// Neither raw nor encoded pixels were given.
+    Pixels,
+}
+
+/// Which part of explicit noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoisePart {
+    Count,
+    Horizon,
+    Dim,
+    Values,
+    Value(usize),
+}
+
+/// Which part of an action chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkPart {
+    Whole,
+    Horizon,
+    ActionDim,
+    Values,
+}
+
+/// How a front end names [`Field`]s in its error messages.
+pub trait FieldNames {
+    fn name(&self, field: Field) -> String;
+}
+
+/// Plain names without any transport's nesting (`images[1].camera`, `state[3]`,
+/// `num_candidates`): what the offline jobs and the engine's own callers use.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PlainNames;
+
+impl FieldNames for PlainNames {
+    fn name(&self, field: Field) -> String {
+        plain_name(field)
+    }
+}
+
+/// The plain name of a field (see [`PlainNames`]); front ends build theirs on it.
+pub fn plain_name(field: Field) -> String {
+    match field {
+        Field::Images => "images".into(),
+        Field::Image { index, part } => format!("images[{index}]{}", image_part(part)),
+        Field::State => "state".into(),
+        Field::StateValue(i) => format!("state[{i}]"),
+        Field::Instruction => "instruction".into(),
+        Field::TokenId(i) => format!("token_ids[{i}]"),
+        Field::Threshold => "threshold".into(),
+        Field::Percentile => "percentile".into(),
+        Field::NumCandidates => "num_candidates".into(),
+        Field::NumSteps => "num_steps".into(),
+        Field::Selector => "selector".into(),
+        Field::Noise(part) => format!("noise{}", noise_part(part)),
+        Field::NumSamples => "num_samples".into(),
+        Field::ContextId => "context_id".into(),
+        Field::Pairs => "pairs".into(),
+        Field::Pair { index, b, part } => format!(
+            "pairs[{index}].{}{}",
+            if b { "b" } else { "a" },
+            chunk_part(part)
+        ),
+    }
+}
+
+/// `.camera`, `.height`, ... (empty for none).
+pub fn image_part(part: ImagePart) -> &'static str {
+    match part {
+        ImagePart::Camera => ".camera",
+        ImagePart::Height => ".height",
+        ImagePart::Width => ".width",
+        ImagePart::Rgb8 => ".rgb8",
+        ImagePart::Encoded => ".encoded",
+        ImagePart::Pixels => ".pixels",
+    }
+}
+
+/// `.count`, `.values[3]`, ...
+pub fn noise_part(part: NoisePart) -> String {
+    match part {
+        NoisePart::Count => ".count".into(),
+        NoisePart::Horizon => ".horizon".into(),
+        NoisePart::Dim => ".dim".into(),
+        NoisePart::Values => ".values".into(),
+        NoisePart::Value(i) => format!(".values[{i}]"),
+    }
+}
+
+/// `.horizon`, `.action_dim`, `.values` (empty for the whole chunk).
+pub fn chunk_part(part: ChunkPart) -> &'static str {
+    match part {
+        ChunkPart::Whole => "",
+        ChunkPart::Horizon => ".horizon",
+        ChunkPart::ActionDim => ".action_dim",
+        ChunkPart::Values => ".values",
+    }
+}
+
+fn invalid(names: &dyn FieldNames, field: Field, rule: impl Into<String>) -> EngineError {
+    EngineError::invalid(names.name(field), rule)
+}
+
+/// A validated observation: at least one image, each camera known and at most once, image
+/// sides within the limit, raw pixels of the right length, encoded images JPEG or PNG
+/// whose header is within the limits, all images together within the decoded-pixels
+/// budget, the state of the model's dimension and finite, the instruction within its byte
+/// limit, token ids below the vocabulary size.
+#[derive(Debug, Clone)]
+pub struct Observation(RawObservation);
+
+impl Observation {
+    pub fn new(
+        raw: RawObservation,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let p = &info.policy;
+        let limits = &info.limits;
+        if raw.images.is_empty() {
+            return Err(invalid(
+                names,
+                Field::Images,
+                format!(
+                    "at least one image is required (cameras: {})",
+                    p.cameras.join(", ")
+                ),
+            ));
+        }
+        let mut seen = vec![false; p.cameras.len()];
+        let mut pixels = 0u64;
+        for (index, image) in raw.images.iter().enumerate() {
+            let field = |part| Field::Image { index, part };
+            let (w, h) = check_image(image, info, &mut seen, &|part, rule| {
+                invalid(names, field(part), rule)
+            })?;
+            pixels += u64::from(w) * u64::from(h);
+            if pixels > limits.max_decoded_pixels {
+                let part = match image.pixels {
+                    Pixels::Rgb8 { .. } => ImagePart::Rgb8,
+                    Pixels::Encoded(_) => ImagePart::Encoded,
+                };
+                return Err(invalid(
+                    names,
+                    field(part),
+                    format!(
+                        "the images up to this one ({w}x{h}) decode to {pixels} pixels, over \
+                         the request's budget of {} decoded pixels",
+                        limits.max_decoded_pixels
+                    ),
+                ));
+            }
+        }
+        if raw.state.len() != p.state_dim {
+            return Err(invalid(
+                names,
+                Field::State,
+                format!(
+                    "must hold state_dim = {} values, got {}",
+                    p.state_dim,
+                    raw.state.len()
+                ),
+            ));
+        }
+        if let Some(i) = raw.state.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(names, Field::StateValue(i), "must be finite"));
+        }
+        let max_bytes = limits.max_instruction_bytes;
+        if raw.instruction.len() > max_bytes {
+            return Err(invalid(
+                names,
+                Field::Instruction,
+                format!(
+                    "must be at most {max_bytes} bytes, got {}",
+                    raw.instruction.len()
+                ),
+            ));
+        }
+        if let Some((i, id)) = raw
+            .token_ids
+            .iter()
+            .enumerate()
+            .find(|(_, id)| **id as usize >= p.vocab_size)
+        {
+            return Err(invalid(
+                names,
+                Field::TokenId(i),
+                format!(
+                    "must be below the vocabulary size {}, got {id}",
+                    p.vocab_size
+                ),
+            ));
+        }
+        Ok(Observation(raw))
+    }
+
+    /// The observation as given.
+    pub fn raw(&self) -> &RawObservation {
+        &self.0
+    }
+
+    pub(crate) fn into_raw(self) -> RawObservation {
+        self.0
+    }
+}
+
+/// Checks one image; returns its `(width, height)`.
+fn check_image(
+    image: &RawImage,
+    info: &EngineInfo,
+    seen: &mut [bool],
+    bad: &dyn Fn(ImagePart, String) -> EngineError,
+) -> Result<(u32, u32), EngineError> {
+    let cameras = &info.policy.cameras;
+    let camera = &image.camera;
+    let Some(index) = cameras.iter().position(|c| c == camera) else {
+        return Err(bad(
+            ImagePart::Camera,
+            format!("unknown camera {camera:?}; the model's cameras are {cameras:?}"),
+        ));
+    };
+    if std::mem::replace(&mut seen[index], true) {
+        return Err(bad(
+            ImagePart::Camera,
+            format!("camera {camera:?} is sent more than once"),
+        ));
+    }
+    let max = info.limits.max_image_side;
+    match &image.pixels {
+        Pixels::Rgb8 {
+            height,
+            width,
+            data,
+        } => {
+            let (height, width) = (*height, *width);
+            if !(1..=max).contains(&height) {
+                return Err(bad(
+                    ImagePart::Height,
+                    format!("must be in 1..={max}, got {height}"),
+                ));
+            }
+            if !(1..=max).contains(&width) {
+                return Err(bad(
+                    ImagePart::Width,
+                    format!("must be in 1..={max}, got {width}"),
+                ));
+            }
+            let want = height as usize * width as usize * 3;
+            if data.len() != want {
+                return Err(bad(
+                    ImagePart::Rgb8,
+                    format!(
+                        "must hold height*width*3 = {height}*{width}*3 = {want} bytes, got {}",
+                        data.len()
+                    ),
+                ));
+            }
+            Ok((width, height))
+        }
+        Pixels::Encoded(data) => {
+            let (w, h) = encoded_dimensions(data).map_err(|rule| bad(ImagePart::Encoded, rule))?;
+            if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
+                return Err(bad(
+                    ImagePart::Encoded,
+                    format!("image sides must be in 1..={max}, got {w}x{h} (width x height)"),
+                ));
+            }
+            Ok((w, h))
+        }
+    }
+}
+
+/// `(width, height)` from a JPEG or PNG header, without decoding the pixels.
+pub fn encoded_dimensions(data: &[u8]) -> Result<(u32, u32), String> {
+    let reader = image::ImageReader::new(Cursor::new(data))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read the image: {e}"))?;
+    match reader.format() {
+        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => {}
+        _ => return Err("must be a JPEG or PNG file".into()),
+    }
+    reader
+        .into_dimensions()
+        .map_err(|e| format!("cannot read the image header: {e}"))
+}
+
+/// Where the initial noise of a draw comes from, as a request gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NoiseSpec {
+    /// Drawn on the host from this seed.
+    Seed(u64),
+    /// Given by the caller: `[count, horizon, dim]` row-major.
+    Explicit {
+        count: usize,
+        horizon: usize,
+        dim: usize,
+        values: Vec<f32>,
+    },
+}
+
+impl NoiseSpec {
+    /// The noise of a request that may or may not carry a seed: without one, a random seed.
+    pub fn seed_or_random(seed: Option<u64>) -> Self {
+        NoiseSpec::Seed(seed.unwrap_or_else(rand::random))
+    }
+
+    /// Explicit noise `[count, horizon, dim]` of a flat buffer whose shape is known.
+    pub fn explicit(count: usize, horizon: usize, dim: usize, values: Vec<f32>) -> Self {
+        NoiseSpec::Explicit {
+            count,
+            horizon,
+            dim,
+            values,
+        }
+    }
+}
+
+/// Validated noise for `count` draws: a seed, or exactly `[count, horizon, max_action_dim]`
+/// finite values.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Noise {
+    Seed(u64),
+    Explicit(Vec<f32>),
+}
+
+impl Noise {
+    /// Checks `spec` against `count` draws; `count_rule` says where `count` comes from.
+    fn new(
+        spec: NoiseSpec,
+        count: usize,
+        count_rule: &str,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let (got_count, horizon, dim, values) = match spec {
+            NoiseSpec::Seed(s) => return Ok(Noise::Seed(s)),
+            NoiseSpec::Explicit {
+                count,
+                horizon,
+                dim,
+                values,
+            } => (count, horizon, dim, values),
+        };
+        let p = &info.policy;
+        let bad = |part, rule: String| invalid(names, Field::Noise(part), rule);
+        if got_count != count {
+            return Err(bad(
+                NoisePart::Count,
+                format!("must equal {count_rule} = {count}, got {got_count}"),
+            ));
+        }
+        if horizon != p.horizon {
+            return Err(bad(
+                NoisePart::Horizon,
+                format!(
+                    "must equal the model's horizon {}, got {horizon}",
+                    p.horizon
+                ),
+            ));
+        }
+        if dim != p.max_action_dim {
+            return Err(bad(
+                NoisePart::Dim,
+                format!("must equal max_action_dim {}, got {dim}", p.max_action_dim),
+            ));
+        }
+        let want = count * p.horizon * p.max_action_dim;
+        if values.len() != want {
+            return Err(bad(
+                NoisePart::Values,
+                format!(
+                    "must hold count*horizon*dim = {count}*{}*{} = {want} values, got {}",
+                    p.horizon,
+                    p.max_action_dim,
+                    values.len()
+                ),
+            ));
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(bad(NoisePart::Value(i), "must be finite".into()));
+        }
+        Ok(Noise::Explicit(values))
+    }
+}
+
+/// Euler steps: 0 = the model's default, else at most the limit.
+fn steps(steps: usize, info: &EngineInfo, names: &dyn FieldNames) -> Result<usize, EngineError> {
+    let max = info.limits.max_steps;
+    match steps {
+        0 => Ok(info.policy.default_steps),
+        s if s <= max => Ok(s),
+        s => Err(invalid(
+            names,
+            Field::NumSteps,
+            format!("must be in 1..={max} (0 = default), got {s}"),
+        )),
+    }
+}
+
+/// The clutch settings of one Act as a client gives them; `None` and zeros mean the
+/// server's default.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ClutchOptions {
+    /// `None`: the server's default clutch (`GetInfo.default_clutch`).
+    pub mode: Option<ClutchMode>,
+    pub threshold: Option<f32>,
+    pub percentile: Option<f32>,
+    pub num_candidates: usize,
+    /// Euler steps; 0 = the model's default.
+    pub num_steps: usize,
+    pub selector: Selector,
+    pub symmetric: bool,
+}
+
+impl ClutchOptions {
+    /// `mode` with the server defaults for everything else.
+    pub fn mode(mode: ClutchMode) -> Self {
+        ClutchOptions {
+            mode: Some(mode),
+            ..ClutchOptions::default()
+        }
+    }
+}
+
+/// How a deliberating Act picks its winner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pick {
+    /// The least summed DTW to the others.
+    Medoid,
+    /// The critic tournament (a critic is loaded).
+    Critic { symmetric: bool },
+}
+
+/// A validated clutch: the mode resolved against the server's default, AUTO's threshold
+/// resolved in the threshold order (`docs/CLUTCH.md#threshold-order`), the candidate count,
+/// the Euler steps and the selector resolved against what is loaded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clutch {
+    pub mode: ClutchMode,
+    /// AUTO's threshold; `None` in NEVER and ALWAYS.
+    pub threshold: Option<f32>,
+    /// Candidates of a deliberation (also in NEVER, where none is drawn).
+    pub candidates: usize,
+    pub steps: usize,
+    /// `Default` resolved: `Critic` or `Medoid` (`Default` in NEVER).
+    pub selector: Selector,
+    pub pick: Pick,
+}
+
+impl Clutch {
+    pub fn new(
+        options: ClutchOptions,
+        engine: &Engine,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let info = engine.info();
+        let ClutchOptions {
+            mode,
+            threshold,
+            percentile,
+            num_candidates,
+            num_steps,
+            selector,
+            symmetric,
+        } = options;
+        if let Some(t) = threshold.filter(|t| !valid_threshold(*t)) {
+            return Err(invalid(
+                names,
+                Field::Threshold,
+                format!("must be finite and >= 0, got {t}"),
+            ));
+        }
+        if let Some(p) = percentile.filter(|p| !valid_percentile(*p)) {
+            return Err(invalid(
+                names,
+                Field::Percentile,
+                format!("must be in 0..=100, got {p}"),
+            ));
+        }
+        let max = info.limits.max_candidates;
+        let candidates = match num_candidates {
+            0 => info.default_clutch.num_candidates,
+            n => n,
+        };
+        if candidates < 2 || candidates > max {
+            return Err(invalid(
+                names,
+                Field::NumCandidates,
+                format!("must be in 2..={max} (0 = default), got {num_candidates}"),
+            ));
+        }
+        let steps = steps(num_steps, info, names)?;
+        let mode = mode.unwrap_or(info.default_clutch.mode);
+        let (selector, pick) = match (mode, selector, info.critic_loaded) {
+            (ClutchMode::Never, _, _) => (Selector::Default, Pick::Medoid),
+            (_, Selector::Medoid, _) | (_, Selector::Default, false) => {
+                (Selector::Medoid, Pick::Medoid)
+            }
+            (_, Selector::Critic | Selector::Default, true) => {
+                (Selector::Critic, Pick::Critic { symmetric })
+            }
+            (_, Selector::Critic, false) => {
+                return Err(EngineError::FailedPrecondition(format!(
+                    "{}: the critic selector needs a critic, and this server has none loaded; \
+                     use the medoid selector",
+                    names.name(Field::Selector)
+                )))
+            }
+        };
+        let threshold = match mode {
+            ClutchMode::Auto => Some(Self::threshold(engine, threshold, percentile, names)?),
+            ClutchMode::Never | ClutchMode::Always => None,
+        };
+        Ok(Clutch {
+            mode,
+            threshold,
+            candidates,
+            steps,
+            selector,
+            pick,
+        })
+    }
+
+    fn threshold(
+        engine: &Engine,
+        threshold: Option<f32>,
+        percentile: Option<f32>,
+        names: &dyn FieldNames,
+    ) -> Result<f32, EngineError> {
+        let defaults = engine.clutch_defaults();
+        resolve_threshold(
+            threshold,
+            percentile,
+            engine.calibration(),
+            defaults.percentile,
+            defaults.threshold,
+        )
+        .map(|(tau, _source)| tau)
+        .map_err(|e| match e {
+            // Checked above; kept for the function's own contract.
+            ThresholdError::InvalidThreshold { value } => invalid(
+                names,
+                Field::Threshold,
+                format!("must be finite and >= 0, got {value}"),
+            ),
+            ThresholdError::InvalidPercentile { value } => invalid(
+                names,
+                Field::Percentile,
+                format!("must be in 0..=100, got {value}"),
+            ),
+            ThresholdError::PercentileWithoutCalibration { percentile } => {
+                EngineError::FailedPrecondition(format!(
+                    "{} = {percentile} needs a calibration, and this server has none loaded; \
+                     send a {} instead",
+                    names.name(Field::Percentile),
+                    names.name(Field::Threshold)
+                ))
+            }
+            ThresholdError::NoThreshold => EngineError::FailedPrecondition(format!(
+                "clutch mode AUTO needs an uncertainty threshold, and this server has no \
+                 calibration and no default threshold; send a {} (or use mode NEVER or ALWAYS)",
+                names.name(Field::Threshold)
+            )),
+            other @ ThresholdError::InvalidServerDefault { .. } => {
+                EngineError::FailedPrecondition(other.to_string())
+            }
+        })
+    }
+
+    /// How many noise rows the step may draw: 1 in NEVER, the candidates otherwise.
+    pub fn draws(&self) -> usize {
+        match self.mode {
+            ClutchMode::Never => 1,
+            ClutchMode::Auto | ClutchMode::Always => self.candidates,
+        }
+    }
+}
+
+/// A validated Act: what one control step runs.
+#[derive(Debug, Clone)]
+pub struct ActRequest {
+    pub(crate) observation: Observation,
+    pub(crate) clutch: Clutch,
+    pub(crate) noise: Noise,
+    pub(crate) keep_context: bool,
+}
+
+impl ActRequest {
+    /// Validates an observation, its clutch and its noise.
+    pub fn new(
+        observation: RawObservation,
+        clutch: ClutchOptions,
+        noise: NoiseSpec,
+        keep_context: bool,
+        engine: &Engine,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let observation = Observation::new(observation, engine.info(), names)?;
+        let clutch = Clutch::new(clutch, engine, names)?;
+        Self::with(observation, clutch, noise, keep_context, engine.info(), names)
+    }
+
+    /// From an already validated observation and clutch (a front end that checks its
+    /// clutch once per connection).
+    pub fn with(
+        observation: Observation,
+        clutch: Clutch,
+        noise: NoiseSpec,
+        keep_context: bool,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        // Explicit noise covers every draw of the step: one in NEVER, the candidates
+        // otherwise.
+        let rule = match clutch.mode {
+            ClutchMode::Never => "1 (one sample in mode NEVER)".to_string(),
+            _ => format!("{} (the candidates)", names.name(Field::NumCandidates)),
+        };
+        let noise = Noise::new(noise, clutch.draws(), &rule, info, names)?;
+        Ok(ActRequest {
+            observation,
+            clutch,
+            noise,
+            keep_context,
+        })
+    }
+
+    pub fn clutch(&self) -> &Clutch {
+        &self.clutch
+    }
+}
+
+/// A validated Prefill.
+#[derive(Debug, Clone)]
+pub struct PrefillRequest {
+    pub(crate) observation: Observation,
+}
+
+impl PrefillRequest {
+    pub fn new(
+        observation: RawObservation,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        Ok(PrefillRequest {
+            observation: Observation::new(observation, info, names)?,
+        })
+    }
+}
+
+/// The longest context id accepted (ids handed out are 32 hex digits).
+pub const MAX_CONTEXT_ID_BYTES: usize = 64;
+
+/// A context id of plausible shape (whether it exists is the store's business).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ContextId(String);
+
+impl ContextId {
+    pub fn new(id: String, names: &dyn FieldNames) -> Result<Self, EngineError> {
+        if id.is_empty() {
+            return Err(invalid(
+                names,
+                Field::ContextId,
+                "is required (the id returned by Prefill)",
+            ));
+        }
+        if id.len() > MAX_CONTEXT_ID_BYTES {
+            return Err(invalid(
+                names,
+                Field::ContextId,
+                format!(
+                    "must be at most {MAX_CONTEXT_ID_BYTES} bytes, got {}",
+                    id.len()
+                ),
+            ));
+        }
+        Ok(ContextId(id))
+    }
+
+    /// An id the context store handed out.
+    pub(crate) fn issued(id: String) -> Self {
+        ContextId(id)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+/// A validated Sample.
+#[derive(Debug, Clone)]
+pub struct SampleRequest {
+    pub(crate) context_id: ContextId,
+    pub(crate) n: usize,
+    pub(crate) steps: usize,
+    pub(crate) noise: Noise,
+}
+
+impl SampleRequest {
+    /// `n` draws with `num_steps` Euler steps (0 = the model's default).
+    pub fn new(
+        context_id: String,
+        n: usize,
+        num_steps: usize,
+        noise: NoiseSpec,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let context_id = ContextId::new(context_id, names)?;
+        let max = info.limits.max_samples;
+        if n == 0 || n > max {
+            return Err(invalid(
+                names,
+                Field::NumSamples,
+                format!("must be in 1..={max}, got {n}"),
+            ));
+        }
+        let steps = steps(num_steps, info, names)?;
+        let noise = Noise::new(noise, n, &names.name(Field::NumSamples), info, names)?;
+        Ok(SampleRequest {
+            context_id,
+            n,
+            steps,
+            noise,
+        })
+    }
+}
+
+/// An action chunk as a client sends it: `[horizon, action_dim]` row-major, robot units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkInput {
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub values: Vec<f32>,
+}
+
+/// A validated Compare: every chunk has the model's shape and finite values.
+#[derive(Debug, Clone)]
+pub struct CompareRequest {
+    pub(crate) context_id: ContextId,
+    pub(crate) count: usize,
+    /// `[count, horizon, action_dim]` row-major, robot units.
+    pub(crate) a: Vec<f32>,
+    pub(crate) b: Vec<f32>,
+    pub(crate) symmetric: bool,
+}
+
+impl CompareRequest {
+    pub fn new(
+        context_id: String,
+        pairs: Vec<(Option<ChunkInput>, Option<ChunkInput>)>,
+        symmetric: bool,
+        info: &EngineInfo,
+        names: &dyn FieldNames,
+    ) -> Result<Self, EngineError> {
+        let context_id = ContextId::new(context_id, names)?;
+        if !info.critic_loaded {
+            return Err(EngineError::FailedPrecondition(
+                "Compare needs a critic, and this server has none loaded".into(),
+            ));
+        }
+        let max = info.limits.max_pairs;
+        let count = pairs.len();
+        if count == 0 || count > max {
+            return Err(invalid(
+                names,
+                Field::Pairs,
+                format!("must hold 1..={max} pairs, got {count}"),
+            ));
+        }
+        let len = info.policy.horizon * info.policy.action_dim;
+        let mut a = Vec::with_capacity(count * len);
+        let mut b = Vec::with_capacity(count * len);
+        for (index, (ca, cb)) in pairs.into_iter().enumerate() {
+            for (chunk, is_b, out) in [(ca, false, &mut a), (cb, true, &mut b)] {
+                let field = |part| Field::Pair {
+                    index,
+                    b: is_b,
+                    part,
+                };
+                let chunk = chunk.ok_or_else(|| invalid(names, field(ChunkPart::Whole), "is required"))?;
+                check_chunk(&chunk, info, &|part, rule| invalid(names, field(part), rule))?;
+                out.extend_from_slice(&chunk.values);
+            }
+        }
+        Ok(CompareRequest {
+            context_id,
+            count,
+            a,
+            b,
+            symmetric,
+        })
+    }
+}
+
+/// Checks a full-horizon real-unit chunk against the model's shape.
+fn check_chunk(
+    chunk: &ChunkInput,
+    info: &EngineInfo,
+    bad: &dyn Fn(ChunkPart, String) -> EngineError,
+) -> Result<(), EngineError> {
+    let (h, ad) = (info.policy.horizon, info.policy.action_dim);
+    if chunk.horizon != h {
+        return Err(bad(
+            ChunkPart::Horizon,
+            format!("must be the model's horizon {h}, got {}", chunk.horizon),
+        ));
+    }
+    if chunk.action_dim != ad {
+        return Err(bad(
+            ChunkPart::ActionDim,
+            format!("must be the model's action_dim {ad}, got {}", chunk.action_dim),
+        ));
+    }
+    if chunk.values.len() != h * ad {
+        return Err(bad(
+            ChunkPart::Values,
+            format!(
+                "must hold horizon*action_dim = {h}*{ad} = {} values, got {}",
+                h * ad,
+                chunk.values.len()
+            ),
+        ));
+    }
+    if let Some(i) = chunk.values.iter().position(|v| !v.is_finite()) {
+        return Err(bad(
+            ChunkPart::Values,
+            format!("must be finite, got {} at index {i}", chunk.values[i]),
+        ));
+    }
+    Ok(())
+}

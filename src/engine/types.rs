@@ -1,0 +1,272 @@
+//! The engine's domain types: what it serves ([`EngineInfo`]), the clutch's modes and
+//! selectors, and what it answers (chunks, deliberation, timing).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use super::contexts::Evictions;
+use super::request::ContextId;
+use super::worker::WorkerCounters;
+use crate::model::PolicyInfo;
+use crate::telemetry::{Frontend, StageTimes};
+
+/// How much test-time compute a step gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClutchMode {
+    /// Deliberate only when the uncertainty exceeds the threshold.
+    Auto,
+    /// One sample, plain PI0.
+    Never,
+    /// Always deliberate (the paper's "Full").
+    Always,
+}
+
+impl ClutchMode {
+    /// A short stable label for metrics and logs.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ClutchMode::Auto => "auto",
+            ClutchMode::Never => "never",
+            ClutchMode::Always => "always",
+        }
+    }
+}
+
+/// How a winner is chosen among candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Selector {
+    /// `Critic` when a critic is loaded, else `Medoid`.
+    Default,
+    /// The Relative Action Critic tournament.
+    Critic,
+    /// The candidate with the least summed DTW to the others.
+    Medoid,
+}
+
+/// Bounds on requests, enforced by the API and reported by GetInfo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    pub max_samples: usize,
+    pub max_candidates: usize,
+    pub max_steps: usize,
+    pub max_image_side: u32,
+    pub max_instruction_bytes: usize,
+    pub max_pairs: usize,
+    /// Decoded pixels (width x height, summed over the images) one observation may need;
+    /// checked from the headers before anything is decoded.
+    pub max_decoded_pixels: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_samples: 64,
+            max_candidates: 64,
+            max_steps: 100,
+            max_image_side: 4096,
+            max_instruction_bytes: 4096,
+            max_pairs: 256,
+            // Four 1920x1080 cameras fit; a 4096x4096 image (16.8 M) does not.
+            max_decoded_pixels: 1 << 23,
+        }
+    }
+}
+
+/// Clutch settings; in [`EngineInfo::default_clutch`] they are what zeros resolve to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClutchSettings {
+    pub mode: ClutchMode,
+    pub threshold: Option<f32>,
+    pub percentile: Option<f32>,
+    pub num_candidates: usize,
+    pub num_steps: usize,
+    pub selector: Selector,
+    pub symmetric: bool,
+}
+
+/// What the engine serves.
+#[derive(Debug, Clone)]
+pub struct EngineInfo {
+    pub policy: PolicyInfo,
+    pub critic_loaded: bool,
+    pub calibration_loaded: bool,
+    pub default_clutch: ClutchSettings,
+    pub limits: Limits,
+    /// How long a context lives after its last use.
+    pub context_ttl: Duration,
+}
+
+/// Action chunks: `[count, horizon, action_dim]` row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chunks {
+    pub count: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub values: Vec<f32>,
+}
+
+impl Chunks {
+    /// Chunk `i`, `[horizon, action_dim]`.
+    pub fn chunk(&self, i: usize) -> &[f32] {
+        let len = self.horizon * self.action_dim;
+        &self.values[i * len..(i + 1) * len]
+    }
+}
+
+/// Where the time of one request went, in microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Timing {
+    pub queue_us: u64,
+    /// Preprocess and the VLM pass together.
+    pub prefill_us: u64,
+    /// The part of `prefill_us` spent in preprocess (decode, resize, tokenize); not in the
+    /// proto's `Timing`.
+    pub preprocess_us: u64,
+    pub sample_us: u64,
+    pub critic_us: u64,
+    pub total_us: u64,
+}
+
+impl Timing {
+    /// The stages that ran, for the metrics (prefill is the VLM pass without preprocess).
+    pub fn stages(&self) -> StageTimes {
+        let ran = |us: u64| (us > 0).then_some(us);
+        StageTimes {
+            queue_us: self.queue_us,
+            preprocess_us: ran(self.prefill_us).map(|_| self.preprocess_us),
+            prefill_us: ran(self.prefill_us).map(|us| us.saturating_sub(self.preprocess_us)),
+            sample_us: ran(self.sample_us),
+            critic_us: ran(self.critic_us),
+        }
+    }
+}
+
+/// The answer of [`Engine::prefill`].
+#[derive(Debug, Clone)]
+pub struct PrefillOutput {
+    pub context_id: String,
+    pub expires_in: Duration,
+    pub prefix_tokens: usize,
+    pub timing: Timing,
+}
+
+/// The answer of [`Engine::sample`].
+#[derive(Debug, Clone)]
+pub struct SampleOutput {
+    /// In robot units.
+    pub chunks: Chunks,
+    /// The same chunks normalized (the space of DTW and the critic).
+    pub normalized: Chunks,
+    /// DTW of the first two normalized chunks; 0 with one sample.
+    pub uncertainty: f32,
+    pub timing: Timing,
+}
+
+/// Pairs of chunks for [`Engine::compare`]: `a` and `b` are each `[count, horizon,
+/// action_dim]` row-major, in robot units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkPairs {
+    pub count: usize,
+    pub a: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+/// The answer of [`Engine::compare`].
+#[derive(Debug, Clone)]
+pub struct CompareOutput {
+    /// `p(a_k > b_k)` per pair, in order.
+    pub p: Vec<f32>,
+    pub timing: Timing,
+}
+
+/// Who asks and until when: the identity contexts are bound to (when auth is on) and the
+/// client's deadline, past which the work is skipped and DEADLINE_EXCEEDED answered.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Caller {
+    pub owner: Option<Arc<str>>,
+    pub deadline: Option<Instant>,
+    /// The front end the request came through (the `frontend` metric label).
+    pub frontend: Frontend,
+}
+
+impl Caller {
+    /// A caller of `frontend` with no owner and no deadline.
+    pub fn of(frontend: Frontend) -> Self {
+        Caller {
+            frontend,
+            ..Caller::default()
+        }
+    }
+}
+
+/// What the clutch did on one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Deliberation {
+    pub triggered: bool,
+    pub uncertainty: f32,
+    pub threshold: f32,
+    pub candidates: usize,
+    pub rounds: usize,
+    pub comparisons: usize,
+    pub winner: usize,
+    pub selector: Selector,
+}
+
+/// The answer of [`Engine::act`].
+#[derive(Debug, Clone)]
+pub struct ActOutput {
+    /// One chunk, in robot units.
+    pub chunk: Chunks,
+    pub deliberation: Deliberation,
+    pub timing: Timing,
+    /// The kept prefix context, when the request asked to keep it.
+    pub context_id: Option<ContextId>,
+}
+
+/// Counters and gauges of an engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EngineStats {
+    pub worker: WorkerCounters,
+    pub queue_depth: usize,
+    pub contexts: usize,
+    pub context_bytes: usize,
+    pub evictions: Evictions,
+}
+
+impl EngineInfo {
+    /// A PI0-shaped description (cameras `base_0_rgb`, `left_wrist_0_rgb`; state 8,
+    /// actions 7, horizon 50, 224 px, 10 steps, MEDOID) with default limits and no model
+    /// behind it: for testing the layers above the engine.
+    #[doc(hidden)]
+    pub fn example_pi0(vocab_size: usize) -> EngineInfo {
+        EngineInfo {
+            policy: PolicyInfo {
+                kind: crate::model::PolicyKind::Pi0,
+                cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
+                state_dim: 8,
+                action_dim: 7,
+                horizon: 50,
+                max_state_dim: 32,
+                max_action_dim: 32,
+                default_steps: 10,
+                image_size: 224,
+                vocab_size,
+                tokenizer_max_length: 48,
+            },
+            critic_loaded: false,
+            calibration_loaded: false,
+            default_clutch: ClutchSettings {
+                mode: ClutchMode::Auto,
+                threshold: None,
+                percentile: None,
+                num_candidates: 16,
+                num_steps: 10,
+                selector: Selector::Medoid,
+                symmetric: false,
+            },
+            limits: Limits::default(),
+            context_ttl: Duration::from_secs(30),
+        }
+    }
+}
+
