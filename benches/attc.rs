@@ -12,7 +12,8 @@ use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::dtw::{dtw, DtwScratch};
 use vla_attc::engine::noise::seeded_noise;
 use vla_attc::engine::{
-    ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+    ActRequest, Caller, ClutchMode, ClutchOptions, ContextId, CriticSource, Engine, EngineConfig,
+    NoiseSpec, PlainNames, PrefillRequest, SampleRequest, Selector,
 };
 use vla_attc::engine::tournament::run_tournament;
 use vla_attc::model::critic::Critic;
@@ -45,6 +46,17 @@ fn observation(i: usize) -> RawObservation {
     }
 }
 
+/// An Act at p80 with 16 candidates and the critic.
+fn act_request(engine: &Engine, obs: RawObservation, mode: ClutchMode, seed: u64) -> ActRequest {
+    let clutch = ClutchOptions {
+        percentile: Some(80.0),
+        num_candidates: 16,
+        selector: Selector::Critic,
+        ..ClutchOptions::mode(mode)
+    };
+    ActRequest::new(obs, clutch, NoiseSpec::Seed(seed), false, engine, &PlainNames).unwrap()
+}
+
 fn dtw_benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("dtw");
     for d in [7usize, 14, 32] {
@@ -70,7 +82,7 @@ fn model_benches(c: &mut Criterion) {
     .unwrap();
     let policy = Policy::load(&model, &LoadOptions::default()).unwrap();
     let critic_dir = dir.path().join("critic");
-    // SPEC section 7: critic d_model 256, depth 6 (= VLM depth), N_q 8.
+    // docs/MODEL.md#bench-preset: critic d_model 256, depth 6 (= VLM depth), N_q 8.
     Critic::write_random(&policy, 256, 0, &critic_dir).unwrap();
     let critic = Critic::load(&critic_dir, &policy).unwrap();
 
@@ -128,21 +140,15 @@ fn model_benches(c: &mut Criterion) {
     let stream = 20;
     let mut us = Vec::with_capacity(stream);
     for i in 0..stream {
-        let p = rt
-            .block_on(engine.prefill(observation(i), &Caller::default()))
+        let req = PrefillRequest::new(observation(i), engine.info(), &PlainNames).unwrap();
+        let p = rt.block_on(engine.prefill(req, &Caller::default())).unwrap();
+        let noise = NoiseSpec::Seed(i as u64);
+        let req = SampleRequest::new(p.context_id.clone(), 2, 0, noise, engine.info(), &PlainNames)
             .unwrap();
-        let s = rt
-            .block_on(engine.sample(
-                &p.context_id,
-                2,
-                0,
-                NoiseSpec::Seed(i as u64),
-                &Caller::default(),
-            ))
-            .unwrap();
+        let s = rt.block_on(engine.sample(req, &Caller::default())).unwrap();
         us.push(s.uncertainty);
-        rt.block_on(engine.release(&p.context_id, &Caller::default()))
-            .unwrap();
+        let id = ContextId::new(p.context_id, &PlainNames).unwrap();
+        rt.block_on(engine.release(&id, &Caller::default())).unwrap();
     }
     let calibration = Calibration::from_samples(&us, 10, "bench").unwrap();
     drop(engine);
@@ -160,12 +166,8 @@ fn model_benches(c: &mut Criterion) {
         g.bench_function(name, |bch| {
             bch.iter(|| {
                 i += 1;
-                let mut opts = ActOptions::new(mode, NoiseSpec::Seed(i as u64));
-                opts.percentile = Some(80.0);
-                opts.num_candidates = 16;
-                opts.selector = Selector::Critic;
-                rt.block_on(engine.act(observation(i % stream), opts, &Caller::default()))
-                    .unwrap()
+                let req = act_request(&engine, observation(i % stream), mode, i as u64);
+                rt.block_on(engine.act(req, &Caller::default())).unwrap()
             })
         });
     }
@@ -180,13 +182,8 @@ fn model_benches(c: &mut Criterion) {
     ] {
         let (mut pre, mut smp, mut crit, mut tot, mut trig) = (0u64, 0u64, 0u64, 0u64, 0usize);
         for i in 0..stream {
-            let mut opts = ActOptions::new(mode, NoiseSpec::Seed(1000 + i as u64));
-            opts.percentile = Some(80.0);
-            opts.num_candidates = 16;
-            opts.selector = Selector::Critic;
-            let out = rt
-                .block_on(engine.act(observation(i), opts, &Caller::default()))
-                .unwrap();
+            let req = act_request(&engine, observation(i), mode, 1000 + i as u64);
+            let out = rt.block_on(engine.act(req, &Caller::default())).unwrap();
             pre += out.timing.prefill_us;
             smp += out.timing.sample_us;
             crit += out.timing.critic_us;

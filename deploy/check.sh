@@ -6,7 +6,7 @@
 #     kubectl present, the kustomize output validates too;
 #  2. promtool check rules / check config on deploy/prometheus;
 #  3. check_dashboard.py: the dashboard JSON parses, every metric its PromQL names (and
-#     every metric of the alert rules) is in SPEC section 6, and promtool parses the queries;
+#     every metric of the alert rules) is in docs/METRICS.md, and promtool parses the queries;
 #  4. check_manifests.py: docker-compose.yml parses and its files exist, kustomization,
 #     ServiceMonitor, probes / grace / flags; `docker compose config` too when available.
 # Needs python3 (with venv) and network access to PyPI; installs promtool (Debian's
@@ -66,7 +66,7 @@ fi
 promtool check rules deploy/prometheus/alerts.yml
 promtool check config deploy/prometheus/prometheus.yml
 
-echo "-- dashboard and alert metric names (SPEC section 6)"
+echo "-- dashboard and alert metric names (docs/METRICS.md)"
 "$py" deploy/check_dashboard.py --promtool "$(command -v promtool)"
 
 echo "-- compose, kustomization, ServiceMonitor, probes, flags"

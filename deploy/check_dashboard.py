@@ -3,14 +3,14 @@
 
 - every dashboard parses as JSON, has a uid, a title and panels, and every panel id is unique;
 - every PromQL expression (panel targets, nested row panels, templating queries) names only
-  metrics of SPEC section 6 (identifiers starting with `vla_attc_`, with the histogram
-  suffixes _bucket/_sum/_count stripped), or `up`;
+  metrics of the metric table in docs/METRICS.md (identifiers starting with `vla_attc_`,
+  with the histogram suffixes _bucket/_sum/_count stripped), or `up`;
 - with --promtool PATH, every dashboard expression also parses as PromQL (they are written
   into a temporary rule file, Grafana variables replaced, and `promtool check rules` runs);
-- the alert rules name only SPEC section 6 metrics too (needs PyYAML).
+- the alert rules name only those metrics too (needs PyYAML).
 
-The SPEC list is hard-coded: SPEC.md is not part of the repository. Keep it in step with
-SPEC section 6 and src/api/metrics.rs (SPEC_NAMES).
+The metric list is read from docs/METRICS.md (its "Metric table"), the one place the names
+are written down; tests/metrics.rs checks that table against a real scrape.
 """
 import argparse
 import json
@@ -20,30 +20,25 @@ import subprocess
 import sys
 import tempfile
 
-# SPEC section 6: "Names are a contract".
-SPEC_METRICS = {
-    "vla_attc_requests_total",
-    "vla_attc_request_duration_seconds",
-    "vla_attc_stage_duration_seconds",
-    "vla_attc_acts_total",
-    "vla_attc_deliberations_total",
-    "vla_attc_uncertainty",
-    "vla_attc_critic_comparisons_total",
-    "vla_attc_queue_depth",
-    "vla_attc_contexts",
-    "vla_attc_context_bytes",
-    "vla_attc_context_evictions_total",
-    "vla_attc_sessions",
-    "vla_attc_superseded_total",
-    "vla_attc_control_interval_seconds",
-    "vla_attc_build_info",
-}
-HISTOGRAMS = {
-    "vla_attc_request_duration_seconds",
-    "vla_attc_stage_duration_seconds",
-    "vla_attc_uncertainty",
-    "vla_attc_control_interval_seconds",
-}
+
+def contract_metrics():
+    """`{name: type}` of the rows of docs/METRICS.md's metric table."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "METRICS.md")
+    text = open(path, encoding="utf-8").read()
+    table = text.split("## Metric table", 1)[1].split("\n## ", 1)[0]
+    out = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0].startswith("`vla_attc_"):
+            out[cells[0].strip("`")] = cells[1]
+    if not out:
+        sys.exit(f"{path}: no metric table rows found")
+    return out
+
+
+CONTRACT = contract_metrics()
+CONTRACT_METRICS = set(CONTRACT)
+HISTOGRAMS = {n for n, t in CONTRACT.items() if t == "histogram"}
 # Non-vla_attc series a query may use.
 OTHER_METRICS = {"up"}
 
@@ -68,7 +63,7 @@ def metric_names(expr):
 
 
 def unknown_names(expr):
-    return sorted(n for n in metric_names(expr) if n not in SPEC_METRICS | OTHER_METRICS)
+    return sorted(n for n in metric_names(expr) if n not in CONTRACT_METRICS | OTHER_METRICS)
 
 
 def walk_panels(panels):
@@ -122,7 +117,7 @@ def check_dashboard(path, promtool):
         if not names:
             errors.append(f"{path}: {where}: names no metric: {expr}")
         for n in unknown_names(expr):
-            errors.append(f"{path}: {where}: `{n}` is not a SPEC section 6 metric")
+            errors.append(f"{path}: {where}: `{n}` is not in docs/METRICS.md")
     if promtool:
         rules = {"groups": [{"name": "dashboard", "rules": [
             {"record": f"dashboard:expr_{i}", "expr": grafana_to_promql(e)}
@@ -138,7 +133,7 @@ def check_dashboard(path, promtool):
         else:
             print(f"{path}: promtool parsed all {len(exprs)} expressions")
     print(f"{path}: {len(ids)} panels, {len(exprs)} expressions, metrics: {', '.join(sorted(used))}")
-    missing = sorted(SPEC_METRICS - used)
+    missing = sorted(CONTRACT_METRICS - used)
     if missing:
         print(f"{path}: (not shown: {', '.join(missing)})")
     return errors
@@ -162,8 +157,8 @@ def check_alerts(path):
             if not metric_names(expr):
                 errors.append(f"{path}: {name}: names no metric")
             for u in unknown_names(expr):
-                errors.append(f"{path}: {name}: `{u}` is not a SPEC section 6 metric")
-    print(f"{path}: {n} rules, metric names all in SPEC section 6" if not errors else f"{path}: {n} rules")
+                errors.append(f"{path}: {name}: `{u}` is not in docs/METRICS.md")
+    print(f"{path}: {n} rules, metric names all in docs/METRICS.md" if not errors else f"{path}: {n} rules")
     return errors
 
 

@@ -267,6 +267,8 @@ impl TlsFiles {
             .map_err(|e| self.invalid(format!("certificate: {e}")))?;
         let key = PrivateKeyDer::from_pem_slice(&read_pem("private key", &self.key)?)
             .map_err(|e| self.invalid(format!("private key: {e}")))?;
+        // The provider tonic uses for gRPC (rustls with ring).
+        #[allow(deprecated)]
         let provider = Arc::new(rustls::crypto::ring::default_provider());
         let builder = rustls::ServerConfig::builder_with_provider(Arc::clone(&provider))
             .with_safe_default_protocol_versions()
@@ -419,7 +421,7 @@ mod tests {
     #[test]
     fn debug_redacts_tokens() {
         let t = Arc::new(parse("robot-a hunter2-secret\nxyzzy-plugh\n").unwrap());
-        let shown = format!("{t:?} {:?}", AuthLayer::new(Arc::clone(&t)));
+        let shown = format!("{t:?}");
         assert!(
             shown.contains("robot-a") && shown.contains("token-2"),
             "{shown}"
@@ -444,6 +446,7 @@ mod tests {
         ] {
             assert_eq!(constant_time_eq(a, b), a == b, "{a:?} {b:?}");
         }
+    }
 
     #[test]
     fn authorization_header_parsing() {

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 
 use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::calibration::Calibration;
-use vla_attc::engine::{Caller, Engine, EngineConfig, NoiseSpec};
+use vla_attc::engine::{
+    Caller, ContextId, Engine, EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
+};
 use vla_attc::jobs::calibrate::{self, spread, CalibrateOptions};
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::{LoadOptions, Policy};
@@ -63,22 +65,16 @@ async fn calibrate_writes_the_percentiles_of_the_clutch_uncertainty() {
     let caller = Caller::default();
     let mut values = Vec::new();
     for (k, i) in spread(ds.len(), Some(9)).into_iter().enumerate() {
-        let ctx = engine
-            .prefill(ds.observation(i, &cameras).unwrap(), &caller)
-            .await
+        let obs = ds.observation(i, &cameras).unwrap();
+        let req = PrefillRequest::new(obs, engine.info(), &PlainNames).unwrap();
+        let ctx = engine.prefill(req, &caller).await.unwrap();
+        let noise = NoiseSpec::Seed(7 + k as u64);
+        let req = SampleRequest::new(ctx.context_id.clone(), 2, 4, noise, engine.info(), &PlainNames)
             .unwrap();
-        let s = engine
-            .sample(
-                &ctx.context_id,
-                2,
-                4,
-                NoiseSpec::Seed(7 + k as u64),
-                &caller,
-            )
-            .await
-            .unwrap();
+        let s = engine.sample(req, &caller).await.unwrap();
         values.push(s.uncertainty);
-        engine.release(&ctx.context_id, &caller).await.unwrap();
+        let id = ContextId::new(ctx.context_id, &PlainNames).unwrap();
+        engine.release(&id, &caller).await.unwrap();
     }
     let want = Calibration::from_samples(&values, 4, cal.model.clone()).unwrap();
     assert_eq!(cal.percentiles, want.percentiles);

@@ -17,7 +17,8 @@ use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::{
-    ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+    ActOutput, ActRequest, Caller, ClutchMode, ClutchOptions, CriticSource, Engine, EngineConfig,
+    NoiseSpec, PlainNames, PrefillRequest, SampleRequest, Selector,
 };
 use vla_attc::model::critic::Critic;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
@@ -88,11 +89,34 @@ fn observation(engine: &Engine) -> RawObservation {
     }
 }
 
-fn opts(mode: ClutchMode, seed: u64, n: usize, selector: Selector) -> ActOptions {
-    let mut o = ActOptions::new(mode, NoiseSpec::Seed(seed));
-    o.num_candidates = n;
-    o.selector = selector;
-    o
+/// One Act's clutch and its seed.
+struct Opts {
+    clutch: ClutchOptions,
+    seed: u64,
+}
+
+fn opts(mode: ClutchMode, seed: u64, n: usize, selector: Selector) -> Opts {
+    Opts {
+        clutch: ClutchOptions {
+            num_candidates: n,
+            selector,
+            ..ClutchOptions::mode(mode)
+        },
+        seed,
+    }
+}
+
+/// An in-process Act on the test observation, through the engine's request constructor.
+async fn act(e: &Engine, o: Opts) -> Result<ActOutput, EngineError> {
+    let req = ActRequest::new(
+        observation(e),
+        o.clutch,
+        NoiseSpec::Seed(o.seed),
+        false,
+        e,
+        &PlainNames,
+    )?;
+    e.act(req, &Caller::default()).await
 }
 
 /// (a) A loaded critic leaves the base policy bit-identical: NEVER, and AUTO's untriggered
@@ -105,23 +129,17 @@ async fn a_loaded_critic_leaves_the_policy_bit_identical() {
     assert_eq!(plain.info().default_clutch.selector, Selector::Medoid);
     for seed in [3u64, 11] {
         let never = |e: Engine| async move {
-            e.act(
-                observation(&e),
-                ActOptions::new(ClutchMode::Never, NoiseSpec::Seed(seed)),
-                &Caller::default(),
-            )
-            .await
-            .expect("NEVER")
+            act(&e, opts(ClutchMode::Never, seed, 0, Selector::Default))
+                .await
+                .expect("NEVER")
         };
         let (a, b) = (never(plain.clone()).await, never(with.clone()).await);
         assert_eq!(a.chunk.values, b.chunk.values, "seed {seed}: NEVER differs");
 
         let auto = |e: Engine| async move {
             let mut o = opts(ClutchMode::Auto, seed, 8, Selector::Default);
-            o.threshold = Some(1e30);
-            e.act(observation(&e), o, &Caller::default())
-                .await
-                .expect("AUTO")
+            o.clutch.threshold = Some(1e30);
+            act(&e, o).await.expect("AUTO")
         };
         let (x, y) = (auto(plain.clone()).await, auto(with.clone()).await);
         assert!(!x.deliberation.triggered && !y.deliberation.triggered);
@@ -147,11 +165,8 @@ async fn act_always_with_the_critic_runs_the_tournament() {
     ] {
         let before = e.stats().worker.critic_context_builds;
         let mut o = opts(ClutchMode::Always, 9, n, selector);
-        o.symmetric = symmetric;
-        let out = e
-            .act(observation(&e), o, &Caller::default())
-            .await
-            .expect("ALWAYS CRITIC");
+        o.clutch.symmetric = symmetric;
+        let out = act(&e, o).await.expect("ALWAYS CRITIC");
         let d = out.deliberation;
         assert!(d.triggered);
         assert_eq!(d.selector, Selector::Critic);
@@ -167,24 +182,19 @@ async fn act_always_with_the_critic_runs_the_tournament() {
             "one critic context per Act"
         );
 
+        let req = PrefillRequest::new(observation(&e), e.info(), &PlainNames).expect("valid");
         let ctx = e
-            .prefill(observation(&e), &Caller::default())
+            .prefill(req, &Caller::default())
             .await
             .expect("prefill")
             .context_id;
-        let s = e
-            .sample(&ctx, n, 0, NoiseSpec::Seed(9), &Caller::default())
-            .await
-            .expect("sample");
+        let req = SampleRequest::new(ctx, n, 0, NoiseSpec::Seed(9), e.info(), &PlainNames)
+            .expect("valid");
+        let s = e.sample(req, &Caller::default()).await.expect("sample");
         assert_eq!(s.chunks.chunk(d.winner), out.chunk.values.as_slice());
     }
     // MEDOID stays available with a critic loaded.
-    let out = e
-        .act(
-            observation(&e),
-            opts(ClutchMode::Always, 9, 5, Selector::Medoid),
-            &Caller::default(),
-        )
+    let out = act(&e, opts(ClutchMode::Always, 9, 5, Selector::Medoid))
         .await
         .expect("ALWAYS MEDOID");
     assert_eq!(out.deliberation.selector, Selector::Medoid);
@@ -200,12 +210,7 @@ async fn act_always_with_the_critic_runs_the_tournament() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_a_critic_critic_work_is_a_failed_precondition() {
     let e = engine(false).await;
-    let err = e
-        .act(
-            observation(&e),
-            opts(ClutchMode::Always, 1, 4, Selector::Critic),
-            &Caller::default(),
-        )
+    let err = act(&e, opts(ClutchMode::Always, 1, 4, Selector::Critic))
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::FailedPrecondition(_)), "{err:?}");

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use vla_attc::dataset::{Dataset, FeatureMap};
-use vla_attc::engine::{Caller, Engine, EngineConfig, NoiseSpec};
+use vla_attc::engine::{
+    Caller, ContextId, Engine, EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
+};
 use vla_attc::jobs::curate::{self, noise_seed, CurateOptions, Manifest, EXPERT_BAD, GOOD_BAD};
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::processor::Normalizers;
@@ -140,26 +142,23 @@ async fn curated_pairs_have_the_counts_labels_mirrors_expert_and_mixture() {
             // Good and bad: the engine's samples with N_high and N_low steps from the same noise.
             let mi = mix[k] as usize;
             let (hi, lo) = m.mixture[mi];
-            let ctx = engine
-                .prefill(ds.observation(i, &cameras).unwrap(), &caller)
-                .await
-                .unwrap();
+            let obs = ds.observation(i, &cameras).unwrap();
+            let req = PrefillRequest::new(obs, engine.info(), &PlainNames).unwrap();
+            let ctx = engine.prefill(req, &caller).await.unwrap();
             let noise = noise_seed(m.seed, i, mi);
             let draw = |steps| {
                 let (engine, id, caller) = (engine.clone(), ctx.context_id.clone(), caller.clone());
                 async move {
-                    engine
-                        .sample(&id, 1, steps, NoiseSpec::Seed(noise), &caller)
-                        .await
-                        .unwrap()
-                        .normalized
-                        .values
+                    let req = SampleRequest::new(id, 1, steps, NoiseSpec::Seed(noise), engine.info(), &PlainNames)
+                        .unwrap();
+                    engine.sample(req, &caller).await.unwrap().normalized.values
                 }
             };
             assert_eq!(chunk(&a, k + 2), draw(hi).await, "good = {hi} steps");
             assert_eq!(chunk(&b, k), draw(lo).await, "bad = {lo} steps");
             assert_ne!(chunk(&a, k + 2), chunk(&b, k + 2));
-            engine.release(&ctx.context_id, &caller).await.unwrap();
+            let id = ContextId::new(ctx.context_id, &PlainNames).unwrap();
+            engine.release(&id, &caller).await.unwrap();
         }
         // Both mixture elements for every frame.
         let mut per_frame: HashMap<i64, Vec<i64>> = HashMap::new();

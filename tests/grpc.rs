@@ -18,7 +18,8 @@ use vla_attc::api::server::SERVICE_NAME;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::{
-    ActOptions, Caller, ClutchMode, DemoCalibration, Engine, EngineConfig, NoiseSpec,
+    ActRequest, Caller, ClutchMode, ClutchOptions, DemoCalibration, Engine, EngineConfig, EngineError,
+    NoiseSpec, PlainNames, PrefillOutput, PrefillRequest, SampleOutput, SampleRequest,
 };
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 
@@ -546,26 +547,30 @@ async fn demo_calibration_serves_auto_defaults() {
     let cal = engine.calibration().expect("calibration").clone();
     assert_eq!(cal.num_observations, 4);
     let tau = cal.threshold_at(80.0);
-    let mut opts = ActOptions::new(ClutchMode::Auto, NoiseSpec::Seed(9));
-    opts.num_candidates = 3;
-    let out = engine
-        .act(
+    let mut opts = ClutchOptions {
+        num_candidates: 3,
+        ..ClutchOptions::mode(ClutchMode::Auto)
+    };
+    let act = |opts: ClutchOptions| {
+        let req = ActRequest::new(
             engine_observation(&engine),
-            opts.clone(),
-            &Caller::default(),
+            opts,
+            NoiseSpec::Seed(9),
+            false,
+            &engine,
+            &PlainNames,
         )
-        .await
-        .expect("AUTO with the default percentile");
+        .expect("valid");
+        engine.act(req, &Caller::default())
+    };
+    let out = act(opts).await.expect("AUTO with the default percentile");
     assert_eq!(out.deliberation.threshold, tau);
     assert_eq!(
         out.deliberation.triggered,
         out.deliberation.uncertainty > tau
     );
     opts.percentile = Some(0.0);
-    let out = engine
-        .act(engine_observation(&engine), opts, &Caller::default())
-        .await
-        .expect("AUTO with a request percentile");
+    let out = act(opts).await.expect("AUTO with a request percentile");
     assert_eq!(out.deliberation.threshold, cal.threshold_at(0.0));
 }
 
@@ -719,6 +724,25 @@ async fn health_waits_for_the_model() {
     handle.shutdown().await.expect("clean shutdown");
 }
 
+/// An in-process Prefill of the test observation.
+async fn engine_prefill(engine: &Engine) -> Result<PrefillOutput, EngineError> {
+    let req = PrefillRequest::new(engine_observation(engine), engine.info(), &PlainNames)?;
+    engine.prefill(req, &Caller::default()).await
+}
+
+/// An in-process Sample of `n` chunks with `steps` Euler steps from `seed`.
+async fn engine_sample(
+    engine: &Engine,
+    ctx: &str,
+    n: usize,
+    steps: usize,
+    seed: u64,
+    caller: &Caller,
+) -> Result<SampleOutput, EngineError> {
+    let req = SampleRequest::new(ctx.into(), n, steps, NoiseSpec::Seed(seed), engine.info(), &PlainNames)?;
+    engine.sample(req, caller).await
+}
+
 fn engine_observation(engine: &Engine) -> RawObservation {
     let p = &engine.info().policy;
     RawObservation {
@@ -747,18 +771,13 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
     let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
         .await
         .expect("engine");
-    let ctx = engine
-        .prefill(engine_observation(&engine), &Caller::default())
-        .await
-        .expect("prefill")
-        .context_id;
+    let ctx = engine_prefill(&engine).await.expect("prefill").context_id;
     let before = engine.stats().worker;
 
     // A: a long job that occupies the worker.
     let (e, id) = (engine.clone(), ctx.clone());
     let long = tokio::spawn(async move {
-        e.sample(&id, 8, 20, NoiseSpec::Seed(1), &Caller::default())
-            .await
+        engine_sample(&e, &id, 8, 20, 1, &Caller::default()).await
     });
     // Give the worker time to take A off the queue; A itself runs far longer.
     tokio::time::sleep(Duration::from_millis(100)).await;
@@ -773,7 +792,7 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
     // B: queued, polled once (so it is enqueued), then abandoned.
     let anyone = Caller::default();
     {
-        let b = engine.sample(&ctx, 1, 1, NoiseSpec::Seed(2), &anyone);
+        let b = engine_sample(&engine, &ctx, 1, 1, 2, &anyone);
         tokio::pin!(b);
         tokio::select! {
             biased;
@@ -784,8 +803,7 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
     assert_eq!(engine.stats().queue_depth, 1);
 
     // C: the queue (capacity 1) is full.
-    let err = engine
-        .sample(&ctx, 1, 1, NoiseSpec::Seed(3), &Caller::default())
+    let err = engine_sample(&engine, &ctx, 1, 1, 3, &Caller::default())
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
@@ -817,21 +835,16 @@ async fn contexts_expire_and_respect_the_budget() {
     let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
         .await
         .expect("engine");
-    let p = engine
-        .prefill(engine_observation(&engine), &Caller::default())
-        .await
-        .expect("prefill");
+    let p = engine_prefill(&engine).await.expect("prefill");
     assert_eq!(p.expires_in, Duration::from_millis(200));
     let stats = engine.stats();
     assert_eq!(stats.contexts, 1);
     assert!(stats.context_bytes > 0);
-    engine
-        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0), &Caller::default())
+    engine_sample(&engine, &p.context_id, 1, 1, 0, &Caller::default())
         .await
         .expect("sample before the TTL");
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let err = engine
-        .sample(&p.context_id, 1, 1, NoiseSpec::Seed(0), &Caller::default())
+    let err = engine_sample(&engine, &p.context_id, 1, 1, 0, &Caller::default())
         .await
         .unwrap_err();
     assert!(matches!(err, EngineError::NotFound(_)), "{err:?}");
@@ -846,9 +859,6 @@ async fn contexts_expire_and_respect_the_budget() {
     let engine = Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
         .await
         .expect("engine");
-    let err = engine
-        .prefill(engine_observation(&engine), &Caller::default())
-        .await
-        .unwrap_err();
+    let err = engine_prefill(&engine).await.unwrap_err();
     assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
 }

@@ -13,7 +13,6 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::Code;
 
-use vla_attc::api::metrics::SPEC_NAMES;
 use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig};
@@ -129,24 +128,53 @@ fn value(text: &str, series: &str) -> Option<f64> {
         .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
 }
 
-fn assert_every_spec_name(text: &str) {
-    for name in SPEC_NAMES {
-        for kind in ["HELP", "TYPE"] {
-            let line = format!("# {kind} {name} ");
-            let found = text.lines().find(|l| l.starts_with(&line));
-            assert!(found.is_some(), "no `{line}` line in\n{text}");
-            if kind == "HELP" {
-                assert!(
-                    found.unwrap().len() > line.len() + 10,
-                    "short HELP for {name}"
-                );
-            }
-        }
+/// `(name, type)` of every row of docs/METRICS.md's metric table.
+fn documented_metrics() -> Vec<(String, String)> {
+    let doc = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/METRICS.md"),
+    )
+    .expect("docs/METRICS.md");
+    let table = doc
+        .split("## Metric table")
+        .nth(1)
+        .expect("a `## Metric table` section")
+        .split("\n## ")
+        .next()
+        .unwrap_or_default();
+    let rows: Vec<(String, String)> = table
+        .lines()
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.trim().trim_matches('|').split('|').map(str::trim).collect();
+            let name = cells.first()?.strip_prefix('`')?.strip_suffix('`')?;
+            (cells.len() == 5 && name.starts_with("vla_attc_"))
+                .then(|| (name.to_owned(), cells[1].to_owned()))
+        })
+        .collect();
+    assert!(rows.len() >= 16, "too few rows in the metric table: {rows:?}");
+    rows
+}
+
+/// The scrape lists exactly the documented families, each with HELP and its type.
+fn assert_scrape_matches_the_metric_table(text: &str) {
+    let documented = documented_metrics();
+    for (name, kind) in &documented {
+        let help = format!("# HELP {name} ");
+        let found = text.lines().find(|l| l.starts_with(&help));
+        assert!(found.is_some_and(|l| l.len() > help.len() + 10), "no HELP for {name} in\n{text}");
+        let ty = format!("# TYPE {name} {kind}");
+        assert!(text.lines().any(|l| l == ty), "no `{ty}` line in\n{text}");
+    }
+    for line in text.lines().filter(|l| l.starts_with("# TYPE vla_attc_")) {
+        let name = line.split_whitespace().nth(2).unwrap_or_default();
+        assert!(
+            documented.iter().any(|(n, _)| n == name),
+            "the server exports `{name}`, which docs/METRICS.md does not list"
+        );
     }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn scrape_after_traffic_lists_every_spec_name() {
+async fn scrape_after_traffic_lists_every_documented_metric() {
     let dir = tiny_checkpoint();
     let path = dir.path().to_path_buf();
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -165,7 +193,7 @@ async fn scrape_after_traffic_lists_every_spec_name() {
     // Before the model is loaded, a scrape already lists every name.
     let (status, _, early) = scrape(metrics_addr).await;
     assert!(status.contains("200"), "{status}");
-    assert_every_spec_name(&early);
+    assert_scrape_matches_the_metric_table(&early);
 
     wait_serving(handle.local_addr()).await;
     let mut c = PolicyServiceClient::new(channel(handle.local_addr()).await);
@@ -177,7 +205,7 @@ async fn scrape_after_traffic_lists_every_spec_name() {
         content_type.starts_with("text/plain; version=0.0.4"),
         "{content_type}"
     );
-    assert_every_spec_name(&text);
+    assert_scrape_matches_the_metric_table(&text);
 
     let req = |rpc: &str, code: &str| {
         value(
@@ -422,7 +450,7 @@ async fn ci_scrape_of_the_serve_binary() {
     .expect("Act AUTO");
     let (status, _, text) = scrape(metrics).await;
     assert!(status.contains("200"), "{status}");
-    assert_every_spec_name(&text);
+    assert_scrape_matches_the_metric_table(&text);
     assert!(!text.contains("secret-marker"));
     match std::env::var_os("VLA_ATTC_SCRAPE_OUT") {
         Some(path) => std::fs::write(&path, &text).expect("write the scrape"),

@@ -182,7 +182,12 @@ fn actions(resp: &Value, horizon: usize, dim: usize) -> Vec<f32> {
     a.to_f32()
 }
 
-fn grpc_act(k: usize, seed: u64, clutch: pb::Clutch, cameras: &[String]) -> pb::ActRequest {
+fn grpc_act(
+    k: usize,
+    seed: u64,
+    clutch: Option<pb::Clutch>,
+    cameras: &[String],
+) -> pb::ActRequest {
     pb::ActRequest {
         observation: Some(pb::Observation {
             images: cameras
@@ -199,7 +204,7 @@ fn grpc_act(k: usize, seed: u64, clutch: pb::Clutch, cameras: &[String]) -> pb::
             instruction: "pick up the red cube".into(),
             token_ids: vec![],
         }),
-        clutch: Some(clutch),
+        clutch,
         seed: Some(seed),
         noise: None,
         sequence: 0,
@@ -272,7 +277,7 @@ async fn metadata_actions_and_parity_with_grpc_act() {
     };
     for (seed, got) in [(5, &a1), (9, &a2)] {
         let want = g
-            .act(grpc_act(0, seed, never, &info.cameras))
+            .act(grpc_act(0, seed, Some(never), &info.cameras))
             .await
             .expect("Act")
             .into_inner()
@@ -300,7 +305,7 @@ async fn metadata_actions_and_parity_with_grpc_act() {
         ..Default::default()
     };
     let want = g
-        .act(grpc_act(1, 3, always, &info.cameras))
+        .act(grpc_act(1, 3, Some(always), &info.cameras))
         .await
         .expect("Act")
         .into_inner();
@@ -441,7 +446,7 @@ async fn emit_grpc_act_json() {
         .expect("GetInfo")
         .into_inner();
     let chunk = g
-        .act(grpc_act(frame, seed, pb::Clutch::default(), &info.cameras))
+        .act(grpc_act(frame, seed, None, &info.cameras))
         .await
         .expect("Act")
         .into_inner()

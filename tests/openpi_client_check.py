@@ -48,9 +48,20 @@ def main() -> int:
     ap.add_argument("--expect", help="JSON file with the expected actions")
     ap.add_argument("--expect-values", help="comma-separated expected actions, row-major")
     ap.add_argument("--atol", type=float, default=0.0)
+    ap.add_argument("--api-key", default=None, help="openpi-client's api_key (sent as Authorization: Api-Key)")
+    ap.add_argument("--expect-refused", action="store_true", help="the connection must be refused (auth)")
     args = ap.parse_args()
 
-    client = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port)
+    if args.expect_refused:
+        try:
+            websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port, api_key=args.api_key)
+        except Exception as e:  # websockets' InvalidStatus: HTTP 401
+            print(f"refused as expected: {type(e).__name__}: {e}")
+            return 0
+        print("FAIL: the server accepted a client without a valid key", file=sys.stderr)
+        return 1
+
+    client = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port, api_key=args.api_key)
     meta = client.get_server_metadata()
     print("metadata:", {k: meta[k] for k in ("model_type", "cameras", "action_dim", "horizon")})
     print("clutch:", meta["clutch"])

@@ -1,4 +1,4 @@
-//! Input validation over gRPC (SPEC sections 5 and 9): one real server (a `make-tiny`
+//! Input validation over gRPC (`docs/API.md#status-codes`, `docs/API.md#limits`): one real server (a `make-tiny`
 //! PI0 checkpoint with a random critic, so Compare is served), a table with one case per
 //! rule, each expecting its status code and a message naming the field and the rule.
 //!

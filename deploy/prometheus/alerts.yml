@@ -1,4 +1,4 @@
-# Alert rules for vla-attc (metric names: SPEC section 6). Loaded by
+# Alert rules for vla-attc (metric names: docs/METRICS.md). Loaded by
 # deploy/prometheus/prometheus.yml (compose); for the Prometheus Operator wrap the group in
 # a PrometheusRule. Thresholds are starting points: tune them to the robot's control rate.
 groups:

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use tonic::{Request, Status};
 
-use super::auth::Identity;
+use crate::auth::Identity;
 use crate::engine::Caller;
 use crate::telemetry::Frontend;
 

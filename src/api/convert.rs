@@ -42,6 +42,8 @@ pub fn model_info(info: &EngineInfo, max_message_bytes: usize) -> pb::ModelInfo 
         vocab_size: u32_of(p.vocab_size),
         max_message_bytes: max_message_bytes as u64,
         context_ttl_ms: u64_of(info.context_ttl.as_millis()),
+        max_pairs: u32_of(l.max_pairs),
+        max_decoded_pixels: l.max_decoded_pixels,
     }
 }
 
@@ -120,8 +122,10 @@ impl From<Deliberation> for pb::Deliberation {
             comparisons,
             winner,
             selector,
+            shed,
         } = d;
         pb::Deliberation {
+            shed: shed.map(|s| s.as_str().to_owned()).unwrap_or_default(),
             triggered,
             uncertainty,
             threshold,

@@ -21,7 +21,6 @@ use std::time::{Duration, Instant};
 use crate::telemetry::{Metrics, CODES, RPCS};
 
 const PATH_PREFIX: &str = "/vla_attc.v1.PolicyService/";
-const OK: usize = 0;
 const CANCELLED: usize = 1;
 const UNKNOWN: usize = 2;
 const DEADLINE_EXCEEDED: usize = 4;
@@ -247,6 +246,8 @@ mod tests {
 
     use super::*;
     use crate::telemetry::{REQUESTS_TOTAL, REQUEST_DURATION_SECONDS};
+
+    const OK: usize = 0;
 
     /// A body that yields its frames, then ends.
     struct TestBody(VecDeque<Frame<&'static [u8]>>);

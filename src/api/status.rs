@@ -1,4 +1,4 @@
-//! The one mapping from [`EngineError`] to a gRPC [`Status`] (SPEC section 5).
+//! The one mapping from [`EngineError`] to a gRPC [`Status`] (`docs/API.md#status-codes`).
 //!
 //! Invariant: the match is exhaustive, so a new engine error cannot reach a client
 //! unmapped; only `Internal` is logged here as an error (it is a bug or a model failure,

@@ -9,7 +9,7 @@
 
 use super::pb;
 use crate::engine::request::{
-    chunk_part, image_part, noise_part, plain_name, ChunkPart, Field, ImagePart,
+    chunk_part, image_part, noise_part, plain_name, Field, ImagePart,
 };
 use crate::engine::{
     ActRequest, ChunkInput, ClutchMode, ClutchOptions, CompareRequest, ContextId, Engine,
@@ -279,6 +279,7 @@ fn image_of(index: usize, image: pb::Image) -> Result<RawImage, EngineError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::request::ChunkPart;
 
     #[test]
     fn proto_names_are_request_paths() {

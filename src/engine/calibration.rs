@@ -1,5 +1,5 @@
-//! The clutch threshold `tau`: the calibration file (SPEC section 8, `calibrate` output)
-//! and the order in which a request's threshold is resolved (SPEC section 4).
+//! The clutch threshold `tau`: the calibration file (`docs/FORMATS.md#calibration-file`, `calibrate` output)
+//! and the order in which a request's threshold is resolved (`docs/CLUTCH.md#threshold-order`).
 //!
 //! Owns: the calibration JSON format, its validation, percentile computation and lookup,
 //! and [`resolve_threshold`].
@@ -18,12 +18,12 @@ use serde::{Deserialize, Serialize};
 
 /// The only uncertainty metric this server computes (paper Sec. 4.1).
 pub const METRIC_DTW: &str = "dtw";
-/// The action space in which `U_t` is computed (SPEC section 4: normalized actions,
+/// The action space in which `U_t` is computed (`docs/CLUTCH.md#action-space`: normalized actions,
 /// restricted to the real action dims).
 pub const ACTION_SPACE_NORMALIZED: &str = "normalized";
 /// Number of stored percentiles (0, 1, ..., 100).
 pub const NUM_PERCENTILES: usize = 101;
-/// The server's default clutch percentile when none is configured (SPEC section 4).
+/// The server's default clutch percentile when none is configured (`docs/CLUTCH.md#threshold-order`).
 pub const DEFAULT_PERCENTILE: f32 = 80.0;
 
 /// Distribution of the clutch uncertainty `U_t` over an offline dataset: the
@@ -422,7 +422,7 @@ pub fn valid_percentile(p: f32) -> bool {
     (0.0..=100.0).contains(&p)
 }
 
-/// Resolves the clutch threshold `tau` for mode AUTO, in SPEC section 4's order:
+/// Resolves the clutch threshold `tau` for mode AUTO, in the order of `docs/CLUTCH.md#threshold-order`:
 ///
 /// 1. the request's `threshold`;
 /// 2. the request's `percentile`, looked up in `calibration` (error if none is loaded);

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::calibration::Calibration;
+use super::scheduler::SchedulerConfig;
 use super::types::Limits;
 use crate::telemetry::Metrics;
 
@@ -43,6 +44,8 @@ pub struct EngineConfig {
     /// Where the engine records its metrics (a private registry unless the server shares
     /// its own).
     pub metrics: Arc<Metrics>,
+    /// The scheduler's budgets.
+    pub scheduler: SchedulerConfig,
 }
 
 impl Default for EngineConfig {
@@ -58,6 +61,7 @@ impl Default for EngineConfig {
             default_threshold: None,
             critic: None,
             metrics: Metrics::new(""),
+            scheduler: SchedulerConfig::default(),
         }
     }
 }

@@ -10,8 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::config::DemoCalibration;
 use super::error::EngineError;
+use super::clutch::ActPlan;
 use super::request::{Noise, Pick};
-use super::worker::{ActPlan, Command, Worker};
+use super::worker::{Command, Worker};
 use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::model::PolicyInfo;
 

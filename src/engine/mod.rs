@@ -2,7 +2,9 @@
 //! constructors ([`request`]), the [`Engine`] handle, the model worker and its queue, the
 //! clutch, DTW, the tournament, calibration and the context store.
 
+mod batch;
 pub mod calibration;
+pub mod clutch;
 pub mod config;
 pub mod contexts;
 mod demo;
@@ -10,12 +12,15 @@ pub mod dtw;
 pub mod error;
 pub mod noise;
 pub mod request;
+pub mod scheduler;
 pub mod service;
 pub mod tournament;
 pub mod types;
 pub mod worker;
 
+pub use clutch::Shed;
 pub use config::{CriticSource, DemoCalibration, EngineConfig};
+pub use scheduler::SchedulerConfig;
 pub use error::EngineError;
 pub use request::{
     ActRequest, ChunkInput, Clutch, ClutchOptions, CompareRequest, ContextId, Field, FieldNames,

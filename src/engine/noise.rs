@@ -1,4 +1,4 @@
-//! Host-side initial noise for the flow-matching action head (SPEC section 4): standard
+//! Host-side initial noise for the flow-matching action head (`docs/CLUTCH.md#noise`): standard
 //! normal f32 drawn from the request seed, so runs are reproducible across devices.
 //!
 //! Owns: the mapping seed -> noise values and their layout.

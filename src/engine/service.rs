@@ -30,7 +30,8 @@ use super::types::{
     ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation,
     EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
 };
-use super::worker::{ActPlan, Acted, Command, Compared, Stages, StoredContext, Worker};
+use super::clutch::ActPlan;
+use super::worker::{Acted, Command, Compared, Stages, StoredContext, Worker};
 use crate::model::{ModelError, Policy};
 use crate::telemetry::{Metrics, Snapshot};
 
@@ -65,8 +66,14 @@ impl Engine {
     where
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
-        let (worker, policy, critic_loaded) =
-            Worker::spawn(config.queue_capacity, config.critic, load).await?;
+        let (worker, policy, critic_loaded) = Worker::spawn(
+            config.queue_capacity,
+            config.critic,
+            config.scheduler,
+            Arc::clone(&config.metrics),
+            load,
+        )
+        .await?;
         let calibration = match (config.calibration, config.demo_calibration) {
             (Some(c), _) => Some(c),
             (None, Some(d)) => Some(demo::calibration(&worker, &policy, d).await?),
@@ -258,6 +265,7 @@ impl Engine {
             actions,
             uncertainty,
             triggered,
+            shed,
             candidates,
             winner,
             rounds,
@@ -303,6 +311,7 @@ impl Engine {
                 comparisons,
                 winner,
                 selector: clutch.selector,
+                shed,
             },
             timing,
             context_id,

@@ -37,61 +37,110 @@ pub fn comparisons_for(n: usize) -> u32 {
     n.saturating_sub(1) as u32
 }
 
-/// Runs a single-elimination tournament over candidates `0..n`.
+/// A tournament played one round at a time: the scheduler asks for a round's pairs, has
+/// the critic score them together with other requests' pairs, and hands the
+/// probabilities back.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Bracket {
+    alive: Vec<usize>,
+    pairs: Vec<(usize, usize)>,
+    rounds: u32,
+    comparisons: u32,
+}
+
+impl Bracket {
+    /// A tournament over candidates `0..n`.
+    ///
+    /// # Panics
+    /// If `n == 0` (nothing to select: callers validate the candidate count).
+    pub fn new(n: usize) -> Self {
+        assert!(n > 0, "tournament: no candidates");
+        let mut b = Bracket {
+            alive: (0..n).collect(),
+            pairs: Vec::with_capacity(n / 2),
+            rounds: 0,
+            comparisons: 0,
+        };
+        b.pair();
+        b
+    }
+
+    fn pair(&mut self) {
+        self.pairs.clear();
+        self.pairs
+            .extend(self.alive.chunks_exact(2).map(|p| (p[0], p[1])));
+    }
+
+    /// The pairs of the round to play (empty once decided).
+    pub fn pairs(&self) -> &[(usize, usize)] {
+        &self.pairs
+    }
+
+    /// Plays the round: `probs[k]` is `p(a beats b)` of pair `k`; `a` advances when it is
+    /// `>= 0.5` (a NaN therefore advances `b`).
+    ///
+    /// # Panics
+    /// If `probs` does not hold one value per pair (a bug in the judge).
+    pub fn play(&mut self, probs: &[f32]) {
+        assert_eq!(
+            probs.len(),
+            self.pairs.len(),
+            "tournament: {} probabilities for {} pairs",
+            probs.len(),
+            self.pairs.len()
+        );
+        if self.pairs.is_empty() {
+            return;
+        }
+        let mut next: Vec<usize> = self
+            .pairs
+            .iter()
+            .zip(probs)
+            .map(|(&(a, b), &p)| if p >= 0.5 { a } else { b })
+            .collect();
+        if self.alive.len() % 2 == 1 {
+            next.push(self.alive[self.alive.len() - 1]); // bye
+        }
+        self.rounds += 1;
+        self.comparisons += self.pairs.len() as u32;
+        self.alive = next;
+        self.pair();
+    }
+
+    /// The outcome, once one candidate is left.
+    pub fn result(&self) -> Option<TournamentResult> {
+        (self.alive.len() == 1).then(|| TournamentResult {
+            winner: self.alive[0],
+            rounds: self.rounds,
+            comparisons: self.comparisons,
+        })
+    }
+}
+
+/// Runs a single-elimination tournament over candidates `0..n` ([`Bracket`] played to the
+/// end).
 ///
 /// `judge` is called once per round with all of that round's pairs `(a, b)` and must
 /// return one value per pair, in the same order: the probability that `a` beats `b`.
-/// `a` advances when the value is `>= 0.5` (a NaN therefore advances `b`). The first
-/// judge error aborts the tournament and is returned as is.
+/// The first judge error aborts the tournament and is returned as is.
 ///
 /// `n == 1` returns winner 0 with 0 rounds and 0 comparisons, without calling `judge`.
 ///
 /// # Panics
-/// If `n == 0` (nothing to select: callers validate the candidate count), or if `judge`
-/// returns a number of values different from the number of pairs it was given (a bug in
-/// the judge).
+/// If `n == 0`, or if `judge` returns a number of values different from the number of
+/// pairs it was given (a bug in the judge).
 pub fn run_tournament<E>(
     n: usize,
     mut judge: impl FnMut(&[(usize, usize)]) -> Result<Vec<f32>, E>,
 ) -> Result<TournamentResult, E> {
-    assert!(n > 0, "run_tournament: no candidates");
-    let mut alive: Vec<usize> = (0..n).collect();
-    let mut next: Vec<usize> = Vec::with_capacity(n.div_ceil(2));
-    let mut pairs: Vec<(usize, usize)> = Vec::with_capacity(n / 2);
-    let mut rounds = 0u32;
-    let mut comparisons = 0u32;
-
-    while alive.len() > 1 {
-        pairs.clear();
-        pairs.extend(alive.chunks_exact(2).map(|p| (p[0], p[1])));
-        let probs = judge(&pairs)?;
-        assert_eq!(
-            probs.len(),
-            pairs.len(),
-            "run_tournament: judge returned {} probabilities for {} pairs",
-            probs.len(),
-            pairs.len()
-        );
-        next.clear();
-        next.extend(
-            pairs
-                .iter()
-                .zip(&probs)
-                .map(|(&(a, b), &p)| if p >= 0.5 { a } else { b }),
-        );
-        if alive.len() % 2 == 1 {
-            next.push(alive[alive.len() - 1]); // bye
+    let mut bracket = Bracket::new(n);
+    loop {
+        if let Some(r) = bracket.result() {
+            return Ok(r);
         }
-        rounds += 1;
-        comparisons += pairs.len() as u32;
-        std::mem::swap(&mut alive, &mut next);
+        let probs = judge(bracket.pairs())?;
+        bracket.play(&probs);
     }
-
-    Ok(TournamentResult {
-        winner: alive[0],
-        rounds,
-        comparisons,
-    })
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use super::clutch::Shed;
 use super::contexts::Evictions;
 use super::request::ContextId;
 use super::worker::WorkerCounters;
@@ -33,9 +34,10 @@ impl ClutchMode {
 }
 
 /// How a winner is chosen among candidates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Selector {
     /// `Critic` when a critic is loaded, else `Medoid`.
+    #[default]
     Default,
     /// The Relative Action Critic tournament.
     Critic,
@@ -210,6 +212,8 @@ pub struct Deliberation {
     pub comparisons: usize,
     pub winner: usize,
     pub selector: Selector,
+    /// Why a deliberation the clutch wanted did not run (`triggered` is then false).
+    pub shed: Option<Shed>,
 }
 
 /// The answer of [`Engine::act`].

@@ -102,6 +102,9 @@ fn dims(preset: Preset, kind: PolicyKind) -> Dims {
 pub const STATE_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
 pub const CAMERAS: [&str; 2] = ["base_0_rgb", "left_wrist_0_rgb"];
+/// The cameras of LeRobot's LIBERO environment (`agentview_image` -> `image`,
+/// `robot0_eye_in_hand_image` -> `image2`), as a `pi0_libero`-style checkpoint declares them.
+pub const LIBERO_CAMERAS: [&str; 2] = ["image", "image2"];
 const MAX_DIM: usize = 32;
 const PATCH: usize = 14;
 const IMAGE: usize = 224;
@@ -231,13 +234,13 @@ pub fn tokenizer_json() -> serde_json::Value {
     })
 }
 
-fn features_json() -> serde_json::Value {
+fn features_json(cameras: &[&str]) -> serde_json::Value {
     let mut f = serde_json::Map::new();
     f.insert(
         "observation.state".into(),
         json!({"type": "STATE", "shape": [STATE_DIM]}),
     );
-    for c in CAMERAS {
+    for c in cameras {
         f.insert(
             format!("observation.images.{c}"),
             json!({"type": "VISUAL", "shape": [3, IMAGE, IMAGE]}),
@@ -246,8 +249,14 @@ fn features_json() -> serde_json::Value {
     serde_json::Value::Object(f)
 }
 
-/// Writes a random checkpoint directory.
+/// Writes a random checkpoint directory with the cameras [`CAMERAS`].
 pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
+    write_checkpoint_with_cameras(opts, &CAMERAS)
+}
+
+/// Writes a random checkpoint directory whose image features are `cameras` (state 8,
+/// actions 7, as [`CAMERAS`]; [`LIBERO_CAMERAS`] gives LIBERO-shaped features).
+pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -> Result<()> {
     let out = &opts.out;
     std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
         path: out.clone(),
@@ -370,7 +379,7 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
     save(&stats, &out.join(pre_file))?;
     save(&stats, &out.join(post_file))?;
     let norm_map = json!({"VISUAL": "IDENTITY", "STATE": mode, "ACTION": mode});
-    let mut all_features = features_json();
+    let mut all_features = features_json(cameras);
     all_features["action"] = json!({"type": "ACTION", "shape": [ACTION_DIM]});
     let normalizer = json!({"registry_name": "normalizer_processor",
         "config": {"eps": 1e-8, "features": all_features, "norm_map": norm_map},
@@ -414,7 +423,7 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
         &json!({
             "type": opts.kind.as_str(),
             "n_obs_steps": 1,
-            "input_features": features_json(),
+            "input_features": features_json(cameras),
             "output_features": {"action": {"type": "ACTION", "shape": [ACTION_DIM]}},
             "device": "cpu",
             "paligemma_variant": d.variant,

@@ -282,7 +282,8 @@ impl Policy {
         &self.placement
     }
 
-    fn device(&self) -> &Device {
+    /// The device the policy runs on.
+    pub fn device(&self) -> &Device {
         &self.placement.device
     }
 

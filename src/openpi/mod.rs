@@ -138,6 +138,14 @@ impl OpenpiOptions {
     }
 }
 
+/// Parses `KEY=CAMERA` (for `--openpi-camera`).
+pub fn parse_camera_override(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((k, c)) if !k.is_empty() && !c.is_empty() => Ok((k.to_string(), c.to_string())),
+        _ => Err(format!("expected OPENPI_KEY=CAMERA, got `{s}`")),
+    }
+}
+
 /// The clutch a connection asked for in its query string (`?mode=auto&percentile=80`),
 /// parsed but not yet validated: the engine's [`Clutch::new`] does that, naming the query
 /// keys ([`OpenpiNames`]). Without `mode` the server's default clutch applies.
@@ -504,14 +512,22 @@ mod tests {
             "observation/state",
             f64_array(&[0.0; 8]),
         )]));
-        let e = decode_observation(&no_image, &m, &info()).unwrap_err();
-        assert!(e.rule.contains("no image"), "{e}");
+        // The observation's own rules are the engine's, naming the openpi keys.
+        let rule = |frame: &[u8]| {
+            let d = decode_observation(frame, &m, &info()).expect("decodes");
+            match crate::engine::Observation::new(d.observation, &info(), &d.names) {
+                Err(crate::engine::EngineError::InvalidInput { field, rule }) => (field, rule),
+                other => panic!("{other:?}"),
+            }
+        };
+        let (field, r) = rule(&no_image);
+        assert_eq!(field, "observation (images)");
+        assert!(r.contains("at least one image"), "{r}");
         let short_state = codec::encode(&codec::map(vec![
             ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
             ("observation/state", f64_array(&[0.0; 3])),
         ]));
-        let e = decode_observation(&short_state, &m, &info()).unwrap_err();
-        assert_eq!(e.field, "observation/state");
+        assert_eq!(rule(&short_state).0, "observation/state");
         let bad_shape = codec::encode(&codec::map(vec![
             ("observation/image", u8_image(&[2, 2, 4], |_| 0)),
             ("observation/state", f64_array(&[0.0; 8])),
@@ -522,10 +538,23 @@ mod tests {
             ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
             ("observation/state", f64_array(&[f64::NAN; 8])),
         ]));
-        assert_eq!(
-            decode_observation(&nan, &m, &info()).unwrap_err().field,
-            "state[0]"
-        );
+        assert_eq!(rule(&nan).0, "observation/state[0]");
+        let unknown = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            ("observation/state", f64_array(&[0.0; 8])),
+        ]));
+        let o = OpenpiOptions {
+            cameras: vec![("observation/image".into(), "top".into())],
+            ..OpenpiOptions::default()
+        };
+        let d = decode_observation(&unknown, &o.mapping(), &info()).unwrap();
+        match crate::engine::Observation::new(d.observation, &info(), &d.names) {
+            Err(crate::engine::EngineError::InvalidInput { field, rule }) => {
+                assert_eq!(field, "observation/image");
+                assert!(rule.contains("unknown camera \"top\""), "{rule}");
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]
@@ -558,15 +587,18 @@ mod tests {
         .iter()
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
-        let c = ConnClutch::from_query(&q, &info()).unwrap();
-        assert_eq!(c.mode, ClutchMode::Always);
-        assert_eq!(c.percentile, Some(80.0));
-        assert_eq!(c.num_candidates, 8);
-        assert_eq!(c.options(None).noise, NoiseSpec::Seed(3));
-        assert_eq!(c.options(Some(9)).noise, NoiseSpec::Seed(9));
-        for bad in [("mode", "sometimes"), ("num_candidates", "1"), ("x", "1")] {
+        let c = ConnClutch::from_query(&q).unwrap();
+        assert_eq!(c.options.mode, Some(ClutchMode::Always));
+        assert_eq!(c.options.percentile, Some(80.0));
+        assert_eq!(c.options.num_candidates, 8);
+        assert_eq!(c.seed, Some(3));
+        assert_eq!(ConnClutch::from_query(&HashMap::new()).unwrap().options.mode, None);
+        for bad in [("mode", "sometimes"), ("num_candidates", "x"), ("x", "1")] {
             let q = HashMap::from([(bad.0.to_string(), bad.1.to_string())]);
-            assert!(ConnClutch::from_query(&q, &info()).is_err(), "{bad:?}");
+            assert!(ConnClutch::from_query(&q).is_err(), "{bad:?}");
         }
+        // Range rules are the engine's, naming the query key.
+        let names = OpenpiNames::default();
+        assert_eq!(names.name(Field::NumCandidates), "query num_candidates");
     }
 }

@@ -483,6 +483,7 @@ fn response(info: &EngineInfo, out: &ActOutput) -> Vec<(&'static str, Value)> {
                 ("comparisons", Value::from(d.comparisons as u64)),
                 ("winner", Value::from(d.winner as u64)),
                 ("selector", Value::from(selector_str(d.selector))),
+                ("shed", Value::from(d.shed.map_or("", |s| s.as_str()))),
             ]),
         ),
     ]

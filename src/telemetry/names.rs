@@ -21,9 +21,12 @@ pub const SUPERSEDED_TOTAL: &str = "vla_attc_superseded_total";
 pub const CONTROL_INTERVAL_SECONDS: &str = "vla_attc_control_interval_seconds";
 pub const BUILD_INFO: &str = "vla_attc_build_info";
 pub const MODEL_PANICS_TOTAL: &str = "vla_attc_model_panics_total";
+pub const DELIBERATIONS_SHED_TOTAL: &str = "vla_attc_deliberations_shed_total";
+pub const BATCH_ROWS: &str = "vla_attc_batch_rows";
+pub const ITERATION_SECONDS: &str = "vla_attc_iteration_seconds";
 
 /// Every metric family a scrape lists, from the first scrape on (`docs/METRICS.md`).
-pub const NAMES: [&str; 16] = [
+pub const NAMES: [&str; 19] = [
     REQUESTS_TOTAL,
     REQUEST_DURATION_SECONDS,
     STAGE_DURATION_SECONDS,
@@ -40,6 +43,9 @@ pub const NAMES: [&str; 16] = [
     CONTROL_INTERVAL_SECONDS,
     BUILD_INFO,
     MODEL_PANICS_TOTAL,
+    DELIBERATIONS_SHED_TOTAL,
+    BATCH_ROWS,
+    ITERATION_SECONDS,
 ];
 
 /// Upper bounds of every `*_seconds` histogram: 0.5 ms (a fast stage of one control
@@ -55,6 +61,10 @@ pub const SECONDS_BUCKETS: [f64; 13] = [
 pub const UNCERTAINTY_BUCKETS: [f64; 16] = [
     0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0,
 ];
+
+/// Upper bounds of `vla_attc_batch_rows`: observations, rows or pairs in one scheduler
+/// iteration's stage, powers of two.
+pub const BATCH_ROWS_BUCKETS: [f64; 10] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
 
 /// The `Content-Type` of a scrape (Prometheus text format 0.0.4).
 pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
@@ -94,6 +104,14 @@ pub const MODES: [&str; 3] = ["auto", "never", "always"];
 /// The stages of a model job, the values of the `stage` label of
 /// `vla_attc_stage_duration_seconds`.
 pub const STAGES: [&str; 5] = ["queue", "preprocess", "prefill", "sample", "critic"];
+
+/// The stages of one scheduler iteration, the values of the `stage` label of
+/// `vla_attc_batch_rows` and `vla_attc_iteration_seconds`.
+pub const ITERATION_STAGES: [&str; 3] = ["prefill", "sample", "critic"];
+
+/// Why a deliberation was shed, the values of the `reason` label of
+/// `vla_attc_deliberations_shed_total`.
+pub const SHED_REASONS: [&str; 1] = ["deadline"];
 
 /// Context eviction reasons, the values of the `reason` label.
 pub const EVICTION_REASONS: [&str; 3] = ["expired", "lru", "released"];
@@ -204,6 +222,21 @@ pub(crate) fn describe() {
         CONTROL_INTERVAL_SECONDS,
         Unit::Seconds,
         "Time between consecutive responses on one Control stream, in seconds."
+    );
+    describe_counter!(
+        DELIBERATIONS_SHED_TOTAL,
+        Unit::Count,
+        "AUTO deliberations the clutch wanted but did not run, by reason: deadline (it could not finish inside the caller's deadline at the current load; the first chunk was answered) (count)."
+    );
+    describe_histogram!(
+        BATCH_ROWS,
+        Unit::Count,
+        "Work in one scheduler iteration, by stage: prefill (observations), sample (rows stepped), critic (pairs scored) (count)."
+    );
+    describe_histogram!(
+        ITERATION_SECONDS,
+        Unit::Seconds,
+        "Time of one scheduler iteration's stage (prefill, sample: one Euler step, critic), in seconds."
     );
     describe_counter!(
         MODEL_PANICS_TOTAL,

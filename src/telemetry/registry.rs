@@ -77,6 +77,11 @@ struct Handles {
     superseded: Counter,
     control_interval: Histogram,
     model_panics: Counter,
+    /// In [`SHED_REASONS`] order.
+    shed: [Counter; SHED_REASONS.len()],
+    /// `[stage]` in [`ITERATION_STAGES`] order.
+    batch_rows: [Histogram; ITERATION_STAGES.len()],
+    iteration: [Histogram; ITERATION_STAGES.len()],
 }
 
 /// One server's metrics; share it as `Arc<Metrics>`.
@@ -114,6 +119,9 @@ impl Metrics {
             .and_then(|b| {
                 b.set_buckets_for_metric(Matcher::Full(UNCERTAINTY.into()), &UNCERTAINTY_BUCKETS)
             })
+            .and_then(|b| {
+                b.set_buckets_for_metric(Matcher::Full(BATCH_ROWS.into()), &BATCH_ROWS_BUCKETS)
+            })
             .expect("the bucket lists are not empty")
             .build_recorder();
         let h = metrics::with_local_recorder(&recorder, || {
@@ -149,6 +157,10 @@ impl Metrics {
                 superseded: metrics::counter!(SUPERSEDED_TOTAL),
                 control_interval: metrics::histogram!(CONTROL_INTERVAL_SECONDS),
                 model_panics: metrics::counter!(MODEL_PANICS_TOTAL),
+                shed: SHED_REASONS.map(|r| metrics::counter!(DELIBERATIONS_SHED_TOTAL, "reason" => r)),
+                batch_rows: ITERATION_STAGES.map(|s| metrics::histogram!(BATCH_ROWS, "stage" => s)),
+                iteration: ITERATION_STAGES
+                    .map(|s| metrics::histogram!(ITERATION_SECONDS, "stage" => s)),
             }
         });
         let metrics = Metrics {
@@ -221,6 +233,25 @@ impl Metrics {
             }
         }
         self.sampled(n);
+    }
+
+    /// One stage of a scheduler iteration: `rows` of work in `took` (`stage` is one of
+    /// [`ITERATION_STAGES`]).
+    pub fn record_iteration(&self, stage: &str, rows: usize, took: Duration) {
+        let Some(i) = ITERATION_STAGES.iter().position(|s| *s == stage) else {
+            debug_assert!(false, "unknown stage label {stage}");
+            return;
+        };
+        self.h.batch_rows[i].record(rows as f64);
+        self.h.iteration[i].record(took.as_secs_f64());
+        self.sampled(2);
+    }
+
+    /// A deliberation shed for `reason` (one of [`SHED_REASONS`]).
+    pub fn record_shed(&self, reason: &str) {
+        if let Some(i) = SHED_REASONS.iter().position(|r| *r == reason) {
+            self.h.shed[i].increment(1);
+        }
     }
 
     /// `n` Control observations superseded by newer ones.

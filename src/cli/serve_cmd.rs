@@ -1,0 +1,400 @@
+//! `vla-attc serve`: its flags and turning them into a [`ServerConfig`].
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use tokio::net::TcpListener;
+
+use super::serve::{self as server, ServerConfig};
+use super::{demo_model, PlacementArgs};
+use crate::auth::{AuthTokens, TlsFiles};
+use crate::engine::calibration::Calibration;
+use crate::engine::{CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig};
+use crate::model::{LoadOptions, Policy};
+
+/// Flags of `serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// LeRobot checkpoint directory (config.json, model.safetensors, processor files).
+    /// Without it the server makes and serves a tiny demo model with RANDOM weights.
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "DIR",
+        env = "VLA_ATTC_MODEL"
+    )]
+    pub model: Option<PathBuf>,
+    /// A tokenizer.json to use instead of the one in the model directory.
+    #[arg(
+        help_heading = "Model",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_TOKENIZER"
+    )]
+    pub tokenizer: Option<PathBuf>,
+    #[command(flatten)]
+    pub placement: PlacementArgs,
+    /// gRPC listen address; port 0 picks a free port (the bound address is logged).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "ADDR",
+        default_value = "0.0.0.0:50051",
+        env = "VLA_ATTC_LISTEN"
+    )]
+    pub listen: String,
+    /// Prometheus `GET /metrics` listen address; port 0 picks a free port (the bound address
+    /// is logged); `off` serves no metrics.
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "ADDR",
+        default_value = "0.0.0.0:9090",
+        env = "VLA_ATTC_METRICS_LISTEN"
+    )]
+    pub metrics_listen: String,
+    /// Also serve openpi's websocket protocol (for `openpi-client`'s WebsocketClientPolicy)
+    /// on this address, with `GET /healthz`; port 0 picks a free port (logged as `openpi
+    /// listening on ADDR`).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "ADDR",
+        env = "VLA_ATTC_OPENPI_LISTEN"
+    )]
+    pub openpi_listen: Option<String>,
+    /// Which openpi observation keys feed the model: libero, droid or aloha.
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "PRESET",
+        default_value = "libero",
+        env = "VLA_ATTC_OPENPI_PRESET"
+    )]
+    pub openpi_preset: crate::openpi::Preset,
+    /// `OPENPI_KEY=CAMERA` pairs that replace the preset's cameras (repeat, or comma list).
+    #[arg(help_heading = "Network", long, value_name = "KEY=CAMERA", value_delimiter = ',',
+          value_parser = crate::openpi::parse_camera_override, env = "VLA_ATTC_OPENPI_CAMERA")]
+    pub openpi_camera: Vec<(String, String)>,
+    /// openpi keys concatenated into the state, replacing the preset's (repeat, or comma list).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "KEY",
+        value_delimiter = ',',
+        env = "VLA_ATTC_OPENPI_STATE"
+    )]
+    pub openpi_state: Vec<String>,
+    /// The openpi key of the instruction, replacing the preset's (`prompt`).
+    #[arg(
+        help_heading = "Network",
+        long,
+        value_name = "KEY",
+        env = "VLA_ATTC_OPENPI_PROMPT"
+    )]
+    pub openpi_prompt: Option<String>,
+    /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_QUEUE_CAPACITY")]
+    pub queue_capacity: u32,
+    /// Milliseconds a prefilled context lives after its last use.
+    #[arg(help_heading = "Limits", long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..),
+          env = "VLA_ATTC_CONTEXT_TTL_MS")]
+    pub context_ttl_ms: u64,
+    /// Bytes all prefilled contexts may hold together; the least recently used are evicted.
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 4 << 30, env = "VLA_ATTC_CONTEXT_BUDGET_BYTES")]
+    pub context_budget_bytes: u64,
+    /// Largest gRPC request or response message, in bytes.
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
+          env = "VLA_ATTC_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: u32,
+    /// Prefix tokens one scheduler iteration may prefill together (at least one
+    /// observation runs).
+    #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_MAX_BATCH_PREFILL_TOKENS")]
+    pub max_batch_prefill_tokens: u32,
+    /// Rows one Euler step holds when base rows and deliberation rows compete (base rows
+    /// go first; an iteration without base rows takes every deliberation).
+    #[arg(help_heading = "Scheduler", long, value_name = "ROWS", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_MAX_BATCH_ROWS")]
+    pub max_batch_rows: u32,
+    /// Times in a row ready work may be left out of an iteration before it goes first
+    /// (the fairness bound).
+    #[arg(help_heading = "Scheduler", long, value_name = "N", default_value_t = 4,
+          env = "VLA_ATTC_MAX_WAIT_ITERATIONS")]
+    pub max_wait_iterations: u32,
+    /// Decoded pixels (width x height, summed over the images) one observation may need;
+    /// checked from the headers before anything is decoded.
+    #[arg(help_heading = "Limits", long, value_name = "PIXELS", default_value_t = 1 << 23, value_parser = clap::value_parser!(u64).range(1..),
+          env = "VLA_ATTC_MAX_DECODED_PIXELS")]
+    pub max_decoded_pixels: u64,
+    /// Clutch calibration file (written by `vla-attc calibrate`); needed for percentiles.
+    /// Without it and without --model, a demo calibration is computed at start.
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_CALIBRATION"
+    )]
+    pub calibration: Option<PathBuf>,
+    /// Relative Action Critic directory (config.json + model.safetensors) made for --model;
+    /// enables the CRITIC selector and Compare. Without it and without --model, a random
+    /// demo critic is made at start.
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "DIR",
+        env = "VLA_ATTC_CRITIC"
+    )]
+    pub critic: Option<PathBuf>,
+    /// Percentile of the calibration that AUTO uses when a request names none (0..=100).
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "P",
+        default_value_t = 80.0,
+        env = "VLA_ATTC_DEFAULT_PERCENTILE"
+    )]
+    pub default_percentile: f32,
+    /// Threshold AUTO uses when neither the request nor a calibration gives one (>= 0).
+    #[arg(
+        help_heading = "Clutch and critic",
+        long,
+        value_name = "U",
+        env = "VLA_ATTC_DEFAULT_THRESHOLD"
+    )]
+    pub default_threshold: Option<f32>,
+    /// Serve TLS with this certificate chain (PEM, leaf first); needs --tls-key.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_key",
+        env = "VLA_ATTC_TLS_CERT",
+        help_heading = "Security"
+    )]
+    pub tls_cert: Option<PathBuf>,
+    /// Private key (PEM) of --tls-cert; needs --tls-cert.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_cert",
+        env = "VLA_ATTC_TLS_KEY",
+        help_heading = "Security"
+    )]
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate(s) (PEM) that client certificates must be signed by: turns on mTLS
+    /// (clients without such a certificate are refused); needs --tls-cert.
+    #[arg(
+        long,
+        value_name = "FILE",
+        requires = "tls_cert",
+        env = "VLA_ATTC_TLS_CLIENT_CA",
+        help_heading = "Security"
+    )]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Bearer tokens, one per line (`TOKEN` or `NAME TOKEN`, `#` comments): every RPC
+    /// except health then needs the metadata `authorization: Bearer <token>`.
+    #[arg(
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_AUTH_TOKEN_FILE",
+        help_heading = "Security"
+    )]
+    pub auth_token_file: Option<PathBuf>,
+    /// Seconds in-flight requests and open streams get to finish after SIGTERM / Ctrl-C.
+    #[arg(
+        help_heading = "Operation",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 10.0,
+        env = "VLA_ATTC_SHUTDOWN_GRACE"
+    )]
+    pub shutdown_grace: f64,
+    /// A TOML file with `serve` settings: keys are the flag names (`queue-capacity = 8`,
+    /// `listen = "0.0.0.0:50051"`). Precedence: command line, then `VLA_ATTC_*`, then this
+    /// file, then the defaults.
+    #[arg(
+        help_heading = "Operation",
+        long,
+        value_name = "FILE",
+        env = "VLA_ATTC_CONFIG"
+    )]
+    pub config: Option<PathBuf>,
+}
+
+pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    // Paths and numbers only: token values live in the token file and are never read here.
+    tracing::info!("effective configuration: {args:?}");
+    let ServeArgs {
+        model,
+        tokenizer,
+        placement,
+        listen,
+        metrics_listen,
+        openpi_listen,
+        openpi_preset,
+        openpi_camera,
+        openpi_state,
+        openpi_prompt,
+        queue_capacity,
+        context_ttl_ms,
+        context_budget_bytes,
+        max_message_bytes,
+        max_batch_prefill_tokens,
+        max_batch_rows,
+        max_wait_iterations,
+        max_decoded_pixels,
+        calibration,
+        critic,
+        default_percentile,
+        default_threshold,
+        tls_cert,
+        tls_key,
+        tls_client_ca,
+        auth_token_file,
+        shutdown_grace,
+        config: _,
+    } = args;
+    if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
+        anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
+    }
+    if !(0.0..=100.0).contains(&default_percentile) {
+        anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
+    }
+    if let Some(t) = default_threshold.filter(|t| !(t.is_finite() && *t >= 0.0)) {
+        anyhow::bail!("--default-threshold must be finite and >= 0, got {t}");
+    }
+    let calibration = match calibration {
+        Some(path) => {
+            let cal = Calibration::load(&path)
+                .with_context(|| format!("cannot load --calibration {}", path.display()))?;
+            tracing::info!(
+                observations = cal.num_observations,
+                model = %cal.model,
+                "loaded calibration {}",
+                path.display()
+            );
+            Some(cal)
+        }
+        None => None,
+    };
+    let demo_calibration =
+        (model.is_none() && calibration.is_none()).then(DemoCalibration::default);
+    let critic = match (critic, &model) {
+        (Some(dir), _) => Some(CriticSource::Dir(dir)),
+        (None, None) => Some(CriticSource::Random {
+            d_model: 64,
+            seed: 0,
+        }),
+        (None, Some(_)) => None,
+    };
+    let config = ServerConfig {
+        engine: EngineConfig {
+            queue_capacity: queue_capacity as usize,
+            context_ttl: Duration::from_millis(context_ttl_ms),
+            context_budget_bytes: usize::try_from(context_budget_bytes).unwrap_or(usize::MAX),
+            calibration,
+            demo_calibration,
+            default_percentile: Some(default_percentile),
+            default_threshold,
+            critic,
+            limits: Limits {
+                max_decoded_pixels,
+                ..Limits::default()
+            },
+            scheduler: SchedulerConfig {
+                max_batch_prefill_tokens: max_batch_prefill_tokens as usize,
+                max_batch_rows: max_batch_rows as usize,
+                max_wait_iterations: max_wait_iterations as usize,
+            },
+            ..EngineConfig::default()
+        },
+        max_message_bytes: max_message_bytes as usize,
+        shutdown_grace: Duration::from_secs_f64(shutdown_grace),
+        tls: security_tls(tls_cert, tls_key, tls_client_ca)?,
+        auth: match auth_token_file {
+            Some(path) => Some(Arc::new(
+                AuthTokens::load(&path).context("cannot load --auth-token-file")?,
+            )),
+            None => None,
+        },
+        metrics_listen: match metrics_listen.as_str() {
+            "off" => None,
+            addr => Some(
+                tokio::net::lookup_host(addr)
+                    .await
+                    .ok()
+                    .and_then(|mut a| a.next())
+                    .with_context(|| format!("--metrics-listen {addr} is not an address"))?,
+            ),
+        },
+        openpi_listen: match openpi_listen {
+            None => None,
+            Some(addr) => Some(
+                tokio::net::lookup_host(addr.as_str())
+                    .await
+                    .ok()
+                    .and_then(|mut a| a.next())
+                    .with_context(|| format!("--openpi-listen {addr} is not an address"))?,
+            ),
+        },
+        openpi: crate::openpi::OpenpiOptions {
+            preset: openpi_preset,
+            cameras: openpi_camera,
+            state: openpi_state,
+            prompt: openpi_prompt,
+        },
+    };
+    let listener = TcpListener::bind(&listen)
+        .await
+        .with_context(|| format!("cannot listen on {listen}"))?;
+    let placement = placement.resolve()?;
+    let opts = LoadOptions {
+        tokenizer,
+        placement: placement.clone(),
+    };
+    let handle = match model {
+        Some(dir) => {
+            tracing::info!("loading the model from {}", dir.display());
+            server::start(listener, config, move || Policy::load(&dir, &opts)).await?
+        }
+        None => {
+            tracing::warn!(
+                "DEMO MODEL: no --model given, so this server makes and serves a tiny PI0 \
+                 checkpoint with RANDOM weights. Its actions are meaningless; pass --model \
+                 DIR to serve a real policy."
+            );
+            server::start(listener, config, demo_model(placement)?).await?
+        }
+    };
+    let trigger = handle.shutdown_trigger();
+    tokio::spawn(async move {
+        crate::shutdown::signal().await;
+        tracing::info!("shutdown signal received");
+        trigger.trigger();
+    });
+    handle.wait().await?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// The TLS files of `serve` (clap already refused one of cert/key without the other).
+fn security_tls(
+    cert: Option<PathBuf>,
+    key: Option<PathBuf>,
+    client_ca: Option<PathBuf>,
+) -> anyhow::Result<Option<TlsFiles>> {
+    match (cert, key, client_ca) {
+        (Some(cert), Some(key), client_ca) => Ok(Some(TlsFiles {
+            cert,
+            key,
+            client_ca,
+        })),
+        (None, None, None) => Ok(None),
+        _ => anyhow::bail!("--tls-cert and --tls-key go together (and --tls-client-ca needs them)"),
+    }
+}
+

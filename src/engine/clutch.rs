@@ -1,0 +1,465 @@
+//! The clutch of one Act step as a state machine (`docs/CLUTCH.md#modes`). The scheduler
+//! drives it: it draws the rows the machine asks for, runs the critic rounds it asks for,
+//! and checks the caller and the deadline between the states.
+//!
+//! ```text
+//!  Prefill ──▶ Base ──(NEVER, or AUTO with U <= tau)──────────────────────────▶ Done
+//!               │ AUTO with U > tau: the scheduler decides (caller gone? shed?)
+//!               ▼
+//!           Deliberate ──(all N rows drawn; MEDOID picks at once)──────────────▶ Done
+//!               │ CRITIC
+//!               ▼
+//!           Tournament ──(one round per critic pass, until one is left)────────▶ Done
+//! ```
+//!
+//! ALWAYS draws its base rows and its deliberation rows at once (nothing waits on the
+//! first two), and never sheds. Noise rows are handed out in order: the base rows are rows
+//! `0..k` of the request's noise (k = 1 in NEVER, 2 otherwise), the deliberation rows
+//! `k..N`, so NEVER's chunk is AUTO's first chunk and a plain Sample of N with the same seed
+//! draws the same candidates.
+
+use super::dtw::{dtw_distance, medoid};
+use super::error::EngineError;
+use super::noise::NoiseStream;
+use super::request::{Noise, Pick};
+use super::tournament::Bracket;
+
+/// What an Act job draws after its prefill.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum ActPlan {
+    /// One chunk (noise row 0).
+    Single,
+    /// Two chunks (rows 0..2); if their DTW exceeds `threshold`, rows `2..candidates` of
+    /// the same noise on the same context, and `pick` chooses among all `candidates`.
+    /// With no threshold (ALWAYS) every row is drawn.
+    Deliberate {
+        threshold: Option<f32>,
+        candidates: usize,
+        pick: Pick,
+    },
+}
+
+/// Why a triggered deliberation was not run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shed {
+    /// It could not finish inside the caller's deadline at the current load.
+    Deadline,
+}
+
+impl Shed {
+    /// The `reason` label and the `Deliberation.shed` value.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Shed::Deadline => "deadline",
+        }
+    }
+}
+
+/// Where one Act is (see the module docs).
+#[derive(Debug)]
+pub(crate) enum ActState {
+    Prefill,
+    Base,
+    Deliberate,
+    Tournament(Bracket),
+    Done,
+}
+
+/// Which rows a draw is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum RowKind {
+    /// The first one or two rows: every Act needs them.
+    Base,
+    /// The rows of a deliberation (`k..N`).
+    Deliberation,
+}
+
+/// What the machine needs next after a draw finished.
+#[derive(Debug, PartialEq)]
+pub(crate) enum Next {
+    /// Keep sampling (other rows are still being drawn).
+    Wait,
+    /// AUTO's uncertainty exceeds the threshold: the scheduler decides between
+    /// [`ActMachine::deliberate`] and [`ActMachine::shed`].
+    Decide,
+    /// A critic round is due ([`ActMachine::round`]).
+    Critic,
+    /// The answer is ready ([`ActMachine::answer`]).
+    Done,
+}
+
+/// The chosen chunk and the clutch's report.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Chosen {
+    /// Normalized `[H, action_dim]`.
+    pub normalized: Vec<f32>,
+    pub uncertainty: f32,
+    pub triggered: bool,
+    pub shed: Option<Shed>,
+    pub candidates: usize,
+    pub winner: usize,
+    pub rounds: usize,
+    pub comparisons: usize,
+}
+
+/// Noise handed out a few rows at a time: a seeded stream continues where it left off,
+/// explicit noise (validated to hold every row) is read row by row.
+pub(crate) enum NoiseSource {
+    Stream(Box<NoiseStream>, usize, usize),
+    Explicit(Vec<f32>, usize, usize),
+}
+
+impl NoiseSource {
+    pub(crate) fn new(noise: Noise, h: usize, d: usize) -> Self {
+        match noise {
+            Noise::Seed(seed) => NoiseSource::Stream(Box::new(NoiseStream::new(seed)), h, d),
+            Noise::Explicit(values) => NoiseSource::Explicit(values, 0, h * d),
+        }
+    }
+
+    /// The next `n` rows `[n, h, d]`.
+    pub(crate) fn next(&mut self, n: usize) -> Result<Vec<f32>, EngineError> {
+        match self {
+            NoiseSource::Stream(stream, h, d) => Ok(stream.next_chunks(n, *h, *d)),
+            NoiseSource::Explicit(values, used, row) => {
+                let end = *used + n * *row;
+                let out = values
+                    .get(*used..end)
+                    .ok_or_else(|| EngineError::Internal("explicit noise has too few rows".into()))?
+                    .to_vec();
+                *used = end;
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// The clutch of one Act (see the module docs).
+pub(crate) struct ActMachine {
+    plan: ActPlan,
+    noise: NoiseSource,
+    /// `H * action_dim`: one normalized chunk.
+    len: usize,
+    action_dim: usize,
+    pub state: ActState,
+    base: Option<Vec<f32>>,
+    deliberation: Option<Vec<f32>>,
+    uncertainty: f32,
+    triggered: bool,
+    shed: Option<Shed>,
+    result: Option<(usize, usize, usize)>,
+}
+
+impl ActMachine {
+    pub(crate) fn new(plan: ActPlan, noise: NoiseSource, horizon: usize, action_dim: usize) -> Self {
+        ActMachine {
+            plan,
+            noise,
+            len: horizon * action_dim,
+            action_dim,
+            state: ActState::Prefill,
+            base: None,
+            deliberation: None,
+            uncertainty: 0.0,
+            triggered: false,
+            shed: None,
+            result: None,
+        }
+    }
+
+    fn base_rows(&self) -> usize {
+        match self.plan {
+            ActPlan::Single => 1,
+            ActPlan::Deliberate { .. } => 2,
+        }
+    }
+
+    fn candidates(&self) -> usize {
+        match self.plan {
+            ActPlan::Single => 1,
+            ActPlan::Deliberate { candidates, .. } => candidates.max(2),
+        }
+    }
+
+    /// After the prefill: the draws to start, each `(kind, rows, noise [rows, H, D])`.
+    pub(crate) fn start(&mut self) -> Result<Vec<(RowKind, usize, Vec<f32>)>, EngineError> {
+        let base = self.base_rows();
+        let mut draws = vec![(RowKind::Base, base, self.noise.next(base)?)];
+        if let ActPlan::Deliberate {
+            threshold: None,
+            candidates,
+            ..
+        } = self.plan
+        {
+            // ALWAYS: no decision waits on the first two.
+            let more = candidates.max(2) - base;
+            if more > 0 {
+                draws.push((RowKind::Deliberation, more, self.noise.next(more)?));
+            }
+            self.triggered = true;
+        }
+        self.state = ActState::Base;
+        Ok(draws)
+    }
+
+    /// A draw finished with its normalized rows `[rows, H, action_dim]`.
+    pub(crate) fn drawn(&mut self, kind: RowKind, normalized: Vec<f32>) -> Next {
+        match kind {
+            RowKind::Base => {
+                if self.base_rows() >= 2 && self.action_dim > 0 {
+                    let len = self.len;
+                    self.uncertainty =
+                        dtw_distance(&normalized[..len], &normalized[len..2 * len], self.action_dim);
+                }
+                self.base = Some(normalized);
+            }
+            RowKind::Deliberation => self.deliberation = Some(normalized),
+        }
+        match self.plan {
+            ActPlan::Single => self.done(0, 0, 0),
+            ActPlan::Deliberate {
+                threshold: Some(tau),
+                ..
+            } if self.deliberation.is_none() => {
+                if self.uncertainty > tau {
+                    self.triggered = true;
+                    Next::Decide
+                } else {
+                    self.done(0, 0, 0)
+                }
+            }
+            ActPlan::Deliberate { pick, .. } => {
+                if self.base.is_none() || (self.deliberation.is_none() && self.candidates() > 2) {
+                    return Next::Wait;
+                }
+                self.state = ActState::Deliberate;
+                self.pick(pick)
+            }
+        }
+    }
+
+    /// AUTO deliberates: the noise of the rows `2..N` to draw.
+    pub(crate) fn deliberate(&mut self) -> Result<(usize, Vec<f32>), EngineError> {
+        let more = self.candidates() - self.base_rows();
+        self.state = ActState::Deliberate;
+        Ok((more, self.noise.next(more)?))
+    }
+
+    /// AUTO answers its first chunk instead of deliberating.
+    pub(crate) fn shed(&mut self, why: Shed) {
+        self.shed = Some(why);
+        self.triggered = false;
+        self.done(0, 0, 0);
+    }
+
+    /// Candidates a critic tournament would be played over (0 when MEDOID picks).
+    pub(crate) fn round_count(&self) -> usize {
+        match self.plan {
+            ActPlan::Deliberate {
+                pick: Pick::Critic { .. },
+                ..
+            } => self.candidates(),
+            _ => 0,
+        }
+    }
+
+    /// Marks the deliberation draw as empty (2 candidates: nothing more to draw) and picks.
+    pub(crate) fn nothing_more_to_draw(&mut self) -> Next {
+        self.deliberation = Some(Vec::new());
+        match self.plan {
+            ActPlan::Deliberate { pick, .. } => self.pick(pick),
+            ActPlan::Single => self.done(0, 0, 0),
+        }
+    }
+
+    fn all(&self) -> impl Iterator<Item = &[f32]> {
+        let len = self.len.max(1);
+        self.base
+            .iter()
+            .chain(self.deliberation.iter())
+            .flat_map(move |v| v.chunks_exact(len))
+    }
+
+    fn pick(&mut self, pick: Pick) -> Next {
+        match pick {
+            Pick::Medoid => {
+                let chunks: Vec<&[f32]> = self.all().collect();
+                let winner = if self.action_dim > 0 {
+                    medoid(&chunks, self.action_dim)
+                } else {
+                    0
+                };
+                self.done(winner, 0, 0)
+            }
+            Pick::Critic { .. } => {
+                self.state = ActState::Tournament(Bracket::new(self.candidates()));
+                self.after_round()
+            }
+        }
+    }
+
+    /// The critic round due: `(a, b)` pairs of normalized chunks, and whether the critic
+    /// is symmetric. `None` unless a round is due.
+    pub(crate) fn round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
+        let (ActState::Tournament(bracket), ActPlan::Deliberate { pick: Pick::Critic { symmetric }, .. }) =
+            (&self.state, self.plan)
+        else {
+            return None;
+        };
+        let chunks: Vec<&[f32]> = self.all().collect();
+        let pairs = bracket.pairs();
+        let mut a = Vec::with_capacity(pairs.len() * self.len);
+        let mut b = Vec::with_capacity(pairs.len() * self.len);
+        for &(i, j) in pairs {
+            a.extend_from_slice(chunks.get(i)?);
+            b.extend_from_slice(chunks.get(j)?);
+        }
+        Some((a, b, pairs.len(), symmetric))
+    }
+
+    /// The critic scored the round.
+    pub(crate) fn scored(&mut self, probs: &[f32]) -> Next {
+        if let ActState::Tournament(bracket) = &mut self.state {
+            bracket.play(probs);
+        }
+        self.after_round()
+    }
+
+    fn after_round(&mut self) -> Next {
+        let ActState::Tournament(bracket) = &self.state else {
+            return Next::Done;
+        };
+        match bracket.result() {
+            Some(r) => self.done(r.winner, r.rounds as usize, r.comparisons as usize),
+            None => Next::Critic,
+        }
+    }
+
+    fn done(&mut self, winner: usize, rounds: usize, comparisons: usize) -> Next {
+        self.result = Some((winner, rounds, comparisons));
+        self.state = ActState::Done;
+        Next::Done
+    }
+
+    /// The answer, once [`Next::Done`] was returned.
+    pub(crate) fn answer(&self) -> Result<Chosen, EngineError> {
+        let (winner, rounds, comparisons) = self
+            .result
+            .ok_or_else(|| EngineError::Internal("the act has no answer yet".into()))?;
+        let normalized = self
+            .all()
+            .nth(winner)
+            .ok_or_else(|| EngineError::Internal(format!("candidate {winner} was not drawn")))?
+            .to_vec();
+        Ok(Chosen {
+            normalized,
+            uncertainty: self.uncertainty,
+            triggered: self.triggered,
+            shed: self.shed,
+            candidates: if self.triggered { self.candidates() } else { 1 },
+            winner,
+            rounds,
+            comparisons,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const H: usize = 3;
+    const AD: usize = 2;
+
+    fn machine(plan: ActPlan) -> ActMachine {
+        ActMachine::new(plan, NoiseSource::new(Noise::Seed(1), H, 4), H, AD)
+    }
+
+    /// `rows` chunks whose values are `base + row index`.
+    fn rows(n: usize, base: f32) -> Vec<f32> {
+        (0..n).flat_map(|r| vec![base + r as f32; H * AD]).collect()
+    }
+
+    #[test]
+    fn never_draws_one_row_and_answers_it() {
+        let mut m = machine(ActPlan::Single);
+        let draws = m.start().unwrap();
+        assert_eq!(draws.len(), 1);
+        assert_eq!((draws[0].0, draws[0].1, draws[0].2.len()), (RowKind::Base, 1, H * 4));
+        assert_eq!(m.drawn(RowKind::Base, rows(1, 0.0)), Next::Done);
+        let c = m.answer().unwrap();
+        assert_eq!((c.triggered, c.candidates, c.winner, c.uncertainty), (false, 1, 0, 0.0));
+    }
+
+    #[test]
+    fn auto_below_the_threshold_answers_the_first_chunk() {
+        let plan = ActPlan::Deliberate { threshold: Some(1e9), candidates: 4, pick: Pick::Medoid };
+        let mut m = machine(plan);
+        assert_eq!(m.start().unwrap().len(), 1);
+        assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Done);
+        let c = m.answer().unwrap();
+        assert!(!c.triggered && c.uncertainty > 0.0);
+        assert_eq!(c.normalized, vec![0.0; H * AD]);
+    }
+
+    #[test]
+    fn auto_above_the_threshold_deliberates_or_sheds() {
+        let plan = ActPlan::Deliberate { threshold: Some(0.0), candidates: 4, pick: Pick::Medoid };
+        let mut m = machine(plan);
+        m.start().unwrap();
+        assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
+        let (more, noise) = m.deliberate().unwrap();
+        assert_eq!((more, noise.len()), (2, 2 * H * 4));
+        // Rows 0, 1, 2, 3 = values 0, 1, 10, 11: the medoid of {0, 1, 10, 11} is 1 or 10.
+        assert_eq!(m.drawn(RowKind::Deliberation, rows(2, 10.0)), Next::Done);
+        let c = m.answer().unwrap();
+        assert!(c.triggered && c.shed.is_none());
+        assert_eq!(c.candidates, 4);
+        assert!(c.winner == 1 || c.winner == 2, "{c:?}");
+
+        let mut m = machine(plan);
+        m.start().unwrap();
+        assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
+        m.shed(Shed::Deadline);
+        let c = m.answer().unwrap();
+        assert_eq!((c.triggered, c.shed, c.candidates, c.winner), (false, Some(Shed::Deadline), 1, 0));
+    }
+
+    #[test]
+    fn always_draws_everything_at_once_and_runs_the_tournament() {
+        let plan = ActPlan::Deliberate { threshold: None, candidates: 5, pick: Pick::Critic { symmetric: false } };
+        let mut m = machine(plan);
+        let draws = m.start().unwrap();
+        assert_eq!(draws.iter().map(|d| (d.0, d.1)).collect::<Vec<_>>(), vec![(RowKind::Base, 2), (RowKind::Deliberation, 3)]);
+        assert_eq!(m.drawn(RowKind::Deliberation, rows(3, 10.0)), Next::Wait);
+        assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Critic);
+        let mut rounds = 0;
+        loop {
+            let (a, b, n, symmetric) = m.round().expect("a round");
+            assert!(!symmetric);
+            assert_eq!((a.len(), b.len()), (n * H * AD, n * H * AD));
+            // The later candidate (the larger values) always wins.
+            let probs: Vec<f32> = (0..n).map(|k| if a[k * H * AD] > b[k * H * AD] { 1.0 } else { 0.0 }).collect();
+            rounds += 1;
+            if m.scored(&probs) == Next::Done {
+                break;
+            }
+        }
+        let c = m.answer().unwrap();
+        assert_eq!((c.winner, c.rounds, c.comparisons, c.candidates), (4, 3, 4, 5));
+        assert_eq!(rounds, 3);
+        assert_eq!(c.normalized, vec![12.0; H * AD]);
+    }
+
+    #[test]
+    fn noise_rows_are_handed_out_in_order() {
+        let mut a = NoiseSource::new(Noise::Seed(5), H, 4);
+        let mut b = NoiseSource::new(Noise::Seed(5), H, 4);
+        let mut two = a.next(2).unwrap();
+        two.extend(a.next(3).unwrap());
+        assert_eq!(two, b.next(5).unwrap());
+        let mut e = NoiseSource::new(Noise::Explicit(vec![1.0; 2 * H * 4]), H, 4);
+        assert!(e.next(2).is_ok());
+        assert!(e.next(1).is_err());
+    }
+}

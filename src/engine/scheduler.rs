@@ -1,0 +1,988 @@
+//! The iteration-level scheduler on the model thread (the Orca / vLLM / TGI idea, applied to
+//! flow matching). Every admitted request is a small state machine; each iteration runs
+//!
+//! 1. one batched prefill over observations waiting for it, up to a token budget;
+//! 2. one Euler step over sampling rows of many requests, each request's rows on its own
+//!    prefix context at its own time `t`, up to a row budget;
+//! 3. one critic pass over the pending tournament rounds and Compare pairs.
+//!
+//! New requests are admitted between iterations, so a request that arrives mid-way joins at
+//! the next step instead of waiting for the others to finish.
+//!
+//! Policy (`docs/ARCHITECTURE.md#the-scheduler`):
+//! - Prefill order is earliest deadline first (no deadline after those with one, FIFO
+//!   among equals), up to `max_batch_prefill_tokens` prefix tokens (at least one
+//!   observation).
+//! - Rows: base rows (a request's first one or two: every step needs them) go ahead of
+//!   deliberation rows. Deliberation rows join an iteration that has base rows only while
+//!   it stays within `max_batch_rows`; an iteration without base rows takes every
+//!   deliberation.
+//! - Fairness: work that is ready but left out of an iteration is left out at most
+//!   `max_wait_iterations` times in a row; then it goes first, whatever its kind or
+//!   deadline. So no request waits more than `max_wait_iterations + 1` iterations for its
+//!   next stage, one stream flooding ALWAYS cannot starve another's NEVER (base rows go
+//!   first), and it is not starved itself.
+//! - Load-aware clutch: an AUTO step whose deliberation cannot finish before its deadline
+//!   at the measured iteration costs answers its first chunk instead (shed, `deadline`).
+//!   ALWAYS never sheds.
+//!
+//! Invariants kept from the one-job worker: a request whose caller has gone is dropped
+//! before its next stage and one whose deadline passed is answered DEADLINE_EXCEEDED (both
+//! `skipped`, never `executed`); every other request is answered exactly once; a panic in
+//! the model fails the requests of that batch with `Internal` and the thread lives on.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use candle_core::Tensor;
+use tokio::sync::mpsc;
+use tracing::Span;
+
+use super::batch::{self, StepRows};
+use super::clutch::{ActMachine, Next, NoiseSource, RowKind, Shed};
+use super::dtw::dtw_distance;
+use super::error::EngineError;
+use super::request::Noise;
+use super::tournament::rounds_for;
+use super::worker::{
+    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
+    Sampled, Stages, StoredContext, WorkerStats,
+};
+use crate::domain::RawObservation;
+use crate::model::critic::Critic;
+use crate::model::{Policy, PrefixContext, PreparedObservation};
+use crate::telemetry::Metrics;
+
+/// The scheduler's budgets (`serve --max-batch-prefill-tokens --max-batch-rows
+/// --max-wait-iterations`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SchedulerConfig {
+    /// Prefix tokens one iteration's prefill may hold (at least one observation runs).
+    pub max_batch_prefill_tokens: usize,
+    /// Rows one Euler step holds when base and deliberation rows compete.
+    pub max_batch_rows: usize,
+    /// Times in a row ready work may be left out of an iteration before it goes first.
+    pub max_wait_iterations: usize,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        SchedulerConfig {
+            max_batch_prefill_tokens: 4096,
+            max_batch_rows: 16,
+            max_wait_iterations: 4,
+        }
+    }
+}
+
+/// Rows of one request integrated together.
+struct Group {
+    kind: RowKind,
+    /// `[rows, H, max_action_dim]`.
+    x: Tensor,
+    rows: usize,
+    /// The next Euler step.
+    k: usize,
+    /// Iterations left out in a row.
+    waited: usize,
+}
+
+/// An observation before and after preprocessing.
+enum Input {
+    Raw(RawObservation),
+    Prepared(PreparedObservation),
+}
+
+/// What a request is and where it is.
+enum Work {
+    Prefill {
+        input: Option<Input>,
+        reply: Reply<Prefilled>,
+    },
+    Sample {
+        ctx: Arc<StoredContext>,
+        n: usize,
+        noise: Option<Noise>,
+        reply: Reply<Sampled>,
+    },
+    Act {
+        input: Option<Input>,
+        ctx: Option<StoredContext>,
+        bytes: usize,
+        keep: bool,
+        machine: ActMachine,
+        reply: Reply<Acted>,
+    },
+    Compare {
+        ctx: Arc<StoredContext>,
+        /// Normalized `[n, H, action_dim]`.
+        a: Vec<f32>,
+        b: Vec<f32>,
+        n: usize,
+        symmetric: bool,
+        reply: Reply<Compared>,
+    },
+}
+
+/// One admitted request.
+struct Job {
+    seq: u64,
+    span: Span,
+    enqueued: Instant,
+    deadline: Option<Instant>,
+    steps: usize,
+    /// Iterations its prefill was ready but left out, in a row.
+    waited: usize,
+    groups: Vec<Group>,
+    stages: Stages,
+    first_work: Option<Instant>,
+    sample_start: Option<Instant>,
+    critic_start: Option<Instant>,
+    done: bool,
+    work: Work,
+}
+
+impl Job {
+    fn caller_gone(&self) -> bool {
+        match &self.work {
+            Work::Prefill { reply, .. } => reply.is_closed(),
+            Work::Sample { reply, .. } => reply.is_closed(),
+            Work::Act { reply, .. } => reply.is_closed(),
+            Work::Compare { reply, .. } => reply.is_closed(),
+        }
+    }
+
+    /// Answers an error (the job ran: `executed`, `failed`).
+    fn fail(&mut self, stats: &WorkerStats, e: EngineError) {
+        tracing::debug!(parent: &self.span, kind = e.kind(), "job failed: {e}");
+        stats.failed.fetch_add(1, Ordering::Relaxed);
+        stats.executed.fetch_add(1, Ordering::Relaxed);
+        self.done = true;
+        match std::mem::replace(&mut self.work, Work::Prefill { input: None, reply: closed() }) {
+            Work::Prefill { reply, .. } => drop(reply.send(Err(e))),
+            Work::Sample { reply, .. } => drop(reply.send(Err(e))),
+            Work::Act { reply, .. } => drop(reply.send(Err(e))),
+            Work::Compare { reply, .. } => drop(reply.send(Err(e))),
+        }
+    }
+
+    /// Drops the job unfinished (`skipped`): its caller left, or (`deadline`) its deadline
+    /// passed, which is answered.
+    fn skip(&mut self, stats: &WorkerStats, deadline: bool) {
+        tracing::debug!(parent: &self.span, deadline, "caller gone or deadline passed; job skipped");
+        stats.skipped.fetch_add(1, Ordering::Relaxed);
+        self.done = true;
+        let work = std::mem::replace(&mut self.work, Work::Prefill { input: None, reply: closed() });
+        if deadline {
+            let e = deadline_exceeded();
+            match work {
+                Work::Prefill { reply, .. } => drop(reply.send(Err(e))),
+                Work::Sample { reply, .. } => drop(reply.send(Err(e))),
+                Work::Act { reply, .. } => drop(reply.send(Err(e))),
+                Work::Compare { reply, .. } => drop(reply.send(Err(e))),
+            }
+        }
+    }
+
+    fn gone_or_late(&self) -> Option<bool> {
+        if self.caller_gone() {
+            Some(false)
+        } else if self.deadline.is_some_and(|d| Instant::now() >= d) {
+            Some(true)
+        } else {
+            None
+        }
+    }
+
+    fn input(&mut self) -> Option<&mut Option<Input>> {
+        match &mut self.work {
+            Work::Prefill { input, .. } | Work::Act { input, .. } => {
+                input.is_some().then_some(input)
+            }
+            _ => None,
+        }
+    }
+
+    fn context(&self) -> Option<&StoredContext> {
+        match &self.work {
+            Work::Prefill { .. } => None,
+            Work::Sample { ctx, .. } | Work::Compare { ctx, .. } => Some(ctx),
+            Work::Act { ctx, .. } => ctx.as_ref(),
+        }
+    }
+
+    /// The critic round this job waits for: `(a, b, n, symmetric)`.
+    fn critic_round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
+        match &self.work {
+            Work::Act { machine, .. } => machine.round(),
+            Work::Compare {
+                a, b, n, symmetric, ..
+            } => Some((a.clone(), b.clone(), *n, *symmetric)),
+            _ => None,
+        }
+    }
+
+    fn priority(&self, waited: usize, bound: usize) -> (bool, Option<Instant>, bool, u64) {
+        // Sorted ascending: starving first, then deadlines (None last), then FIFO.
+        (waited < bound, self.deadline, self.deadline.is_none(), self.seq)
+    }
+}
+
+/// A reply nobody waits for (the placeholder left behind by `mem::replace`).
+fn closed<T>() -> Reply<T> {
+    tokio::sync::oneshot::channel().0
+}
+
+fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+/// Exponentially weighted averages of what iterations cost, for the load-aware clutch.
+#[derive(Debug, Clone, Copy)]
+struct Costs {
+    /// Seconds of a whole iteration.
+    iteration: f64,
+    /// Iterations from one step of a deliberation group to its next.
+    deliberation_every: f64,
+    /// Seconds of one critic stage.
+    critic: f64,
+}
+
+impl Default for Costs {
+    fn default() -> Self {
+        Costs {
+            iteration: 0.0,
+            deliberation_every: 1.0,
+            critic: 0.0,
+        }
+    }
+}
+
+fn ewma(v: &mut f64, x: f64) {
+    *v = if *v == 0.0 { x } else { 0.8 * *v + 0.2 * x };
+}
+
+/// Runs model code, turning a panic (a bug) into an `Internal` error.
+fn guarded<T>(stats: &WorkerStats, f: impl FnOnce() -> Result<T, EngineError>) -> Result<T, EngineError> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(panic) => {
+            stats.panicked.fetch_add(1, Ordering::Relaxed);
+            let msg = panic_message(&*panic);
+            tracing::error!("model code panicked: {msg}");
+            Err(EngineError::Internal(format!("the model panicked: {msg}")))
+        }
+    }
+}
+
+/// The scheduler's state on the model thread.
+pub(crate) struct Scheduler<'a> {
+    policy: &'a Policy,
+    critic: Option<&'a Critic>,
+    stats: &'a WorkerStats,
+    metrics: &'a Metrics,
+    config: SchedulerConfig,
+    jobs: Vec<Job>,
+    next_seq: u64,
+    costs: Costs,
+}
+
+impl<'a> Scheduler<'a> {
+    pub(crate) fn new(
+        policy: &'a Policy,
+        critic: Option<&'a Critic>,
+        stats: &'a WorkerStats,
+        metrics: &'a Metrics,
+        config: SchedulerConfig,
+    ) -> Self {
+        Scheduler {
+            policy,
+            critic,
+            stats,
+            metrics,
+            config,
+            jobs: Vec::new(),
+            next_seq: 0,
+            costs: Costs::default(),
+        }
+    }
+
+    /// Runs until every sender is gone and every admitted request is answered.
+    pub(crate) fn run(mut self, mut rx: mpsc::Receiver<Envelope>) {
+        tracing::debug!("model scheduler ready");
+        let mut open = true;
+        loop {
+            if self.jobs.is_empty() {
+                if !open {
+                    break;
+                }
+                match rx.blocking_recv() {
+                    Some(e) => self.admit(e),
+                    None => break,
+                }
+            }
+            while open {
+                match rx.try_recv() {
+                    Ok(e) => self.admit(e),
+                    Err(mpsc::error::TryRecvError::Empty) => break,
+                    Err(mpsc::error::TryRecvError::Disconnected) => open = false,
+                }
+            }
+            self.iterate();
+        }
+        tracing::debug!("model scheduler stopped");
+    }
+
+    fn admit(&mut self, e: Envelope) {
+        let Envelope {
+            cmd,
+            span,
+            enqueued,
+            deadline,
+        } = e;
+        let info = self.policy.info();
+        let (h, ad) = (info.horizon, info.action_dim);
+        let (steps, work) = match cmd {
+            Command::Prefill { obs, reply } => (
+                0,
+                Work::Prefill {
+                    input: Some(Input::Raw(obs)),
+                    reply,
+                },
+            ),
+            Command::Sample {
+                ctx,
+                n,
+                steps,
+                noise,
+                reply,
+            } => (
+                steps,
+                Work::Sample {
+                    ctx,
+                    n,
+                    noise: Some(noise),
+                    reply,
+                },
+            ),
+            Command::Act {
+                obs,
+                steps,
+                noise,
+                plan,
+                keep,
+                reply,
+            } => (
+                steps,
+                Work::Act {
+                    input: Some(Input::Raw(obs)),
+                    ctx: None,
+                    bytes: 0,
+                    keep,
+                    machine: ActMachine::new(
+                        plan,
+                        NoiseSource::new(noise, h, info.max_action_dim),
+                        h,
+                        ad,
+                    ),
+                    reply,
+                },
+            ),
+            Command::Compare {
+                ctx,
+                a,
+                b,
+                n,
+                symmetric,
+                reply,
+            } => (
+                0,
+                Work::Compare {
+                    ctx,
+                    a: self.policy.normalize_actions(&a),
+                    b: self.policy.normalize_actions(&b),
+                    n,
+                    symmetric,
+                    reply,
+                },
+            ),
+        };
+        self.jobs.push(Job {
+            seq: self.next_seq,
+            span,
+            enqueued,
+            deadline,
+            steps,
+            waited: 0,
+            groups: Vec::new(),
+            stages: Stages::default(),
+            first_work: None,
+            sample_start: None,
+            critic_start: None,
+            done: false,
+            work,
+        });
+        self.next_seq += 1;
+    }
+
+    /// One iteration: prefill, one Euler step, one critic pass; then answers and removes
+    /// what finished.
+    fn iterate(&mut self) {
+        let start = Instant::now();
+        for job in &mut self.jobs {
+            if let Some(deadline) = job.gone_or_late() {
+                job.skip(self.stats, deadline);
+            }
+        }
+        self.start_samples();
+        let prefill = self.prefill_stage();
+        let sample = self.sample_stage();
+        let critic = self.critic_stage();
+        self.jobs.retain(|j| !j.done);
+        for (stage, ran) in [("prefill", prefill), ("sample", sample), ("critic", critic)] {
+            if let Some((rows, took)) = ran {
+                self.metrics.record_iteration(stage, rows, took);
+            }
+        }
+        if let Some((_, took)) = critic {
+            ewma(&mut self.costs.critic, took.as_secs_f64());
+        }
+        if prefill.is_some() || sample.is_some() || critic.is_some() {
+            ewma(&mut self.costs.iteration, start.elapsed().as_secs_f64());
+        }
+    }
+
+    /// Sample jobs draw their rows from their noise.
+    fn start_samples(&mut self) {
+        let info = self.policy.info();
+        let (h, d) = (info.horizon, info.max_action_dim);
+        let device = self.policy.device();
+        for job in self.jobs.iter_mut().filter(|j| !j.done) {
+            let Work::Sample { n, noise, .. } = &mut job.work else {
+                continue;
+            };
+            let Some(noise) = noise.take() else { continue };
+            let n = *n;
+            let x = NoiseSource::new(noise, h, d).next(n).and_then(|v| {
+                Tensor::from_vec(v, (n, h, d), device).map_err(|e| EngineError::Internal(e.to_string()))
+            });
+            match x {
+                Ok(x) => {
+                    job.stages.queue_us = micros(job.enqueued.elapsed());
+                    job.groups.push(Group {
+                        kind: RowKind::Base,
+                        x,
+                        rows: n,
+                        k: 0,
+                        waited: 0,
+                    });
+                }
+                Err(e) => job.fail(self.stats, e),
+            }
+        }
+    }
+
+    /// Preprocesses what waits for a prefill and runs one batched prefill over the most
+    /// urgent observations within the token budget. Returns `(observations, time)`.
+    fn prefill_stage(&mut self) -> Option<(usize, Duration)> {
+        let bound = self.config.max_wait_iterations;
+        let mut waiting: Vec<usize> = Vec::new();
+        for (i, job) in self.jobs.iter_mut().enumerate() {
+            if job.done {
+                continue;
+            }
+            let Some(input) = job.input() else { continue };
+            if let Some(Input::Raw(raw)) = input.as_ref() {
+                let t = Instant::now();
+                let prepared = guarded(self.stats, || Ok(self.policy.preprocess(raw)?));
+                let took = micros(t.elapsed());
+                match prepared {
+                    Ok(p) => *input = Some(Input::Prepared(p)),
+                    Err(e) => {
+                        job.fail(self.stats, e);
+                        continue;
+                    }
+                }
+                job.stages.preprocess_us = took;
+            }
+            waiting.push(i);
+        }
+        if waiting.is_empty() {
+            return None;
+        }
+        waiting.sort_by_key(|&i| self.jobs[i].priority(self.jobs[i].waited, bound));
+        let info = self.policy.info();
+        let patches = (info.image_size / 14) * (info.image_size / 14);
+        let mut chosen = Vec::new();
+        let mut tokens = 0;
+        for &i in &waiting {
+            let Some(Some(Input::Prepared(p))) = self.jobs[i].input().map(|x| &*x) else {
+                continue;
+            };
+            let t = p.images.iter().flatten().count() * patches + p.tokens.len();
+            if !chosen.is_empty() && tokens + t > self.config.max_batch_prefill_tokens {
+                break;
+            }
+            tokens += t;
+            chosen.push(i);
+        }
+        for &i in &waiting {
+            let job = &mut self.jobs[i];
+            if chosen.contains(&i) {
+                job.waited = 0;
+            } else {
+                job.waited += 1;
+            }
+        }
+        let start = Instant::now();
+        let keep_hidden = self.critic.is_some();
+        let prepared: Vec<PreparedObservation> = chosen
+            .iter()
+            .map(|&i| match self.jobs[i].input().and_then(Option::take) {
+                Some(Input::Prepared(p)) => p,
+                _ => unreachable!("chosen jobs hold a prepared observation"),
+            })
+            .collect();
+        let refs: Vec<&PreparedObservation> = prepared.iter().collect();
+        let batched = guarded(self.stats, || {
+            Ok(batch::prefill(self.policy, &refs, keep_hidden)?)
+        });
+        let results: Vec<Result<PrefixContext, EngineError>> = match batched {
+            Ok(v) => v.into_iter().map(Ok).collect(),
+            // One observation must not fail its neighbours: each again on its own.
+            Err(_) if refs.len() > 1 => refs
+                .iter()
+                .map(|o| guarded(self.stats, || Ok(self.policy.prefill_with(o, keep_hidden)?)))
+                .collect(),
+            Err(e) => vec![Err(e)],
+        };
+        let took = start.elapsed();
+        for (&i, result) in chosen.iter().zip(results) {
+            let queue_us = micros(start.saturating_duration_since(self.jobs[i].enqueued));
+            let job = &mut self.jobs[i];
+            job.first_work.get_or_insert(start);
+            job.stages.queue_us = queue_us;
+            job.stages.prefill_us = job.stages.preprocess_us + micros(took);
+            match result {
+                Err(e) => job.fail(self.stats, e),
+                Ok(ctx) => self.prefilled(i, ctx),
+            }
+        }
+        Some((chosen.len(), took))
+    }
+
+    /// A job's prefill is done.
+    fn prefilled(&mut self, i: usize, ctx: PrefixContext) {
+        let info = self.policy.info();
+        let (h, d) = (info.horizon, info.max_action_dim);
+        let device = self.policy.device().clone();
+        let stats = self.stats;
+        let job = &mut self.jobs[i];
+        let bytes = ctx.byte_size();
+        let prefix_tokens = ctx.prefix_tokens();
+        let stored = StoredContext::new(ctx);
+        match &mut job.work {
+            Work::Prefill { .. } => {
+                let stages = job.stages;
+                let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+                    Work::Prefill { reply, .. } => reply,
+                    _ => unreachable!(),
+                };
+                stats.executed.fetch_add(1, Ordering::Relaxed);
+                job.done = true;
+                let _ = reply.send(Ok(Prefilled {
+                    ctx: stored,
+                    prefix_tokens,
+                    bytes,
+                    stages,
+                }));
+            }
+            Work::Act {
+                ctx, bytes: b, machine, ..
+            } => {
+                *ctx = Some(stored);
+                *b = bytes;
+                let draws = machine.start();
+                let groups = draws.and_then(|draws| {
+                    draws
+                        .into_iter()
+                        .map(|(kind, rows, noise)| {
+                            let x = Tensor::from_vec(noise, (rows, h, d), &device)
+                                .map_err(|e| EngineError::Internal(e.to_string()))?;
+                            Ok(Group { kind, x, rows, k: 0, waited: 0 })
+                        })
+                        .collect::<Result<Vec<_>, EngineError>>()
+                });
+                match groups {
+                    Ok(g) => job.groups = g,
+                    Err(e) => job.fail(stats, e),
+                }
+            }
+            Work::Sample { .. } | Work::Compare { .. } => {}
+        }
+    }
+
+    /// One Euler step over the chosen groups. Returns `(rows, time)`.
+    fn sample_stage(&mut self) -> Option<(usize, Duration)> {
+        let bound = self.config.max_wait_iterations;
+        // (job, group) of every group ready to step, most urgent first.
+        let mut ready: Vec<(usize, usize)> = Vec::new();
+        for (i, job) in self.jobs.iter().enumerate() {
+            if !job.done {
+                ready.extend((0..job.groups.len()).map(|g| (i, g)));
+            }
+        }
+        if ready.is_empty() {
+            return None;
+        }
+        let key = |&(i, g): &(usize, usize)| {
+            let job = &self.jobs[i];
+            let group = &job.groups[g];
+            let (starving, deadline, no_deadline, seq) = job.priority(group.waited, bound);
+            (starving, group.kind == RowKind::Deliberation, no_deadline, deadline, seq)
+        };
+        ready.sort_by_key(key);
+        let mut chosen: Vec<(usize, usize)> = Vec::new();
+        let (mut rows, mut base_rows) = (0usize, 0usize);
+        for &(i, g) in &ready {
+            let group = &self.jobs[i].groups[g];
+            let starving = group.waited >= bound;
+            let fits = rows + group.rows <= self.config.max_batch_rows;
+            let take = chosen.is_empty()
+                || starving
+                || match group.kind {
+                    RowKind::Base => fits,
+                    RowKind::Deliberation => fits || base_rows == 0,
+                };
+            if take {
+                rows += group.rows;
+                if group.kind == RowKind::Base {
+                    base_rows += group.rows;
+                }
+                chosen.push((i, g));
+            }
+        }
+        let start = Instant::now();
+        let result = {
+            let policy = self.policy;
+            let mut step: Vec<StepRows<'_>> = Vec::with_capacity(chosen.len());
+            for (i, job) in self.jobs.iter_mut().enumerate() {
+                let steps = job.steps;
+                let Some(ctx) = (match &job.work {
+                    Work::Prefill { .. } => None,
+                    Work::Sample { ctx, .. } | Work::Compare { ctx, .. } => Some(&ctx.ctx),
+                    Work::Act { ctx, .. } => ctx.as_ref().map(|c| &c.ctx),
+                }) else {
+                    continue;
+                };
+                for (g, group) in job.groups.iter_mut().enumerate() {
+                    if chosen.contains(&(i, g)) {
+                        step.push(StepRows {
+                            ctx,
+                            x: &mut group.x,
+                            k: group.k,
+                            steps,
+                        });
+                    }
+                }
+            }
+            guarded(self.stats, || Ok(batch::euler_step(policy, &mut step)?))
+        };
+        let took = start.elapsed();
+        for &(i, _) in &chosen {
+            self.jobs[i].sample_start.get_or_insert(start);
+        }
+        if let Err(e) = result {
+            let mut failed: Vec<usize> = chosen.iter().map(|&(i, _)| i).collect();
+            failed.dedup();
+            for i in failed {
+                self.jobs[i].fail(self.stats, e.clone());
+            }
+            return Some((rows, took));
+        }
+        // Advance the chosen groups, count the others' wait.
+        let mut finished: Vec<(usize, usize)> = Vec::new();
+        for (i, job) in self.jobs.iter_mut().enumerate() {
+            for (g, group) in job.groups.iter_mut().enumerate() {
+                if chosen.contains(&(i, g)) {
+                    if group.kind == RowKind::Deliberation {
+                        ewma(&mut self.costs.deliberation_every, (group.waited + 1) as f64);
+                    }
+                    group.waited = 0;
+                    group.k += 1;
+                    if group.k >= job.steps {
+                        finished.push((i, g));
+                    }
+                } else {
+                    group.waited += 1;
+                }
+            }
+        }
+        // Highest group index first, so removing one keeps the others' indices.
+        finished.sort_by(|a, b| b.cmp(a));
+        for (i, g) in finished {
+            let group = self.jobs[i].groups.remove(g);
+            self.drawn(i, group, start + took);
+        }
+        Some((rows, took))
+    }
+
+    /// A group finished its steps.
+    fn drawn(&mut self, i: usize, group: Group, at: Instant) {
+        let policy = self.policy;
+        let normalized = match group
+            .x
+            .to_dtype(candle_core::DType::F32)
+            .and_then(|x| x.flatten_all())
+            .and_then(|x| x.to_vec1::<f32>())
+        {
+            Ok(padded) => policy.slice_actions(&padded, group.rows),
+            Err(e) => return self.jobs[i].fail(self.stats, EngineError::Internal(e.to_string())),
+        };
+        let job = &mut self.jobs[i];
+        if let Some(s) = job.sample_start {
+            job.stages.sample_us = micros(at.saturating_duration_since(s));
+        }
+        let next = match &mut job.work {
+            Work::Sample { .. } => {
+                return self.sampled(i, normalized);
+            }
+            Work::Act { machine, .. } => machine.drawn(group.kind, normalized),
+            Work::Prefill { .. } | Work::Compare { .. } => return,
+        };
+        self.act_next(i, next);
+    }
+
+    /// A Sample job has its rows: uncertainty and answer.
+    fn sampled(&mut self, i: usize, normalized: Vec<f32>) {
+        let info = self.policy.info();
+        let (h, ad) = (info.horizon, info.action_dim);
+        let actions = self.policy.unnormalize_actions(&normalized);
+        let job = &mut self.jobs[i];
+        let Work::Sample { n, .. } = job.work else { return };
+        let len = h * ad;
+        let uncertainty = if n >= 2 && ad > 0 {
+            dtw_distance(&normalized[..len], &normalized[len..2 * len], ad)
+        } else {
+            0.0
+        };
+        let stages = job.stages;
+        let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+            Work::Sample { reply, .. } => reply,
+            _ => return,
+        };
+        self.stats.executed.fetch_add(1, Ordering::Relaxed);
+        job.done = true;
+        let _ = reply.send(Ok(Sampled {
+            normalized,
+            actions,
+            uncertainty,
+            stages,
+        }));
+    }
+
+    /// Moves an Act on after its machine said `next`.
+    fn act_next(&mut self, i: usize, next: Next) {
+        match next {
+            Next::Wait => {}
+            Next::Decide => self.decide(i),
+            Next::Critic => {
+                self.jobs[i].critic_start.get_or_insert_with(Instant::now);
+            }
+            Next::Done => self.answer_act(i),
+        }
+    }
+
+    /// AUTO's uncertainty exceeded the threshold: deliberate, unless nobody waits or the
+    /// deliberation cannot finish before the deadline.
+    fn decide(&mut self, i: usize) {
+        let info = self.policy.info();
+        let (h, d) = (info.horizon, info.max_action_dim);
+        let device = self.policy.device().clone();
+        let costs = self.costs;
+        let stats = self.stats;
+        let job = &mut self.jobs[i];
+        if let Some(deadline) = job.gone_or_late() {
+            return job.skip(stats, deadline);
+        }
+        let steps = job.steps as f64;
+        let Work::Act { machine, .. } = &mut job.work else {
+            return;
+        };
+        let rounds = match machine.round_count() {
+            0 => 0.0,
+            n => f64::from(rounds_for(n)),
+        };
+        // What the rest costs at the current load: the deliberation's steps at the rate
+        // deliberation rows have been stepping, and the tournament's critic passes.
+        let estimate = steps * costs.iteration * costs.deliberation_every + rounds * costs.critic;
+        let late = job
+            .deadline
+            .is_some_and(|d| Instant::now() + Duration::from_secs_f64(estimate) > d);
+        if late && costs.iteration > 0.0 {
+            machine.shed(Shed::Deadline);
+            self.metrics.record_shed(Shed::Deadline.as_str());
+            return self.answer_act(i);
+        }
+        let next = match machine.deliberate() {
+            Err(e) => return job.fail(stats, e),
+            Ok((0, _)) => machine.nothing_more_to_draw(),
+            Ok((rows, noise)) => match Tensor::from_vec(noise, (rows, h, d), &device) {
+                Ok(x) => {
+                    job.groups.push(Group {
+                        kind: RowKind::Deliberation,
+                        x,
+                        rows,
+                        k: 0,
+                        waited: 0,
+                    });
+                    Next::Wait
+                }
+                Err(e) => return job.fail(stats, EngineError::Internal(e.to_string())),
+            },
+        };
+        self.act_next(i, next);
+    }
+
+    /// Answers a finished Act.
+    fn answer_act(&mut self, i: usize) {
+        let policy = self.policy;
+        let stats = self.stats;
+        let job = &mut self.jobs[i];
+        if let Some(s) = job.critic_start {
+            job.stages.critic_us = micros(s.elapsed()).max(1);
+        }
+        let stages = job.stages;
+        let Work::Act { machine, .. } = &job.work else { return };
+        let chosen = match machine.answer() {
+            Ok(c) => c,
+            Err(e) => return job.fail(stats, e),
+        };
+        let work = std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() });
+        let Work::Act {
+            ctx,
+            bytes,
+            keep,
+            reply,
+            ..
+        } = work
+        else {
+            return;
+        };
+        stats
+            .critic_comparisons
+            .fetch_add(chosen.comparisons as u64, Ordering::Relaxed);
+        stats.executed.fetch_add(1, Ordering::Relaxed);
+        job.done = true;
+        let _ = reply.send(Ok(Acted {
+            actions: policy.unnormalize_actions(&chosen.normalized),
+            uncertainty: chosen.uncertainty,
+            triggered: chosen.triggered,
+            shed: chosen.shed,
+            candidates: chosen.candidates,
+            winner: chosen.winner,
+            rounds: chosen.rounds,
+            comparisons: chosen.comparisons,
+            stages,
+            kept: if keep { ctx.map(|c| (c, bytes)) } else { None },
+        }));
+    }
+
+    /// One critic pass over every pending round and Compare. Returns `(pairs, time)`.
+    fn critic_stage(&mut self) -> Option<(usize, Duration)> {
+        let rounds: Vec<(usize, (Vec<f32>, Vec<f32>, usize, bool))> = self
+            .jobs
+            .iter()
+            .enumerate()
+            .filter(|(_, j)| !j.done)
+            .filter_map(|(i, j)| j.critic_round().map(|r| (i, r)))
+            .collect();
+        if rounds.is_empty() {
+            return None;
+        }
+        let start = Instant::now();
+        let Some(critic) = self.critic else {
+            for (i, _) in rounds {
+                self.jobs[i].fail(
+                    self.stats,
+                    EngineError::FailedPrecondition("no critic is loaded".into()),
+                );
+            }
+            return None;
+        };
+        // The critic's per-context features, built at most once per context.
+        let mut ok = Vec::new();
+        for (i, round) in rounds {
+            self.jobs[i].critic_start.get_or_insert(start);
+            let built = self.jobs[i]
+                .context()
+                .map(|c| guarded(self.stats, || c.critic_context(critic, self.policy, self.stats).map(|_| ())));
+            match built {
+                Some(Ok(())) => ok.push((i, round)),
+                Some(Err(e)) => self.jobs[i].fail(self.stats, e),
+                None => self.jobs[i].fail(self.stats, EngineError::Internal("no context".into())),
+            }
+        }
+        let pairs: usize = ok.iter().map(|(_, r)| r.2).sum();
+        let result = {
+            let groups: Vec<_> = ok
+                .iter()
+                .filter_map(|(i, (a, b, n, symmetric))| {
+                    let cctx = self.jobs[*i].context()?.built_critic_context()?;
+                    Some((cctx, a.as_slice(), b.as_slice(), *n, *symmetric))
+                })
+                .collect();
+            if groups.len() == ok.len() {
+                guarded(self.stats, || Ok(batch::compare(critic, &groups)?))
+            } else {
+                Err(EngineError::Internal("a critic context is missing".into()))
+            }
+        };
+        let took = start.elapsed();
+        match result {
+            Err(e) => {
+                for (i, _) in ok {
+                    self.jobs[i].fail(self.stats, e.clone());
+                }
+            }
+            Ok(probs) => {
+                for ((i, (_, _, n, _)), p) in ok.into_iter().zip(probs) {
+                    self.scored(i, n, p);
+                }
+            }
+        }
+        Some((pairs, took))
+    }
+
+    /// A job's critic round (or Compare) was scored.
+    fn scored(&mut self, i: usize, n: usize, p: Vec<f32>) {
+        let job = &mut self.jobs[i];
+        match &mut job.work {
+            Work::Act { machine, .. } => {
+                let next = machine.scored(&p);
+                self.act_next(i, next);
+            }
+            Work::Compare { .. } => {
+                self.stats
+                    .critic_comparisons
+                    .fetch_add(n as u64, Ordering::Relaxed);
+                if let Some(s) = job.critic_start {
+                    job.stages.critic_us = micros(s.elapsed()).max(1);
+                }
+                job.stages.queue_us = micros(job.critic_start.unwrap_or_else(Instant::now).saturating_duration_since(job.enqueued));
+                let stages = job.stages;
+                let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+                    Work::Compare { reply, .. } => reply,
+                    _ => return,
+                };
+                self.stats.executed.fetch_add(1, Ordering::Relaxed);
+                job.done = true;
+                let _ = reply.send(Ok(Compared { p, stages }));
+            }
+            Work::Prefill { .. } | Work::Sample { .. } => {}
+        }
+    }
+}
+
