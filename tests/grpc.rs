@@ -18,7 +18,7 @@ use vla_attc::api::server::SERVICE_NAME;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::{
-    ActRequest, Caller, ClutchMode, ClutchOptions, DemoCalibration, Engine, EngineConfig, EngineError,
+    ActRequest, Caller, ClutchMode, ClutchOptions, DemoCalibration, Engine, EngineConfig,
     NoiseSpec, PlainNames, PrefillOutput, PrefillRequest, SampleOutput, SampleRequest,
 };
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
@@ -118,23 +118,23 @@ async fn prefill(
 async fn get_info_reports_the_checkpoint() {
     let mut c = client().await;
     let i = info(&mut c).await;
+    // The make-tiny checkpoint: exactly what it wrote, and the default limits.
     assert_eq!(i.model_type, "pi0");
-    assert!(!i.cameras.is_empty());
-    assert!(
-        i.cameras.iter().all(|c| !c.starts_with(CAMERA_PREFIX)),
-        "{:?}",
-        i.cameras
-    );
-    assert!(i.state_dim > 0 && i.action_dim > 0);
-    assert!(i.action_dim <= i.max_action_dim);
-    assert_eq!(i.horizon, 50);
-    assert!(i.default_steps > 0);
-    assert_eq!(i.image_size, 224);
+    assert_eq!(i.cameras, ["base_0_rgb", "left_wrist_0_rgb"]);
+    assert!(i.cameras.iter().all(|c| !c.starts_with(CAMERA_PREFIX)));
+    assert_eq!((i.state_dim, i.action_dim, i.max_action_dim), (8, 7, 32));
+    assert_eq!((i.horizon, i.default_steps, i.image_size), (50, 10, 224));
     assert!(!i.critic_loaded && !i.calibration_loaded);
     assert_eq!(i.max_message_bytes, 16 << 20);
     assert_eq!(i.context_ttl_ms, 30_000);
+    assert_eq!((i.max_candidates, i.max_samples, i.max_steps, i.max_pairs), (64, 64, 100, 256));
+    assert_eq!((i.max_image_side, i.max_instruction_bytes), (4096, 4096));
+    assert_eq!(i.max_decoded_pixels, 1 << 23);
     let clutch = i.default_clutch.expect("default clutch");
-    assert_eq!(clutch.num_candidates, 16);
+    // No calibration and no default threshold: the default clutch is NEVER.
+    assert_eq!(clutch.mode, pb::ClutchMode::Never as i32);
+    assert_eq!((clutch.num_candidates, clutch.num_steps), (16, 10));
+    assert_eq!(clutch.selector, pb::Selector::Medoid as i32);
 }
 
 #[tokio::test]
@@ -551,6 +551,7 @@ async fn demo_calibration_serves_auto_defaults() {
         num_candidates: 3,
         ..ClutchOptions::mode(ClutchMode::Auto)
     };
+    let caller = Caller::default();
     let act = |opts: ClutchOptions| {
         let req = ActRequest::new(
             engine_observation(&engine),
@@ -561,7 +562,7 @@ async fn demo_calibration_serves_auto_defaults() {
             &PlainNames,
         )
         .expect("valid");
-        engine.act(req, &Caller::default())
+        engine.act(req, &caller)
     };
     let out = act(opts).await.expect("AUTO with the default percentile");
     assert_eq!(out.deliberation.threshold, tau);

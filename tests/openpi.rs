@@ -248,14 +248,11 @@ async fn metadata_actions_and_parity_with_grpc_act() {
     // The connection's seed (query string), then a per-observation seed.
     let r1 = infer(&mut ws, libero(0, None)).await;
     let a1 = actions(&r1, h, d);
-    assert!(
-        field(field(&r1, "policy_timing"), "infer_ms")
-            .as_f64()
-            .unwrap()
-            >= 0.0
-    );
+    // The engine's own time is inside the endpoint's (which adds decoding the frame).
+    let policy_ms = field(field(&r1, "policy_timing"), "infer_ms").as_f64().unwrap();
     let st = field(&r1, "server_timing");
-    assert!(field(st, "infer_ms").as_f64().unwrap() >= 0.0);
+    let server_ms = field(st, "infer_ms").as_f64().unwrap();
+    assert!(policy_ms > 0.0 && server_ms >= policy_ms, "{policy_ms} {server_ms}");
     let Value::Map(st_map) = st else { panic!() };
     assert!(
         codec::get(st_map, "prev_total_ms").is_none(),

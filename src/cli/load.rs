@@ -33,6 +33,20 @@ impl From<ModeArg> for pb::ClutchMode {
     }
 }
 
+/// `MODE=K` of `--mix`.
+fn parse_mix(s: &str) -> Result<(ModeArg, usize), String> {
+    let (mode, k) = s
+        .split_once('=')
+        .ok_or_else(|| format!("expected MODE=K (e.g. never=4), got `{s}`"))?;
+    let mode = ModeArg::from_str(mode, true)?;
+    let k = k
+        .parse::<usize>()
+        .ok()
+        .filter(|k| (1..=10_000).contains(k))
+        .ok_or_else(|| format!("`{s}`: K must be a robot count in 1..=10000"))?;
+    Ok((mode, k))
+}
+
 /// A selector on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum SelectorArg {
@@ -173,6 +187,17 @@ pub struct LoadtestArgs {
         env = "VLA_ATTC_MODE"
     )]
     pub mode: Vec<ModeArg>,
+    /// One run with K robots in each mode at the same time, e.g. `never=4,always=1`
+    /// (replaces --robots and --mode); the JSON report gives each mode's latency and rate
+    /// under `by_mode`.
+    #[arg(
+        long,
+        value_name = "MODE=K",
+        value_delimiter = ',',
+        value_parser = parse_mix,
+        env = "VLA_ATTC_MIX"
+    )]
+    pub mix: Vec<(ModeArg, usize)>,
     /// Sending time of each run, seconds.
     #[arg(
         long,
@@ -354,6 +379,7 @@ fn plan(
     Ok(Plan {
         robots: robots.to_vec(),
         modes: modes.iter().map(|&m| m.into()).collect(),
+        mix: Vec::new(),
         hz: (!t.closed_loop).then_some(t.hz),
         duration: seconds("duration", duration)?,
         max_steps: t.max_steps,
@@ -411,13 +437,14 @@ pub async fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
         domain: args.tls_domain.clone(),
     };
     let target = Target::new(&args.target, &tls, token, Duration::from_secs(2))?;
-    let plan = plan(
+    let mut plan = plan(
         &args.robots,
         &args.mode,
         args.duration,
         &args.traffic,
         seconds("wait", args.wait)?,
     )?;
+    plan.mix = args.mix.iter().map(|&(m, k)| (m.into(), k)).collect();
     let source = match &args.dataset {
         Some(dir) => SourceSpec::Dataset {
             dir: dir.clone(),

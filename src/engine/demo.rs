@@ -14,7 +14,7 @@ use super::clutch::ActPlan;
 use super::request::{Noise, Pick};
 use super::worker::{Command, Worker};
 use crate::domain::{Pixels, RawImage, RawObservation};
-use crate::model::PolicyInfo;
+use crate::model::{PolicyInfo, Preprocessor};
 
 /// An observation with every camera at the model's image size: pixel `i` of each image is
 /// `pixel(i)` and state value `j` is `state(j)`.
@@ -53,6 +53,7 @@ pub(crate) fn observation(
 pub(crate) async fn calibration(
     worker: &Worker,
     policy: &PolicyInfo,
+    preprocessor: &Preprocessor,
     demo: DemoCalibration,
 ) -> Result<Calibration, EngineError> {
     let start = Instant::now();
@@ -68,10 +69,12 @@ pub(crate) async fn calibration(
             |_| shared.borrow_mut().random_range(-1.0f32..1.0),
         )?;
         let noise = Noise::Seed(rng.random());
+        let obs = preprocessor.preprocess(&obs)?;
         let acted = worker
             .call(
                 |reply| Command::Act {
                     obs,
+                    preprocess_us: 0,
                     steps: policy.default_steps,
                     noise,
                     plan: ActPlan::Deliberate {

@@ -50,8 +50,8 @@ use super::worker::{
     deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
     Sampled, Stages, StoredContext, WorkerStats,
 };
-use crate::domain::RawObservation;
 use crate::model::critic::Critic;
+use crate::model::preprocess::prefix_tokens;
 use crate::model::{Policy, PrefixContext, PreparedObservation};
 use crate::telemetry::Metrics;
 
@@ -89,16 +89,11 @@ struct Group {
     waited: usize,
 }
 
-/// An observation before and after preprocessing.
-enum Input {
-    Raw(RawObservation),
-    Prepared(PreparedObservation),
-}
-
 /// What a request is and where it is.
 enum Work {
     Prefill {
-        input: Option<Input>,
+        /// Until it is prefilled.
+        input: Option<PreparedObservation>,
         reply: Reply<Prefilled>,
     },
     Sample {
@@ -108,7 +103,7 @@ enum Work {
         reply: Reply<Sampled>,
     },
     Act {
-        input: Option<Input>,
+        input: Option<PreparedObservation>,
         ctx: Option<StoredContext>,
         bytes: usize,
         keep: bool,
@@ -137,7 +132,6 @@ struct Job {
     waited: usize,
     groups: Vec<Group>,
     stages: Stages,
-    first_work: Option<Instant>,
     sample_start: Option<Instant>,
     critic_start: Option<Instant>,
     done: bool,
@@ -196,7 +190,7 @@ impl Job {
         }
     }
 
-    fn input(&mut self) -> Option<&mut Option<Input>> {
+    fn input(&mut self) -> Option<&mut Option<PreparedObservation>> {
         match &mut self.work {
             Work::Prefill { input, .. } | Work::Act { input, .. } => {
                 input.is_some().then_some(input)
@@ -223,11 +217,6 @@ impl Job {
             _ => None,
         }
     }
-
-    fn priority(&self, waited: usize, bound: usize) -> (bool, Option<Instant>, bool, u64) {
-        // Sorted ascending: starving first, then deadlines (None last), then FIFO.
-        (waited < bound, self.deadline, self.deadline.is_none(), self.seq)
-    }
 }
 
 /// A reply nobody waits for (the placeholder left behind by `mem::replace`).
@@ -237,6 +226,67 @@ fn closed<T>() -> Reply<T> {
 
 fn micros(d: Duration) -> u64 {
     u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+/// What the choice of an iteration's work sees of one ready item (a row group, or an
+/// observation waiting for its prefill).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Ready {
+    /// Rows (a group) or prefix tokens (an observation).
+    pub size: usize,
+    /// Base rows (or an observation: every request needs its prefill).
+    pub base: bool,
+    /// Iterations it was left out of, in a row.
+    pub waited: usize,
+    pub deadline: Option<Instant>,
+    /// Admission order.
+    pub seq: u64,
+}
+
+/// Most urgent first: starving (left out `bound` times), then base before deliberation,
+/// then earliest deadline (none last), then admission order.
+fn urgency(r: &Ready, bound: usize) -> (bool, bool, bool, Option<Instant>, u64) {
+    (r.waited < bound, !r.base, r.deadline.is_none(), r.deadline, r.seq)
+}
+
+/// The observations of one prefill (indices into `ready`): the most urgent within
+/// `max_tokens`, at least one.
+pub(crate) fn choose_prefill(ready: &[Ready], max_tokens: usize, bound: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..ready.len()).collect();
+    order.sort_by_key(|&i| urgency(&ready[i], bound));
+    let mut chosen = Vec::new();
+    let mut tokens = 0;
+    for i in order {
+        let r = &ready[i];
+        if !chosen.is_empty() && tokens + r.size > max_tokens && r.waited < bound {
+            continue;
+        }
+        tokens += r.size;
+        chosen.push(i);
+    }
+    chosen
+}
+
+/// The row groups of one Euler step (indices into `ready`): starving groups and the most
+/// urgent first; base groups while the step stays within `max_rows`; deliberation groups
+/// while it does, or without limit when the step has no base rows. At least one group.
+pub(crate) fn choose_rows(ready: &[Ready], max_rows: usize, bound: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..ready.len()).collect();
+    order.sort_by_key(|&i| urgency(&ready[i], bound));
+    let (mut chosen, mut rows, mut base_rows) = (Vec::new(), 0usize, 0usize);
+    for i in order {
+        let r = &ready[i];
+        let fits = rows + r.size <= max_rows;
+        let take = chosen.is_empty() || r.waited >= bound || fits || (!r.base && base_rows == 0);
+        if take {
+            rows += r.size;
+            if r.base {
+                base_rows += r.size;
+            }
+            chosen.push(i);
+        }
+    }
+    chosen
 }
 
 /// Exponentially weighted averages of what iterations cost, for the load-aware clutch.
@@ -344,11 +394,16 @@ impl<'a> Scheduler<'a> {
         } = e;
         let info = self.policy.info();
         let (h, ad) = (info.horizon, info.action_dim);
-        let (steps, work) = match cmd {
-            Command::Prefill { obs, reply } => (
+        let (steps, preprocess_us, work) = match cmd {
+            Command::Prefill {
+                obs,
+                preprocess_us,
+                reply,
+            } => (
                 0,
+                preprocess_us,
                 Work::Prefill {
-                    input: Some(Input::Raw(obs)),
+                    input: Some(obs),
                     reply,
                 },
             ),
@@ -360,6 +415,7 @@ impl<'a> Scheduler<'a> {
                 reply,
             } => (
                 steps,
+                0,
                 Work::Sample {
                     ctx,
                     n,
@@ -369,6 +425,7 @@ impl<'a> Scheduler<'a> {
             ),
             Command::Act {
                 obs,
+                preprocess_us,
                 steps,
                 noise,
                 plan,
@@ -376,8 +433,9 @@ impl<'a> Scheduler<'a> {
                 reply,
             } => (
                 steps,
+                preprocess_us,
                 Work::Act {
-                    input: Some(Input::Raw(obs)),
+                    input: Some(obs),
                     ctx: None,
                     bytes: 0,
                     keep,
@@ -399,6 +457,7 @@ impl<'a> Scheduler<'a> {
                 reply,
             } => (
                 0,
+                0,
                 Work::Compare {
                     ctx,
                     a: self.policy.normalize_actions(&a),
@@ -417,8 +476,10 @@ impl<'a> Scheduler<'a> {
             steps,
             waited: 0,
             groups: Vec::new(),
-            stages: Stages::default(),
-            first_work: None,
+            stages: Stages {
+                preprocess_us,
+                ..Stages::default()
+            },
             sample_start: None,
             critic_start: None,
             done: false,
@@ -484,50 +545,43 @@ impl<'a> Scheduler<'a> {
         }
     }
 
-    /// Preprocesses what waits for a prefill and runs one batched prefill over the most
-    /// urgent observations within the token budget. Returns `(observations, time)`.
+    /// One batched prefill over the most urgent observations within the token budget.
+    /// Returns `(observations, time)`.
     fn prefill_stage(&mut self) -> Option<(usize, Duration)> {
         let bound = self.config.max_wait_iterations;
         let mut waiting: Vec<usize> = Vec::new();
         for (i, job) in self.jobs.iter_mut().enumerate() {
-            if job.done {
-                continue;
+            if !job.done && job.input().is_some() {
+                waiting.push(i);
             }
-            let Some(input) = job.input() else { continue };
-            if let Some(Input::Raw(raw)) = input.as_ref() {
-                let t = Instant::now();
-                let prepared = guarded(self.stats, || Ok(self.policy.preprocess(raw)?));
-                let took = micros(t.elapsed());
-                match prepared {
-                    Ok(p) => *input = Some(Input::Prepared(p)),
-                    Err(e) => {
-                        job.fail(self.stats, e);
-                        continue;
-                    }
-                }
-                job.stages.preprocess_us = took;
-            }
-            waiting.push(i);
         }
         if waiting.is_empty() {
             return None;
         }
-        waiting.sort_by_key(|&i| self.jobs[i].priority(self.jobs[i].waited, bound));
         let info = self.policy.info();
-        let patches = (info.image_size / 14) * (info.image_size / 14);
-        let mut chosen = Vec::new();
-        let mut tokens = 0;
-        for &i in &waiting {
-            let Some(Some(Input::Prepared(p))) = self.jobs[i].input().map(|x| &*x) else {
-                continue;
-            };
-            let t = p.images.iter().flatten().count() * patches + p.tokens.len();
-            if !chosen.is_empty() && tokens + t > self.config.max_batch_prefill_tokens {
-                break;
-            }
-            tokens += t;
-            chosen.push(i);
-        }
+        let ready: Vec<Ready> = waiting
+            .iter()
+            .map(|&i| {
+                let job = &self.jobs[i];
+                let size = match &job.work {
+                    Work::Prefill { input: Some(p), .. } | Work::Act { input: Some(p), .. } => {
+                        prefix_tokens(info, p)
+                    }
+                    _ => 0,
+                };
+                Ready {
+                    size,
+                    base: true,
+                    waited: job.waited,
+                    deadline: job.deadline,
+                    seq: job.seq,
+                }
+            })
+            .collect();
+        let chosen: Vec<usize> = choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound)
+            .into_iter()
+            .map(|k| waiting[k])
+            .collect();
         for &i in &waiting {
             let job = &mut self.jobs[i];
             if chosen.contains(&i) {
@@ -538,13 +592,10 @@ impl<'a> Scheduler<'a> {
         }
         let start = Instant::now();
         let keep_hidden = self.critic.is_some();
-        let prepared: Vec<PreparedObservation> = chosen
-            .iter()
-            .map(|&i| match self.jobs[i].input().and_then(Option::take) {
-                Some(Input::Prepared(p)) => p,
-                _ => unreachable!("chosen jobs hold a prepared observation"),
-            })
-            .collect();
+        let (chosen, prepared): (Vec<usize>, Vec<PreparedObservation>) = chosen
+            .into_iter()
+            .filter_map(|i| self.jobs[i].input().and_then(Option::take).map(|p| (i, p)))
+            .unzip();
         let refs: Vec<&PreparedObservation> = prepared.iter().collect();
         let batched = guarded(self.stats, || {
             Ok(batch::prefill(self.policy, &refs, keep_hidden)?)
@@ -562,7 +613,6 @@ impl<'a> Scheduler<'a> {
         for (&i, result) in chosen.iter().zip(results) {
             let queue_us = micros(start.saturating_duration_since(self.jobs[i].enqueued));
             let job = &mut self.jobs[i];
-            job.first_work.get_or_insert(start);
             job.stages.queue_us = queue_us;
             job.stages.prefill_us = job.stages.preprocess_us + micros(took);
             match result {
@@ -637,33 +687,26 @@ impl<'a> Scheduler<'a> {
         if ready.is_empty() {
             return None;
         }
-        let key = |&(i, g): &(usize, usize)| {
-            let job = &self.jobs[i];
-            let group = &job.groups[g];
-            let (starving, deadline, no_deadline, seq) = job.priority(group.waited, bound);
-            (starving, group.kind == RowKind::Deliberation, no_deadline, deadline, seq)
-        };
-        ready.sort_by_key(key);
-        let mut chosen: Vec<(usize, usize)> = Vec::new();
-        let (mut rows, mut base_rows) = (0usize, 0usize);
-        for &(i, g) in &ready {
-            let group = &self.jobs[i].groups[g];
-            let starving = group.waited >= bound;
-            let fits = rows + group.rows <= self.config.max_batch_rows;
-            let take = chosen.is_empty()
-                || starving
-                || match group.kind {
-                    RowKind::Base => fits,
-                    RowKind::Deliberation => fits || base_rows == 0,
-                };
-            if take {
-                rows += group.rows;
-                if group.kind == RowKind::Base {
-                    base_rows += group.rows;
+        let candidates: Vec<Ready> = ready
+            .iter()
+            .map(|&(i, g)| {
+                let job = &self.jobs[i];
+                let group = &job.groups[g];
+                Ready {
+                    size: group.rows,
+                    base: group.kind == RowKind::Base,
+                    waited: group.waited,
+                    deadline: job.deadline,
+                    seq: job.seq,
                 }
-                chosen.push((i, g));
-            }
-        }
+            })
+            .collect();
+        let chosen: Vec<(usize, usize)> =
+            choose_rows(&candidates, self.config.max_batch_rows, bound)
+                .into_iter()
+                .map(|k| ready[k])
+                .collect();
+        let rows: usize = chosen.iter().map(|&(i, g)| self.jobs[i].groups[g].rows).sum();
         let start = Instant::now();
         let result = {
             let policy = self.policy;
@@ -986,3 +1029,89 @@ impl<'a> Scheduler<'a> {
     }
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ready(size: usize, base: bool, waited: usize, deadline: Option<u64>, seq: u64) -> Ready {
+        let t0 = Instant::now();
+        Ready {
+            size,
+            base,
+            waited,
+            deadline: deadline.map(|ms| t0 + Duration::from_millis(ms)),
+            seq,
+        }
+    }
+
+    #[test]
+    fn base_rows_go_ahead_of_deliberation_rows_within_the_budget() {
+        // Two NEVER rows, one AUTO base pair, a 14-row deliberation: budget 8.
+        let r = [
+            ready(14, false, 0, None, 0),
+            ready(1, true, 0, None, 1),
+            ready(2, true, 0, None, 2),
+            ready(1, true, 0, None, 3),
+        ];
+        assert_eq!(choose_rows(&r, 8, 4), vec![1, 2, 3]);
+        // Room for both: all of it.
+        assert_eq!(choose_rows(&r, 18, 4), vec![1, 2, 3, 0]);
+        // No base rows: every deliberation, whatever the budget.
+        let d = [ready(14, false, 0, None, 0), ready(14, false, 0, None, 1)];
+        assert_eq!(choose_rows(&d, 8, 4), vec![0, 1]);
+        // A group larger than the budget still runs alone.
+        assert_eq!(choose_rows(&[ready(20, true, 0, None, 0)], 8, 4), vec![0]);
+    }
+
+    #[test]
+    fn starving_work_goes_first_so_nothing_waits_past_the_bound() {
+        let r = [
+            ready(14, false, 4, None, 0),
+            ready(8, true, 0, None, 1),
+            ready(8, true, 0, None, 2),
+        ];
+        // The deliberation has been left out 4 times: it goes first, and the base rows
+        // that fit after it.
+        assert_eq!(choose_rows(&r, 16, 4), vec![0, 1, 2]);
+        assert_eq!(choose_rows(&r, 16, 5), vec![1, 2]);
+        // Simulated iterations: a flood of base rows, one deliberation; it is left out at
+        // most `bound` times in a row.
+        let bound = 3;
+        let mut waited = 0;
+        let mut longest = 0;
+        for it in 0..40u64 {
+            let r = [
+                ready(14, false, waited, None, 0),
+                ready(4, true, 0, None, it + 1),
+                ready(4, true, 0, None, it + 2),
+            ];
+            if choose_rows(&r, 8, bound).contains(&0) {
+                waited = 0;
+            } else {
+                waited += 1;
+                longest = longest.max(waited);
+            }
+        }
+        assert_eq!(longest, bound);
+    }
+
+    #[test]
+    fn prefill_is_earliest_deadline_first_within_the_token_budget() {
+        let r = [
+            ready(600, true, 0, None, 0),
+            ready(600, true, 0, Some(500), 1),
+            ready(600, true, 0, Some(100), 2),
+            ready(600, true, 0, None, 3),
+        ];
+        // Deadlines first (earliest first), then FIFO among those without one.
+        assert_eq!(choose_prefill(&r, 2400, 4), vec![2, 1, 0, 3]);
+        assert_eq!(choose_prefill(&r, 1300, 4), vec![2, 1]);
+        // At least one, even over the budget.
+        assert_eq!(choose_prefill(&r, 10, 4), vec![2]);
+        // A starving observation goes first, whatever the deadlines.
+        let r = [ready(600, true, 0, Some(100), 0), ready(600, true, 4, None, 1)];
+        assert_eq!(choose_prefill(&r, 600, 4), vec![1]);
+        assert_eq!(choose_prefill(&r, 1200, 4), vec![1, 0]);
+    }
+}

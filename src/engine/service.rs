@@ -32,7 +32,8 @@ use super::types::{
 };
 use super::clutch::ActPlan;
 use super::worker::{Acted, Command, Compared, Stages, StoredContext, Worker};
-use crate::model::{ModelError, Policy};
+use super::request::Observation;
+use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
 use crate::telemetry::{Metrics, Snapshot};
 
 /// What AUTO falls back on when a request names no threshold or percentile.
@@ -46,6 +47,9 @@ pub struct ClutchDefaults {
 
 struct Inner {
     worker: Worker,
+    /// Preprocessing runs on tokio's blocking pool, at most one per core at a time.
+    preprocessor: Arc<Preprocessor>,
+    preprocessing: tokio::sync::Semaphore,
     contexts: Mutex<ContextStore<StoredContext>>,
     info: EngineInfo,
     calibration: Option<Calibration>,
@@ -66,7 +70,7 @@ impl Engine {
     where
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
-        let (worker, policy, critic_loaded) = Worker::spawn(
+        let (worker, policy, preprocessor, critic_loaded) = Worker::spawn(
             config.queue_capacity,
             config.critic,
             config.scheduler,
@@ -76,7 +80,7 @@ impl Engine {
         .await?;
         let calibration = match (config.calibration, config.demo_calibration) {
             (Some(c), _) => Some(c),
-            (None, Some(d)) => Some(demo::calibration(&worker, &policy, d).await?),
+            (None, Some(d)) => Some(demo::calibration(&worker, &policy, &preprocessor, d).await?),
             (None, None) => None,
         };
         let defaults = ClutchDefaults {
@@ -122,6 +126,10 @@ impl Engine {
         let engine = Engine {
             inner: Arc::new(Inner {
                 worker,
+                preprocessor: Arc::new(preprocessor),
+                preprocessing: tokio::sync::Semaphore::new(
+                    std::thread::available_parallelism().map_or(2, |n| n.get()),
+                ),
                 contexts: Mutex::new(ContextStore::new(
                     config.context_ttl,
                     config.context_budget_bytes,
@@ -177,11 +185,18 @@ impl Engine {
         caller: &Caller,
     ) -> Result<PrefillOutput, EngineError> {
         let start = Instant::now();
-        let obs = req.observation.into_raw();
+        let (obs, preprocess_us) = self.preprocess(req.observation, caller).await?;
         let p = self
             .inner
             .worker
-            .call(|reply| Command::Prefill { obs, reply }, caller.deadline)
+            .call(
+                |reply| Command::Prefill {
+                    obs,
+                    preprocess_us,
+                    reply,
+                },
+                caller.deadline,
+            )
             .await?;
         let context_id = self.store(p.ctx, p.bytes, caller)?;
         let timing = timing(p.stages, start);
@@ -260,7 +275,7 @@ impl Engine {
                 pick: clutch.pick,
             },
         };
-        let obs = observation.into_raw();
+        let (obs, preprocess_us) = self.preprocess(observation, caller).await?;
         let Acted {
             actions,
             uncertainty,
@@ -278,6 +293,7 @@ impl Engine {
             .call(
                 |reply| Command::Act {
                     obs,
+                    preprocess_us,
                     steps: clutch.steps,
                     noise,
                     plan,
@@ -316,6 +332,39 @@ impl Engine {
             timing,
             context_id,
         })
+    }
+
+    /// Decodes, resizes, normalizes and tokenizes an observation off the model thread (on
+    /// the blocking pool, at most one per core at a time), within the caller's deadline.
+    async fn preprocess(
+        &self,
+        obs: Observation,
+        caller: &Caller,
+    ) -> Result<(PreparedObservation, u64), EngineError> {
+        let work = async {
+            let _permit = self
+                .inner
+                .preprocessing
+                .acquire()
+                .await
+                .map_err(|_| EngineError::Unavailable("the engine is stopping".into()))?;
+            let pre = Arc::clone(&self.inner.preprocessor);
+            let raw = obs.into_raw();
+            let (prepared, took) = tokio::task::spawn_blocking(move || {
+                let t = Instant::now();
+                let prepared = pre.preprocess(&raw);
+                (prepared, t.elapsed())
+            })
+            .await
+            .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
+            Ok((prepared?, u64::try_from(took.as_micros()).unwrap_or(u64::MAX)))
+        };
+        match caller.deadline {
+            None => work.await,
+            Some(d) => tokio::time::timeout_at(d.into(), work)
+                .await
+                .map_err(|_| super::worker::deadline_exceeded())?,
+        }
     }
 
     /// Critic probabilities `p(a_k > b_k)` for pairs of real-unit chunks on a stored

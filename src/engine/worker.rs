@@ -34,9 +34,8 @@ use super::config::CriticSource;
 use super::error::EngineError;
 use super::request::Noise;
 use super::scheduler::{Scheduler, SchedulerConfig};
-use crate::domain::RawObservation;
 use crate::model::critic::{Critic, CriticContext};
-use crate::model::{ModelError, Policy, PolicyInfo, PrefixContext};
+use crate::model::{ModelError, Policy, PolicyInfo, PrefixContext, PreparedObservation, Preprocessor};
 use crate::telemetry::Metrics;
 
 /// Where a reply goes.
@@ -44,9 +43,10 @@ pub(crate) type Reply<T> = oneshot::Sender<Result<T, EngineError>>;
 
 /// A job for the model thread.
 pub(crate) enum Command {
-    /// Preprocess and prefill one observation.
+    /// Prefill one (preprocessed) observation.
     Prefill {
-        obs: RawObservation,
+        obs: PreparedObservation,
+        preprocess_us: u64,
         reply: Reply<Prefilled>,
     },
     /// Draw `n` chunks from a context with `steps` Euler steps.
@@ -60,7 +60,8 @@ pub(crate) enum Command {
     /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
     /// the context is handed back for the store.
     Act {
-        obs: RawObservation,
+        obs: PreparedObservation,
+        preprocess_us: u64,
         steps: usize,
         noise: Noise,
         plan: ActPlan,
@@ -241,7 +242,7 @@ impl Worker {
         scheduler: SchedulerConfig,
         metrics: Arc<Metrics>,
         load: F,
-    ) -> Result<(Worker, PolicyInfo, bool), EngineError>
+    ) -> Result<(Worker, PolicyInfo, Preprocessor, bool), EngineError>
     where
         F: FnOnce() -> Result<Policy, ModelError> + Send + 'static,
     {
@@ -284,7 +285,11 @@ impl Worker {
                 });
                 match loaded {
                     Ok((policy, critic)) => {
-                        let reply = (policy.info().clone(), critic.is_some());
+                        let reply = (
+                            policy.info().clone(),
+                            policy.preprocessor(),
+                            critic.is_some(),
+                        );
                         if info_tx.send(Ok(reply)).is_ok() {
                             drop(_enter);
                             Scheduler::new(
@@ -303,7 +308,7 @@ impl Worker {
                 }
             })
             .map_err(|e| EngineError::Internal(format!("cannot start the model thread: {e}")))?;
-        let (info, critic_loaded) = info_rx
+        let (info, preprocessor, critic_loaded) = info_rx
             .await
             .map_err(|_| EngineError::Internal("the model thread died while loading".into()))??;
         Ok((
@@ -313,6 +318,7 @@ impl Worker {
                 stats,
             },
             info,
+            preprocessor,
             critic_loaded,
         ))
     }

@@ -44,11 +44,15 @@ pub enum SourceSpec {
     },
 }
 
-/// A whole load test: every robot count is run with every mode, in that order.
+/// A whole load test: every robot count is run with every mode, in that order; or, with
+/// `mix`, one run with K robots in each mode at once.
 #[derive(Debug, Clone)]
 pub struct Plan {
     pub robots: Vec<usize>,
     pub modes: Vec<pb::ClutchMode>,
+    /// `(mode, K)`: one run with K robots of each mode side by side (replaces
+    /// `robots` x `modes`).
+    pub mix: Vec<(pb::ClutchMode, usize)>,
     /// Observations per second per robot; `None`: closed loop.
     pub hz: Option<f64>,
     /// Sending time of each run.
@@ -71,6 +75,7 @@ impl Default for Plan {
         Plan {
             robots: vec![1],
             modes: vec![pb::ClutchMode::Auto],
+            mix: Vec::new(),
             hz: Some(10.0),
             duration: Duration::from_secs(10),
             max_steps: None,
@@ -131,10 +136,18 @@ pub async fn run(
     let source = Arc::new(source);
     let target = Arc::new(target);
     let mut runs = Vec::new();
-    for &robots in &plan.robots {
-        for &mode in &plan.modes {
-            runs.push(run_one(&target, &source, plan, robots, mode, live.clone()).await);
+    if plan.mix.is_empty() {
+        for &robots in &plan.robots {
+            for &mode in &plan.modes {
+                runs.push(run_one(&target, &source, plan, &[(mode, robots)], live.clone()).await);
+            }
         }
+    } else {
+        anyhow::ensure!(
+            plan.mix.iter().all(|&(_, k)| (1..=10_000).contains(&k)),
+            "--mix counts must be 1..=10000"
+        );
+        runs.push(run_one(&target, &source, plan, &plan.mix, live.clone()).await);
     }
     Ok(Report {
         target: target.url().to_string(),
@@ -172,46 +185,53 @@ async fn get_info(target: &Target, wait: Duration) -> anyhow::Result<pb::ModelIn
     }
 }
 
+/// One run: `groups` of K robots each in its mode, all at once.
 async fn run_one(
     target: &Arc<Target>,
     source: &Arc<Source>,
     plan: &Plan,
-    robots: usize,
-    mode: pb::ClutchMode,
+    groups: &[(pb::ClutchMode, usize)],
     sink: Option<LiveSink>,
 ) -> RunReport {
-    let robot_plan = Arc::new(RobotPlan {
-        robots,
-        period: plan.hz.map(|hz| Duration::from_secs_f64(1.0 / hz)),
-        duration: plan.duration,
-        max_steps: plan.max_steps,
-        clutch: pb::Clutch {
-            mode: mode as i32,
-            ..plan.clutch
-        },
-        seed: plan.seed,
-        drain_timeout: plan.drain_timeout,
-        backoff: plan.backoff,
-        open_timeout: Duration::from_secs(5),
-    });
+    let total: usize = groups.iter().map(|&(_, k)| k).sum();
     let live = Arc::new(Live::default());
     let t0 = Instant::now();
-    let tasks: Vec<_> = (0..robots)
-        .map(|id| {
-            tokio::spawn(robot::run(
-                id,
-                Arc::clone(&robot_plan),
-                Arc::clone(target),
-                Arc::clone(source),
-                Arc::clone(&live),
-                t0,
-            ))
-        })
-        .collect();
-    let label = format!("{robots} robots, {}", mode_name(mode));
+    let mut tasks = Vec::with_capacity(total);
+    let mut id = 0;
+    for &(mode, k) in groups {
+        let robot_plan = Arc::new(RobotPlan {
+            robots: total,
+            period: plan.hz.map(|hz| Duration::from_secs_f64(1.0 / hz)),
+            duration: plan.duration,
+            max_steps: plan.max_steps,
+            clutch: pb::Clutch {
+                mode: mode as i32,
+                ..plan.clutch
+            },
+            seed: plan.seed,
+            drain_timeout: plan.drain_timeout,
+            backoff: plan.backoff,
+            open_timeout: Duration::from_secs(5),
+        });
+        for _ in 0..k {
+            tasks.push((
+                mode,
+                tokio::spawn(robot::run(
+                    id,
+                    Arc::clone(&robot_plan),
+                    Arc::clone(target),
+                    Arc::clone(source),
+                    Arc::clone(&live),
+                    t0,
+                )),
+            ));
+            id += 1;
+        }
+    }
+    let label = mix_name(groups);
     let printer = match (sink, plan.live_every) {
         (Some(sink), Some(every)) => Some(tokio::spawn(print_live(
-            label,
+            format!("{total} robots, {label}"),
             Arc::clone(&live),
             t0,
             every,
@@ -219,10 +239,10 @@ async fn run_one(
         ))),
         _ => None,
     };
-    let mut stats = Vec::with_capacity(robots);
-    for task in tasks {
+    let mut stats = Vec::with_capacity(total);
+    for (mode, task) in tasks {
         match task.await {
-            Ok(s) => stats.push(s),
+            Ok(s) => stats.push((mode_name(mode), s)),
             // A robot task cannot fail short of a bug; its counts are then missing.
             Err(e) => tracing::error!("a simulated robot failed: {e}"),
         }
@@ -232,10 +252,22 @@ async fn run_one(
     }
     let elapsed = stats
         .iter()
-        .map(|s| s.elapsed)
+        .map(|(_, s)| s.elapsed)
         .max()
         .unwrap_or_else(|| t0.elapsed());
-    RunReport::new(mode_name(mode), plan.hz, plan.duration, elapsed, &stats)
+    RunReport::new(&label, plan.hz, plan.duration, elapsed, &stats)
+}
+
+/// A run's mode label: `never` for one mode, `never=4,always=1` for a mix.
+pub fn mix_name(groups: &[(pb::ClutchMode, usize)]) -> String {
+    match groups {
+        [(mode, _)] => mode_name(*mode).to_string(),
+        _ => groups
+            .iter()
+            .map(|&(m, k)| format!("{}={k}", mode_name(m)))
+            .collect::<Vec<_>>()
+            .join(","),
+    }
 }
 
 /// A line every `every`: rates over the last interval and totals so far.

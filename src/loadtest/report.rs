@@ -212,7 +212,20 @@ pub struct RunReport {
     pub server_ms: ServerSplit,
     /// First and last error in seconds since the start, over all robots.
     pub error_window_s: Option<(f64, f64)>,
+    /// The robots of each clutch mode (one entry unless the run was a `--mix`).
+    pub by_mode: BTreeMap<String, ModeReport>,
     pub per_robot: Vec<RobotReport>,
+}
+
+/// The robots of one clutch mode in a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeReport {
+    pub robots: usize,
+    pub answered: u64,
+    pub deliberation_rate: f64,
+    /// Answered observations per second, these robots together.
+    pub achieved_hz: f64,
+    pub latency: Latency,
 }
 
 /// Mean milliseconds per answered step, as the server measured them.
@@ -225,14 +238,49 @@ pub struct ServerSplit {
 }
 
 impl RunReport {
-    /// Merges the robots' counts.
+    /// Merges the robots' counts; each robot comes with its clutch mode.
     pub fn new(
         mode: &str,
         target_hz: Option<f64>,
         duration: Duration,
         elapsed: Duration,
-        robots: &[RobotStats],
+        with_modes: &[(&str, RobotStats)],
     ) -> RunReport {
+        let robots: Vec<RobotStats> = with_modes.iter().map(|(_, r)| r.clone()).collect();
+        let robots = robots.as_slice();
+        let mut by_mode: BTreeMap<String, ModeReport> = BTreeMap::new();
+        for &(m, _) in with_modes {
+            if by_mode.contains_key(m) {
+                continue;
+            }
+            let mine: Vec<&RobotStats> = with_modes
+                .iter()
+                .filter(|(n, _)| *n == m)
+                .map(|(_, r)| r)
+                .collect();
+            let mut latency = new_histogram();
+            for r in &mine {
+                latency
+                    .add(&r.latency_us)
+                    .expect("histograms with the same bounds");
+            }
+            let answered: u64 = mine.iter().map(|r| r.answered).sum();
+            let deliberated: u64 = mine.iter().map(|r| r.deliberated).sum();
+            by_mode.insert(
+                m.to_string(),
+                ModeReport {
+                    robots: mine.len(),
+                    answered,
+                    deliberation_rate: if answered > 0 {
+                        deliberated as f64 / answered as f64
+                    } else {
+                        0.0
+                    },
+                    achieved_hz: rate(answered, elapsed),
+                    latency: Latency::of(&latency),
+                },
+            );
+        }
         let mut latency = new_histogram();
         let mut errors_by_code = BTreeMap::new();
         let mut stream_errors_by_code = BTreeMap::new();
@@ -300,6 +348,7 @@ impl RunReport {
                 }
             },
             error_window_s: window.map(|(a, b)| (a.as_secs_f64(), b.as_secs_f64())),
+            by_mode,
             per_robot: robots
                 .iter()
                 .map(|r| RobotReport {
@@ -377,6 +426,27 @@ impl Report {
                     run.server_ms.prefill_ms, run.server_ms.sample_ms, run.server_ms.critic_ms
                 ),
             ]);
+            if run.by_mode.len() > 1 {
+                for (mode, m) in &run.by_mode {
+                    rows.push(vec![
+                        format!("  {}", m.robots),
+                        format!("  {mode}"),
+                        String::new(),
+                        format!("{:.2}", m.achieved_hz),
+                        String::new(),
+                        format!("{:.1}", m.latency.p50_ms),
+                        format!("{:.1}", m.latency.p90_ms),
+                        format!("{:.1}", m.latency.p99_ms),
+                        format!("{:.1}", m.latency.max_ms),
+                        format!("{:.1}%", 100.0 * m.deliberation_rate),
+                        String::new(),
+                        m.answered.to_string(),
+                        String::new(),
+                        String::new(),
+                        String::new(),
+                    ]);
+                }
+            }
             if per_robot {
                 for r in &run.per_robot {
                     rows.push(vec![
@@ -457,9 +527,9 @@ mod tests {
 
     #[test]
     fn a_run_sums_its_robots_and_keeps_the_error_window() {
-        let rs = [robot(0, 20, 3, 2, 4), robot(1, 10, 0, 1, 6)];
+        let rs = [("never", robot(0, 20, 3, 2, 4)), ("always", robot(1, 10, 0, 1, 6))];
         let run = RunReport::new(
-            "auto",
+            "never=1,always=1",
             Some(5.0),
             Duration::from_secs(8),
             Duration::from_secs(10),
@@ -481,6 +551,14 @@ mod tests {
             "{:?}",
             run.latency
         );
+        // Each mode on its own.
+        let never = &run.by_mode["never"];
+        let always = &run.by_mode["always"];
+        assert_eq!((never.robots, never.answered, always.answered), (1, 20, 10));
+        assert_eq!((never.achieved_hz, always.achieved_hz), (2.0, 1.0));
+        assert!((never.latency.p99_ms - 20.0).abs() < 0.02, "{:?}", never.latency);
+        assert!((always.latency.p99_ms - 10.0).abs() < 0.02, "{:?}", always.latency);
+        assert_eq!(never.latency.count + always.latency.count, run.latency.count);
     }
 
     #[test]
@@ -496,14 +574,14 @@ mod tests {
                     Some(10.0),
                     Duration::from_secs(5),
                     Duration::from_secs(5),
-                    &[robot(0, 5, 0, 0, 0)],
+                    &[("never", robot(0, 5, 0, 0, 0))],
                 ),
                 RunReport::new(
                     "always",
                     None,
                     Duration::from_secs(5),
                     Duration::from_secs(10),
-                    &[robot(0, 5, 0, 2, 1), robot(1, 5, 0, 0, 0)],
+                    &[("always", robot(0, 5, 0, 2, 1)), ("always", robot(1, 5, 0, 0, 0))],
                 ),
             ],
         };

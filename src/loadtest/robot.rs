@@ -184,7 +184,8 @@ impl Robot {
         let mut failed = false;
         while !self.sending_over() {
             if failed {
-                // Full jitter in [delay/2, delay], never past the end of sending.
+                // "Equal jitter" (half fixed, half random: [delay/2, delay]), never past the
+                // end of sending.
                 let jittered = delay.mul_f64(rand::rng().random_range(0.5..=1.0));
                 let wake = (Instant::now() + jittered).min(self.stop_sending);
                 tokio::time::sleep_until(wake).await;

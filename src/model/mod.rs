@@ -57,6 +57,8 @@ mod kernels;
 pub mod layers;
 pub mod make_tiny;
 pub mod placement;
+pub mod preprocess;
+pub use preprocess::Preprocessor;
 pub use placement::{Placement, Precision};
 pub mod processor;
 pub mod siglip;

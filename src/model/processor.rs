@@ -279,9 +279,18 @@ pub fn state_bin(x: f32) -> i32 {
 }
 
 /// A HuggingFace `tokenizer.json` with LeRobot's truncation.
+#[derive(Clone)]
 pub struct PromptTokenizer {
     inner: tokenizers::Tokenizer,
     max_len: usize,
+}
+
+impl std::fmt::Debug for PromptTokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PromptTokenizer")
+            .field("max_len", &self.max_len)
+            .finish_non_exhaustive()
+    }
 }
 
 impl PromptTokenizer {

@@ -1,0 +1,310 @@
+//! The iteration-level scheduler, through the engine: requests batched together answer what
+//! they answer alone (LeRobot goldens included, requests joining mid-flight), a caller gone
+//! mid-batch takes its rows out, a full queue refuses at once under a mixed load, one stream
+//! of ALWAYS steps starves nobody and is not starved, and the load-aware clutch sheds an AUTO
+//! deliberation that cannot finish inside its deadline (ALWAYS never sheds).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use vla_attc::engine::{
+    ActOutput, ActRequest, Caller, ClutchMode, ClutchOptions, Engine, EngineConfig, EngineError,
+    NoiseSpec, PlainNames, SchedulerConfig, Shed,
+};
+use vla_attc::model::{LoadOptions, Policy, RawObservation};
+use vla_attc::telemetry::Metrics;
+
+mod common;
+use common::{fixture_dir, max_abs_diff, Golden};
+
+async fn engine(kind: &str, config: EngineConfig) -> Engine {
+    let dir = fixture_dir(kind);
+    Engine::start(config, move || Policy::load(&dir, &LoadOptions::default()))
+        .await
+        .expect("engine")
+}
+
+fn act_request(
+    e: &Engine,
+    obs: RawObservation,
+    clutch: ClutchOptions,
+    noise: NoiseSpec,
+) -> ActRequest {
+    ActRequest::new(obs, clutch, noise, false, e, &PlainNames).expect("valid")
+}
+
+async fn act(e: &Engine, req: ActRequest, caller: &Caller) -> Result<ActOutput, EngineError> {
+    e.act(req, caller).await
+}
+
+/// Golden row `b`'s observation and noise as a NEVER Act.
+fn golden_never(e: &Engine, g: &Golden, b: usize) -> ActRequest {
+    let p = &e.info().policy;
+    let noise = g.row_f32("in.noise", b);
+    act_request(
+        e,
+        g.observation(b),
+        ClutchOptions::mode(ClutchMode::Never),
+        NoiseSpec::explicit(1, p.horizon, p.max_action_dim, noise),
+    )
+}
+
+/// The LeRobot goldens, each Act alone and then all at once beside AUTO / ALWAYS steps of
+/// other observations that join while they sample: the same chunks within 1e-5, and
+/// LeRobot's within 1e-4.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batched_requests_answer_what_they_answer_alone() {
+    for kind in ["tiny_pi0", "tiny_pi05"] {
+        let e = engine(kind, EngineConfig::default()).await;
+        let g = Golden::load(kind);
+        let rows = g.get("in.noise").dims()[0];
+        let mut alone = Vec::new();
+        for b in 0..rows {
+            alone.push(act(&e, golden_never(&e, &g, b), &Caller::default()).await.unwrap());
+        }
+        // Everything at once: the goldens, and AUTO (threshold 0: it deliberates) and
+        // ALWAYS steps of the same observations with seeds, admitted while the others run.
+        let mut tasks = Vec::new();
+        for b in 0..rows {
+            let (e2, req) = (e.clone(), golden_never(&e, &g, b));
+            tasks.push(tokio::spawn(async move { act(&e2, req, &Caller::default()).await }));
+            for (mode, seed) in [(ClutchMode::Auto, 10 + b as u64), (ClutchMode::Always, 20 + b as u64)] {
+                let clutch = ClutchOptions {
+                    threshold: Some(0.0),
+                    num_candidates: 5,
+                    ..ClutchOptions::mode(mode)
+                };
+                let req = act_request(&e, g.observation(b), clutch, NoiseSpec::Seed(seed));
+                let e2 = e.clone();
+                tasks.push(tokio::spawn(async move {
+                    tokio::time::sleep(Duration::from_millis(5 * seed)).await;
+                    act(&e2, req, &Caller::default()).await
+                }));
+            }
+        }
+        let mut together = Vec::new();
+        for t in tasks {
+            together.push(t.await.unwrap().unwrap());
+        }
+        for b in 0..rows {
+            let batched = &together[3 * b];
+            let d = max_abs_diff(&alone[b].chunk.values, &batched.chunk.values);
+            assert!(d <= 1e-5, "{kind} row {b}: batched differs from alone by {d}");
+            let want = g.row_f32("out.actions", b);
+            let d = max_abs_diff(&want, &batched.chunk.values);
+            assert!(d <= 1e-4, "{kind} row {b}: {d} from LeRobot");
+            // The deliberating steps: the same as alone, too.
+            for k in 1..3 {
+                let other = &together[3 * b + k];
+                let again = {
+                    let (mode, seed) = if k == 1 {
+                        (ClutchMode::Auto, 10 + b as u64)
+                    } else {
+                        (ClutchMode::Always, 20 + b as u64)
+                    };
+                    let clutch = ClutchOptions {
+                        threshold: Some(0.0),
+                        num_candidates: 5,
+                        ..ClutchOptions::mode(mode)
+                    };
+                    let req = act_request(&e, g.observation(b), clutch, NoiseSpec::Seed(seed));
+                    act(&e, req, &Caller::default()).await.unwrap()
+                };
+                assert!(other.deliberation.triggered && again.deliberation.triggered);
+                assert_eq!(other.deliberation.winner, again.deliberation.winner, "{kind} {b} {k}");
+                assert!((other.deliberation.uncertainty - again.deliberation.uncertainty).abs() <= 1e-4);
+                let d = max_abs_diff(&other.chunk.values, &again.chunk.values);
+                assert!(d <= 1e-5, "{kind} row {b} step {k}: {d}");
+            }
+        }
+    }
+}
+
+fn wide(e: &Engine, candidates: usize, steps: usize, seed: u64) -> ActRequest {
+    let g = Golden::load("tiny_pi0");
+    let clutch = ClutchOptions {
+        num_candidates: candidates,
+        num_steps: steps,
+        ..ClutchOptions::mode(ClutchMode::Always)
+    };
+    act_request(e, g.observation(0), clutch, NoiseSpec::Seed(seed))
+}
+
+/// A caller that leaves mid-batch takes its rows out; the others are answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_caller_gone_mid_batch_is_skipped_and_the_others_are_answered() {
+    let e = engine("tiny_pi0", EngineConfig::default()).await;
+    let before = e.stats().worker;
+    let long = {
+        let (e2, req) = (e.clone(), wide(&e, 64, 100, 1));
+        tokio::spawn(async move { act(&e2, req, &Caller::default()).await })
+    };
+    let short: Vec<_> = (0..3)
+        .map(|k| {
+            let (e2, req) = (e.clone(), wide(&e, 4, 10, 10 + k));
+            tokio::spawn(async move { act(&e2, req, &Caller::default()).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    long.abort();
+    for s in short {
+        assert!(s.await.unwrap().is_ok());
+    }
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while e.stats().worker.skipped == before.skipped {
+        assert!(Instant::now() < deadline, "the abandoned act was never skipped");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let after = e.stats().worker;
+    assert_eq!(after.skipped, before.skipped + 1);
+    assert_eq!(after.executed, before.executed + 3);
+    assert_eq!(after.failed, before.failed);
+}
+
+/// A full queue refuses at once while a mixed load runs; everything admitted is answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_refuses_at_once_under_a_mixed_load() {
+    let e = engine(
+        "tiny_pi0",
+        EngineConfig {
+            queue_capacity: 2,
+            ..EngineConfig::default()
+        },
+    )
+    .await;
+    let mut tasks = Vec::new();
+    for k in 0..12u64 {
+        let steps = if k % 3 == 0 { 60 } else { 5 };
+        let (e2, req) = (e.clone(), wide(&e, 2 + (k as usize % 3) * 6, steps, k));
+        tasks.push(tokio::spawn(async move {
+            let t = Instant::now();
+            (act(&e2, req, &Caller::default()).await, t.elapsed())
+        }));
+    }
+    let (mut ok, mut refused) = (0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            (Ok(_), _) => ok += 1,
+            (Err(EngineError::ResourceExhausted(m)), took) => {
+                assert!(m.contains("queue is full"), "{m}");
+                assert!(took < Duration::from_secs(5), "refused at once, took {took:?}");
+                refused += 1;
+            }
+            (Err(other), _) => panic!("{other:?}"),
+        }
+    }
+    assert!(refused > 0 && ok >= 2, "ok {ok}, refused {refused}");
+    assert_eq!(e.stats().worker.executed as usize, ok + 1, "warm-up excluded? {:?}", e.stats());
+}
+
+/// One caller keeps ALWAYS steps coming; another's NEVER steps are answered in between,
+/// and the ALWAYS steps are answered too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_always_starves_no_never_and_is_not_starved() {
+    let e = engine(
+        "tiny_pi0",
+        EngineConfig {
+            scheduler: SchedulerConfig {
+                max_batch_rows: 4,
+                ..SchedulerConfig::default()
+            },
+            ..EngineConfig::default()
+        },
+    )
+    .await;
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flood = {
+        let (e, stop) = (e.clone(), Arc::clone(&stop));
+        tokio::spawn(async move {
+            let mut answered = 0;
+            let mut k = 0;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let req = wide(&e, 32, 20, k);
+                act(&e, req, &Caller::default()).await.unwrap();
+                answered += 1;
+                k += 1;
+            }
+            answered
+        })
+    };
+    let g = Golden::load("tiny_pi0");
+    for k in 0..6u64 {
+        let req = act_request(
+            &e,
+            g.observation(0),
+            ClutchOptions {
+                num_steps: 20,
+                ..ClutchOptions::mode(ClutchMode::Never)
+            },
+            NoiseSpec::Seed(k),
+        );
+        act(&e, req, &Caller::default()).await.expect("NEVER answered beside the flood");
+    }
+    // The ALWAYS stream progresses too.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let answered = tokio::time::timeout(Duration::from_secs(120), flood)
+        .await
+        .expect("the ALWAYS stream finishes")
+        .unwrap();
+    assert!(answered >= 1, "the ALWAYS stream was starved");
+}
+
+/// AUTO sheds a deliberation that cannot finish inside its deadline at the measured load
+/// and answers its first chunk (NEVER's chunk for the seed); ALWAYS runs to its deadline.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_does() {
+    let metrics = Metrics::new("");
+    let e = engine(
+        "tiny_pi0",
+        EngineConfig {
+            metrics: Arc::clone(&metrics),
+            ..EngineConfig::default()
+        },
+    )
+    .await;
+    let g = Golden::load("tiny_pi0");
+    let clutch = |mode, threshold| ClutchOptions {
+        threshold,
+        num_candidates: 64,
+        num_steps: 100,
+        ..ClutchOptions::mode(mode)
+    };
+    // The base rows alone: how long 100 steps take here, now (and the scheduler's costs).
+    let t = Instant::now();
+    let base = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(1e30)), NoiseSpec::Seed(3));
+    let untriggered = act(&e, base, &Caller::default()).await.unwrap();
+    assert!(!untriggered.deliberation.triggered);
+    let base_time = t.elapsed();
+    // Room for the base rows, not for 62 more rows of 100 steps and a 6-round tournament.
+    let caller = Caller {
+        deadline: Some(Instant::now() + base_time.mul_f64(1.6)),
+        ..Caller::default()
+    };
+    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(0.0)), NoiseSpec::Seed(3));
+    let shed = act(&e, req, &caller).await.expect("answered, not DEADLINE_EXCEEDED");
+    assert_eq!(shed.deliberation.shed, Some(Shed::Deadline));
+    assert!(!shed.deliberation.triggered);
+    assert_eq!(shed.deliberation.candidates, 1);
+    assert_eq!(shed.chunk.values, untriggered.chunk.values, "the first chunk");
+    let text = metrics.render();
+    assert!(
+        text.contains("vla_attc_deliberations_shed_total{reason=\"deadline\"} 1"),
+        "{text}"
+    );
+    // Without a deadline the same step deliberates.
+    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(0.0)), NoiseSpec::Seed(3));
+    let full = act(&e, req, &Caller::default()).await.unwrap();
+    assert!(full.deliberation.triggered && full.deliberation.shed.is_none());
+    // ALWAYS never sheds: it runs into its deadline instead.
+    let caller = Caller {
+        deadline: Some(Instant::now() + base_time.mul_f64(1.6)),
+        ..Caller::default()
+    };
+    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Always, None), NoiseSpec::Seed(3));
+    match act(&e, req, &caller).await {
+        Err(EngineError::DeadlineExceeded(_)) => {}
+        Ok(out) => assert!(out.deliberation.shed.is_none() && out.deliberation.triggered),
+        Err(other) => panic!("{other:?}"),
+    }
+}
