@@ -118,7 +118,7 @@ serve_and_load() { # name model critic_dir calibration dtype
 
 stamp "== bench preset, f32"
 "$bin" make-tiny --preset bench --out "$work/bench" >/dev/null
-"$bin" make-tiny --critic --model "$work/bench" --d-model 256 --out "$work/bench-critic" >/dev/null
+"$bin" make-tiny --random-critic --model "$work/bench" --d-model 256 --out "$work/bench-critic" >/dev/null
 "$bin" calibrate --model "$work/bench" --dataset "$dataset" --frames 24 --device "$dev" \
   --out "$work/bench-cal.json" >/dev/null
 serve_and_load bench "$work/bench" "$work/bench-critic" "$work/bench-cal.json" f32
@@ -127,7 +127,7 @@ if [ "$full" = 1 ]; then
   stamp "== full-size PI0 shapes (random weights), bf16"
   "$bin" make-tiny --preset full --out "$work/full" >/dev/null
   stamp "wrote $(du -sh "$work/full" | cut -f1)"
-  "$bin" make-tiny --critic --model "$work/full" --d-model 512 --out "$work/full-critic" >/dev/null
+  "$bin" make-tiny --random-critic --model "$work/full" --d-model 512 --out "$work/full-critic" >/dev/null
   "$bin" calibrate --model "$work/full" --dataset "$dataset" --frames 24 --device "$dev" --dtype bf16 \
     --out "$work/full-cal.json" >/dev/null
   serve_and_load full "$work/full" "$work/full-critic" "$work/full-cal.json" bf16

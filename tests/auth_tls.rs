@@ -1,6 +1,7 @@
-//! TLS, mTLS and bearer-token auth end to end: in-process servers on `127.0.0.1:0` with
-//! certificates made here (rcgen: a CA, a server certificate for localhost/127.0.0.1 and
-//! a client certificate it signs), reached with real tonic clients.
+//! TLS, mTLS and token auth end to end, on every front end: in-process servers on
+//! `127.0.0.1:0` with certificates made here (rcgen: a CA, a server certificate for
+//! localhost/127.0.0.1 and a client certificate it signs), reached with real tonic clients
+//! (gRPC) and real websocket clients (the openpi endpoint).
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -152,6 +153,8 @@ async fn start(tls: Option<TlsFiles>, auth: Option<Arc<AuthTokens>>) -> TestServ
     let config = ServerConfig {
         tls,
         auth,
+        // The openpi endpoint shares the TLS files and the tokens.
+        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
         ..ServerConfig::default()
     };
     let handle = server::start(listener, config, move || {
@@ -530,4 +533,114 @@ async fn the_load_tester_speaks_mtls_and_bearer_tokens() {
         .await
         .unwrap_err();
     assert!(format!("{e:#}").contains("UNAUTHENTICATED"), "{e:#}");
+}
+
+/// A websocket upgrade to the openpi endpoint, over TLS when `ca` is given, with an
+/// `authorization` header when `auth` is: the first frame (the metadata) or the HTTP status
+/// of the refusal.
+async fn openpi_connect(addr: SocketAddr, ca: Option<&str>, auth: Option<&str>) -> Result<Vec<u8>, u16> {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::{Error, Message};
+    let scheme = if ca.is_some() { "wss" } else { "ws" };
+    let mut req = format!("{scheme}://localhost:{}/", addr.port())
+        .into_client_request()
+        .expect("request");
+    if let Some(a) = auth {
+        req.headers_mut()
+            .insert("authorization", a.parse().expect("header"));
+    }
+    let tcp = within("tcp connect", tokio::net::TcpStream::connect(addr))
+        .await
+        .expect("tcp");
+    let result = match ca {
+        None => within("ws connect", tokio_tungstenite::client_async(req, tcp))
+            .await
+            .map(|(ws, _)| tokio_tungstenite::WebSocketStream::from(ws)),
+        Some(ca) => {
+            let mut roots = rustls::RootCertStore::empty();
+            for cert in rustls::pki_types::pem::PemObject::pem_slice_iter(ca.as_bytes()) {
+                roots.add(cert.expect("ca pem")).expect("root");
+            }
+            #[allow(deprecated)]
+            let provider = Arc::new(rustls::crypto::ring::default_provider());
+            let config = rustls::ClientConfig::builder_with_provider(provider)
+                .with_safe_default_protocol_versions()
+                .expect("versions")
+                .with_root_certificates(roots)
+                .with_no_client_auth();
+            let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
+            let tls = within(
+                "tls handshake",
+                tokio_rustls::TlsConnector::from(Arc::new(config)).connect(name, tcp),
+            )
+            .await
+            .expect("tls handshake");
+            let (ws, _) = match within("wss connect", tokio_tungstenite::client_async(req, tls)).await {
+                Ok(ok) => ok,
+                Err(Error::Http(r)) => return Err(r.status().as_u16()),
+                Err(e) => panic!("wss: {e}"),
+            };
+            let mut ws = ws;
+            return match within("metadata", ws.next()).await {
+                Some(Ok(Message::Binary(b))) => Ok(b.to_vec()),
+                other => panic!("no metadata frame: {other:?}"),
+            };
+        }
+    };
+    let mut ws = match result {
+        Ok(ws) => ws,
+        Err(Error::Http(r)) => return Err(r.status().as_u16()),
+        Err(e) => panic!("ws: {e}"),
+    };
+    match within("metadata", ws.next()).await {
+        Some(Ok(Message::Binary(b))) => Ok(b.to_vec()),
+        other => panic!("no metadata frame: {other:?}"),
+    }
+}
+
+/// The openpi endpoint: with tokens, no token and a wrong token are refused (HTTP 401),
+/// `Api-Key <token>` (openpi-client's `api_key`) and `Bearer <token>` are served; with the
+/// TLS files it serves wss only.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_openpi_endpoint_needs_a_token_and_serves_wss() {
+    let server = start(None, Some(tokens())).await;
+    let grpc = server.handle.local_addr();
+    wait_serving(connect(grpc, None).await).await;
+    let addr = server.handle.openpi_addr().expect("openpi");
+    assert_eq!(openpi_connect(addr, None, None).await, Err(401));
+    assert_eq!(
+        openpi_connect(addr, None, Some("Api-Key not-a-token")).await,
+        Err(401)
+    );
+    assert_eq!(
+        openpi_connect(addr, None, Some(&format!("Basic {TOKEN_A}"))).await,
+        Err(401)
+    );
+    let meta = openpi_connect(addr, None, Some(&format!("Api-Key {TOKEN_A}")))
+        .await
+        .expect("served with the right api key");
+    assert!(!meta.is_empty());
+    assert!(openpi_connect(addr, None, Some(&format!("Bearer {TOKEN_B}")))
+        .await
+        .is_ok());
+    server.handle.shutdown().await.expect("shutdown");
+
+    let pki = pki();
+    let server = start(Some(pki.tls_files(false)), Some(tokens())).await;
+    wait_serving(connect(server.handle.local_addr(), Some(pki.client_tls())).await).await;
+    let addr = server.handle.openpi_addr().expect("openpi");
+    assert_eq!(openpi_connect(addr, Some(&pki.ca), None).await, Err(401));
+    assert!(openpi_connect(addr, Some(&pki.ca), Some(&format!("Api-Key {TOKEN_A}")))
+        .await
+        .is_ok());
+    // Plain ws to the TLS endpoint gets no websocket.
+    let tcp = tokio::net::TcpStream::connect(addr).await.expect("tcp");
+    let plain = within(
+        "plain ws to wss",
+        tokio_tungstenite::client_async(format!("ws://localhost:{}/", addr.port()), tcp),
+    )
+    .await;
+    assert!(plain.is_err());
+    server.handle.shutdown().await.expect("shutdown");
 }

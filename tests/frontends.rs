@@ -250,20 +250,27 @@ async fn openpi(addr: SocketAddr, query: &str, frame: Vec<u8>) -> Option<String>
     let (mut ws, _) = connect_async(format!("ws://{addr}/{query}"))
         .await
         .expect("websocket connect");
-    let next = |ws: &mut tokio_tungstenite::WebSocketStream<_>| {
-        tokio::time::timeout(Duration::from_secs(60), ws.next())
-    };
-    match next(&mut ws).await.expect("a frame").expect("open").expect("frame") {
+    match next(&mut ws).await {
         Message::Text(t) => return Some(t.to_string()),
         Message::Binary(_) => {}
         other => panic!("{other:?}"),
     }
     ws.send(Message::Binary(frame.into())).await.expect("send");
-    match next(&mut ws).await.expect("a frame").expect("open").expect("frame") {
+    match next(&mut ws).await {
         Message::Text(t) => Some(t.to_string()),
         Message::Binary(_) => None,
         other => panic!("{other:?}"),
     }
+}
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn next(ws: &mut Ws) -> Message {
+    tokio::time::timeout(Duration::from_secs(60), ws.next())
+        .await
+        .expect("a frame in time")
+        .expect("the connection is open")
+        .expect("a frame")
 }
 
 fn scrape(addr: SocketAddr) -> String {

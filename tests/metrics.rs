@@ -231,21 +231,21 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         Some(2.0)
     );
 
-    assert!(value(&text, "vla_attc_acts_total{mode=\"never\"}").is_some_and(|v| v >= 1.0));
+    assert!(value(&text, "vla_attc_acts_total{mode=\"never\",frontend=\"grpc\"}").is_some_and(|v| v >= 1.0));
     assert_eq!(
-        value(&text, "vla_attc_acts_total{mode=\"always\"}"),
+        value(&text, "vla_attc_acts_total{mode=\"always\",frontend=\"grpc\"}"),
         Some(1.0)
     );
     assert_eq!(
-        value(&text, "vla_attc_deliberations_total{mode=\"always\"}"),
+        value(&text, "vla_attc_deliberations_total{mode=\"always\",frontend=\"grpc\"}"),
         Some(1.0)
     );
     assert_eq!(
-        value(&text, "vla_attc_deliberations_total{mode=\"auto\"}"),
+        value(&text, "vla_attc_deliberations_total{mode=\"auto\",frontend=\"grpc\"}"),
         Some(0.0)
     );
     // Only ALWAYS drew two samples.
-    assert_eq!(value(&text, "vla_attc_uncertainty_count"), Some(1.0));
+    assert_eq!(value(&text, "vla_attc_uncertainty_count{frontend=\"grpc\"}"), Some(1.0));
     assert_eq!(value(&text, "vla_attc_contexts"), Some(1.0));
     assert!(value(&text, "vla_attc_context_bytes").is_some_and(|v| v > 0.0));
     // No critic: no comparisons; MEDOID picked the winner.
@@ -258,7 +258,9 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         ("sample", 3.0),
         ("critic", 0.0),
     ] {
-        let series = format!("vla_attc_stage_duration_seconds_count{{stage=\"{stage}\"}}");
+        let series = format!(
+            "vla_attc_stage_duration_seconds_count{{stage=\"{stage}\",frontend=\"grpc\"}}"
+        );
         assert_eq!(value(&text, &series), Some(want), "{series}\n{text}");
     }
     for le in ["0.0005", "5"] {
@@ -266,7 +268,7 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         assert!(value(&text, &series).is_some(), "{series}\n{text}");
     }
     assert!(
-        text.contains("vla_attc_uncertainty_bucket{le=\"0.01\"}"),
+        text.contains("vla_attc_uncertainty_bucket{frontend=\"grpc\",le=\"0.01\"}"),
         "{text}"
     );
     assert!(text.contains(&format!(
@@ -299,7 +301,8 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         .await
         .expect("GetInfo")
         .into_inner();
-    let never_before = value(&text, "vla_attc_acts_total{mode=\"never\"}").unwrap();
+    let control_never = "vla_attc_acts_total{mode=\"never\",frontend=\"control\"}";
+    let never_before = value(&text, control_never).unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     let mut stream = c
         .control(tokio_stream::wrappers::ReceiverStream::new(rx))
@@ -324,7 +327,7 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         Some(2.0)
     );
     assert_eq!(
-        value(&text, "vla_attc_acts_total{mode=\"never\"}"),
+        value(&text, control_never),
         Some(never_before + 3.0)
     );
     // A burst: the slow first step lets the next ones pile up; all but the newest of

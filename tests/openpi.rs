@@ -340,13 +340,13 @@ async fn errors_are_text_frames_and_the_connection_goes_on() {
     let r = infer(&mut ws, libero(0, Some(1))).await;
     let _ = field(&r, "actions");
 
-    // An engine error (AUTO without a calibration or threshold) is a text frame too.
-    let (mut auto, _) = connect(s.openpi, "?mode=auto").await;
-    auto.send(Message::Binary(libero(0, Some(1)).into()))
+    // A clutch the server cannot serve (AUTO without a calibration or threshold) is
+    // refused at connect with a text frame, before any metadata.
+    let (mut auto, _) = connect_async(format!("ws://{}/?mode=auto", s.openpi))
         .await
-        .expect("send");
+        .expect("connect");
     match next(&mut auto).await {
-        Message::Text(t) => assert!(t.contains("failed_precondition"), "{t}"),
+        Message::Text(t) => assert!(t.starts_with("failed_precondition error: "), "{t}"),
         other => panic!("expected a text error, got {other:?}"),
     }
     let (mut auto, _) = connect(s.openpi, "?mode=auto&threshold=0.5").await;

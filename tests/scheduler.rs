@@ -194,7 +194,7 @@ async fn a_full_queue_refuses_at_once_under_a_mixed_load() {
         }
     }
     assert!(refused > 0 && ok >= 2, "ok {ok}, refused {refused}");
-    assert_eq!(e.stats().worker.executed as usize, ok + 1, "warm-up excluded? {:?}", e.stats());
+    assert_eq!(e.stats().worker.executed as usize, ok, "{:?}", e.stats());
 }
 
 /// One caller keeps ALWAYS steps coming; another's NEVER steps are answered in between,
@@ -276,9 +276,9 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
     let untriggered = act(&e, base, &Caller::default()).await.unwrap();
     assert!(!untriggered.deliberation.triggered);
     let base_time = t.elapsed();
-    // Room for the base rows, not for 62 more rows of 100 steps and a 6-round tournament.
+    // Room for the base rows (3x what they took), not for 62 more rows of 100 steps.
     let caller = Caller {
-        deadline: Some(Instant::now() + base_time.mul_f64(1.6)),
+        deadline: Some(Instant::now() + base_time.mul_f64(3.0)),
         ..Caller::default()
     };
     let req = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(0.0)), NoiseSpec::Seed(3));
@@ -298,7 +298,7 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
     assert!(full.deliberation.triggered && full.deliberation.shed.is_none());
     // ALWAYS never sheds: it runs into its deadline instead.
     let caller = Caller {
-        deadline: Some(Instant::now() + base_time.mul_f64(1.6)),
+        deadline: Some(Instant::now() + base_time.mul_f64(3.0)),
         ..Caller::default()
     };
     let req = act_request(&e, g.observation(0), clutch(ClutchMode::Always, None), NoiseSpec::Seed(3));

@@ -117,7 +117,10 @@ mod tests {
         let e = of(&bad).unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert!(e.message().starts_with("grpc-timeout"));
-        assert_eq!(of(&Request::new(())).unwrap(), Caller::default());
+        assert_eq!(
+            of(&Request::new(())).unwrap(),
+            Caller::of(crate::telemetry::Frontend::Grpc)
+        );
     }
 
     #[test]

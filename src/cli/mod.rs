@@ -192,9 +192,18 @@ mod tests {
                     "{} --{long}",
                     sub.get_name()
                 );
+                // A path is a path, whether the flag names a file or a directory.
                 let value = arg
                     .get_value_names()
-                    .map(|v| v.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(" "))
+                    .map(|v| {
+                        v.iter()
+                            .map(|s| match s.as_str() {
+                                "DIR" | "FILE" | "PATH" => "PATH".to_string(),
+                                other => other.to_string(),
+                            })
+                            .collect::<Vec<_>>()
+                            .join(" ")
+                    })
                     .unwrap_or_default();
                 let kind = format!("{:?}", arg.get_action());
                 let here = (format!("{} --{long}", sub.get_name()), value, kind);
@@ -214,7 +223,7 @@ mod tests {
         }
         assert!(count > 50, "only {count} flags seen");
         // The two names that once meant two things.
-        assert!(!seen.contains_key("VLA_ATTC_CRITIC") || seen["VLA_ATTC_CRITIC"].1 == "DIR");
+        assert!(!seen.contains_key("VLA_ATTC_CRITIC") || seen["VLA_ATTC_CRITIC"].1 == "PATH");
         assert_eq!(seen["VLA_ATTC_RANDOM_CRITIC"].0, "make-tiny --random-critic");
     }
 

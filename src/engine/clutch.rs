@@ -252,6 +252,11 @@ impl ActMachine {
         self.done(0, 0, 0);
     }
 
+    /// Rows a deliberation draws (the candidates beyond the base rows).
+    pub(crate) fn deliberation_rows(&self) -> usize {
+        self.candidates() - self.base_rows()
+    }
+
     /// Candidates a critic tournament would be played over (0 when MEDOID picks).
     pub(crate) fn round_count(&self) -> usize {
         match self.plan {

@@ -573,8 +573,8 @@ impl Clutch {
             }
             (_, Selector::Critic, false) => {
                 return Err(EngineError::FailedPrecondition(format!(
-                    "{}: the critic selector needs a critic, and this server has none loaded; \
-                     use the medoid selector",
+                    "{}: the critic selector needs a critic, and this server has none loaded \
+                     (its operator passes `serve --critic DIR`); use the medoid selector",
                     names.name(Field::Selector)
                 )))
             }
@@ -628,15 +628,17 @@ impl Clutch {
             ),
             ThresholdError::PercentileWithoutCalibration { percentile } => {
                 EngineError::FailedPrecondition(format!(
-                    "{} = {percentile} needs a calibration, and this server has none loaded; \
-                     send a {} instead",
+                    "{} = {percentile} needs a calibration, and this server has none loaded \
+                     (its operator passes `serve --calibration FILE`); send a {} instead",
                     names.name(Field::Percentile),
                     names.name(Field::Threshold)
                 ))
             }
             ThresholdError::NoThreshold => EngineError::FailedPrecondition(format!(
                 "clutch mode AUTO needs an uncertainty threshold, and this server has no \
-                 calibration and no default threshold; send a {} (or use mode NEVER or ALWAYS)",
+                 calibration and no default threshold (its operator passes `serve \
+                 --calibration FILE` or `--default-threshold U`); send a {}, or use mode NEVER \
+                 or ALWAYS",
                 names.name(Field::Threshold)
             )),
             other @ ThresholdError::InvalidServerDefault { .. } => {
@@ -834,7 +836,9 @@ impl CompareRequest {
         let context_id = ContextId::new(context_id, names)?;
         if !info.critic_loaded {
             return Err(EngineError::FailedPrecondition(
-                "Compare needs a critic, and this server has none loaded".into(),
+                "Compare needs a critic, and this server has none loaded (its operator \
+                 passes `serve --critic DIR`)"
+                    .into(),
             ));
         }
         let max = info.limits.max_pairs;

@@ -267,17 +267,23 @@ pub(crate) fn choose_prefill(ready: &[Ready], max_tokens: usize, bound: usize) -
     chosen
 }
 
-/// The row groups of one Euler step (indices into `ready`): starving groups and the most
-/// urgent first; base groups while the step stays within `max_rows`; deliberation groups
-/// while it does, or without limit when the step has no base rows. At least one group.
+/// The row groups of one Euler step (indices into `ready`): starving groups always; then
+/// base groups while the base rows stay within `max_rows` (at least one group); then
+/// deliberation groups while the whole step stays within `max_rows`, or without limit when
+/// the step has no base rows.
 pub(crate) fn choose_rows(ready: &[Ready], max_rows: usize, bound: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..ready.len()).collect();
     order.sort_by_key(|&i| urgency(&ready[i], bound));
     let (mut chosen, mut rows, mut base_rows) = (Vec::new(), 0usize, 0usize);
     for i in order {
         let r = &ready[i];
-        let fits = rows + r.size <= max_rows;
-        let take = chosen.is_empty() || r.waited >= bound || fits || (!r.base && base_rows == 0);
+        let take = r.waited >= bound
+            || chosen.is_empty()
+            || if r.base {
+                base_rows + r.size <= max_rows
+            } else {
+                rows + r.size <= max_rows || base_rows == 0
+            };
         if take {
             rows += r.size;
             if r.base {
@@ -294,6 +300,9 @@ pub(crate) fn choose_rows(ready: &[Ready], max_rows: usize, bound: usize) -> Vec
 struct Costs {
     /// Seconds of a whole iteration.
     iteration: f64,
+    /// Seconds of the sample stage per row it stepped (its fixed part included, so an
+    /// estimate from it errs long).
+    per_row: f64,
     /// Iterations from one step of a deliberation group to its next.
     deliberation_every: f64,
     /// Seconds of one critic stage.
@@ -304,6 +313,7 @@ impl Default for Costs {
     fn default() -> Self {
         Costs {
             iteration: 0.0,
+            per_row: 0.0,
             deliberation_every: 1.0,
             critic: 0.0,
         }
@@ -509,6 +519,9 @@ impl<'a> Scheduler<'a> {
         }
         if let Some((_, took)) = critic {
             ewma(&mut self.costs.critic, took.as_secs_f64());
+        }
+        if let Some((rows, took)) = sample.filter(|(rows, _)| *rows > 0) {
+            ewma(&mut self.costs.per_row, took.as_secs_f64() / rows as f64);
         }
         if prefill.is_some() || sample.is_some() || critic.is_some() {
             ewma(&mut self.costs.iteration, start.elapsed().as_secs_f64());
@@ -858,9 +871,12 @@ impl<'a> Scheduler<'a> {
             0 => 0.0,
             n => f64::from(rounds_for(n)),
         };
-        // What the rest costs at the current load: the deliberation's steps at the rate
-        // deliberation rows have been stepping, and the tournament's critic passes.
-        let estimate = steps * costs.iteration * costs.deliberation_every + rounds * costs.critic;
+        let rows = machine.deliberation_rows() as f64;
+        // What the rest costs at the current load: the deliberation's steps, each as long
+        // as an iteration now plus what its rows add, at the rate deliberation rows have
+        // been stepping; then the tournament's critic passes.
+        let per_step = costs.iteration + costs.per_row * rows;
+        let estimate = steps * per_step * costs.deliberation_every + rounds * costs.critic;
         let late = job
             .deadline
             .is_some_and(|d| Instant::now() + Duration::from_secs_f64(estimate) > d);

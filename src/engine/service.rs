@@ -172,8 +172,8 @@ impl Engine {
             ..ClutchOptions::mode(ClutchMode::Never)
         };
         let req = ActRequest::new(obs, clutch, NoiseSpec::Seed(0), false, self, &PlainNames)?;
-        self.act(req, &Caller::of(crate::telemetry::Frontend::Job))
-            .await?;
+        // Not a client's step: not recorded.
+        self.run_act(req, &Caller::default()).await?;
         Ok(start.elapsed())
     }
 
@@ -260,6 +260,20 @@ impl Engine {
     /// rows 0..N in one batch and picks.
     #[tracing::instrument(level = "debug", skip_all, fields(mode = req.clutch.mode.as_str()))]
     pub async fn act(&self, req: ActRequest, caller: &Caller) -> Result<ActOutput, EngineError> {
+        let mode = req.clutch.mode;
+        let out = self.run_act(req, caller).await?;
+        let d = &out.deliberation;
+        self.inner.metrics.record_act(
+            caller.frontend,
+            mode.as_str(),
+            d.triggered,
+            (mode != ClutchMode::Never).then_some(d.uncertainty),
+            &out.timing.stages(),
+        );
+        Ok(out)
+    }
+
+    async fn run_act(&self, req: ActRequest, caller: &Caller) -> Result<ActOutput, EngineError> {
         let start = Instant::now();
         let ActRequest {
             observation,
@@ -309,13 +323,6 @@ impl Engine {
         };
         let (chunk, _) = self.chunks(1, actions, Vec::new());
         let timing = timing(stages, start);
-        self.inner.metrics.record_act(
-            caller.frontend,
-            clutch.mode.as_str(),
-            triggered,
-            (clutch.mode != ClutchMode::Never).then_some(uncertainty),
-            &timing.stages(),
-        );
         Ok(ActOutput {
             chunk,
             deliberation: Deliberation {
@@ -492,7 +499,7 @@ impl Engine {
 
 fn not_found(id: &str) -> EngineError {
     EngineError::NotFound(format!(
-        "no context `{id}` (unknown, expired or released); run Prefill again"
+        "context_id: no context `{id}` (unknown, expired or released); run Prefill again"
     ))
 }
 

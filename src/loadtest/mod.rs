@@ -8,8 +8,8 @@
 //! [`report::RunReport`] (merged counts, hdrhistogram latencies) -> [`report::Report`]
 //! (table and JSON).
 //!
-//! Like [`crate::api`] this is a network client and uses the generated proto types; it
-//! never touches the engine or the model.
+//! It is a network client: it uses the generated proto types ([`crate::proto`]) and never
+//! touches the engine or the model.
 
 pub mod connect;
 pub mod report;
