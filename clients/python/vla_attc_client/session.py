@@ -124,6 +124,8 @@ class Session:
             ``min(backoff_max, backoff_initial * 2**k)`` times a random factor in [0.5, 1].
         on_error: called (in the session thread) with each in-band step error and each
             stream break, a :class:`PolicyError`.
+        on_result: called (in the session thread) with each answer, an :class:`ActResult`,
+            after the queue was replaced.
         resend: send the newest unanswered observation again after a reconnect (default True).
     """
 
@@ -138,6 +140,7 @@ class Session:
         backoff_initial: float = 0.05,
         backoff_max: float = 2.0,
         on_error: Optional[Callable[[PolicyError], None]] = None,
+        on_result: Optional[Callable[[ActResult], None]] = None,
         resend: bool = True,
         metadata: Any = None,
         **clutch: Any,
@@ -162,6 +165,7 @@ class Session:
         self._backoff_initial = backoff_initial
         self._backoff_max = backoff_max
         self._on_error = on_error
+        self._on_result = on_result
         self._resend = resend
 
         self._cv = threading.Condition()
@@ -372,6 +376,7 @@ class Session:
     def _on_response(self, resp: Any) -> None:
         now = time.monotonic()
         err: Optional[PolicyError] = None
+        result: Optional[ActResult] = None
         with self._cv:
             p = self._inflight.pop(resp.sequence, None)
             # Older unanswered ones were superseded on the server (its count says how many).
@@ -399,6 +404,11 @@ class Session:
         if err is not None:
             log.warning("vla-attc session: step %d refused: %s", resp.sequence, err)
             self._report(err)
+        if result is not None and self._on_result is not None:
+            try:
+                self._on_result(result)
+            except Exception:  # pragma: no cover - the user's callback
+                log.exception("vla-attc session: on_result raised")
 
     def _report(self, err: PolicyError) -> None:
         if self._on_error is not None:
