@@ -92,11 +92,13 @@ class ActOptions:
     keep_context: bool = False
 
     def clutch(self) -> Any:
+        mode: Any = _enum(self.mode, MODES, "mode")
+        selector: Any = _enum(self.selector, SELECTORS, "selector")
         c = pb.Clutch(
-            mode=_enum(self.mode, MODES, "mode"),
+            mode=mode,
             num_candidates=int(self.num_candidates or 0),
             num_steps=int(self.num_steps or 0),
-            selector=_enum(self.selector, SELECTORS, "selector"),
+            selector=selector,
             symmetric=bool(self.symmetric),
         )
         if self.threshold is not None:
@@ -207,7 +209,9 @@ class PolicyClient:
         else:
             self._channel = grpc.insecure_channel(self.target, opts)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
-        self._health = self._channel.unary_unary("/grpc.health.v1.Health/Check")
+        self._health = self._channel.unary_unary(
+            "/grpc.health.v1.Health/Check", request_serializer=None, response_deserializer=None
+        )
         self._metadata: list[tuple[str, str]] = list(metadata)
         if token:
             self._metadata.append(("authorization", f"Bearer {token}"))
@@ -217,8 +221,8 @@ class PolicyClient:
 
     # -- plumbing ---------------------------------------------------------------------
 
-    def _md(self, metadata: Optional[Metadata]) -> list[tuple[str, str]]:
-        return self._metadata + list(metadata or ())
+    def _md(self, metadata: Optional[Metadata]) -> tuple[tuple[str, str], ...]:
+        return tuple(self._metadata) + tuple(metadata or ())
 
     def _call(
         self,

@@ -318,6 +318,13 @@ class Session:
     def _run(self) -> None:
         backoff = self._backoff_initial
         stub = self._client._stub
+        if self._client._info is None:
+            # The camera names let ``observe`` check keys on the client; without them the
+            # server checks (in-band). Best effort: the stream below retries on its own.
+            try:
+                self._client.info(timeout=5.0)
+            except PolicyError:
+                pass
         while True:
             stream = _Stream()
             with self._cv:
