@@ -62,7 +62,9 @@ class Server:
 
     def start(self, listen: str = "127.0.0.1:0", timeout: float = 120.0) -> "Server":
         self.starts += 1
-        env = dict(os.environ, NO_COLOR="1", RUST_LOG=os.environ.get("RUST_LOG", "info"))
+        # serve reads VLA_ATTC_<FLAG> for every flag: keep the caller's out of it.
+        env = {k: v for k, v in os.environ.items() if not k.startswith("VLA_ATTC_")}
+        env.update(NO_COLOR="1", RUST_LOG=os.environ.get("RUST_LOG", "info"))
         with open(self.log_path, "wb") as log:
             self.proc = subprocess.Popen(
                 [str(BIN), "serve", "--listen", listen, "--metrics-listen", "127.0.0.1:0", *self.args],

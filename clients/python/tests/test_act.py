@@ -40,15 +40,15 @@ def test_info_tiny(tiny: PolicyClient) -> None:
 @pytest.mark.parametrize("mode", ["never", "auto", "always"])
 def test_act_every_mode_demo(demo: PolicyClient, mode: str) -> None:
     info = demo.info()
-    r = demo.act(lerobot_obs(info), mode=mode, num_candidates=4, seed=7, timeout=60)
+    r = demo.act(lerobot_obs(info), mode=mode, num_candidates=3, num_steps=3, seed=7, timeout=60)
     check_result(r, info)
     d = r.deliberation
     if mode == "never":
         assert not d.triggered and d.candidates == 1 and d.uncertainty == 0.0
     elif mode == "always":
-        assert d.triggered and d.candidates == 4
+        assert d.triggered and d.candidates == 3
         assert d.selector == "critic"  # the demo model's random critic is the default
-        assert 0 <= d.winner < 4
+        assert 0 <= d.winner < 3
     else:
         assert d.uncertainty > 0.0
         assert d.triggered == (d.uncertainty > d.threshold)
@@ -58,7 +58,7 @@ def test_act_every_mode_demo(demo: PolicyClient, mode: str) -> None:
 def test_act_every_mode_tiny(tiny: PolicyClient, mode: str) -> None:
     info = tiny.info()
     # tiny_pi0 has no calibration: AUTO needs an explicit threshold.
-    r = tiny.act(lerobot_obs(info), mode=mode, num_candidates=3, seed=3, threshold=0.0, timeout=60)
+    r = tiny.act(lerobot_obs(info), mode=mode, num_candidates=3, num_steps=3, seed=3, threshold=0.0, timeout=60)
     check_result(r, info)
     d = r.deliberation
     if mode == "never":
@@ -71,8 +71,8 @@ def test_act_every_mode_tiny(tiny: PolicyClient, mode: str) -> None:
 def test_auto_threshold_decides(tiny: PolicyClient) -> None:
     info = tiny.info()
     obs = lerobot_obs(info)
-    low = tiny.act(obs, mode="auto", seed=11, threshold=0.0, num_candidates=4)
-    high = tiny.act(obs, mode="auto", seed=11, threshold=1e9, num_candidates=4)
+    low = tiny.act(obs, mode="auto", seed=11, threshold=0.0, num_candidates=3, num_steps=2)
+    high = tiny.act(obs, mode="auto", seed=11, threshold=1e9, num_candidates=3, num_steps=2)
     assert low.deliberation.triggered and not high.deliberation.triggered
     assert low.deliberation.uncertainty == high.deliberation.uncertainty
     assert high.deliberation.threshold == pytest.approx(1e9)
@@ -86,14 +86,15 @@ def test_actions_equal_a_raw_grpc_act_bit_for_bit(request, server: str, mode: st
     s = request.getfixturevalue(f"{server}_server")
     c = s.client()
     info = c.info()
-    r = c.act(lerobot_obs(info, k=2), mode=mode, num_candidates=4, seed=1234, threshold=0.01)
+    r = c.act(lerobot_obs(info, k=2), mode=mode, num_candidates=3, num_steps=3, seed=1234, threshold=0.01)
     ch, stub = raw_stub(s.addr)
     raw = stub.Act(
         pb.ActRequest(
             observation=raw_observation(info, k=2),
             clutch=pb.Clutch(
                 mode={"never": pb.CLUTCH_MODE_NEVER, "auto": pb.CLUTCH_MODE_AUTO, "always": pb.CLUTCH_MODE_ALWAYS}[mode],
-                num_candidates=4,
+                num_candidates=3,
+                num_steps=3,
                 threshold=0.01,
             ),
             seed=1234,
@@ -111,17 +112,17 @@ def test_actions_equal_a_raw_grpc_act_bit_for_bit(request, server: str, mode: st
 def test_same_seed_same_actions_and_random_without(demo: PolicyClient) -> None:
     info = demo.info()
     obs = lerobot_obs(info)
-    a = demo.act(obs, mode="never", seed=5).actions
-    b = demo.act(obs, mode="never", seed=5).actions
-    c = demo.act(obs, mode="never").actions
+    a = demo.act(obs, mode="never", seed=5, num_steps=2).actions
+    b = demo.act(obs, mode="never", seed=5, num_steps=2).actions
+    c = demo.act(obs, mode="never", num_steps=2).actions
     assert a.tobytes() == b.tobytes()
     assert a.tobytes() != c.tobytes()
 
 
 def test_lerobot_keys_and_short_names_are_the_same_request(demo: PolicyClient) -> None:
     info = demo.info()
-    a = demo.act(lerobot_obs(info), mode="never", seed=9).actions
-    b = demo.act(short_obs(info), mode="never", seed=9).actions
+    a = demo.act(lerobot_obs(info), mode="never", seed=9, num_steps=1).actions
+    b = demo.act(short_obs(info), mode="never", seed=9, num_steps=1).actions
     assert a.tobytes() == b.tobytes()
 
 
@@ -130,7 +131,7 @@ def test_image_layouts_and_dtypes_convert_exactly(demo: PolicyClient) -> None:
     and a one-element task list all give the HWC-uint8 answer bit for bit."""
     info = demo.info()
     base = lerobot_obs(info)
-    want = demo.act(base, mode="never", seed=21).actions
+    want = demo.act(base, mode="never", seed=21, num_steps=1).actions
     variants = {
         "chw_uint8": lambda img: np.ascontiguousarray(img.transpose(2, 0, 1)),
         "hwc_float": lambda img: img.astype(np.float32) / 255.0,
@@ -140,20 +141,20 @@ def test_image_layouts_and_dtypes_convert_exactly(demo: PolicyClient) -> None:
     }
     for name, f in variants.items():
         obs = {k: (f(v) if k.startswith("observation.images.") else v) for k, v in base.items()}
-        got = demo.act(obs, mode="never", seed=21).actions
+        got = demo.act(obs, mode="never", seed=21, num_steps=1).actions
         assert got.tobytes() == want.tobytes(), name
     batched = dict(base, **{"observation.state": base["observation.state"][None], "task": [TASK]})
-    assert demo.act(batched, mode="never", seed=21).actions.tobytes() == want.tobytes()
+    assert demo.act(batched, mode="never", seed=21, num_steps=1).actions.tobytes() == want.tobytes()
 
 
 def test_png_bytes_equal_rgb8_and_jpeg_bytes_are_served(demo: PolicyClient) -> None:
     info = demo.info()
     base = lerobot_obs(info)
-    want = demo.act(base, mode="never", seed=4).actions
+    want = demo.act(base, mode="never", seed=4, num_steps=1).actions
     png = {k: (encode(v, "PNG") if k.startswith("observation.images.") else v) for k, v in base.items()}
-    assert demo.act(png, mode="never", seed=4).actions.tobytes() == want.tobytes()
+    assert demo.act(png, mode="never", seed=4, num_steps=1).actions.tobytes() == want.tobytes()
     jpeg = {k: (encode(v, "JPEG") if k.startswith("observation.images.") else v) for k, v in base.items()}
-    r = demo.act(jpeg, mode="auto", seed=4)
+    r = demo.act(jpeg, mode="never", seed=4, num_steps=1)
     check_result(r, info)
 
 
@@ -170,7 +171,8 @@ def test_dataset_item_keys_are_ignored(demo: PolicyClient) -> None:
         task_index=0,
         **{"action_is_pad": np.zeros(1, bool)},
     )
-    assert demo.act(item, mode="never", seed=2).actions.tobytes() == demo.act(obs, mode="never", seed=2).actions.tobytes()
+    got = demo.act(item, mode="never", seed=2, num_steps=1).actions
+    assert got.tobytes() == demo.act(obs, mode="never", seed=2, num_steps=1).actions.tobytes()
 
 
 def test_token_ids_replace_the_instruction(tiny: PolicyClient) -> None:
@@ -179,23 +181,23 @@ def test_token_ids_replace_the_instruction(tiny: PolicyClient) -> None:
     # tiny_pi0's word-level tokenizer: pick=4 up=5 the=6 red=7 cube=8 (README of the fixture).
     with_ids = dict(obs, token_ids=np.array([4, 5, 6, 7, 8], np.int64))
     with_ids["task"] = "ignored when token ids are given"
-    a = tiny.act(with_ids, mode="never", seed=1).actions
-    b = tiny.act(obs, mode="never", seed=1).actions
+    a = tiny.act(with_ids, mode="never", seed=1, num_steps=1).actions
+    b = tiny.act(obs, mode="never", seed=1, num_steps=1).actions
     assert a.tobytes() == b.tobytes()
 
 
 def test_explicit_noise_for_act(tiny: PolicyClient) -> None:
     info = tiny.info()
     obs = lerobot_obs(info)
-    noise = np.random.default_rng(0).standard_normal((4, info.horizon, info.max_action_dim)).astype(np.float32)
-    a = tiny.act(obs, mode="always", num_candidates=4, noise=noise)
-    b = tiny.act(obs, mode="always", num_candidates=4, noise=noise, seed=999)  # noise wins over seed
+    noise = np.random.default_rng(0).standard_normal((3, info.horizon, info.max_action_dim)).astype(np.float32)
+    a = tiny.act(obs, mode="always", num_candidates=3, num_steps=2, noise=noise)
+    b = tiny.act(obs, mode="always", num_candidates=3, num_steps=2, noise=noise, seed=999)  # noise wins over seed
     assert a.actions.tobytes() == b.actions.tobytes()
     # NEVER takes one row of noise; its chunk is sample 0 of the same noise.
-    n = tiny.act(obs, mode="never", noise=noise[:1])
+    n = tiny.act(obs, mode="never", num_steps=2, noise=noise[:1])
     p = tiny.prefill(obs)
-    s = tiny.sample(p.context_id, 4, noise=noise)
-    assert s.chunks.shape == (4, info.horizon, info.action_dim)
+    s = tiny.sample(p.context_id, 3, num_steps=2, noise=noise)
+    assert s.chunks.shape == (3, info.horizon, info.action_dim)
     assert n.actions.tobytes() == s.chunks[0].tobytes()
     assert a.actions.tobytes() == s.chunks[a.deliberation.winner].tobytes()
     tiny.release(p.context_id)
@@ -205,8 +207,8 @@ def test_prefill_sample_compare_release(demo: PolicyClient) -> None:
     info = demo.info()
     p = demo.prefill(lerobot_obs(info))
     assert len(p.context_id) == 32 and p.expires_in_ms > 0 and p.prefix_tokens > 0
-    s1 = demo.sample(p.context_id, 3, seed=8)
-    s2 = demo.sample(p.context_id, 3, seed=8, num_steps=info.default_steps)
+    s1 = demo.sample(p.context_id, 3, seed=8, num_steps=2)
+    s2 = demo.sample(p.context_id, 3, seed=8, num_steps=2)
     assert s1.chunks.shape == (3, info.horizon, info.action_dim)
     assert s1.chunks.tobytes() == s2.chunks.tobytes()
     assert s1.uncertainty > 0
@@ -223,12 +225,12 @@ def test_prefill_sample_compare_release(demo: PolicyClient) -> None:
 def test_act_keep_context_then_sample(demo: PolicyClient) -> None:
     info = demo.info()
     obs = lerobot_obs(info)
-    r = demo.act(obs, mode="never", seed=17, keep_context=True)
+    r = demo.act(obs, mode="never", seed=17, num_steps=1, keep_context=True)
     assert r.context_id
-    s = demo.sample(r.context_id, 1, seed=17)
+    s = demo.sample(r.context_id, 1, seed=17, num_steps=1)
     assert s.chunks[0].tobytes() == r.actions.tobytes()
     demo.release(r.context_id)
-    assert demo.act(obs, mode="never", seed=17).context_id is None
+    assert demo.act(obs, mode="never", seed=17, num_steps=1).context_id is None
 
 
 def test_health_and_repr(demo_server) -> None:

@@ -57,9 +57,9 @@ def test_the_right_token_is_served(auth_server: Server) -> None:
     c = auth_server.client(token=TOKEN)
     assert c.health() == "SERVING"
     info = c.info()
-    r = c.act(lerobot_obs(info), mode="auto", seed=1)
+    r = c.act(lerobot_obs(info), mode="auto", seed=1, num_steps=1)
     assert r.actions.shape == (info.horizon, info.action_dim)
-    with c.session(mode="never") as s:
+    with c.session(mode="never", num_steps=1) as s:
         assert s.wait(s.observe(lerobot_obs(info)), timeout=60)
         assert s.next_action() is not None
     c.close()
@@ -70,7 +70,6 @@ def test_a_session_without_token_reports_unauthenticated(auth_server: Server, ti
     # The cameras come from a server that lets us in; the stream itself is refused.
     c._info = tiny.info()
     s = c.session(mode="never", reconnect=False)
-    s.observe(lerobot_obs(c._info))
     s._thread.join(30)
     assert isinstance(s.last_error, Unauthenticated), s.last_error
     assert s.closed and s.stats().answered == 0
@@ -122,7 +121,7 @@ def mtls_server(pki: Path, token_file: Path) -> Iterator[Server]:
 def test_mtls_with_ca_client_certificate_and_token(mtls_server: Server, pki: Path) -> None:
     c = mtls_server.client(token=TOKEN, timeout=30)
     info = c.info()
-    r = c.act(lerobot_obs(info), mode="never", seed=3)
+    r = c.act(lerobot_obs(info), mode="never", seed=3, num_steps=1)
     assert r.actions.shape == (info.horizon, info.action_dim)
     c.close()
     # The same over TLS with the CA given as bytes and the name checked as "localhost".

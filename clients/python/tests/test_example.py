@@ -8,7 +8,7 @@ import sys
 
 def test_robot_loop_example(demo_server) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "vla_attc_client.example", "--target", demo_server.addr, "--steps", "15", "--hz", "30"],
+        [sys.executable, "-m", "vla_attc_client.example", "--target", demo_server.addr, "--steps", "15", "--hz", "30", "--num-candidates", "2", "--num-steps", "2"],
         capture_output=True,
         text=True,
         timeout=120,

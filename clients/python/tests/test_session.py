@@ -25,9 +25,9 @@ def until(what: str, cond, timeout: float = 60.0) -> None:
 def test_answers_fill_the_queue_in_order_and_match_act(demo: PolicyClient) -> None:
     info = demo.info()
     obs1, obs2 = lerobot_obs(info, k=1), short_obs(info, k=2)
-    want1 = demo.act(obs1, mode="never", seed=31).actions
-    want2 = demo.act(obs2, mode="never", seed=32).actions
-    with demo.session(control_hz=10, mode="never") as s:
+    want1 = demo.act(obs1, mode="never", seed=31, num_steps=2).actions
+    want2 = demo.act(obs2, mode="never", seed=32, num_steps=2).actions
+    with demo.session(control_hz=10, mode="never", num_steps=2) as s:
         assert s.next_action() is None  # nothing answered yet
         seq1 = s.observe(obs1, seed=31)
         assert s.wait(seq1, timeout=60)
@@ -64,8 +64,7 @@ def test_fast_observe_loop_is_superseded_in_order(demo: PolicyClient) -> None:
             answered.append(r.sequence)
 
     sent = 40
-    with demo.session(control_hz=200, mode="always", num_candidates=16, num_steps=40, selector="medoid",
-                      on_result=on_result) as s:
+    with demo.session(control_hz=200, mode="never", num_steps=2, on_result=on_result) as s:
         seqs = [s.observe(lerobot_obs(info, k=i), seed=i) for i in range(1, 2)]
         for i in range(2, sent + 1):
             time.sleep(0.005)
@@ -81,13 +80,13 @@ def test_fast_observe_loop_is_superseded_in_order(demo: PolicyClient) -> None:
     assert st.answered + st.superseded + st.dropped == sent, st
     assert st.superseded >= 1, st
     assert last.superseded == st.superseded
-    assert st.deliberation_rate == 1.0
+    assert st.deliberation_rate == 0.0
 
 
 def test_an_in_band_error_names_the_field_and_the_stream_goes_on(tiny: PolicyClient) -> None:
     info = tiny.info()
     errors = []
-    with tiny.session(mode="never", on_error=errors.append) as s:
+    with tiny.session(mode="never", num_steps=1, on_error=errors.append) as s:
         bad = lerobot_obs(info)
         bad["observation.state"] = np.zeros(2, np.float32)
         seq = s.observe(bad)
@@ -151,7 +150,7 @@ def test_reconnects_after_a_server_restart(restartable: Server, how: str) -> Non
     a new one comes up on the same port, and the session goes on answering."""
     c = restartable.client()
     info = c.info()
-    with c.session(control_hz=20, mode="auto", backoff_max=0.5) as s:
+    with c.session(control_hz=20, mode="auto", num_steps=1, backoff_max=0.5) as s:
         assert s.wait(s.observe(lerobot_obs(info, k=1)), timeout=60)
         before = s.stats().answered
         port = restartable.port

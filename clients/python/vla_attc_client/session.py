@@ -352,7 +352,11 @@ class Session:
             err = error_from_rpc(broke) if broke is not None else None
             if err is not None:
                 self.last_error = err
-                log.warning("vla-attc session: the Control stream broke (%s); reconnecting", err)
+                log.warning(
+                    "vla-attc session: the Control stream broke (%s)%s",
+                    err,
+                    "; reconnecting" if self._reconnect else "; not reconnecting (reconnect=False)",
+                )
                 self._report(err)
             if not self._reconnect:
                 with self._cv:

@@ -40,6 +40,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--steps", type=int, default=30, help="control steps of the session loop")
     ap.add_argument("--mode", default="auto", choices=["auto", "never", "always"])
     ap.add_argument("--num-candidates", type=int, default=None)
+    ap.add_argument("--num-steps", type=int, default=None, help="Euler steps (else the model's)")
     ap.add_argument("--threshold", type=float, default=None, help="uncertainty threshold (else the server's)")
     ap.add_argument("--seed", type=int, default=None)
     args = ap.parse_args(argv)
@@ -57,7 +58,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     for mode in ("never", "auto", "always"):
         try:
             r = client.act(obs, mode=mode, num_candidates=args.num_candidates, seed=args.seed,
-                           threshold=args.threshold, timeout=120)
+                           threshold=args.threshold, num_steps=args.num_steps, timeout=120)
         except PolicyError as e:
             print(f"Act {mode:6}: {e}")
             continue
@@ -71,7 +72,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     period = 1.0 / args.hz
     executed = 0
     with client.session(control_hz=args.hz, mode=args.mode, num_candidates=args.num_candidates,
-                        threshold=args.threshold, seed=args.seed) as s:
+                        threshold=args.threshold, num_steps=args.num_steps, seed=args.seed) as s:
         start = time.monotonic()
         for step in range(args.steps):
             s.observe(synthetic_observation(info, step, args.task))  # never blocks
