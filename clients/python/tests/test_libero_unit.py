@@ -303,3 +303,19 @@ def test_compose_frame():
         assert f.dtype == np.uint8 and f.shape[0] % 16 == 0 and f.shape[1] % 16 == 0
         assert f.shape[1] == 512 and f.shape[0] >= 256 + 48
         np.testing.assert_array_equal(f[:256, 256:512], 255)  # the wrist tile, upscaled
+
+
+def test_episode_video_roundtrip(tmp_path):
+    av = pytest.importorskip("av")
+    pytest.importorskip("PIL")
+    from vla_attc_client.libero_video import Decision, EpisodeVideo, compose_frame
+
+    v = EpisodeVideo(tmp_path / "auto")
+    imgs = [np.zeros((32, 32, 3), np.uint8), np.zeros((32, 32, 3), np.uint8)]
+    for i in range(6):
+        v.add(compose_frame(imgs, i + 1, 6, Decision("auto", 1, i % 2 == 0, 0.4, 0.3, 16, 2)))
+    out = v.finish("task00_ep000_fail.mp4")
+    assert out.is_file() and not list((tmp_path / "auto").glob(".episode-*"))
+    with av.open(str(out)) as c:
+        frames = list(c.decode(video=0))
+    assert len(frames) == 6 and frames[0].width == 512

@@ -4,8 +4,8 @@ Each frame is the agentview and the wrist camera as the policy sees them (rotate
 as LeRobot's ``LiberoEnv.render``), scaled to at least 256 px, over a status bar: the mode,
 the step and the policy call, whether the chunk being executed was deliberated (orange) or
 not (grey), its uncertainty against the threshold (a meter with the threshold's tick), the
-candidate count and the winner. Written with imageio's ffmpeg plugin (``imageio-ffmpeg``
-ships the ffmpeg binary), H.264, 20 fps (LIBERO's control rate).
+candidate count and the winner. Written with PyAV (its wheel bundles FFmpeg with libx264),
+H.264, 20 fps (LIBERO's control rate).
 """
 
 from __future__ import annotations
@@ -99,46 +99,62 @@ def compose_frame(
 
 
 class EpisodeVideo:
-    """An MP4 being written; ``finish(name)`` closes it and renames it into place."""
+    """An MP4 being written; ``finish(name)`` closes it and renames it into place.
+
+    Encoded in-process with PyAV (H.264, yuv420p): no ffmpeg subprocess is forked beside the
+    env's gRPC channel (a fork there broke the channel's poller in a trial with imageio).
+    """
 
     def __init__(self, directory: str | Path, fps: int = 20) -> None:
-        import imageio.v2 as imageio
+        import av
 
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.tmp = self.dir / f".episode-{os.getpid()}-{id(self)}.mp4"
-        self._w = imageio.get_writer(
-            str(self.tmp), fps=fps, codec="libx264", quality=6, macro_block_size=16,
-            ffmpeg_log_level="error", pixelformat="yuv420p",
-        )
+        self._container = av.open(str(self.tmp), mode="w")
+        self._fps = fps
+        self._stream: Any = None
         self.frames = 0
 
     def add(self, frame: np.ndarray) -> None:
-        self._w.append_data(frame)
+        import av
+
+        if self._stream is None:
+            codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
+            self._stream = self._container.add_stream(codec, rate=self._fps)
+            self._stream.width = frame.shape[1]
+            self._stream.height = frame.shape[0]
+            self._stream.pix_fmt = "yuv420p"
+            if codec == "libx264":
+                self._stream.options = {"crf": "23", "preset": "veryfast"}
+        vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        for packet in self._stream.encode(vf):
+            self._container.mux(packet)
         self.frames += 1
 
+    def _close(self) -> None:
+        if self._stream is not None:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
+
     def finish(self, name: str) -> Path:
-        self._w.close()
+        self._close()
         out = self.dir / name
         os.replace(self.tmp, out)
         return out
 
     def abort(self) -> None:
         try:
-            self._w.close()
+            self._container.close()
         finally:
             self.tmp.unlink(missing_ok=True)
 
 
 def check_video_support() -> None:
-    """Raises a clear error when imageio / its ffmpeg / Pillow are missing."""
+    """Raises a clear error when PyAV or Pillow is missing."""
     try:
-        import imageio.v2  # noqa: F401
-        import imageio_ffmpeg
-
-        imageio_ffmpeg.get_ffmpeg_exe()
+        import av  # noqa: F401
         import PIL  # noqa: F401
     except Exception as e:  # noqa: BLE001
-        raise RuntimeError(
-            f"--video needs imageio, imageio-ffmpeg and pillow (pip install imageio imageio-ffmpeg pillow): {e}"
-        ) from e
+        raise RuntimeError(f"--video needs av (PyAV) and pillow: pip install av pillow ({e})") from e
