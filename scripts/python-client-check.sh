@@ -31,20 +31,34 @@ fi
 bin="$(cd "$(dirname "$bin")" && pwd)/$(basename "$bin")"
 echo "== python-client-check: $("$py" --version 2>&1) ($(command -v "$py")), server $bin"
 
-echo "== build tool venv ($tools)"
+echo "== build tool venv ($tools): build + the build requirements of clients/python/pyproject.toml"
 if [ ! -x "$tools/bin/python" ]; then
   "$py" -m venv "$tools"
 fi
-"$tools/bin/pip" install "${pip_q[@]}" --upgrade build
+# [build-system] requires, so the build can run without a fresh isolated env each time
+# (ISOLATED=1 builds the way pip does for users, downloading them into a throwaway env).
+mapfile -t build_reqs < <("$tools/bin/python" - <<'PY'
+import re
+text = open("clients/python/pyproject.toml").read()
+block = re.search(r"^\[build-system\](.*?)^\[", text, re.S | re.M).group(1)
+print("\n".join(re.findall(r'"([^"]+)"', re.search(r"requires\s*=\s*\[(.*?)\]", block, re.S).group(1))))
+PY
+)
+"$tools/bin/pip" install "${pip_q[@]}" --upgrade build "${build_reqs[@]}"
+isolation=(--no-isolation)
+if [ -n "${ISOLATED:-}" ]; then isolation=(); fi
 
-echo "== python -m build clients/python (sdist, then the wheel from the sdist)"
-"$tools/bin/python" -m build --outdir "$work/dist" clients/python >"$work/build.log" 2>&1 || {
+echo "== python -m build clients/python (sdist, then the wheel from the sdist; ${isolation[*]:-isolated})"
+"$tools/bin/python" -m build "${isolation[@]}" --outdir "$work/dist" clients/python >"$work/build.log" 2>&1 || {
   cat "$work/build.log"; echo "the build failed" >&2; exit 1; }
 grep -E "generated gRPC stubs|Successfully built" "$work/build.log" || true
+echo "(build: $((SECONDS - start)) s so far)"
 sdist="$(ls "$work"/dist/*.tar.gz)"
 wheel="$(ls "$work"/dist/*.whl)"
 # The sdist carries the proto; the wheel the generated stubs (never committed).
-tar -tzf "$sdist" | grep -q '/proto/vla_attc/v1/policy.proto$' || { echo "the sdist lacks the proto" >&2; exit 1; }
+tar -tzf "$sdist" >"$work/sdist.txt"
+grep -q '/proto/vla_attc/v1/policy.proto$' "$work/sdist.txt" || { echo "the sdist lacks the proto" >&2; exit 1; }
+echo "sdist $(basename "$sdist"): $(wc -l <"$work/sdist.txt") entries, the proto included"
 "$tools/bin/python" - "$wheel" <<'PY'
 import sys, zipfile
 names = set(zipfile.ZipFile(sys.argv[1]).namelist())
@@ -55,8 +69,9 @@ print(f"wheel {sys.argv[1].rsplit('/', 1)[-1]}: {len(names)} files, stubs and py
 PY
 
 echo "== fresh venv with the wheel and the test dependencies (pytest, safetensors, pillow)"
-"$py" -m venv "$work/venv"
-"$work/venv/bin/pip" install "${pip_q[@]}" "$wheel[test]"
+# Without a pip of its own (ensurepip is the slow part); the tool venv's pip installs into it.
+"$py" -m venv --without-pip "$work/venv"
+"$tools/bin/pip" --python "$work/venv/bin/python" install "${pip_q[@]}" --no-compile "$wheel[test]"
 "$work/venv/bin/python" -c "import vla_attc_client, grpc, google.protobuf, numpy; print('installed', vla_attc_client.__version__, 'grpcio', grpc.__version__, 'protobuf', google.protobuf.__version__, 'numpy', numpy.__version__)"
 
 echo "== pytest clients/python/tests against $bin"

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -106,7 +107,7 @@ class build_py(_build_py):
         else:
             target = Path(self.build_lib) / "vla_attc_client" / "_pb"
         generate(target)
-        self.announce(f"generated gRPC stubs from {proto_root() / PROTO_FILE} into {target}", 2)
+        print(f"vla-attc-client: generated gRPC stubs from {proto_root() / PROTO_FILE} into {target}", file=sys.stderr)
 
     def get_outputs(self, include_bytecode: bool = True) -> list[str]:
         outputs = list(super().get_outputs(include_bytecode))
