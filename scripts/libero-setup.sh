@@ -109,7 +109,9 @@ use_installer() {
   fi
   # uv reads the system's CA bundle, as pip does here
   export SSL_CERT_FILE="${SSL_CERT_FILE:-${PIP_CERT:-/etc/ssl/certs/ca-certificates.crt}}"
-  installer=("$dir/bin/uv" pip install -q --python "$dir/bin/python")
+  # --compile-bytecode: a fresh venv otherwise compiles ~800 modules on the first env build
+  # (10 s of it, per process, until the __pycache__ is written)
+  installer=("$dir/bin/uv" pip install -q --compile-bytecode --python "$dir/bin/python")
 }
 
 if [ "$have_pkgs" = "$pkg_stamp" ]; then
