@@ -12,7 +12,7 @@ import pytest
 from _util import lerobot_obs, short_obs
 from conftest import TINY_PI0, Server
 
-from vla_attc_client import ActResult, InvalidArgument, PolicyClient, RTCNotSupported
+from vla_attc_client import ActResult, InvalidArgument, NotFound, PolicyClient, RTCNotSupported
 
 
 def until(what: str, cond, timeout: float = 60.0) -> None:
@@ -177,3 +177,17 @@ def test_reconnects_after_a_server_restart(restartable: Server, how: str) -> Non
     # Every observation is accounted for once the newest was answered.
     assert st.observed == st.answered + st.superseded + st.dropped + st.errors + st.lost, st
     c.close()
+
+
+def test_keep_context_on_a_stream_keeps_the_two_newest(demo: PolicyClient) -> None:
+    info = demo.info()
+    ids: list[str] = []
+    with demo.session(mode="never", num_steps=1, keep_context=True, on_result=lambda r: ids.append(r.context_id)) as s:
+        for k in range(3):
+            assert s.wait(s.observe(lerobot_obs(info, k=k)), timeout=60)
+        assert len(ids) == 3 and all(ids) and len(set(ids)) == 3
+        with pytest.raises(NotFound):
+            demo.sample(ids[0], 1, num_steps=1)  # released when the third came
+        assert demo.sample(ids[2], 1, num_steps=1).chunks.shape == (1, info.horizon, info.action_dim)
+    with pytest.raises(NotFound):
+        demo.sample(ids[2], 1, num_steps=1)  # all freed when the stream ended

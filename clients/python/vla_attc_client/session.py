@@ -394,7 +394,6 @@ class Session:
             for seq in [s for s in self._inflight if s < resp.sequence]:
                 del self._inflight[seq]
             self._superseded_stream = resp.superseded
-            self._done_seq = max(self._done_seq, resp.sequence)
             if resp.HasField("error"):
                 keys = p.keys if p is not None else KeyMap()
                 err = error_from_code(resp.error.code, resp.error.message)
@@ -411,7 +410,8 @@ class Session:
                 self._deliberated += int(result.deliberation.triggered)
                 if p is not None:
                     self._latencies.append(now - p.observed_at)
-            self._cv.notify_all()
+        # The callbacks run outside the lock (observe never waits for them), and before
+        # `wait` sees the step answered.
         if err is not None:
             log.warning("vla-attc session: step %d refused: %s", resp.sequence, err)
             self._report(err)
@@ -420,6 +420,9 @@ class Session:
                 self._on_result(result)
             except Exception:  # pragma: no cover - the user's callback
                 log.exception("vla-attc session: on_result raised")
+        with self._cv:
+            self._done_seq = max(self._done_seq, resp.sequence)
+            self._cv.notify_all()
 
     def _report(self, err: PolicyError) -> None:
         if self._on_error is not None:
