@@ -554,6 +554,7 @@ class Run:
                 todo = [(mode, t, e) for t in self.s.tasks for e in range(self.s.episodes)]
                 self.mode_started[mode] = time.perf_counter()
                 self.log(f"== {mode.upper()}: {len(todo)} episode(s) on {self.s.envs} env(s)")
+                self.write_json()  # from the start: a report exists even before the first episode ends
                 for j in todo:
                     jobs.put(j)
                 pending = len(todo)
