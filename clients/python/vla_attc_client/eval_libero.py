@@ -15,7 +15,7 @@ and actions follow LeRobot's LIBERO conventions (``vla_attc_client.libero_env``)
 The report: success rate per task and per suite for each mode, the deliberation rate, the
 control frequency (policy calls and actions per second, over all envs and per env), Act
 latency p50 / p99 (client round trip and the server's own), where the time went (sim vs
-policy). Progress goes to stderr. ``--json FILE`` is rewritten after every episode, so a
+policy). Progress goes to stderr. ``--json FILE`` is rewritten as episodes end (at most every 10 s), so a
 Ctrl-C (or a kill) keeps what is done; Ctrl-C stops the episodes in flight at their next
 step and writes the partial report (``"partial": true``); a second Ctrl-C stops at once.
 
@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import os
 import queue
 import signal
 import sys
-import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -488,6 +486,7 @@ class Run:
         self.started = time.time()
         #: env index -> the job it is running (to account for an env process that died)
         self.current: dict[int, tuple[str, int, int]] = {}
+        self._last_write = -1e9
 
     def log(self, msg: str) -> None:
         if not self.quiet:
@@ -523,9 +522,15 @@ class Run:
             "episodes": self.episodes,
         }
 
-    def write_json(self) -> None:
+    def write_json(self, force: bool = True) -> None:
+        """Writes the report (atomically). ``force=False`` (after an episode) writes at most
+        every 10 s: a long run's report is megabytes."""
         if not self.json_path:
             return
+        now = time.perf_counter()
+        if not force and now - self._last_write < 10.0:
+            return
+        self._last_write = now
         p = Path(self.json_path)
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(p.name + ".tmp")
@@ -605,7 +610,7 @@ class Run:
                     self.episodes.append(rec)
                     done_here += 1
                     self.log(self._episode_line(mode, done_here, len(todo), rec))
-                    self.write_json()
+                    self.write_json(force=False)
                 self.mode_wall[mode] = time.perf_counter() - self.mode_started[mode]
                 self.write_json()
         except KeyboardInterrupt:
@@ -721,7 +726,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=256, help="render size, square (default 256, LeRobot's LIBERO datasets)")
     p.add_argument("--soft-reset", action="store_true", help="LeRobot's opt-in soft reset (no model/renderer rebuild per episode: faster, observations may differ slightly)")
     p.add_argument("--timeout", type=float, default=60.0, help="deadline of one Act, seconds (default 60)")
-    p.add_argument("--json", dest="json_path", metavar="FILE", help="write the report as JSON (rewritten after every episode)")
+    p.add_argument("--json", dest="json_path", metavar="FILE", help="write the report as JSON (rewritten as episodes end, at most every 10 s, and at the end)")
     p.add_argument("--video", dest="video_dir", metavar="DIR", help="write an MP4 per episode under DIR/<mode>/ with the clutch's decisions drawn in")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
