@@ -69,7 +69,7 @@ echo "serving on $addr"
 phase "eval_libero: libero_10 task 0, 1 episode, cap $steps steps, ${size} px, NEVER / AUTO / ALWAYS"
 t=$SECONDS
 set +e
-timeout 900 "$venv/bin/python" -m vla_attc_client.eval_libero --target "$addr" --suite libero_10 --tasks 0 \
+timeout 600 "$venv/bin/python" -m vla_attc_client.eval_libero --target "$addr" --suite libero_10 --tasks 0 \
   --episodes 1 --envs 1 --max-steps "$steps" --replan-every "$replan" --image-size "$size" --soft-reset \
   --modes never,auto,always --num-candidates 4 --seed 7 --json "$work/report.json" --video "$work/videos"
 rc=$?
