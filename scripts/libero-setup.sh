@@ -109,9 +109,10 @@ use_installer() {
   fi
   # uv reads the system's CA bundle, as pip does here
   export SSL_CERT_FILE="${SSL_CERT_FILE:-${PIP_CERT:-/etc/ssl/certs/ca-certificates.crt}}"
-  # --compile-bytecode: a fresh venv otherwise compiles ~800 modules on the first env build
-  # (10 s of it, per process, until the __pycache__ is written)
-  installer=("$dir/bin/uv" pip install -q --compile-bytecode --python "$dir/bin/python")
+  # no --compile-bytecode: compiling every module up front cost 60 s (lean) / 150 s (full, torch
+  # and transformers) here; lazily, the first env build compiles what it imports (~10 s, once:
+  # the __pycache__ stays in the venv)
+  installer=("$dir/bin/uv" pip install -q --python "$dir/bin/python")
 }
 
 if [ "$have_pkgs" = "$pkg_stamp" ]; then

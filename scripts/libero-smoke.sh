@@ -14,6 +14,7 @@
 #                          runs, so a second run skips the install)
 #   VLA_ATTC_BIN=PATH      the server binary (default target/debug/vla-attc; built when missing)
 #   SMOKE_STEPS=N          the step cap (default 10), SMOKE_SIZE=PX the render size (default 64)
+#   SMOKE_KEEP=DIR         keep the report (report.json), the videos and the server log there
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo="$(pwd)"
@@ -28,6 +29,10 @@ work="$(mktemp -d)"
 server_pid=""
 cleanup() {
   if [ -n "$server_pid" ]; then kill "$server_pid" 2>/dev/null || true; wait "$server_pid" 2>/dev/null || true; fi
+  if [ -n "${SMOKE_KEEP:-}" ]; then
+    mkdir -p "$SMOKE_KEEP"
+    cp -r "$work/report.json" "$work/videos" "$work/serve.log" "$SMOKE_KEEP"/ 2>/dev/null || true
+  fi
   rm -rf "$work"
 }
 trap cleanup EXIT
