@@ -11,9 +11,9 @@
 #                                          no lerobot): all eval_libero needs, ~6x smaller
 #
 # Idempotent: a second run with the same profile and the same client sources changes nothing
-# and takes about a second (a stamp in DIR records what was installed). PYTHON=... picks the
-# interpreter (default: python3.12, else python3.13, else python3; the full profile needs
-# >= 3.12, lerobot 0.6.1's floor; --lean works on 3.10+). Installs with uv (pip-installed
+# and takes a few seconds (a stamp in DIR records what was installed). PYTHON=... picks the
+# interpreter (default: python3.12, else python3.13, else python3; both profiles need >= 3.12:
+# lerobot 0.6.1's floor, and scipy 1.18.1's; 3.12 and 3.13 tested). Installs with uv (pip-installed
 # into DIR; USE_PIP=1 for plain pip). Rendering is headless EGL (MUJOCO_GL=egl, which the
 # entry point sets itself): the script apt-installs Mesa's EGL when it is missing.
 set -euo pipefail
@@ -81,8 +81,8 @@ else
 fi
 dir="$(cd "$dir" && pwd)"
 pyver="$("$dir/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
-if [ "$profile" = full ] && ! "$dir/bin/python" -c 'import sys; sys.exit(sys.version_info < (3, 12))'; then
-  echo "libero-setup: lerobot 0.6.1 needs Python >= 3.12 (this venv has $pyver); use --lean or PYTHON=python3.12" >&2
+if ! "$dir/bin/python" -c 'import sys; sys.exit(sys.version_info < (3, 12))'; then
+  echo "libero-setup: needs Python >= 3.12 (lerobot 0.6.1's floor, and the pinned scipy's); $dir has $pyver: use PYTHON=python3.12" >&2
   exit 1
 fi
 
