@@ -84,7 +84,9 @@ def compose_frame(
         head += "  SUCCESS"
     d.text((6, y0 + 3), head, fill=(255, 255, 255), font=big)
     d.text((6, y0 + 23), label, fill=(255, 255, 255), font=small)
-    if decision is not None and decision.mode != "never":
+    if decision is not None and decision.mode == "always":
+        d.text((w16 - 190, y0 + 23), f"u={float(decision.uncertainty):.3g}", fill=(255, 255, 255), font=small)
+    elif decision is not None and decision.mode == "auto":
         # uncertainty meter: full scale = 2 x threshold (or the value itself), tick at the threshold
         u, thr = float(decision.uncertainty), float(decision.threshold)
         scale = max(2.0 * thr, u, 1e-9)
