@@ -231,8 +231,8 @@ def format_table(report: dict[str, Any]) -> str:
             label = label[: w - 4] + "..."
         cells = []
         for m in modes:
-            row = next(r for r in report["modes"][m]["per_task"] if r["task_id"] == t["task_id"])
-            cells.append(f"{_pct(row['success_rate'])} ({row['successes']}/{row['episodes']})")
+            cell = next(r for r in report["modes"][m]["per_task"] if r["task_id"] == t["task_id"])
+            cells.append(f"{_pct(cell['success_rate'])} ({cell['successes']}/{cell['episodes']})")
         lines.append(f"{label:<{w}}" + "".join(f"{c:>14}" for c in cells))
     lines.append("-" * len(head))
 
