@@ -11,11 +11,11 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::dtw::{dtw, DtwScratch};
 use vla_attc::engine::noise::seeded_noise;
+use vla_attc::engine::tournament::run_tournament;
 use vla_attc::engine::{
     ActRequest, Caller, ClutchMode, ClutchOptions, ContextId, CriticSource, Engine, EngineConfig,
     NoiseSpec, PlainNames, PrefillRequest, SampleRequest, Selector,
 };
-use vla_attc::engine::tournament::run_tournament;
 use vla_attc::model::critic::Critic;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
@@ -54,7 +54,15 @@ fn act_request(engine: &Engine, obs: RawObservation, mode: ClutchMode, seed: u64
         selector: Selector::Critic,
         ..ClutchOptions::mode(mode)
     };
-    ActRequest::new(obs, clutch, NoiseSpec::Seed(seed), false, engine, &PlainNames).unwrap()
+    ActRequest::new(
+        obs,
+        clutch,
+        NoiseSpec::Seed(seed),
+        false,
+        engine,
+        &PlainNames,
+    )
+    .unwrap()
 }
 
 fn dtw_benches(c: &mut Criterion) {
@@ -141,14 +149,24 @@ fn model_benches(c: &mut Criterion) {
     let mut us = Vec::with_capacity(stream);
     for i in 0..stream {
         let req = PrefillRequest::new(observation(i), engine.info(), &PlainNames).unwrap();
-        let p = rt.block_on(engine.prefill(req, &Caller::default())).unwrap();
-        let noise = NoiseSpec::Seed(i as u64);
-        let req = SampleRequest::new(p.context_id.clone(), 2, 0, noise, engine.info(), &PlainNames)
+        let p = rt
+            .block_on(engine.prefill(req, &Caller::default()))
             .unwrap();
+        let noise = NoiseSpec::Seed(i as u64);
+        let req = SampleRequest::new(
+            p.context_id.clone(),
+            2,
+            0,
+            noise,
+            engine.info(),
+            &PlainNames,
+        )
+        .unwrap();
         let s = rt.block_on(engine.sample(req, &Caller::default())).unwrap();
         us.push(s.uncertainty);
         let id = ContextId::new(p.context_id, &PlainNames).unwrap();
-        rt.block_on(engine.release(&id, &Caller::default())).unwrap();
+        rt.block_on(engine.release(&id, &Caller::default()))
+            .unwrap();
     }
     let calibration = Calibration::from_samples(&us, 10, "bench").unwrap();
     drop(engine);

@@ -52,7 +52,7 @@ phase "tiny PI0 checkpoint with LIBERO's features and a random critic"
 libero_flag=""
 if "$work/vla-attc" make-tiny --help 2>/dev/null | grep -q -- '--libero'; then libero_flag="--libero"; fi
 "$work/vla-attc" make-tiny --kind pi0 --preset tiny --seed 1 $libero_flag --out "$work/ckpt" >/dev/null
-"$work/vla-attc" make-tiny --critic --model "$work/ckpt" --seed 2 --out "$work/critic" >/dev/null
+"$work/vla-attc" make-tiny --random-critic --model "$work/ckpt" --seed 2 --out "$work/critic" >/dev/null
 [ -n "$libero_flag" ] || echo "(make-tiny has no --libero yet: the tiny checkpoint's cameras are mapped by position)"
 
 phase "serve"

@@ -17,7 +17,6 @@ use std::time::Duration;
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Identity(pub Arc<str>);
 
-
 /// Why a token file was refused. Messages name the file and line, never a token.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenFileError {
@@ -283,10 +282,12 @@ impl TlsFiles {
                         .add(cert)
                         .map_err(|e| self.invalid(format!("client CA: {e}")))?;
                 }
-                let verifier =
-                    rustls::server::WebPkiClientVerifier::builder_with_provider(roots.into(), provider)
-                        .build()
-                        .map_err(|e| self.invalid(error_chain(&e)))?;
+                let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
+                    roots.into(),
+                    provider,
+                )
+                .build()
+                .map_err(|e| self.invalid(error_chain(&e)))?;
                 builder.with_client_cert_verifier(verifier)
             }
         };

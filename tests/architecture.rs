@@ -8,8 +8,9 @@ use std::path::{Path, PathBuf};
 
 /// `module -> modules it may use`, from the `| module | may use |` table.
 fn allowed() -> BTreeMap<String, Option<BTreeSet<String>>> {
-    let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/ARCHITECTURE.md"))
-        .expect("docs/ARCHITECTURE.md");
+    let doc =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/ARCHITECTURE.md"))
+            .expect("docs/ARCHITECTURE.md");
     let table = doc
         .split("| module | may use |")
         .nth(1)
@@ -142,7 +143,9 @@ fn every_import_follows_the_documented_direction() {
 
 #[test]
 fn the_check_reads_paths_as_written() {
-    let refs = crate_refs("use crate::engine::Engine; // see [`crate::model::Policy`]\nuse crate::{a, b};");
+    let refs = crate_refs(
+        "use crate::engine::Engine; // see [`crate::model::Policy`]\nuse crate::{a, b};",
+    );
     assert_eq!(
         refs,
         vec![

@@ -19,11 +19,11 @@ use tonic::Code;
 
 use vla_attc::api::auth::{INVALID_TOKEN, MISSING_TOKEN};
 use vla_attc::auth::{AuthTokens, TlsFiles};
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
 use common::serve::{observation, wait_serving_on as wait_serving};
@@ -538,7 +538,11 @@ async fn the_load_tester_speaks_mtls_and_bearer_tokens() {
 /// A websocket upgrade to the openpi endpoint, over TLS when `ca` is given, with an
 /// `authorization` header when `auth` is: the first frame (the metadata) or the HTTP status
 /// of the refusal.
-async fn openpi_connect(addr: SocketAddr, ca: Option<&str>, auth: Option<&str>) -> Result<Vec<u8>, u16> {
+async fn openpi_connect(
+    addr: SocketAddr,
+    ca: Option<&str>,
+    auth: Option<&str>,
+) -> Result<Vec<u8>, u16> {
     use futures_util::StreamExt;
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     use tokio_tungstenite::tungstenite::{Error, Message};
@@ -576,11 +580,12 @@ async fn openpi_connect(addr: SocketAddr, ca: Option<&str>, auth: Option<&str>) 
             )
             .await
             .expect("tls handshake");
-            let (ws, _) = match within("wss connect", tokio_tungstenite::client_async(req, tls)).await {
-                Ok(ok) => ok,
-                Err(Error::Http(r)) => return Err(r.status().as_u16()),
-                Err(e) => panic!("wss: {e}"),
-            };
+            let (ws, _) =
+                match within("wss connect", tokio_tungstenite::client_async(req, tls)).await {
+                    Ok(ok) => ok,
+                    Err(Error::Http(r)) => return Err(r.status().as_u16()),
+                    Err(e) => panic!("wss: {e}"),
+                };
             let mut ws = ws;
             return match within("metadata", ws.next()).await {
                 Some(Ok(Message::Binary(b))) => Ok(b.to_vec()),
@@ -621,9 +626,11 @@ async fn the_openpi_endpoint_needs_a_token_and_serves_wss() {
         .await
         .expect("served with the right api key");
     assert!(!meta.is_empty());
-    assert!(openpi_connect(addr, None, Some(&format!("Bearer {TOKEN_B}")))
-        .await
-        .is_ok());
+    assert!(
+        openpi_connect(addr, None, Some(&format!("Bearer {TOKEN_B}")))
+            .await
+            .is_ok()
+    );
     server.handle.shutdown().await.expect("shutdown");
 
     let pki = pki();
@@ -631,9 +638,11 @@ async fn the_openpi_endpoint_needs_a_token_and_serves_wss() {
     wait_serving(connect(server.handle.local_addr(), Some(pki.client_tls())).await).await;
     let addr = server.handle.openpi_addr().expect("openpi");
     assert_eq!(openpi_connect(addr, Some(&pki.ca), None).await, Err(401));
-    assert!(openpi_connect(addr, Some(&pki.ca), Some(&format!("Api-Key {TOKEN_A}")))
-        .await
-        .is_ok());
+    assert!(
+        openpi_connect(addr, Some(&pki.ca), Some(&format!("Api-Key {TOKEN_A}")))
+            .await
+            .is_ok()
+    );
     // Plain ws to the TLS endpoint gets no websocket.
     let tcp = tokio::net::TcpStream::connect(addr).await.expect("tcp");
     let plain = within(

@@ -69,8 +69,15 @@ async fn calibrate_writes_the_percentiles_of_the_clutch_uncertainty() {
         let req = PrefillRequest::new(obs, engine.info(), &PlainNames).unwrap();
         let ctx = engine.prefill(req, &caller).await.unwrap();
         let noise = NoiseSpec::Seed(7 + k as u64);
-        let req = SampleRequest::new(ctx.context_id.clone(), 2, 4, noise, engine.info(), &PlainNames)
-            .unwrap();
+        let req = SampleRequest::new(
+            ctx.context_id.clone(),
+            2,
+            4,
+            noise,
+            engine.info(),
+            &PlainNames,
+        )
+        .unwrap();
         let s = engine.sample(req, &caller).await.unwrap();
         values.push(s.uncertainty);
         let id = ContextId::new(ctx.context_id, &PlainNames).unwrap();

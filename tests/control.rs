@@ -11,11 +11,11 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Code;
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::EngineConfig;
 use vla_attc::model::{LoadOptions, Policy};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
 use common::serve::{channel, observation_with, tiny_checkpoint, wait_serving};

@@ -8,8 +8,6 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::calibration::Calibration;
@@ -21,6 +19,8 @@ use vla_attc::jobs::Interrupt;
 use vla_attc::loadtest::source::to_proto;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
 use common::serve::{channel, wait_serving};

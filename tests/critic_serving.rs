@@ -12,8 +12,6 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::Code;
 
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::{
@@ -23,6 +21,8 @@ use vla_attc::engine::{
 use vla_attc::model::critic::Critic;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 struct Dirs {
     model: PathBuf,

@@ -149,8 +149,15 @@ async fn curated_pairs_have_the_counts_labels_mirrors_expert_and_mixture() {
             let draw = |steps| {
                 let (engine, id, caller) = (engine.clone(), ctx.context_id.clone(), caller.clone());
                 async move {
-                    let req = SampleRequest::new(id, 1, steps, NoiseSpec::Seed(noise), engine.info(), &PlainNames)
-                        .unwrap();
+                    let req = SampleRequest::new(
+                        id,
+                        1,
+                        steps,
+                        NoiseSpec::Seed(noise),
+                        engine.info(),
+                        &PlainNames,
+                    )
+                    .unwrap();
                     engine.sample(req, &caller).await.unwrap().normalized.values
                 }
             };

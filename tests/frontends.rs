@@ -13,9 +13,7 @@ use tokio::net::TcpListener;
 use tokio_tungstenite::connect_async;
 use tokio_tungstenite::tungstenite::Message;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
-use vla_attc::engine::{
-    ActRequest, ClutchMode, ClutchOptions, EngineError, NoiseSpec, PlainNames,
-};
+use vla_attc::engine::{ActRequest, ClutchMode, ClutchOptions, EngineError, NoiseSpec, PlainNames};
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 use vla_attc::openpi::codec;
 use vla_attc::proto as pb;
@@ -82,7 +80,11 @@ fn cases() -> Vec<Case> {
             obs: |o| o.width = 5000,
             clutch: |_| {},
             query: "",
-            fields: ["observation.images[0].width", "observation/image", "images[0].width"],
+            fields: [
+                "observation.images[0].width",
+                "observation/image",
+                "images[0].width",
+            ],
         },
         Case {
             what: "one candidate",
@@ -92,7 +94,11 @@ fn cases() -> Vec<Case> {
                 c.num_candidates = 1;
             },
             query: "?mode=always&num_candidates=1",
-            fields: ["clutch.num_candidates", "query num_candidates", "num_candidates"],
+            fields: [
+                "clutch.num_candidates",
+                "query num_candidates",
+                "num_candidates",
+            ],
         },
         Case {
             what: "too many steps",
@@ -263,7 +269,8 @@ async fn openpi(addr: SocketAddr, query: &str, frame: Vec<u8>) -> Option<String>
     }
 }
 
-type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 async fn next(ws: &mut Ws) -> Message {
     tokio::time::timeout(Duration::from_secs(60), ws.next())
@@ -275,10 +282,16 @@ async fn next(ws: &mut Ws) -> Message {
 
 fn scrape(addr: SocketAddr) -> String {
     let mut s = std::net::TcpStream::connect(addr).expect("connect");
-    write!(s, "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
     let mut raw = String::new();
     s.read_to_string(&mut raw).expect("read");
-    raw.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default()
+    raw.split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default()
 }
 
 fn value(text: &str, series: &str) -> Option<f64> {
@@ -305,17 +318,11 @@ async fn the_same_bad_input_gets_the_same_rule_on_every_front_end() {
         (case.clutch)(&mut c);
 
         // Engine: the constructor the jobs use.
-        let (plain_field, plain_rule) = match ActRequest::new(
-            raw(&o),
-            c,
-            NoiseSpec::Seed(1),
-            false,
-            &engine,
-            &PlainNames,
-        ) {
-            Err(EngineError::InvalidInput { field, rule }) => (field, rule),
-            other => panic!("{}: {other:?}", case.what),
-        };
+        let (plain_field, plain_rule) =
+            match ActRequest::new(raw(&o), c, NoiseSpec::Seed(1), false, &engine, &PlainNames) {
+                Err(EngineError::InvalidInput { field, rule }) => (field, rule),
+                other => panic!("{}: {other:?}", case.what),
+            };
         // gRPC unary.
         let status = unary.act(grpc_request(&o, &c)).await.unwrap_err();
         assert_eq!(status.code(), tonic::Code::InvalidArgument, "{}", case.what);
@@ -328,7 +335,12 @@ async fn the_same_bad_input_gets_the_same_rule_on_every_front_end() {
             .expect("stream open")
             .expect("a response");
         let err = resp.error.expect("an in-band error");
-        assert_eq!(err.code, tonic::Code::InvalidArgument as i32, "{}", case.what);
+        assert_eq!(
+            err.code,
+            tonic::Code::InvalidArgument as i32,
+            "{}",
+            case.what
+        );
         let (control_field, control_rule) = split(&err.message);
         // openpi.
         let text = openpi(s.openpi, case.query, openpi_frame(&o))
@@ -340,7 +352,11 @@ async fn the_same_bad_input_gets_the_same_rule_on_every_front_end() {
         let (openpi_field, openpi_rule) = split(text);
 
         assert_eq!(
-            [grpc_field.as_str(), openpi_field.as_str(), plain_field.as_str()],
+            [
+                grpc_field.as_str(),
+                openpi_field.as_str(),
+                plain_field.as_str()
+            ],
             case.fields,
             "{}",
             case.what
@@ -356,7 +372,9 @@ async fn the_same_bad_input_gets_the_same_rule_on_every_front_end() {
     auto(&mut c);
     let status = unary.act(grpc_request(&good(), &c)).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::FailedPrecondition);
-    let text = openpi(s.openpi, "?mode=auto", openpi_frame(&good())).await.expect("refused");
+    let text = openpi(s.openpi, "?mode=auto", openpi_frame(&good()))
+        .await
+        .expect("refused");
     assert!(text.starts_with("failed_precondition error: "), "{text}");
     assert!(status.message().contains("threshold") && text.contains("threshold"));
     drop(tx);

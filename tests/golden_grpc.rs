@@ -13,11 +13,11 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::SERVICE_NAME;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::model::{LoadOptions, Policy};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 const TOL: f32 = 1e-4;
 

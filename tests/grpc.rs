@@ -12,8 +12,6 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::api::server::SERVICE_NAME;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::engine::error::EngineError;
@@ -22,6 +20,8 @@ use vla_attc::engine::{
     NoiseSpec, PlainNames, PrefillOutput, PrefillRequest, SampleOutput, SampleRequest,
 };
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
 use common::serve::{channel, observation, tiny_checkpoint, wait_serving};
@@ -127,7 +127,10 @@ async fn get_info_reports_the_checkpoint() {
     assert!(!i.critic_loaded && !i.calibration_loaded);
     assert_eq!(i.max_message_bytes, 16 << 20);
     assert_eq!(i.context_ttl_ms, 30_000);
-    assert_eq!((i.max_candidates, i.max_samples, i.max_steps, i.max_pairs), (64, 64, 100, 256));
+    assert_eq!(
+        (i.max_candidates, i.max_samples, i.max_steps, i.max_pairs),
+        (64, 64, 100, 256)
+    );
     assert_eq!((i.max_image_side, i.max_instruction_bytes), (4096, 4096));
     assert_eq!(i.max_decoded_pixels, 1 << 23);
     let clutch = i.default_clutch.expect("default clutch");
@@ -740,7 +743,14 @@ async fn engine_sample(
     seed: u64,
     caller: &Caller,
 ) -> Result<SampleOutput, EngineError> {
-    let req = SampleRequest::new(ctx.into(), n, steps, NoiseSpec::Seed(seed), engine.info(), &PlainNames)?;
+    let req = SampleRequest::new(
+        ctx.into(),
+        n,
+        steps,
+        NoiseSpec::Seed(seed),
+        engine.info(),
+        &PlainNames,
+    )?;
     engine.sample(req, caller).await
 }
 
@@ -777,9 +787,8 @@ async fn full_queue_is_refused_and_abandoned_jobs_are_skipped() {
 
     // A: a long job that occupies the worker.
     let (e, id) = (engine.clone(), ctx.clone());
-    let long = tokio::spawn(async move {
-        engine_sample(&e, &id, 8, 20, 1, &Caller::default()).await
-    });
+    let long =
+        tokio::spawn(async move { engine_sample(&e, &id, 8, 20, 1, &Caller::default()).await });
     // Give the worker time to take A off the queue; A itself runs far longer.
     tokio::time::sleep(Duration::from_millis(100)).await;
     while engine.stats().queue_depth > 0 {

@@ -7,13 +7,13 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use vla_attc::proto as pb;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::{CriticSource, DemoCalibration, EngineConfig};
 use vla_attc::loadtest::connect::{ClientTls, Target};
 use vla_attc::loadtest::report::{Report, RunReport};
 use vla_attc::loadtest::{self, Plan, SourceSpec};
 use vla_attc::model::{LoadOptions, Policy};
+use vla_attc::proto as pb;
 
 mod common;
 use common::serve::{tiny_checkpoint, wait_serving};

@@ -13,10 +13,10 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::Code;
 
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::model::{LoadOptions, Policy};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
 use common::serve::{channel, tiny_checkpoint, wait_serving};
@@ -144,13 +144,21 @@ fn documented_metrics() -> Vec<(String, String)> {
     let rows: Vec<(String, String)> = table
         .lines()
         .filter_map(|l| {
-            let cells: Vec<&str> = l.trim().trim_matches('|').split('|').map(str::trim).collect();
+            let cells: Vec<&str> = l
+                .trim()
+                .trim_matches('|')
+                .split('|')
+                .map(str::trim)
+                .collect();
             let name = cells.first()?.strip_prefix('`')?.strip_suffix('`')?;
             (cells.len() == 5 && name.starts_with("vla_attc_"))
                 .then(|| (name.to_owned(), cells[1].to_owned()))
         })
         .collect();
-    assert!(rows.len() >= 16, "too few rows in the metric table: {rows:?}");
+    assert!(
+        rows.len() >= 16,
+        "too few rows in the metric table: {rows:?}"
+    );
     rows
 }
 
@@ -160,7 +168,10 @@ fn assert_scrape_matches_the_metric_table(text: &str) {
     for (name, kind) in &documented {
         let help = format!("# HELP {name} ");
         let found = text.lines().find(|l| l.starts_with(&help));
-        assert!(found.is_some_and(|l| l.len() > help.len() + 10), "no HELP for {name} in\n{text}");
+        assert!(
+            found.is_some_and(|l| l.len() > help.len() + 10),
+            "no HELP for {name} in\n{text}"
+        );
         let ty = format!("# TYPE {name} {kind}");
         assert!(text.lines().any(|l| l == ty), "no `{ty}` line in\n{text}");
     }
@@ -231,21 +242,37 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         Some(2.0)
     );
 
-    assert!(value(&text, "vla_attc_acts_total{mode=\"never\",frontend=\"grpc\"}").is_some_and(|v| v >= 1.0));
+    assert!(value(
+        &text,
+        "vla_attc_acts_total{mode=\"never\",frontend=\"grpc\"}"
+    )
+    .is_some_and(|v| v >= 1.0));
     assert_eq!(
-        value(&text, "vla_attc_acts_total{mode=\"always\",frontend=\"grpc\"}"),
+        value(
+            &text,
+            "vla_attc_acts_total{mode=\"always\",frontend=\"grpc\"}"
+        ),
         Some(1.0)
     );
     assert_eq!(
-        value(&text, "vla_attc_deliberations_total{mode=\"always\",frontend=\"grpc\"}"),
+        value(
+            &text,
+            "vla_attc_deliberations_total{mode=\"always\",frontend=\"grpc\"}"
+        ),
         Some(1.0)
     );
     assert_eq!(
-        value(&text, "vla_attc_deliberations_total{mode=\"auto\",frontend=\"grpc\"}"),
+        value(
+            &text,
+            "vla_attc_deliberations_total{mode=\"auto\",frontend=\"grpc\"}"
+        ),
         Some(0.0)
     );
     // Only ALWAYS drew two samples.
-    assert_eq!(value(&text, "vla_attc_uncertainty_count{frontend=\"grpc\"}"), Some(1.0));
+    assert_eq!(
+        value(&text, "vla_attc_uncertainty_count{frontend=\"grpc\"}"),
+        Some(1.0)
+    );
     assert_eq!(value(&text, "vla_attc_contexts"), Some(1.0));
     assert!(value(&text, "vla_attc_context_bytes").is_some_and(|v| v > 0.0));
     // No critic: no comparisons; MEDOID picked the winner.
@@ -258,9 +285,8 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         ("sample", 3.0),
         ("critic", 0.0),
     ] {
-        let series = format!(
-            "vla_attc_stage_duration_seconds_count{{stage=\"{stage}\",frontend=\"grpc\"}}"
-        );
+        let series =
+            format!("vla_attc_stage_duration_seconds_count{{stage=\"{stage}\",frontend=\"grpc\"}}");
         assert_eq!(value(&text, &series), Some(want), "{series}\n{text}");
     }
     for le in ["0.0005", "5"] {
@@ -326,10 +352,7 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
         value(&text, "vla_attc_control_interval_seconds_count"),
         Some(2.0)
     );
-    assert_eq!(
-        value(&text, control_never),
-        Some(never_before + 3.0)
-    );
+    assert_eq!(value(&text, control_never), Some(never_before + 3.0));
     // A burst: the slow first step lets the next ones pile up; all but the newest of
     // those waiting are superseded.
     let slow = act_req(

@@ -17,12 +17,12 @@ use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
 use vla_attc::openpi::codec;
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
@@ -182,12 +182,7 @@ fn actions(resp: &Value, horizon: usize, dim: usize) -> Vec<f32> {
     a.to_f32()
 }
 
-fn grpc_act(
-    k: usize,
-    seed: u64,
-    clutch: Option<pb::Clutch>,
-    cameras: &[String],
-) -> pb::ActRequest {
+fn grpc_act(k: usize, seed: u64, clutch: Option<pb::Clutch>, cameras: &[String]) -> pb::ActRequest {
     pb::ActRequest {
         observation: Some(pb::Observation {
             images: cameras
@@ -249,10 +244,15 @@ async fn metadata_actions_and_parity_with_grpc_act() {
     let r1 = infer(&mut ws, libero(0, None)).await;
     let a1 = actions(&r1, h, d);
     // The engine's own time is inside the endpoint's (which adds decoding the frame).
-    let policy_ms = field(field(&r1, "policy_timing"), "infer_ms").as_f64().unwrap();
+    let policy_ms = field(field(&r1, "policy_timing"), "infer_ms")
+        .as_f64()
+        .unwrap();
     let st = field(&r1, "server_timing");
     let server_ms = field(st, "infer_ms").as_f64().unwrap();
-    assert!(policy_ms > 0.0 && server_ms >= policy_ms, "{policy_ms} {server_ms}");
+    assert!(
+        policy_ms > 0.0 && server_ms >= policy_ms,
+        "{policy_ms} {server_ms}"
+    );
     let Value::Map(st_map) = st else { panic!() };
     assert!(
         codec::get(st_map, "prev_total_ms").is_none(),

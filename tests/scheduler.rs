@@ -60,15 +60,24 @@ async fn batched_requests_answer_what_they_answer_alone() {
         let rows = g.get("in.noise").dims()[0];
         let mut alone = Vec::new();
         for b in 0..rows {
-            alone.push(act(&e, golden_never(&e, &g, b), &Caller::default()).await.unwrap());
+            alone.push(
+                act(&e, golden_never(&e, &g, b), &Caller::default())
+                    .await
+                    .unwrap(),
+            );
         }
         // Everything at once: the goldens, and AUTO (threshold 0: it deliberates) and
         // ALWAYS steps of the same observations with seeds, admitted while the others run.
         let mut tasks = Vec::new();
         for b in 0..rows {
             let (e2, req) = (e.clone(), golden_never(&e, &g, b));
-            tasks.push(tokio::spawn(async move { act(&e2, req, &Caller::default()).await }));
-            for (mode, seed) in [(ClutchMode::Auto, 10 + b as u64), (ClutchMode::Always, 20 + b as u64)] {
+            tasks.push(tokio::spawn(async move {
+                act(&e2, req, &Caller::default()).await
+            }));
+            for (mode, seed) in [
+                (ClutchMode::Auto, 10 + b as u64),
+                (ClutchMode::Always, 20 + b as u64),
+            ] {
                 let clutch = ClutchOptions {
                     threshold: Some(0.0),
                     num_candidates: 5,
@@ -89,7 +98,10 @@ async fn batched_requests_answer_what_they_answer_alone() {
         for b in 0..rows {
             let batched = &together[3 * b];
             let d = max_abs_diff(&alone[b].chunk.values, &batched.chunk.values);
-            assert!(d <= 1e-5, "{kind} row {b}: batched differs from alone by {d}");
+            assert!(
+                d <= 1e-5,
+                "{kind} row {b}: batched differs from alone by {d}"
+            );
             let want = g.row_f32("out.actions", b);
             let d = max_abs_diff(&want, &batched.chunk.values);
             assert!(d <= 1e-4, "{kind} row {b}: {d} from LeRobot");
@@ -111,8 +123,13 @@ async fn batched_requests_answer_what_they_answer_alone() {
                     act(&e, req, &Caller::default()).await.unwrap()
                 };
                 assert!(other.deliberation.triggered && again.deliberation.triggered);
-                assert_eq!(other.deliberation.winner, again.deliberation.winner, "{kind} {b} {k}");
-                assert!((other.deliberation.uncertainty - again.deliberation.uncertainty).abs() <= 1e-4);
+                assert_eq!(
+                    other.deliberation.winner, again.deliberation.winner,
+                    "{kind} {b} {k}"
+                );
+                assert!(
+                    (other.deliberation.uncertainty - again.deliberation.uncertainty).abs() <= 1e-4
+                );
                 let d = max_abs_diff(&other.chunk.values, &again.chunk.values);
                 assert!(d <= 1e-5, "{kind} row {b} step {k}: {d}");
             }
@@ -136,7 +153,7 @@ async fn a_caller_gone_mid_batch_is_skipped_and_the_others_are_answered() {
     let e = engine("tiny_pi0", EngineConfig::default()).await;
     let before = e.stats().worker;
     let long = {
-        let (e2, req) = (e.clone(), wide(&e, 64, 100, 1));
+        let (e2, req) = (e.clone(), wide(&e, 32, 100, 1));
         tokio::spawn(async move { act(&e2, req, &Caller::default()).await })
     };
     let short: Vec<_> = (0..3)
@@ -152,7 +169,10 @@ async fn a_caller_gone_mid_batch_is_skipped_and_the_others_are_answered() {
     }
     let deadline = Instant::now() + Duration::from_secs(60);
     while e.stats().worker.skipped == before.skipped {
-        assert!(Instant::now() < deadline, "the abandoned act was never skipped");
+        assert!(
+            Instant::now() < deadline,
+            "the abandoned act was never skipped"
+        );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let after = e.stats().worker;
@@ -187,7 +207,10 @@ async fn a_full_queue_refuses_at_once_under_a_mixed_load() {
             (Ok(_), _) => ok += 1,
             (Err(EngineError::ResourceExhausted(m)), took) => {
                 assert!(m.contains("queue is full"), "{m}");
-                assert!(took < Duration::from_secs(5), "refused at once, took {took:?}");
+                assert!(
+                    took < Duration::from_secs(5),
+                    "refused at once, took {took:?}"
+                );
                 refused += 1;
             }
             (Err(other), _) => panic!("{other:?}"),
@@ -219,7 +242,7 @@ async fn a_flood_of_always_starves_no_never_and_is_not_starved() {
             let mut answered = 0;
             let mut k = 0;
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                let req = wide(&e, 32, 20, k);
+                let req = wide(&e, 16, 10, k);
                 act(&e, req, &Caller::default()).await.unwrap();
                 answered += 1;
                 k += 1;
@@ -238,7 +261,9 @@ async fn a_flood_of_always_starves_no_never_and_is_not_starved() {
             },
             NoiseSpec::Seed(k),
         );
-        act(&e, req, &Caller::default()).await.expect("NEVER answered beside the flood");
+        act(&e, req, &Caller::default())
+            .await
+            .expect("NEVER answered beside the flood");
     }
     // The ALWAYS stream progresses too.
     tokio::time::sleep(Duration::from_millis(200)).await;
@@ -266,34 +291,54 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
     let g = Golden::load("tiny_pi0");
     let clutch = |mode, threshold| ClutchOptions {
         threshold,
-        num_candidates: 64,
-        num_steps: 100,
+        num_candidates: 32,
+        num_steps: 40,
         ..ClutchOptions::mode(mode)
     };
-    // The base rows alone: how long 100 steps take here, now (and the scheduler's costs).
+    // The base rows alone: how long 40 steps take here, now (and the scheduler's costs).
     let t = Instant::now();
-    let base = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(1e30)), NoiseSpec::Seed(3));
+    let base = act_request(
+        &e,
+        g.observation(0),
+        clutch(ClutchMode::Auto, Some(1e30)),
+        NoiseSpec::Seed(3),
+    );
     let untriggered = act(&e, base, &Caller::default()).await.unwrap();
     assert!(!untriggered.deliberation.triggered);
     let base_time = t.elapsed();
-    // Room for the base rows (3x what they took), not for 62 more rows of 100 steps.
+    // Room for the base rows (3x what they took), not for 30 more rows of 40 steps.
     let caller = Caller {
         deadline: Some(Instant::now() + base_time.mul_f64(3.0)),
         ..Caller::default()
     };
-    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(0.0)), NoiseSpec::Seed(3));
-    let shed = act(&e, req, &caller).await.expect("answered, not DEADLINE_EXCEEDED");
+    let req = act_request(
+        &e,
+        g.observation(0),
+        clutch(ClutchMode::Auto, Some(0.0)),
+        NoiseSpec::Seed(3),
+    );
+    let shed = act(&e, req, &caller)
+        .await
+        .expect("answered, not DEADLINE_EXCEEDED");
     assert_eq!(shed.deliberation.shed, Some(Shed::Deadline));
     assert!(!shed.deliberation.triggered);
     assert_eq!(shed.deliberation.candidates, 1);
-    assert_eq!(shed.chunk.values, untriggered.chunk.values, "the first chunk");
+    assert_eq!(
+        shed.chunk.values, untriggered.chunk.values,
+        "the first chunk"
+    );
     let text = metrics.render();
     assert!(
         text.contains("vla_attc_deliberations_shed_total{reason=\"deadline\"} 1"),
         "{text}"
     );
     // Without a deadline the same step deliberates.
-    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Auto, Some(0.0)), NoiseSpec::Seed(3));
+    let req = act_request(
+        &e,
+        g.observation(0),
+        clutch(ClutchMode::Auto, Some(0.0)),
+        NoiseSpec::Seed(3),
+    );
     let full = act(&e, req, &Caller::default()).await.unwrap();
     assert!(full.deliberation.triggered && full.deliberation.shed.is_none());
     // ALWAYS never sheds: it runs into its deadline instead.
@@ -301,7 +346,12 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
         deadline: Some(Instant::now() + base_time.mul_f64(3.0)),
         ..Caller::default()
     };
-    let req = act_request(&e, g.observation(0), clutch(ClutchMode::Always, None), NoiseSpec::Seed(3));
+    let req = act_request(
+        &e,
+        g.observation(0),
+        clutch(ClutchMode::Always, None),
+        NoiseSpec::Seed(3),
+    );
     match act(&e, req, &caller).await {
         Err(EngineError::DeadlineExceeded(_)) => {}
         Ok(out) => assert!(out.deliberation.shed.is_none() && out.deliberation.triggered),

@@ -15,12 +15,12 @@ use tokio::net::TcpListener;
 use tonic::transport::Channel;
 use tonic::{Code, Status};
 
-use vla_attc::proto as pb;
-use vla_attc::proto::policy_service_client::PolicyServiceClient;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::{CriticSource, EngineConfig};
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Policy, PolicyKind};
+use vla_attc::proto as pb;
+use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 type Client = PolicyServiceClient<Channel>;
 
@@ -400,7 +400,7 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
                 o.state.pop();
             })),
             "observation.state",
-            &format!("must have state_dim = {} values", i.state_dim),
+            &format!("must hold state_dim = {} values", i.state_dim),
         ),
         bad(
             "state too long",
@@ -581,7 +581,7 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             "noise count 2 in NEVER",
             act_noise(never(), noise(2, h, md, 2 * hd)),
             "noise.count",
-            "must equal 1 (one sample in CLUTCH_MODE_NEVER) = 1, got 2",
+            "must equal 1 (one sample in mode NEVER) = 1, got 2",
         ),
         bad(
             "noise count differs from num_candidates",
@@ -594,7 +594,7 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
                 noise(3, h, md, 3 * hd),
             ),
             "noise.count",
-            "must equal clutch.num_candidates = 4, got 3",
+            "must equal clutch.num_candidates (the candidates) = 4, got 3",
         ),
         bad(
             "noise count differs from the default candidates",
@@ -606,7 +606,7 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
                 noise(2, h, md, 2 * hd),
             ),
             "noise.count",
-            "the default num_candidates",
+            "(the candidates) = 16, got 2",
         ),
         bad(
             "noise horizon",

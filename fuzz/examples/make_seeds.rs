@@ -7,7 +7,7 @@ use std::io::Cursor;
 use std::path::Path;
 
 use prost::Message;
-use vla_attc::api::pb;
+use vla_attc::proto as pb;
 
 fn png(w: u32, h: u32) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| {

@@ -11,11 +11,13 @@ use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
-use vla_attc::api::{convert, pb, validate};
-use vla_attc::engine::error::EngineError;
-use vla_attc::engine::service::{
-    ActOutput, Chunks, ClutchSettings, Deliberation, EngineInfo, Selector, Timing,
+use vla_attc::api::validate::{self, ProtoNames};
+use vla_attc::api::convert;
+use vla_attc::engine::{
+    ActOutput, ActRequest, Chunks, Clutch, ClutchDefaults, ClutchMode, Deliberation, EngineError,
+    EngineInfo, Observation, Selector, Timing,
 };
+use vla_attc::proto as pb;
 use vla_attc::model::image::{decode, resize_with_pad, to_chw_signed};
 use vla_attc::model::processor::{build_prompt, state_bin, Normalizer};
 use vla_attc::model::{ModelError, Pixels, PolicyKind};
@@ -34,16 +36,34 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     let info = info();
-    let clutch_sent = req.clutch.unwrap_or_default();
-    let valid = match validate::act(req, info) {
+    // The engine's rules as `validate::act` applies them, against a server with a default
+    // threshold (so AUTO resolves without a calibration file).
+    let defaults = ClutchDefaults {
+        percentile: None,
+        threshold: Some(1.0),
+    };
+    let parts = match validate::act_parts(req) {
+        Ok(p) => p,
+        Err(e) => return check_rejection(e),
+    };
+    let sequence = parts.sequence;
+    let names = ProtoNames::Act;
+    let valid = Observation::new(parts.observation, info, &names)
+        .and_then(|obs| {
+            let clutch = Clutch::resolve(parts.clutch, info, None, defaults, &names)?;
+            ActRequest::with(obs, clutch, parts.noise, parts.keep_context, info, &names)
+        });
+    let valid = match valid {
         Ok(v) => v,
         Err(e) => return check_rejection(e),
     };
+    let obs = valid.observation().raw();
+    let c = *valid.clutch();
     let p = &info.policy;
 
     // The image path of `Policy::preprocess`, camera by camera.
     let mut images: Vec<Option<Vec<f32>>> = vec![None; p.cameras.len()];
-    for (i, img) in valid.observation.images.iter().enumerate() {
+    for (i, img) in obs.images.iter().enumerate() {
         let slot = p
             .cameras
             .iter()
@@ -84,36 +104,28 @@ fuzz_target!(|data: &[u8]| {
     assert!(images.iter().any(Option::is_some));
 
     // State and prompt: validated state is finite; identity normalization keeps it so.
-    let state_norm = Normalizer::identity(p.state_dim).normalize(&valid.observation.state);
+    let state_norm = Normalizer::identity(p.state_dim).normalize(&obs.state);
     assert!(state_norm.iter().all(|v| v.is_finite()));
     assert!(state_norm
         .iter()
         .all(|&v| (-1..=255).contains(&state_bin(v))));
     for kind in [PolicyKind::Pi0, PolicyKind::Pi05] {
-        let prompt = build_prompt(kind, &valid.observation.instruction, &state_norm);
+        let prompt = build_prompt(kind, &obs.instruction, &state_norm);
         assert!(prompt.len() <= 2 * info.limits.max_instruction_bytes + 4 * 8 * p.state_dim + 64);
     }
-    let mut tokens = valid.observation.token_ids.clone();
+    let mut tokens = obs.token_ids.clone();
     assert!(tokens.iter().all(|&t| (t as usize) < p.vocab_size));
     tokens.truncate(p.tokenizer_max_length);
 
-    // The options go back to the proto clutch they came from.
-    let o = &valid.options;
-    let back: pb::Clutch = ClutchSettings {
-        mode: o.mode,
-        threshold: o.threshold,
-        percentile: o.percentile,
-        num_candidates: o.num_candidates,
-        num_steps: o.steps,
-        selector: o.selector,
-        symmetric: o.symmetric,
-    }
-    .into();
-    assert_eq!(back, clutch_sent, "validated clutch does not convert back");
+    // The resolved clutch is within the limits and matches the mode.
+    assert!((2..=info.limits.max_candidates).contains(&c.candidates));
+    assert!((1..=info.limits.max_steps).contains(&c.steps));
+    assert_eq!(c.threshold.is_some(), c.mode == ClutchMode::Auto);
+    assert!(c.threshold.is_none_or(|t| t.is_finite() && t >= 0.0));
 
     // A response as the server would build it: the first noise chunk (sliced to the real
     // action dims) as the executed chunk, or zeros with seeded noise.
-    let noise = noise_chunks(&o.noise, info);
+    let noise = noise_chunks(valid.noise(), info);
     if let Some(n) = &noise {
         check_chunks_round_trip(n);
     }
@@ -133,30 +145,28 @@ fuzz_target!(|data: &[u8]| {
         values,
     };
     check_chunks_round_trip(&chunk);
-    let candidates = match o.num_candidates {
-        0 => info.default_clutch.num_candidates,
-        n => n,
-    };
+    let candidates = c.candidates;
     let out = ActOutput {
         chunk,
         deliberation: Deliberation {
             triggered: true,
             uncertainty: 0.5,
-            threshold: o.threshold.unwrap_or(0.0),
+            threshold: c.threshold.unwrap_or(0.0),
             candidates,
             rounds: candidates.next_power_of_two().trailing_zeros() as usize,
             comparisons: candidates - 1,
             winner: candidates - 1,
-            selector: match o.selector {
+            selector: match c.selector {
                 Selector::Default => info.default_clutch.selector,
                 s => s,
             },
+            shed: None,
         },
         timing: Timing::default(),
-        context_id: o.keep_context.then(|| "0".repeat(32)),
+        context_id: None,
     };
-    let resp = convert::act_response(out, valid.sequence, 0);
-    assert_eq!(resp.sequence, valid.sequence);
+    let resp = convert::act_response(out, sequence, 0);
+    assert_eq!(resp.sequence, sequence);
     assert_eq!(resp.chunk.as_ref().map(|c| c.values.len()), Some(len));
     check_proto_round_trip(&resp);
     check_proto_round_trip(&convert::model_info(info, MAX_MESSAGE_BYTES));

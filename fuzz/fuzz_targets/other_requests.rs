@@ -11,10 +11,9 @@ use std::time::Duration;
 
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
-use vla_attc::api::{pb, validate};
-use vla_attc::engine::service::{
-    Chunks, CompareOutput, EngineInfo, PrefillOutput, SampleOutput, Timing,
-};
+use vla_attc::api::validate;
+use vla_attc::engine::{Chunks, CompareOutput, EngineInfo, PrefillOutput, SampleOutput, Timing};
+use vla_attc::proto as pb;
 use vla_attc_fuzz::{
     check_chunks_round_trip, check_proto_round_trip, check_rejection, engine_info, noise_chunks,
 };
@@ -32,19 +31,21 @@ fn sample(data: &[u8], info: &EngineInfo) {
         Ok(v) => v,
         Err(e) => return check_rejection(e),
     };
-    assert!((1..=info.limits.max_samples).contains(&v.num_samples));
-    assert!(v.num_steps <= info.limits.max_steps);
-    assert!(!v.context_id.is_empty() && v.context_id.len() <= 64);
-    if let Some(n) = noise_chunks(&v.noise, info) {
-        assert_eq!(n.count, v.num_samples);
+    let n_samples = v.n();
+    assert!((1..=info.limits.max_samples).contains(&n_samples));
+    assert!((1..=info.limits.max_steps).contains(&v.steps()));
+    let id = v.context_id().as_str();
+    assert!(!id.is_empty() && id.len() <= 64);
+    if let Some(n) = noise_chunks(v.noise(), info) {
+        assert_eq!(n.count, n_samples);
         check_chunks_round_trip(&n);
     }
     let p = &info.policy;
     let chunks = Chunks {
-        count: v.num_samples,
+        count: n_samples,
         horizon: p.horizon,
         action_dim: p.action_dim,
-        values: vec![0.25; v.num_samples * p.horizon * p.action_dim],
+        values: vec![0.25; n_samples * p.horizon * p.action_dim],
     };
     check_chunks_round_trip(&chunks);
     let resp: pb::SampleResponse = SampleOutput {
@@ -54,7 +55,7 @@ fn sample(data: &[u8], info: &EngineInfo) {
         timing: Timing::default(),
     }
     .into();
-    assert_eq!(resp.chunks.len(), v.num_samples);
+    assert_eq!(resp.chunks.len(), n_samples);
     check_proto_round_trip(&resp);
 }
 
@@ -69,18 +70,20 @@ fn compare(data: &[u8], info: &EngineInfo) {
     };
     let p = &info.policy;
     let len = p.horizon * p.action_dim;
-    assert!((1..=info.limits.max_pairs).contains(&v.pairs.count));
-    assert_eq!(v.pairs.count, sent.pairs.len());
-    assert_eq!(v.pairs.a.len(), v.pairs.count * len);
-    assert_eq!(v.pairs.b.len(), v.pairs.count * len);
-    assert!(v.pairs.a.iter().chain(&v.pairs.b).all(|x| x.is_finite()));
+    let count = v.count();
+    let (a, b) = v.chunks();
+    assert!((1..=info.limits.max_pairs).contains(&count));
+    assert_eq!(count, sent.pairs.len());
+    assert_eq!(a.len(), count * len);
+    assert_eq!(b.len(), count * len);
+    assert!(a.iter().chain(b).all(|x| x.is_finite()));
     // The pairs as chunks convert back to exactly the chunks that were sent.
-    for (side, values) in [(0, &v.pairs.a), (1, &v.pairs.b)] {
+    for (side, values) in [(0, a), (1, b)] {
         let c = Chunks {
-            count: v.pairs.count,
+            count,
             horizon: p.horizon,
             action_dim: p.action_dim,
-            values: values.clone(),
+            values: values.to_vec(),
         };
         let back = vla_attc::api::convert::chunks(&c);
         for (k, chunk) in back.iter().enumerate() {
@@ -90,7 +93,7 @@ fn compare(data: &[u8], info: &EngineInfo) {
         }
     }
     let resp: pb::CompareResponse = CompareOutput {
-        p: vec![0.5; v.pairs.count],
+        p: vec![0.5; count],
         timing: Timing::default(),
     }
     .into();
@@ -105,7 +108,7 @@ fn prefill(data: &[u8], info: &EngineInfo) {
         Ok(v) => v,
         Err(e) => return check_rejection(e),
     };
-    let obs = &v.observation;
+    let obs = v.observation().raw();
     assert!(!obs.images.is_empty() && obs.images.len() <= info.policy.cameras.len());
     assert_eq!(obs.state.len(), info.policy.state_dim);
     let resp: pb::PrefillResponse = PrefillOutput {
@@ -123,7 +126,7 @@ fn release(data: &[u8]) {
         return;
     };
     match validate::release(req) {
-        Ok(v) => assert!(!v.context_id.is_empty() && v.context_id.len() <= 64),
+        Ok(v) => assert!(!v.as_str().is_empty() && v.as_str().len() <= 64),
         Err(e) => check_rejection(e),
     }
 }

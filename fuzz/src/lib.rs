@@ -3,18 +3,18 @@
 
 use std::time::Duration;
 
-use vla_attc::api::{convert, pb};
-use vla_attc::engine::error::EngineError;
-use vla_attc::engine::service::{
-    Chunks, ClutchMode, ClutchSettings, EngineInfo, Limits, NoiseSpec, Selector,
+use vla_attc::api::convert;
+use vla_attc::engine::{
+    Chunks, ClutchMode, ClutchSettings, EngineError, EngineInfo, Limits, Noise, Selector,
 };
+use vla_attc::proto as pb;
 use vla_attc::model::{PolicyInfo, PolicyKind};
 
 /// The message size limit the server applies by default (16 MiB).
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
 /// A PI0 LIBERO-like checkpoint: two cameras, 8-dim state, 7-dim actions, horizon 50,
-/// 224x224 images, the PaliGemma vocabulary; default limits (SPEC section 9).
+/// 224x224 images, the PaliGemma vocabulary; default limits (`docs/API.md#limits`).
 pub fn engine_info() -> EngineInfo {
     EngineInfo {
         policy: PolicyInfo {
@@ -47,7 +47,7 @@ pub fn engine_info() -> EngineInfo {
 }
 
 /// A validation failure must be `InvalidInput` with a field name, and must map to
-/// INVALID_ARGUMENT (SPEC section 5: bad input never reaches INTERNAL).
+/// INVALID_ARGUMENT (`docs/API.md#status-codes`: bad input never reaches INTERNAL).
 pub fn check_rejection(e: EngineError) {
     match &e {
         EngineError::InvalidInput { field, rule } => {
@@ -74,8 +74,8 @@ pub fn check_chunks_round_trip(c: &Chunks) {
 }
 
 /// Explicit noise, when a request sends it, as `[count, horizon, max_action_dim]` chunks.
-pub fn noise_chunks(noise: &NoiseSpec, info: &EngineInfo) -> Option<Chunks> {
-    let NoiseSpec::Explicit(values) = noise else {
+pub fn noise_chunks(noise: &Noise, info: &EngineInfo) -> Option<Chunks> {
+    let Noise::Explicit(values) = noise else {
         return None;
     };
     let (h, d) = (info.policy.horizon, info.policy.max_action_dim);

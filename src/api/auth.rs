@@ -18,7 +18,10 @@ use std::task::{Context, Poll};
 
 use tonic::transport::{Certificate, Server, ServerTlsConfig};
 
-use crate::auth::{credential, error_chain, read_pem, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT};
+use crate::auth::{
+    credential, error_chain, read_pem, AuthTokens, Identity, Scheme, TlsError, TlsFiles,
+    TLS_HANDSHAKE_TIMEOUT,
+};
 
 /// Requests to these paths pass without a token (load balancer and orchestrator probes).
 const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
@@ -28,7 +31,6 @@ pub const MISSING_TOKEN: &str =
     "missing bearer token: send the metadata `authorization: Bearer <token>`";
 /// The UNAUTHENTICATED message when the token is not in the token file.
 pub const INVALID_TOKEN: &str = "invalid bearer token";
-
 
 /// Checks one request: `Ok(None)` for a path that needs no token, `Ok(Some(id))` for a
 /// valid token, `Err` with the UNAUTHENTICATED status otherwise.

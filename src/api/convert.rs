@@ -203,7 +203,9 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
         timing: Some(timing.into()),
         sequence,
         superseded,
-        context_id: context_id.map(|id| id.as_str().to_owned()).unwrap_or_default(),
+        context_id: context_id
+            .map(|id| id.as_str().to_owned())
+            .unwrap_or_default(),
         error: None,
     }
 }

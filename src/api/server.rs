@@ -26,12 +26,12 @@ use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 use super::auth::{apply_tls, AuthLayer};
-use crate::auth::{AuthTokens, TlsError, TlsFiles};
 use super::caller;
 use super::metrics_layer::RequestMetricsLayer;
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
 use super::service::PolicyApi;
+use crate::auth::{AuthTokens, TlsError, TlsFiles};
 use crate::engine::Engine;
 use crate::shutdown::InFlight;
 use crate::telemetry::Metrics;

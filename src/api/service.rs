@@ -90,7 +90,7 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::PrefillResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let req = validate::prefill(request.into_inner(), engine)?;
+        let req = validate::prefill(request.into_inner(), engine.info())?;
         let out = engine.prefill(req, &caller).await?;
         Ok(Response::new(out.into()))
     }
@@ -102,7 +102,7 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::SampleResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let req = validate::sample(request.into_inner(), engine)?;
+        let req = validate::sample(request.into_inner(), engine.info())?;
         let out = engine.sample(req, &caller).await?;
         Ok(Response::new(out.into()))
     }
@@ -114,7 +114,7 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::CompareResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let req = validate::compare(request.into_inner(), engine)?;
+        let req = validate::compare(request.into_inner(), engine.info())?;
         let out = engine.compare(req, &caller).await?;
         Ok(Response::new(out.into()))
     }

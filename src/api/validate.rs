@@ -8,14 +8,12 @@
 //! request (e.g. `observation.images[1].camera`).
 
 use super::pb;
-use crate::engine::request::{
-    chunk_part, image_part, noise_part, plain_name, Field, ImagePart,
-};
+use crate::domain::{Pixels, RawImage, RawObservation};
+use crate::engine::request::{chunk_part, image_part, noise_part, plain_name, Field, ImagePart};
 use crate::engine::{
     ActRequest, ChunkInput, ClutchMode, ClutchOptions, CompareRequest, ContextId, Engine,
-    EngineError, FieldNames, NoiseSpec, PrefillRequest, SampleRequest, Selector,
+    EngineError, EngineInfo, FieldNames, NoiseSpec, PrefillRequest, SampleRequest, Selector,
 };
-use crate::domain::{Pixels, RawImage, RawObservation};
 
 /// Field names as paths in the proto request.
 #[derive(Debug, Clone, Copy)]
@@ -61,14 +59,14 @@ fn invalid(field: impl Into<String>, rule: impl Into<String>) -> EngineError {
 }
 
 /// Decodes a `PrefillRequest`.
-pub fn prefill(req: pb::PrefillRequest, engine: &Engine) -> Result<PrefillRequest, EngineError> {
+pub fn prefill(req: pb::PrefillRequest, info: &EngineInfo) -> Result<PrefillRequest, EngineError> {
     let pb::PrefillRequest { observation } = req;
     let names = ProtoNames::Other;
-    PrefillRequest::new(observation_of(observation)?, engine.info(), &names)
+    PrefillRequest::new(observation_of(observation)?, info, &names)
 }
 
 /// Decodes a `SampleRequest`.
-pub fn sample(req: pb::SampleRequest, engine: &Engine) -> Result<SampleRequest, EngineError> {
+pub fn sample(req: pb::SampleRequest, info: &EngineInfo) -> Result<SampleRequest, EngineError> {
     let pb::SampleRequest {
         context_id,
         num_samples,
@@ -81,20 +79,24 @@ pub fn sample(req: pb::SampleRequest, engine: &Engine) -> Result<SampleRequest, 
         num_samples as usize,
         num_steps as usize,
         noise_of(noise, seed),
-        engine.info(),
+        info,
         &ProtoNames::Other,
     )
 }
 
-/// A decoded `ActRequest` with the fields the front end keeps for its answer.
+/// An `ActRequest`'s parts in the engine's terms, before the engine's rules.
 #[derive(Debug, Clone)]
-pub struct DecodedAct {
-    pub request: ActRequest,
+pub struct ActParts {
+    pub observation: RawObservation,
+    pub clutch: ClutchOptions,
+    pub noise: NoiseSpec,
+    pub keep_context: bool,
     pub sequence: u64,
 }
 
-/// Decodes an `ActRequest`.
-pub fn act(req: pb::ActRequest, engine: &Engine) -> Result<DecodedAct, EngineError> {
+/// The proto-only part of decoding an `ActRequest` (enum values, the pixels `oneof`, a
+/// required observation); [`act`] then applies the engine's rules.
+pub fn act_parts(req: pb::ActRequest) -> Result<ActParts, EngineError> {
     let pb::ActRequest {
         observation,
         clutch,
@@ -125,19 +127,41 @@ pub fn act(req: pb::ActRequest, engine: &Engine) -> Result<DecodedAct, EngineErr
             symmetric,
         },
     };
-    let request = ActRequest::new(
+    Ok(ActParts {
         observation,
         clutch,
-        noise_of(noise, seed),
+        noise: noise_of(noise, seed),
         keep_context,
+        sequence,
+    })
+}
+
+/// A decoded `ActRequest` with the fields the front end keeps for its answer.
+#[derive(Debug, Clone)]
+pub struct DecodedAct {
+    pub request: ActRequest,
+    pub sequence: u64,
+}
+
+/// Decodes an `ActRequest`.
+pub fn act(req: pb::ActRequest, engine: &Engine) -> Result<DecodedAct, EngineError> {
+    let p = act_parts(req)?;
+    let request = ActRequest::new(
+        p.observation,
+        p.clutch,
+        p.noise,
+        p.keep_context,
         engine,
         &ProtoNames::Act,
     )?;
-    Ok(DecodedAct { request, sequence })
+    Ok(DecodedAct {
+        request,
+        sequence: p.sequence,
+    })
 }
 
 /// Decodes a `CompareRequest`.
-pub fn compare(req: pb::CompareRequest, engine: &Engine) -> Result<CompareRequest, EngineError> {
+pub fn compare(req: pb::CompareRequest, info: &EngineInfo) -> Result<CompareRequest, EngineError> {
     let pb::CompareRequest {
         context_id,
         pairs,
@@ -147,13 +171,7 @@ pub fn compare(req: pb::CompareRequest, engine: &Engine) -> Result<CompareReques
         .into_iter()
         .map(|pb::ChunkPair { a, b }| (a.map(chunk_of), b.map(chunk_of)))
         .collect();
-    CompareRequest::new(
-        context_id,
-        pairs,
-        symmetric,
-        engine.info(),
-        &ProtoNames::Other,
-    )
+    CompareRequest::new(context_id, pairs, symmetric, info, &ProtoNames::Other)
 }
 
 /// Decodes a `ReleaseRequest`.
@@ -286,7 +304,10 @@ mod tests {
         let act = ProtoNames::Act;
         let other = ProtoNames::Other;
         let img = |part| Field::Image { index: 1, part };
-        assert_eq!(other.name(img(ImagePart::Camera)), "observation.images[1].camera");
+        assert_eq!(
+            other.name(img(ImagePart::Camera)),
+            "observation.images[1].camera"
+        );
         assert_eq!(other.name(Field::StateValue(3)), "observation.state[3]");
         assert_eq!(other.name(Field::TokenId(2)), "observation.token_ids[2]");
         assert_eq!(act.name(Field::NumCandidates), "clutch.num_candidates");
@@ -308,7 +329,10 @@ mod tests {
     fn proto_only_rules() {
         assert_eq!(clutch_mode_of("clutch.mode", 1).unwrap(), ClutchMode::Never);
         let e = clutch_mode_of("clutch.mode", 5).unwrap_err();
-        assert_eq!(e.to_string(), "clutch.mode: must be a ClutchMode value (0..=2), got 5");
+        assert_eq!(
+            e.to_string(),
+            "clutch.mode: must be a ClutchMode value (0..=2), got 5"
+        );
         assert!(selector_of("clutch.selector", 3).is_err());
         let e = image_of(
             2,
@@ -320,7 +344,10 @@ mod tests {
             },
         )
         .unwrap_err();
-        assert_eq!(e.to_string(), "observation.images[2].pixels: one of rgb8 or encoded is required");
+        assert_eq!(
+            e.to_string(),
+            "observation.images[2].pixels: one of rgb8 or encoded is required"
+        );
         assert!(observation_of(None).is_err());
     }
 }

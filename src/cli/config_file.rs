@@ -87,4 +87,3 @@ impl Cli {
         Cli::try_parse_from(all).with_context(|| format!("in --config {}", file.display()))
     }
 }
-

@@ -8,12 +8,12 @@ use anyhow::Context as _;
 use clap::{Args, ValueEnum};
 use tokio::net::TcpListener;
 
-use crate::proto as pb;
 use crate::cli::serve::{self as server, ServerConfig};
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
 use crate::loadtest::{self, LiveSink, Plan, SourceSpec};
+use crate::proto as pb;
 
 /// A clutch mode on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

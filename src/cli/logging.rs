@@ -24,4 +24,3 @@ pub(crate) fn init_logging(format: LogFormat) {
         LogFormat::Json => builder.json().try_init(),
     };
 }
-

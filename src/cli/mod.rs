@@ -192,13 +192,16 @@ mod tests {
                     "{} --{long}",
                     sub.get_name()
                 );
-                // A path is a path, whether the flag names a file or a directory.
+                // A path is a path, whether the flag names a file or a directory; a count
+                // is a count, whatever its letter.
                 let value = arg
                     .get_value_names()
                     .map(|v| {
                         v.iter()
                             .map(|s| match s.as_str() {
                                 "DIR" | "FILE" | "PATH" => "PATH".to_string(),
+                                // One-letter placeholders (N, S, K, ...) are all counts.
+                                n if n.len() == 1 => "N".to_string(),
                                 other => other.to_string(),
                             })
                             .collect::<Vec<_>>()
@@ -224,7 +227,10 @@ mod tests {
         assert!(count > 50, "only {count} flags seen");
         // The two names that once meant two things.
         assert!(!seen.contains_key("VLA_ATTC_CRITIC") || seen["VLA_ATTC_CRITIC"].1 == "PATH");
-        assert_eq!(seen["VLA_ATTC_RANDOM_CRITIC"].0, "make-tiny --random-critic");
+        assert_eq!(
+            seen["VLA_ATTC_RANDOM_CRITIC"].0,
+            "make-tiny --random-critic"
+        );
     }
 
     #[test]

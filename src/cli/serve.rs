@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 
-use crate::auth::{AuthTokens, TlsFiles};
 use crate::api::server::{self as grpc, GrpcError, GrpcOptions, GrpcServer};
+use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::error::EngineError;
 use crate::engine::{Engine, EngineConfig};
 use crate::model::{ModelError, Policy};

@@ -123,8 +123,13 @@ pub struct ServeArgs {
     pub max_batch_rows: u32,
     /// Times in a row ready work may be left out of an iteration before it goes first
     /// (the fairness bound).
-    #[arg(help_heading = "Scheduler", long, value_name = "N", default_value_t = 4,
-          env = "VLA_ATTC_MAX_WAIT_ITERATIONS")]
+    #[arg(
+        help_heading = "Scheduler",
+        long,
+        value_name = "N",
+        default_value_t = 4,
+        env = "VLA_ATTC_MAX_WAIT_ITERATIONS"
+    )]
     pub max_wait_iterations: u32,
     /// Decoded pixels (width x height, summed over the images) one observation may need;
     /// checked from the headers before anything is decoded.
@@ -397,4 +402,3 @@ fn security_tls(
         _ => anyhow::bail!("--tls-cert and --tls-key go together (and --tls-client-ca needs them)"),
     }
 }
-

@@ -50,7 +50,11 @@ pub struct MakeTinyArgs {
     pub libero: bool,
     /// Write a random critic matched to the base checkpoint in --model instead (`--critic`
     /// is an alias).
-    #[arg(long = "random-critic", alias = "critic", env = "VLA_ATTC_RANDOM_CRITIC")]
+    #[arg(
+        long = "random-critic",
+        alias = "critic",
+        env = "VLA_ATTC_RANDOM_CRITIC"
+    )]
     pub critic: bool,
     /// The base checkpoint a --random-critic is made for (required with it).
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_MODEL")]

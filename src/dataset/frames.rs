@@ -4,9 +4,9 @@
 use super::columns::{self, ImageCell};
 use std::path::Path;
 
+use super::error::{DatasetError, Result};
 use super::meta::{format_template, invalid, Episode, FeatureSpec};
 use super::video;
-use super::error::{DatasetError, Result};
 use super::{Dataset, Pixels};
 
 /// One frame.

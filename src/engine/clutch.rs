@@ -151,7 +151,12 @@ pub(crate) struct ActMachine {
 }
 
 impl ActMachine {
-    pub(crate) fn new(plan: ActPlan, noise: NoiseSource, horizon: usize, action_dim: usize) -> Self {
+    pub(crate) fn new(
+        plan: ActPlan,
+        noise: NoiseSource,
+        horizon: usize,
+        action_dim: usize,
+    ) -> Self {
         ActMachine {
             plan,
             noise,
@@ -208,8 +213,11 @@ impl ActMachine {
             RowKind::Base => {
                 if self.base_rows() >= 2 && self.action_dim > 0 {
                     let len = self.len;
-                    self.uncertainty =
-                        dtw_distance(&normalized[..len], &normalized[len..2 * len], self.action_dim);
+                    self.uncertainty = dtw_distance(
+                        &normalized[..len],
+                        &normalized[len..2 * len],
+                        self.action_dim,
+                    );
                 }
                 self.base = Some(normalized);
             }
@@ -306,8 +314,13 @@ impl ActMachine {
     /// The critic round due: `(a, b)` pairs of normalized chunks, and whether the critic
     /// is symmetric. `None` unless a round is due.
     pub(crate) fn round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
-        let (ActState::Tournament(bracket), ActPlan::Deliberate { pick: Pick::Critic { symmetric }, .. }) =
-            (&self.state, self.plan)
+        let (
+            ActState::Tournament(bracket),
+            ActPlan::Deliberate {
+                pick: Pick::Critic { symmetric },
+                ..
+            },
+        ) = (&self.state, self.plan)
         else {
             return None;
         };
@@ -390,15 +403,25 @@ mod tests {
         let mut m = machine(ActPlan::Single);
         let draws = m.start().unwrap();
         assert_eq!(draws.len(), 1);
-        assert_eq!((draws[0].0, draws[0].1, draws[0].2.len()), (RowKind::Base, 1, H * 4));
+        assert_eq!(
+            (draws[0].0, draws[0].1, draws[0].2.len()),
+            (RowKind::Base, 1, H * 4)
+        );
         assert_eq!(m.drawn(RowKind::Base, rows(1, 0.0)), Next::Done);
         let c = m.answer().unwrap();
-        assert_eq!((c.triggered, c.candidates, c.winner, c.uncertainty), (false, 1, 0, 0.0));
+        assert_eq!(
+            (c.triggered, c.candidates, c.winner, c.uncertainty),
+            (false, 1, 0, 0.0)
+        );
     }
 
     #[test]
     fn auto_below_the_threshold_answers_the_first_chunk() {
-        let plan = ActPlan::Deliberate { threshold: Some(1e9), candidates: 4, pick: Pick::Medoid };
+        let plan = ActPlan::Deliberate {
+            threshold: Some(1e9),
+            candidates: 4,
+            pick: Pick::Medoid,
+        };
         let mut m = machine(plan);
         assert_eq!(m.start().unwrap().len(), 1);
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Done);
@@ -409,7 +432,11 @@ mod tests {
 
     #[test]
     fn auto_above_the_threshold_deliberates_or_sheds() {
-        let plan = ActPlan::Deliberate { threshold: Some(0.0), candidates: 4, pick: Pick::Medoid };
+        let plan = ActPlan::Deliberate {
+            threshold: Some(0.0),
+            candidates: 4,
+            pick: Pick::Medoid,
+        };
         let mut m = machine(plan);
         m.start().unwrap();
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
@@ -427,15 +454,25 @@ mod tests {
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
         m.shed(Shed::Deadline);
         let c = m.answer().unwrap();
-        assert_eq!((c.triggered, c.shed, c.candidates, c.winner), (false, Some(Shed::Deadline), 1, 0));
+        assert_eq!(
+            (c.triggered, c.shed, c.candidates, c.winner),
+            (false, Some(Shed::Deadline), 1, 0)
+        );
     }
 
     #[test]
     fn always_draws_everything_at_once_and_runs_the_tournament() {
-        let plan = ActPlan::Deliberate { threshold: None, candidates: 5, pick: Pick::Critic { symmetric: false } };
+        let plan = ActPlan::Deliberate {
+            threshold: None,
+            candidates: 5,
+            pick: Pick::Critic { symmetric: false },
+        };
         let mut m = machine(plan);
         let draws = m.start().unwrap();
-        assert_eq!(draws.iter().map(|d| (d.0, d.1)).collect::<Vec<_>>(), vec![(RowKind::Base, 2), (RowKind::Deliberation, 3)]);
+        assert_eq!(
+            draws.iter().map(|d| (d.0, d.1)).collect::<Vec<_>>(),
+            vec![(RowKind::Base, 2), (RowKind::Deliberation, 3)]
+        );
         assert_eq!(m.drawn(RowKind::Deliberation, rows(3, 10.0)), Next::Wait);
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Critic);
         let mut rounds = 0;
@@ -444,14 +481,25 @@ mod tests {
             assert!(!symmetric);
             assert_eq!((a.len(), b.len()), (n * H * AD, n * H * AD));
             // The later candidate (the larger values) always wins.
-            let probs: Vec<f32> = (0..n).map(|k| if a[k * H * AD] > b[k * H * AD] { 1.0 } else { 0.0 }).collect();
+            let probs: Vec<f32> = (0..n)
+                .map(|k| {
+                    if a[k * H * AD] > b[k * H * AD] {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
             rounds += 1;
             if m.scored(&probs) == Next::Done {
                 break;
             }
         }
         let c = m.answer().unwrap();
-        assert_eq!((c.winner, c.rounds, c.comparisons, c.candidates), (4, 3, 4, 5));
+        assert_eq!(
+            (c.winner, c.rounds, c.comparisons, c.candidates),
+            (4, 3, 4, 5)
+        );
         assert_eq!(rounds, 3);
         assert_eq!(c.normalized, vec![12.0; H * AD]);
     }

@@ -8,9 +8,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
+use super::clutch::ActPlan;
 use super::config::DemoCalibration;
 use super::error::EngineError;
-use super::clutch::ActPlan;
 use super::request::{Noise, Pick};
 use super::worker::{Command, Worker};
 use crate::domain::{Pixels, RawImage, RawObservation};

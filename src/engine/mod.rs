@@ -20,14 +20,14 @@ pub mod worker;
 
 pub use clutch::Shed;
 pub use config::{CriticSource, DemoCalibration, EngineConfig};
-pub use scheduler::SchedulerConfig;
 pub use error::EngineError;
 pub use request::{
     ActRequest, ChunkInput, Clutch, ClutchOptions, CompareRequest, ContextId, Field, FieldNames,
-    NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
+    Noise, NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
 };
-pub use service::Engine;
+pub use scheduler::SchedulerConfig;
+pub use service::{ClutchDefaults, Engine};
 pub use types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation,
-    EngineInfo, EngineStats, Limits, PrefillOutput, SampleOutput, Selector, Timing,
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
+    EngineStats, Limits, PrefillOutput, SampleOutput, Selector, Timing,
 };

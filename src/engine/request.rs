@@ -24,7 +24,10 @@ pub enum Field {
     /// The observation's image list as a whole.
     Images,
     /// Part of the `index`-th image of the observation (in the order given).
-    Image { index: usize, part: ImagePart },
+    Image {
+        index: usize,
+        part: ImagePart,
+    },
     /// The state vector as a whole.
     State,
     /// One state value.
@@ -42,7 +45,11 @@ pub enum Field {
     /// The pair list of a Compare.
     Pairs,
     /// Part of chunk `a` (`b == false`) or `b` of pair `index`.
-    Pair { index: usize, b: bool, part: ChunkPart },
+    Pair {
+        index: usize,
+        b: bool,
+        part: ChunkPart,
+    },
 }
 
 /// Which part of an image.
@@ -518,8 +525,9 @@ impl Clutch {
         )
     }
 
-    /// [`Clutch::new`] against what an engine has loaded.
-    pub(crate) fn resolve(
+    /// [`Clutch::new`] against a calibration and defaults given directly (for callers
+    /// without an [`Engine`]: tests, fuzzing).
+    pub fn resolve(
         options: ClutchOptions,
         info: &EngineInfo,
         calibration: Option<&Calibration>,
@@ -677,7 +685,14 @@ impl ActRequest {
     ) -> Result<Self, EngineError> {
         let observation = Observation::new(observation, engine.info(), names)?;
         let clutch = Clutch::new(clutch, engine, names)?;
-        Self::with(observation, clutch, noise, keep_context, engine.info(), names)
+        Self::with(
+            observation,
+            clutch,
+            noise,
+            keep_context,
+            engine.info(),
+            names,
+        )
     }
 
     /// From an already validated observation and clutch (a front end that checks its
@@ -708,6 +723,18 @@ impl ActRequest {
     pub fn clutch(&self) -> &Clutch {
         &self.clutch
     }
+
+    pub fn observation(&self) -> &Observation {
+        &self.observation
+    }
+
+    pub fn noise(&self) -> &Noise {
+        &self.noise
+    }
+
+    pub fn keep_context(&self) -> bool {
+        self.keep_context
+    }
 }
 
 /// A validated Prefill.
@@ -717,6 +744,10 @@ pub struct PrefillRequest {
 }
 
 impl PrefillRequest {
+    pub fn observation(&self) -> &Observation {
+        &self.observation
+    }
+
     pub fn new(
         observation: RawObservation,
         info: &EngineInfo,
@@ -777,6 +808,24 @@ pub struct SampleRequest {
 }
 
 impl SampleRequest {
+    pub fn context_id(&self) -> &ContextId {
+        &self.context_id
+    }
+
+    /// Draws.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Euler steps (the model's default resolved).
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    pub fn noise(&self) -> &Noise {
+        &self.noise
+    }
+
     /// `n` draws with `num_steps` Euler steps (0 = the model's default).
     pub fn new(
         context_id: String,
@@ -826,6 +875,20 @@ pub struct CompareRequest {
 }
 
 impl CompareRequest {
+    pub fn context_id(&self) -> &ContextId {
+        &self.context_id
+    }
+
+    /// Pairs.
+    pub fn count(&self) -> usize {
+        self.count
+    }
+
+    /// Chunks `a` and `b`, each `[count, horizon, action_dim]`, robot units.
+    pub fn chunks(&self) -> (&[f32], &[f32]) {
+        (&self.a, &self.b)
+    }
+
     pub fn new(
         context_id: String,
         pairs: Vec<(Option<ChunkInput>, Option<ChunkInput>)>,
@@ -860,8 +923,11 @@ impl CompareRequest {
                     b: is_b,
                     part,
                 };
-                let chunk = chunk.ok_or_else(|| invalid(names, field(ChunkPart::Whole), "is required"))?;
-                check_chunk(&chunk, info, &|part, rule| invalid(names, field(part), rule))?;
+                let chunk =
+                    chunk.ok_or_else(|| invalid(names, field(ChunkPart::Whole), "is required"))?;
+                check_chunk(&chunk, info, &|part, rule| {
+                    invalid(names, field(part), rule)
+                })?;
                 out.extend_from_slice(&chunk.values);
             }
         }
@@ -891,7 +957,10 @@ fn check_chunk(
     if chunk.action_dim != ad {
         return Err(bad(
             ChunkPart::ActionDim,
-            format!("must be the model's action_dim {ad}, got {}", chunk.action_dim),
+            format!(
+                "must be the model's action_dim {ad}, got {}",
+                chunk.action_dim
+            ),
         ));
     }
     if chunk.values.len() != h * ad {
@@ -1045,7 +1114,10 @@ mod tests {
         match Observation::new(o, &info, &PlainNames) {
             Err(EngineError::InvalidInput { field, rule }) => {
                 assert_eq!(field, "images[1].encoded");
-                assert!(rule.contains("39 pixels") && rule.contains("budget of 38"), "{rule}");
+                assert!(
+                    rule.contains("39 pixels") && rule.contains("budget of 38"),
+                    "{rule}"
+                );
             }
             other => panic!("{other:?}"),
         }
@@ -1068,18 +1140,37 @@ mod tests {
         assert_eq!(v.noise, Noise::Seed(7));
         assert_eq!(v.steps, 10, "0 = the model's default steps");
         assert_eq!(
-            field_of(SampleRequest::new(String::new(), 2, 0, NoiseSpec::Seed(7), &info(), &PlainNames)),
+            field_of(SampleRequest::new(
+                String::new(),
+                2,
+                0,
+                NoiseSpec::Seed(7),
+                &info(),
+                &PlainNames
+            )),
             "context_id"
         );
         assert_eq!(field_of(sample(NoiseSpec::Seed(7), 0, 0)), "num_samples");
         assert_eq!(field_of(sample(NoiseSpec::Seed(7), 65, 0)), "num_samples");
         assert_eq!(field_of(sample(NoiseSpec::Seed(7), 2, 101)), "num_steps");
-        let noise = |count, horizon, dim, len| NoiseSpec::explicit(count, horizon, dim, vec![0.1; len]);
-        assert!(matches!(sample(noise(2, 50, 32, 3200), 2, 0).unwrap().noise, Noise::Explicit(v) if v.len() == 3200));
-        assert_eq!(field_of(sample(noise(1, 50, 32, 1600), 2, 0)), "noise.count");
-        assert_eq!(field_of(sample(noise(2, 49, 32, 3136), 2, 0)), "noise.horizon");
+        let noise =
+            |count, horizon, dim, len| NoiseSpec::explicit(count, horizon, dim, vec![0.1; len]);
+        assert!(
+            matches!(sample(noise(2, 50, 32, 3200), 2, 0).unwrap().noise, Noise::Explicit(v) if v.len() == 3200)
+        );
+        assert_eq!(
+            field_of(sample(noise(1, 50, 32, 1600), 2, 0)),
+            "noise.count"
+        );
+        assert_eq!(
+            field_of(sample(noise(2, 49, 32, 3136), 2, 0)),
+            "noise.horizon"
+        );
         assert_eq!(field_of(sample(noise(2, 50, 7, 700), 2, 0)), "noise.dim");
-        assert_eq!(field_of(sample(noise(2, 50, 32, 3199), 2, 0)), "noise.values");
+        assert_eq!(
+            field_of(sample(noise(2, 50, 32, 3199), 2, 0)),
+            "noise.values"
+        );
         let mut values = vec![0.1; 3200];
         values[17] = f32::INFINITY;
         assert_eq!(
@@ -1088,7 +1179,11 @@ mod tests {
         );
     }
 
-    fn clutch(options: ClutchOptions, cal: Option<&Calibration>, defaults: ClutchDefaults) -> Result<Clutch, EngineError> {
+    fn clutch(
+        options: ClutchOptions,
+        cal: Option<&Calibration>,
+        defaults: ClutchDefaults,
+    ) -> Result<Clutch, EngineError> {
         Clutch::resolve(options, &info(), cal, defaults, &PlainNames)
     }
 
@@ -1097,40 +1192,112 @@ mod tests {
         let never = ClutchOptions::mode(ClutchMode::Never);
         let none = ClutchDefaults::default();
         let c = clutch(never, None, none).unwrap();
-        assert_eq!((c.mode, c.threshold, c.candidates, c.steps), (ClutchMode::Never, None, 16, 10));
+        assert_eq!(
+            (c.mode, c.threshold, c.candidates, c.steps),
+            (ClutchMode::Never, None, 16, 10)
+        );
         assert_eq!(c.draws(), 1);
         for (options, field) in [
-            (ClutchOptions { threshold: Some(-1.0), ..never }, "threshold"),
-            (ClutchOptions { threshold: Some(f32::NAN), ..never }, "threshold"),
-            (ClutchOptions { percentile: Some(100.5), ..never }, "percentile"),
-            (ClutchOptions { num_candidates: 1, ..never }, "num_candidates"),
-            (ClutchOptions { num_candidates: 65, ..never }, "num_candidates"),
-            (ClutchOptions { num_steps: 101, ..never }, "num_steps"),
+            (
+                ClutchOptions {
+                    threshold: Some(-1.0),
+                    ..never
+                },
+                "threshold",
+            ),
+            (
+                ClutchOptions {
+                    threshold: Some(f32::NAN),
+                    ..never
+                },
+                "threshold",
+            ),
+            (
+                ClutchOptions {
+                    percentile: Some(100.5),
+                    ..never
+                },
+                "percentile",
+            ),
+            (
+                ClutchOptions {
+                    num_candidates: 1,
+                    ..never
+                },
+                "num_candidates",
+            ),
+            (
+                ClutchOptions {
+                    num_candidates: 65,
+                    ..never
+                },
+                "num_candidates",
+            ),
+            (
+                ClutchOptions {
+                    num_steps: 101,
+                    ..never
+                },
+                "num_steps",
+            ),
         ] {
             assert_eq!(field_of(clutch(options, None, none)), field, "{options:?}");
         }
         // AUTO without any threshold source, explicitly asked for: FAILED_PRECONDITION.
         let auto = ClutchOptions::mode(ClutchMode::Auto);
-        assert!(matches!(clutch(auto, None, none), Err(EngineError::FailedPrecondition(m)) if m.contains("threshold")));
-        let with_default = ClutchDefaults { threshold: Some(2.5), percentile: None };
-        assert_eq!(clutch(auto, None, with_default).unwrap().threshold, Some(2.5));
-        let req = ClutchOptions { threshold: Some(1.5), ..auto };
+        assert!(
+            matches!(clutch(auto, None, none), Err(EngineError::FailedPrecondition(m)) if m.contains("threshold"))
+        );
+        let with_default = ClutchDefaults {
+            threshold: Some(2.5),
+            percentile: None,
+        };
+        assert_eq!(
+            clutch(auto, None, with_default).unwrap().threshold,
+            Some(2.5)
+        );
+        let req = ClutchOptions {
+            threshold: Some(1.5),
+            ..auto
+        };
         assert_eq!(clutch(req, None, none).unwrap().threshold, Some(1.5));
         // A percentile needs a calibration.
-        let p = ClutchOptions { percentile: Some(50.0), ..auto };
-        assert!(matches!(clutch(p, None, none), Err(EngineError::FailedPrecondition(_))));
+        let p = ClutchOptions {
+            percentile: Some(50.0),
+            ..auto
+        };
+        assert!(matches!(
+            clutch(p, None, none),
+            Err(EngineError::FailedPrecondition(_))
+        ));
         let cal = Calibration::from_samples(&[0.0, 100.0], 10, "m").unwrap();
-        assert_eq!(clutch(p, Some(&cal), none).unwrap().threshold, Some(cal.threshold_at(50.0)));
+        assert_eq!(
+            clutch(p, Some(&cal), none).unwrap().threshold,
+            Some(cal.threshold_at(50.0))
+        );
         // The critic selector needs a critic.
-        let critic = ClutchOptions { selector: Selector::Critic, ..ClutchOptions::mode(ClutchMode::Always) };
-        assert!(matches!(clutch(critic, None, none), Err(EngineError::FailedPrecondition(m)) if m.starts_with("selector:")));
+        let critic = ClutchOptions {
+            selector: Selector::Critic,
+            ..ClutchOptions::mode(ClutchMode::Always)
+        };
+        assert!(
+            matches!(clutch(critic, None, none), Err(EngineError::FailedPrecondition(m)) if m.starts_with("selector:"))
+        );
         let always = clutch(ClutchOptions::mode(ClutchMode::Always), None, none).unwrap();
-        assert_eq!((always.selector, always.pick, always.draws()), (Selector::Medoid, Pick::Medoid, 16));
+        assert_eq!(
+            (always.selector, always.pick, always.draws()),
+            (Selector::Medoid, Pick::Medoid, 16)
+        );
     }
 
     #[test]
     fn act_noise_covers_every_draw_of_the_step() {
-        let never = clutch(ClutchOptions::mode(ClutchMode::Never), None, ClutchDefaults::default()).unwrap();
+        let never = clutch(
+            ClutchOptions::mode(ClutchMode::Never),
+            None,
+            ClutchDefaults::default(),
+        )
+        .unwrap();
         let obs = Observation::new(observation(), &info(), &PlainNames).unwrap();
         let noise = NoiseSpec::explicit(2, 50, 32, vec![0.0; 3200]);
         match ActRequest::with(obs, never, noise, false, &info(), &PlainNames) {
@@ -1146,22 +1313,43 @@ mod tests {
     fn compare_rules() {
         let mut info = info();
         info.critic_loaded = true;
-        let chunk = || ChunkInput { horizon: 50, action_dim: 7, values: vec![0.5; 350] };
+        let chunk = || ChunkInput {
+            horizon: 50,
+            action_dim: 7,
+            values: vec![0.5; 350],
+        };
         let good = || (Some(chunk()), Some(chunk()));
         let req = |pairs: Vec<(Option<ChunkInput>, Option<ChunkInput>)>| {
             CompareRequest::new("abc".into(), pairs, true, &info, &PlainNames)
         };
         let v = req(vec![good(), good()]).unwrap();
-        assert_eq!((v.count, v.a.len(), v.b.len(), v.symmetric), (2, 700, 700, true));
+        assert_eq!(
+            (v.count, v.a.len(), v.b.len(), v.symmetric),
+            (2, 700, 700, true)
+        );
         assert_eq!(field_of(req(vec![])), "pairs");
         assert_eq!(field_of(req(vec![good(); 257])), "pairs");
-        assert_eq!(field_of(req(vec![good(), (Some(chunk()), None)])), "pairs[1].b");
+        assert_eq!(
+            field_of(req(vec![good(), (Some(chunk()), None)])),
+            "pairs[1].b"
+        );
         let mut bad = chunk();
         bad.horizon = 49;
-        assert_eq!(field_of(req(vec![(Some(bad), Some(chunk()))])), "pairs[0].a.horizon");
+        assert_eq!(
+            field_of(req(vec![(Some(bad), Some(chunk()))])),
+            "pairs[0].a.horizon"
+        );
         let mut bad = chunk();
         bad.values[3] = f32::INFINITY;
-        assert_eq!(field_of(req(vec![good(), good(), good(), (Some(chunk()), Some(bad))])), "pairs[3].b.values");
+        assert_eq!(
+            field_of(req(vec![
+                good(),
+                good(),
+                good(),
+                (Some(chunk()), Some(bad))
+            ])),
+            "pairs[3].b.values"
+        );
         info.critic_loaded = false;
         assert!(matches!(
             CompareRequest::new("abc".into(), vec![good()], false, &info, &PlainNames),

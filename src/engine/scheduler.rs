@@ -154,7 +154,13 @@ impl Job {
         stats.failed.fetch_add(1, Ordering::Relaxed);
         stats.executed.fetch_add(1, Ordering::Relaxed);
         self.done = true;
-        match std::mem::replace(&mut self.work, Work::Prefill { input: None, reply: closed() }) {
+        match std::mem::replace(
+            &mut self.work,
+            Work::Prefill {
+                input: None,
+                reply: closed(),
+            },
+        ) {
             Work::Prefill { reply, .. } => drop(reply.send(Err(e))),
             Work::Sample { reply, .. } => drop(reply.send(Err(e))),
             Work::Act { reply, .. } => drop(reply.send(Err(e))),
@@ -168,7 +174,13 @@ impl Job {
         tracing::debug!(parent: &self.span, deadline, "caller gone or deadline passed; job skipped");
         stats.skipped.fetch_add(1, Ordering::Relaxed);
         self.done = true;
-        let work = std::mem::replace(&mut self.work, Work::Prefill { input: None, reply: closed() });
+        let work = std::mem::replace(
+            &mut self.work,
+            Work::Prefill {
+                input: None,
+                reply: closed(),
+            },
+        );
         if deadline {
             let e = deadline_exceeded();
             match work {
@@ -246,7 +258,13 @@ pub(crate) struct Ready {
 /// Most urgent first: starving (left out `bound` times), then base before deliberation,
 /// then earliest deadline (none last), then admission order.
 fn urgency(r: &Ready, bound: usize) -> (bool, bool, bool, Option<Instant>, u64) {
-    (r.waited < bound, !r.base, r.deadline.is_none(), r.deadline, r.seq)
+    (
+        r.waited < bound,
+        !r.base,
+        r.deadline.is_none(),
+        r.deadline,
+        r.seq,
+    )
 }
 
 /// The observations of one prefill (indices into `ready`): the most urgent within
@@ -325,7 +343,10 @@ fn ewma(v: &mut f64, x: f64) {
 }
 
 /// Runs model code, turning a panic (a bug) into an `Internal` error.
-fn guarded<T>(stats: &WorkerStats, f: impl FnOnce() -> Result<T, EngineError>) -> Result<T, EngineError> {
+fn guarded<T>(
+    stats: &WorkerStats,
+    f: impl FnOnce() -> Result<T, EngineError>,
+) -> Result<T, EngineError> {
     match catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r,
         Err(panic) => {
@@ -540,7 +561,8 @@ impl<'a> Scheduler<'a> {
             let Some(noise) = noise.take() else { continue };
             let n = *n;
             let x = NoiseSource::new(noise, h, d).next(n).and_then(|v| {
-                Tensor::from_vec(v, (n, h, d), device).map_err(|e| EngineError::Internal(e.to_string()))
+                Tensor::from_vec(v, (n, h, d), device)
+                    .map_err(|e| EngineError::Internal(e.to_string()))
             });
             match x {
                 Ok(x) => {
@@ -591,10 +613,11 @@ impl<'a> Scheduler<'a> {
                 }
             })
             .collect();
-        let chosen: Vec<usize> = choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound)
-            .into_iter()
-            .map(|k| waiting[k])
-            .collect();
+        let chosen: Vec<usize> =
+            choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound)
+                .into_iter()
+                .map(|k| waiting[k])
+                .collect();
         for &i in &waiting {
             let job = &mut self.jobs[i];
             if chosen.contains(&i) {
@@ -618,7 +641,11 @@ impl<'a> Scheduler<'a> {
             // One observation must not fail its neighbours: each again on its own.
             Err(_) if refs.len() > 1 => refs
                 .iter()
-                .map(|o| guarded(self.stats, || Ok(self.policy.prefill_with(o, keep_hidden)?)))
+                .map(|o| {
+                    guarded(self.stats, || {
+                        Ok(self.policy.prefill_with(o, keep_hidden)?)
+                    })
+                })
                 .collect(),
             Err(e) => vec![Err(e)],
         };
@@ -649,7 +676,13 @@ impl<'a> Scheduler<'a> {
         match &mut job.work {
             Work::Prefill { .. } => {
                 let stages = job.stages;
-                let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+                let reply = match std::mem::replace(
+                    &mut job.work,
+                    Work::Prefill {
+                        input: None,
+                        reply: closed(),
+                    },
+                ) {
                     Work::Prefill { reply, .. } => reply,
                     _ => unreachable!(),
                 };
@@ -663,7 +696,10 @@ impl<'a> Scheduler<'a> {
                 }));
             }
             Work::Act {
-                ctx, bytes: b, machine, ..
+                ctx,
+                bytes: b,
+                machine,
+                ..
             } => {
                 *ctx = Some(stored);
                 *b = bytes;
@@ -674,7 +710,13 @@ impl<'a> Scheduler<'a> {
                         .map(|(kind, rows, noise)| {
                             let x = Tensor::from_vec(noise, (rows, h, d), &device)
                                 .map_err(|e| EngineError::Internal(e.to_string()))?;
-                            Ok(Group { kind, x, rows, k: 0, waited: 0 })
+                            Ok(Group {
+                                kind,
+                                x,
+                                rows,
+                                k: 0,
+                                waited: 0,
+                            })
                         })
                         .collect::<Result<Vec<_>, EngineError>>()
                 });
@@ -719,7 +761,10 @@ impl<'a> Scheduler<'a> {
                 .into_iter()
                 .map(|k| ready[k])
                 .collect();
-        let rows: usize = chosen.iter().map(|&(i, g)| self.jobs[i].groups[g].rows).sum();
+        let rows: usize = chosen
+            .iter()
+            .map(|&(i, g)| self.jobs[i].groups[g].rows)
+            .sum();
         let start = Instant::now();
         let result = {
             let policy = self.policy;
@@ -764,7 +809,10 @@ impl<'a> Scheduler<'a> {
             for (g, group) in job.groups.iter_mut().enumerate() {
                 if chosen.contains(&(i, g)) {
                     if group.kind == RowKind::Deliberation {
-                        ewma(&mut self.costs.deliberation_every, (group.waited + 1) as f64);
+                        ewma(
+                            &mut self.costs.deliberation_every,
+                            (group.waited + 1) as f64,
+                        );
                     }
                     group.waited = 0;
                     group.k += 1;
@@ -817,7 +865,9 @@ impl<'a> Scheduler<'a> {
         let (h, ad) = (info.horizon, info.action_dim);
         let actions = self.policy.unnormalize_actions(&normalized);
         let job = &mut self.jobs[i];
-        let Work::Sample { n, .. } = job.work else { return };
+        let Work::Sample { n, .. } = job.work else {
+            return;
+        };
         let len = h * ad;
         let uncertainty = if n >= 2 && ad > 0 {
             dtw_distance(&normalized[..len], &normalized[len..2 * len], ad)
@@ -825,7 +875,13 @@ impl<'a> Scheduler<'a> {
             0.0
         };
         let stages = job.stages;
-        let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+        let reply = match std::mem::replace(
+            &mut job.work,
+            Work::Prefill {
+                input: None,
+                reply: closed(),
+            },
+        ) {
             Work::Sample { reply, .. } => reply,
             _ => return,
         };
@@ -914,12 +970,20 @@ impl<'a> Scheduler<'a> {
             job.stages.critic_us = micros(s.elapsed()).max(1);
         }
         let stages = job.stages;
-        let Work::Act { machine, .. } = &job.work else { return };
+        let Work::Act { machine, .. } = &job.work else {
+            return;
+        };
         let chosen = match machine.answer() {
             Ok(c) => c,
             Err(e) => return job.fail(stats, e),
         };
-        let work = std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() });
+        let work = std::mem::replace(
+            &mut job.work,
+            Work::Prefill {
+                input: None,
+                reply: closed(),
+            },
+        );
         let Work::Act {
             ctx,
             bytes,
@@ -975,9 +1039,12 @@ impl<'a> Scheduler<'a> {
         let mut ok = Vec::new();
         for (i, round) in rounds {
             self.jobs[i].critic_start.get_or_insert(start);
-            let built = self.jobs[i]
-                .context()
-                .map(|c| guarded(self.stats, || c.critic_context(critic, self.policy, self.stats).map(|_| ())));
+            let built = self.jobs[i].context().map(|c| {
+                guarded(self.stats, || {
+                    c.critic_context(critic, self.policy, self.stats)
+                        .map(|_| ())
+                })
+            });
             match built {
                 Some(Ok(())) => ok.push((i, round)),
                 Some(Err(e)) => self.jobs[i].fail(self.stats, e),
@@ -1030,9 +1097,19 @@ impl<'a> Scheduler<'a> {
                 if let Some(s) = job.critic_start {
                     job.stages.critic_us = micros(s.elapsed()).max(1);
                 }
-                job.stages.queue_us = micros(job.critic_start.unwrap_or_else(Instant::now).saturating_duration_since(job.enqueued));
+                job.stages.queue_us = micros(
+                    job.critic_start
+                        .unwrap_or_else(Instant::now)
+                        .saturating_duration_since(job.enqueued),
+                );
                 let stages = job.stages;
-                let reply = match std::mem::replace(&mut job.work, Work::Prefill { input: None, reply: closed() }) {
+                let reply = match std::mem::replace(
+                    &mut job.work,
+                    Work::Prefill {
+                        input: None,
+                        reply: closed(),
+                    },
+                ) {
                     Work::Compare { reply, .. } => reply,
                     _ => return,
                 };
@@ -1044,7 +1121,6 @@ impl<'a> Scheduler<'a> {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -1126,7 +1202,10 @@ mod tests {
         // At least one, even over the budget.
         assert_eq!(choose_prefill(&r, 10, 4), vec![2]);
         // A starving observation goes first, whatever the deadlines.
-        let r = [ready(600, true, 0, Some(100), 0), ready(600, true, 4, None, 1)];
+        let r = [
+            ready(600, true, 0, Some(100), 0),
+            ready(600, true, 4, None, 1),
+        ];
         assert_eq!(choose_prefill(&r, 600, 4), vec![1]);
         assert_eq!(choose_prefill(&r, 1200, 4), vec![1, 0]);
     }

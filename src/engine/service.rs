@@ -18,21 +18,21 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
+use super::clutch::ActPlan;
 use super::config::EngineConfig;
 use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
+use super::request::Observation;
 use super::request::{
     ActRequest, ClutchOptions, CompareRequest, ContextId, NoiseSpec, PlainNames, PrefillRequest,
     SampleRequest,
 };
 use super::types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation,
-    EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
+    EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
 };
-use super::clutch::ActPlan;
 use super::worker::{Acted, Command, Compared, Stages, StoredContext, Worker};
-use super::request::Observation;
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
 use crate::telemetry::{Metrics, Snapshot};
 
@@ -364,7 +364,10 @@ impl Engine {
             })
             .await
             .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
-            Ok((prepared?, u64::try_from(took.as_micros()).unwrap_or(u64::MAX)))
+            Ok((
+                prepared?,
+                u64::try_from(took.as_micros()).unwrap_or(u64::MAX),
+            ))
         };
         match caller.deadline {
             None => work.await,

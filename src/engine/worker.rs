@@ -35,7 +35,9 @@ use super::error::EngineError;
 use super::request::Noise;
 use super::scheduler::{Scheduler, SchedulerConfig};
 use crate::model::critic::{Critic, CriticContext};
-use crate::model::{ModelError, Policy, PolicyInfo, PrefixContext, PreparedObservation, Preprocessor};
+use crate::model::{
+    ModelError, Policy, PolicyInfo, PrefixContext, PreparedObservation, Preprocessor,
+};
 use crate::telemetry::Metrics;
 
 /// Where a reply goes.

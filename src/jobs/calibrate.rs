@@ -14,7 +14,9 @@ use serde::Serialize;
 
 use super::Interrupt;
 use crate::engine::calibration::Calibration;
-use crate::engine::{ActRequest, Caller, ClutchMode, ClutchOptions, NoiseSpec, PlainNames, Selector};
+use crate::engine::{
+    ActRequest, Caller, ClutchMode, ClutchOptions, NoiseSpec, PlainNames, Selector,
+};
 use crate::telemetry::Frontend;
 
 /// What to calibrate.

@@ -30,9 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use super::calibrate::spread;
 use super::Interrupt;
-use crate::engine::{
-    Caller, ContextId, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
-};
+use crate::engine::{Caller, ContextId, NoiseSpec, PlainNames, PrefillRequest, SampleRequest};
 use crate::model::processor::Normalizers;
 
 /// The mixture of the paper: `<10, 3>` and `<9, 2>`.

@@ -527,7 +527,10 @@ mod tests {
 
     #[test]
     fn a_run_sums_its_robots_and_keeps_the_error_window() {
-        let rs = [("never", robot(0, 20, 3, 2, 4)), ("always", robot(1, 10, 0, 1, 6))];
+        let rs = [
+            ("never", robot(0, 20, 3, 2, 4)),
+            ("always", robot(1, 10, 0, 1, 6)),
+        ];
         let run = RunReport::new(
             "never=1,always=1",
             Some(5.0),
@@ -556,9 +559,20 @@ mod tests {
         let always = &run.by_mode["always"];
         assert_eq!((never.robots, never.answered, always.answered), (1, 20, 10));
         assert_eq!((never.achieved_hz, always.achieved_hz), (2.0, 1.0));
-        assert!((never.latency.p99_ms - 20.0).abs() < 0.02, "{:?}", never.latency);
-        assert!((always.latency.p99_ms - 10.0).abs() < 0.02, "{:?}", always.latency);
-        assert_eq!(never.latency.count + always.latency.count, run.latency.count);
+        assert!(
+            (never.latency.p99_ms - 20.0).abs() < 0.02,
+            "{:?}",
+            never.latency
+        );
+        assert!(
+            (always.latency.p99_ms - 10.0).abs() < 0.02,
+            "{:?}",
+            always.latency
+        );
+        assert_eq!(
+            never.latency.count + always.latency.count,
+            run.latency.count
+        );
     }
 
     #[test]
@@ -581,7 +595,10 @@ mod tests {
                     None,
                     Duration::from_secs(5),
                     Duration::from_secs(10),
-                    &[("always", robot(0, 5, 0, 2, 1)), ("always", robot(1, 5, 0, 0, 0))],
+                    &[
+                        ("always", robot(0, 5, 0, 2, 1)),
+                        ("always", robot(1, 5, 0, 0, 0)),
+                    ],
                 ),
             ],
         };

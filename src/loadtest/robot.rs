@@ -28,9 +28,9 @@ use tonic::transport::Channel;
 use super::connect::Target;
 use super::report::{new_histogram, RobotStats};
 use super::source::Source;
-use crate::telemetry::CODES;
 use crate::proto as pb;
 use crate::proto::policy_service_client::PolicyServiceClient;
+use crate::telemetry::CODES;
 
 /// What every robot of a run does.
 #[derive(Debug, Clone)]

@@ -5,9 +5,9 @@ use std::path::Path;
 
 use anyhow::Context as _;
 
-use crate::proto as pb;
 use crate::dataset::{Dataset, FeatureMap};
 use crate::domain::{Pixels, RawObservation};
+use crate::proto as pb;
 
 /// A fixed set of observations, cycled through by every robot from its own offset.
 #[derive(Debug, Clone)]

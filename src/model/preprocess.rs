@@ -16,7 +16,11 @@ pub struct Preprocessor {
 }
 
 impl Preprocessor {
-    pub(crate) fn new(info: PolicyInfo, state: Normalizer, tokenizer: Option<PromptTokenizer>) -> Self {
+    pub(crate) fn new(
+        info: PolicyInfo,
+        state: Normalizer,
+        tokenizer: Option<PromptTokenizer>,
+    ) -> Self {
         Preprocessor {
             info,
             state,
@@ -28,7 +32,6 @@ impl Preprocessor {
     pub fn preprocess(&self, obs: &RawObservation) -> Result<PreparedObservation> {
         prepare(&self.info, &self.state, self.tokenizer.as_ref(), obs)
     }
-
 }
 
 /// Prefix tokens a prepared observation holds (the image patches of the present cameras
@@ -45,102 +48,102 @@ pub(crate) fn prepare(
     tokenizer: Option<&PromptTokenizer>,
     obs: &RawObservation,
 ) -> Result<PreparedObservation> {
-                if obs.state.len() != info.state_dim {
-            return Err(ModelError::invalid(
-                "observation.state",
-                format!(
-                    "expected {} values, got {}",
-                    info.state_dim,
-                    obs.state.len()
-                ),
-            ));
-        }
-        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::invalid(
-                format!("observation.state[{i}]"),
-                "must be finite",
-            ));
-        }
-        let mut images: Vec<Option<Vec<f32>>> = vec![None; info.cameras.len()];
-        for (i, img) in obs.images.iter().enumerate() {
-            let field = format!("observation.images[{i}]");
-            let slot = info
-                .cameras
-                .iter()
-                .position(|c| *c == img.camera)
-                .ok_or_else(|| {
-                    ModelError::invalid(
-                        format!("{field}.camera"),
-                        format!(
-                            "unknown camera `{}`; the model's cameras are {:?}",
-                            img.camera, info.cameras
-                        ),
-                    )
-                })?;
-            if images[slot].is_some() {
-                return Err(ModelError::invalid(
+    if obs.state.len() != info.state_dim {
+        return Err(ModelError::invalid(
+            "observation.state",
+            format!(
+                "expected {} values, got {}",
+                info.state_dim,
+                obs.state.len()
+            ),
+        ));
+    }
+    if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+        return Err(ModelError::invalid(
+            format!("observation.state[{i}]"),
+            "must be finite",
+        ));
+    }
+    let mut images: Vec<Option<Vec<f32>>> = vec![None; info.cameras.len()];
+    for (i, img) in obs.images.iter().enumerate() {
+        let field = format!("observation.images[{i}]");
+        let slot = info
+            .cameras
+            .iter()
+            .position(|c| *c == img.camera)
+            .ok_or_else(|| {
+                ModelError::invalid(
                     format!("{field}.camera"),
-                    format!("camera `{}` appears more than once", img.camera),
-                ));
-            }
-            let pixels_field = match img.pixels {
-                Pixels::Rgb8 { .. } => format!("{field}.rgb8"),
-                Pixels::Encoded(_) => format!("{field}.encoded"),
-            };
-            let decoded = image::decode(&img.pixels, &pixels_field)?;
-            let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
-            images[slot] = Some(image::to_chw_signed(&resized));
-        }
-        if images.iter().all(Option::is_none) {
+                    format!(
+                        "unknown camera `{}`; the model's cameras are {:?}",
+                        img.camera, info.cameras
+                    ),
+                )
+            })?;
+        if images[slot].is_some() {
             return Err(ModelError::invalid(
-                "observation.images",
-                "at least one camera image is required",
+                format!("{field}.camera"),
+                format!("camera `{}` appears more than once", img.camera),
             ));
         }
-        let state_norm = state.normalize(&obs.state);
-        if let Some(i) = state_norm.iter().position(|v| !v.is_finite()) {
+        let pixels_field = match img.pixels {
+            Pixels::Rgb8 { .. } => format!("{field}.rgb8"),
+            Pixels::Encoded(_) => format!("{field}.encoded"),
+        };
+        let decoded = image::decode(&img.pixels, &pixels_field)?;
+        let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
+        images[slot] = Some(image::to_chw_signed(&resized));
+    }
+    if images.iter().all(Option::is_none) {
+        return Err(ModelError::invalid(
+            "observation.images",
+            "at least one camera image is required",
+        ));
+    }
+    let state_norm = state.normalize(&obs.state);
+    if let Some(i) = state_norm.iter().position(|v| !v.is_finite()) {
+        return Err(ModelError::invalid(
+            format!("observation.state[{i}]"),
+            "normalizes to a non-finite value (out of range for the checkpoint's stats)",
+        ));
+    }
+    let tokens = if !obs.token_ids.is_empty() {
+        if let Some(i) = obs
+            .token_ids
+            .iter()
+            .position(|&t| t as usize >= info.vocab_size)
+        {
             return Err(ModelError::invalid(
-                format!("observation.state[{i}]"),
-                "normalizes to a non-finite value (out of range for the checkpoint's stats)",
+                format!("observation.token_ids[{i}]"),
+                format!("must be below the vocabulary size {}", info.vocab_size),
             ));
         }
-        let tokens = if !obs.token_ids.is_empty() {
-            if let Some(i) = obs
-                .token_ids
-                .iter()
-                .position(|&t| t as usize >= info.vocab_size)
-            {
-                return Err(ModelError::invalid(
-                    format!("observation.token_ids[{i}]"),
-                    format!("must be below the vocabulary size {}", info.vocab_size),
-                ));
-            }
-            let mut t = obs.token_ids.clone();
-            t.truncate(info.tokenizer_max_length);
-            t
-        } else {
-            let tok = tokenizer.ok_or_else(|| {
+        let mut t = obs.token_ids.clone();
+        t.truncate(info.tokenizer_max_length);
+        t
+    } else {
+        let tok = tokenizer.ok_or_else(|| {
                 ModelError::invalid(
                     "observation.instruction",
                     "this server has no tokenizer (start it with --tokenizer FILE); send token_ids instead",
                 )
             })?;
-            let prompt = build_prompt(info.kind, &obs.instruction, &state_norm);
-            let ids = tok.encode(&prompt)?;
-            if let Some(i) = ids.iter().position(|&t| t as usize >= info.vocab_size) {
-                return Err(ModelError::invalid(
+        let prompt = build_prompt(info.kind, &obs.instruction, &state_norm);
+        let ids = tok.encode(&prompt)?;
+        if let Some(i) = ids.iter().position(|&t| t as usize >= info.vocab_size) {
+            return Err(ModelError::invalid(
                     "observation.instruction",
                     format!(
                         "token {i} of the prompt has id {} >= the model's vocabulary {} (is --tokenizer the checkpoint's tokenizer?)",
                         ids[i], info.vocab_size
                     ),
                 ));
-            }
-            ids
-        };
-        Ok(PreparedObservation {
-            images,
-            state_norm,
-            tokens,
-        })
-    }
+        }
+        ids
+    };
+    Ok(PreparedObservation {
+        images,
+        state_norm,
+        tokens,
+    })
+}

@@ -19,9 +19,9 @@ use std::collections::HashMap;
 
 use rmpv::Value;
 
+use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::engine::request::plain_name;
 use crate::engine::{ClutchMode, ClutchOptions, EngineInfo, Field, FieldNames, Selector};
-use crate::domain::{Pixels, RawImage, RawObservation};
 use codec::{err, CodecError};
 
 /// Observation layouts of openpi's example environments.
@@ -592,7 +592,13 @@ mod tests {
         assert_eq!(c.options.percentile, Some(80.0));
         assert_eq!(c.options.num_candidates, 8);
         assert_eq!(c.seed, Some(3));
-        assert_eq!(ConnClutch::from_query(&HashMap::new()).unwrap().options.mode, None);
+        assert_eq!(
+            ConnClutch::from_query(&HashMap::new())
+                .unwrap()
+                .options
+                .mode,
+            None
+        );
         for bad in [("mode", "sometimes"), ("num_candidates", "x"), ("x", "1")] {
             let q = HashMap::from([(bad.0.to_string(), bad.1.to_string())]);
             assert!(ConnClutch::from_query(&q).is_err(), "{bad:?}");

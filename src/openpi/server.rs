@@ -29,18 +29,20 @@ use axum::response::{IntoResponse, Response};
 use rmpv::Value;
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
 use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
-use tokio::task::JoinHandle;
 
 use super::codec::{self, map};
 use super::{decode_observation, ConnClutch, Mapping, OpenpiNames, OpenpiOptions};
+use crate::auth::{
+    credential, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT,
+};
 use crate::engine::request::Pick;
 use crate::engine::{
-    ActOutput, ActRequest, Caller, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
-    Observation, Selector,
+    ActOutput, ActRequest, Caller, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec, Observation,
+    Selector,
 };
-use crate::auth::{credential, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT};
 use crate::telemetry::Frontend;
 
 /// Observations a connection may send ahead of its answers.
@@ -415,9 +417,8 @@ fn spawn_step(
                 let (clutch, conn_seed) = *clutch;
                 let noise = NoiseSpec::seed_or_random(d.seed.or(conn_seed));
                 let info = engine.info();
-                let req = Observation::new(d.observation, info, &d.names).and_then(|obs| {
-                    ActRequest::with(obs, clutch, noise, false, info, &d.names)
-                });
+                let req = Observation::new(d.observation, info, &d.names)
+                    .and_then(|obs| ActRequest::with(obs, clutch, noise, false, info, &d.names));
                 match req {
                     Err(e) => Err(format!("{} error: {e}", e.kind())),
                     Ok(req) => match engine.act(req, &caller).await {

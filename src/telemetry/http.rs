@@ -9,7 +9,10 @@ use super::registry::Metrics;
 async fn scrape(
     axum::extract::State(metrics): axum::extract::State<Arc<Metrics>>,
 ) -> ([(http::header::HeaderName, &'static str); 1], String) {
-    ([(http::header::CONTENT_TYPE, CONTENT_TYPE)], metrics.render())
+    (
+        [(http::header::CONTENT_TYPE, CONTENT_TYPE)],
+        metrics.render(),
+    )
 }
 
 /// Serves `GET /metrics` on `listener` until `shutdown` resolves.

@@ -64,7 +64,8 @@ pub const UNCERTAINTY_BUCKETS: [f64; 16] = [
 
 /// Upper bounds of `vla_attc_batch_rows`: observations, rows or pairs in one scheduler
 /// iteration's stage, powers of two.
-pub const BATCH_ROWS_BUCKETS: [f64; 10] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
+pub const BATCH_ROWS_BUCKETS: [f64; 10] =
+    [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
 
 /// The `Content-Type` of a scrape (Prometheus text format 0.0.4).
 pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";

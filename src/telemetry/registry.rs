@@ -19,7 +19,9 @@ use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::Duration;
 
 use metrics::{Counter, Gauge, Histogram};
-use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder};
+use metrics_exporter_prometheus::{
+    Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
+};
 
 use super::names::*;
 
@@ -385,8 +387,14 @@ mod tests {
         let session = m.session_opened();
         let text = m.render();
         for name in NAMES {
-            assert!(text.contains(&format!("# HELP {name} ")), "{name} HELP\n{text}");
-            assert!(text.contains(&format!("# TYPE {name} ")), "{name} TYPE\n{text}");
+            assert!(
+                text.contains(&format!("# HELP {name} ")),
+                "{name} HELP\n{text}"
+            );
+            assert!(
+                text.contains(&format!("# TYPE {name} ")),
+                "{name} TYPE\n{text}"
+            );
         }
         assert_eq!(value(&text, "vla_attc_sessions"), Some(1.0));
         assert!(text.contains("model_type=\"pi05\""));
@@ -394,7 +402,10 @@ mod tests {
         assert_eq!(value(&m.render(), "vla_attc_sessions"), Some(0.0));
         for f in Frontend::ALL {
             for mode in MODES {
-                let series = format!("{ACTS_TOTAL}{{mode=\"{mode}\",frontend=\"{}\"}}", f.as_str());
+                let series = format!(
+                    "{ACTS_TOTAL}{{mode=\"{mode}\",frontend=\"{}\"}}",
+                    f.as_str()
+                );
                 assert_eq!(value(&text, &series), Some(0.0), "{series}");
             }
         }
@@ -424,14 +435,35 @@ mod tests {
         for (series, want) in [
             ("vla_attc_acts_total{mode=\"never\",frontend=\"grpc\"}", 1.0),
             ("vla_attc_acts_total{mode=\"auto\",frontend=\"grpc\"}", 1.0),
-            ("vla_attc_acts_total{mode=\"auto\",frontend=\"openpi\"}", 1.0),
-            ("vla_attc_acts_total{mode=\"always\",frontend=\"control\"}", 1.0),
-            ("vla_attc_deliberations_total{mode=\"auto\",frontend=\"openpi\"}", 1.0),
-            ("vla_attc_deliberations_total{mode=\"auto\",frontend=\"grpc\"}", 0.0),
-            ("vla_attc_deliberations_total{mode=\"always\",frontend=\"control\"}", 1.0),
+            (
+                "vla_attc_acts_total{mode=\"auto\",frontend=\"openpi\"}",
+                1.0,
+            ),
+            (
+                "vla_attc_acts_total{mode=\"always\",frontend=\"control\"}",
+                1.0,
+            ),
+            (
+                "vla_attc_deliberations_total{mode=\"auto\",frontend=\"openpi\"}",
+                1.0,
+            ),
+            (
+                "vla_attc_deliberations_total{mode=\"auto\",frontend=\"grpc\"}",
+                0.0,
+            ),
+            (
+                "vla_attc_deliberations_total{mode=\"always\",frontend=\"control\"}",
+                1.0,
+            ),
             ("vla_attc_uncertainty_count{frontend=\"grpc\"}", 1.0),
-            ("vla_attc_uncertainty_bucket{frontend=\"openpi\",le=\"5\"}", 1.0),
-            ("vla_attc_uncertainty_bucket{frontend=\"openpi\",le=\"2\"}", 0.0),
+            (
+                "vla_attc_uncertainty_bucket{frontend=\"openpi\",le=\"5\"}",
+                1.0,
+            ),
+            (
+                "vla_attc_uncertainty_bucket{frontend=\"openpi\",le=\"2\"}",
+                0.0,
+            ),
             (
                 "vla_attc_stage_duration_seconds_count{stage=\"critic\",frontend=\"grpc\"}",
                 0.0,
@@ -446,7 +478,10 @@ mod tests {
             ),
         ] {
             let got = value(&text, series).unwrap_or(f64::NAN);
-            assert!((got - want).abs() < 1e-9, "{series}: {got} != {want}\n{text}");
+            assert!(
+                (got - want).abs() < 1e-9,
+                "{series}: {got} != {want}\n{text}"
+            );
         }
         assert!(!text.contains("vla_attc_deliberations_total{mode=\"never\""));
     }
@@ -468,7 +503,10 @@ mod tests {
         let text = m.render();
         assert_eq!(value(&text, QUEUE_DEPTH), Some(3.0));
         assert_eq!(value(&text, CONTEXT_BYTES), Some(4096.0));
-        assert_eq!(value(&text, "vla_attc_context_evictions_total{reason=\"lru\"}"), Some(5.0));
+        assert_eq!(
+            value(&text, "vla_attc_context_evictions_total{reason=\"lru\"}"),
+            Some(5.0)
+        );
         assert_eq!(value(&text, CRITIC_COMPARISONS_TOTAL), Some(7.0));
         assert!(text.contains("model_type=\"pi0\""));
         m.set_source(Box::new(|| None));
@@ -482,11 +520,17 @@ mod tests {
         m.record_request(4, 99, Duration::from_millis(1));
         let text = m.render();
         assert_eq!(
-            value(&text, "vla_attc_requests_total{rpc=\"unknown\",code=\"INVALID_ARGUMENT\"}"),
+            value(
+                &text,
+                "vla_attc_requests_total{rpc=\"unknown\",code=\"INVALID_ARGUMENT\"}"
+            ),
             Some(1.0)
         );
         assert_eq!(
-            value(&text, "vla_attc_requests_total{rpc=\"Act\",code=\"UNKNOWN\"}"),
+            value(
+                &text,
+                "vla_attc_requests_total{rpc=\"Act\",code=\"UNKNOWN\"}"
+            ),
             Some(1.0)
         );
     }

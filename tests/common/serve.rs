@@ -7,10 +7,10 @@ use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
-use vla_attc::proto as pb;
 use vla_attc::api::server::SERVICE_NAME;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::PolicyKind;
+use vla_attc::proto as pb;
 
 /// A tiny random PI0 checkpoint (seed 0) in a temporary directory.
 pub fn tiny_checkpoint() -> tempfile::TempDir {
