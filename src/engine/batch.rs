@@ -40,10 +40,13 @@ pub(crate) fn prefill(
         .collect()
 }
 
-/// Critic probabilities for each group's pairs `(context, a, b, n)`, normalized chunks.
+/// One context's pairs for the critic: `(context, a, b, n, symmetric)`, normalized chunks.
+pub(crate) type PairGroup<'a> = (&'a CriticContext, &'a [f32], &'a [f32], usize, bool);
+
+/// Critic probabilities for each group's pairs.
 pub(crate) fn compare(
     critic: &Critic,
-    groups: &[(&CriticContext, &[f32], &[f32], usize, bool)],
+    groups: &[PairGroup<'_>],
 ) -> Result<Vec<Vec<f32>>, ModelError> {
     groups
         .iter()

@@ -311,8 +311,9 @@ impl ActMachine {
         }
     }
 
-    /// The critic round due: `(a, b)` pairs of normalized chunks, and whether the critic
-    /// is symmetric. `None` unless a round is due.
+    /// The critic round due: `(a, b, n, symmetric)`, the pairs as normalized chunks.
+    /// `None` unless a round is due.
+    #[allow(clippy::type_complexity)]
     pub(crate) fn round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
         let (
             ActState::Tournament(bracket),

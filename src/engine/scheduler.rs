@@ -107,7 +107,7 @@ enum Work {
         ctx: Option<StoredContext>,
         bytes: usize,
         keep: bool,
-        machine: ActMachine,
+        machine: Box<ActMachine>,
         reply: Reply<Acted>,
     },
     Compare {
@@ -219,8 +219,8 @@ impl Job {
         }
     }
 
-    /// The critic round this job waits for: `(a, b, n, symmetric)`.
-    fn critic_round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
+    /// The critic round this job waits for.
+    fn critic_round(&self) -> Option<Round> {
         match &self.work {
             Work::Act { machine, .. } => machine.round(),
             Work::Compare {
@@ -230,6 +230,9 @@ impl Job {
         }
     }
 }
+
+/// A critic round: pairs `a`, `b` (normalized, `[n, H, action_dim]`), `n`, symmetric.
+type Round = (Vec<f32>, Vec<f32>, usize, bool);
 
 /// A reply nobody waits for (the placeholder left behind by `mem::replace`).
 fn closed<T>() -> Reply<T> {
@@ -470,12 +473,12 @@ impl<'a> Scheduler<'a> {
                     ctx: None,
                     bytes: 0,
                     keep,
-                    machine: ActMachine::new(
+                    machine: Box::new(ActMachine::new(
                         plan,
                         NoiseSource::new(noise, h, info.max_action_dim),
                         h,
                         ad,
-                    ),
+                    )),
                     reply,
                 },
             ),
@@ -1015,7 +1018,7 @@ impl<'a> Scheduler<'a> {
 
     /// One critic pass over every pending round and Compare. Returns `(pairs, time)`.
     fn critic_stage(&mut self) -> Option<(usize, Duration)> {
-        let rounds: Vec<(usize, (Vec<f32>, Vec<f32>, usize, bool))> = self
+        let rounds: Vec<(usize, Round)> = self
             .jobs
             .iter()
             .enumerate()
