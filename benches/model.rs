@@ -1,21 +1,36 @@
 //! Model benchmarks on the `bench` preset (SPEC section 7/10): vision, prefill, and sample
 //! for N = 1, 2, 4, 8, 16, 32 on one shared prefix, plus a plain 1024^3 matmul in the same
-//! run as the machine's yardstick.
+//! run as the machine's yardstick; for the iteration-level scheduler, `prefill_batch` of
+//! B = 1, 2, 4, 8 observations and one Euler step over R rows from R different contexts
+//! against R rows on one context (R = 1, 16, 64); and the cost of RTC guidance on a
+//! NEVER-like sample of one chunk.
 //!
-//! `cargo bench --bench model`; the checkpoint is written by `make-tiny --preset bench` into
-//! a temp dir at start.
+//! `cargo bench --bench model` (`-- 'prefill_batch|step'` for the scheduler's parts); the
+//! checkpoint is written by `make-tiny --preset bench` into a temp dir at start. Contexts the
+//! filtered-out benchmarks would need are prefilled only when a benchmark that needs them
+//! runs.
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use std::sync::OnceLock;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};
+
+use vla_attc::model::{
+    LoadOptions, Pixels, Policy, PolicyKind, PrefixContext, PreparedObservation, RawImage,
+    RawObservation, RtcConfig, RtcSchedule, StepGroup,
+};
 
 fn observation() -> RawObservation {
+    observation_k(0)
+}
+
+/// Observation `k`: images and state varied by `k` (every context differs).
+fn observation_k(k: usize) -> RawObservation {
     let img = |seed: u8| Pixels::Rgb8 {
         height: 224,
         width: 224,
         data: (0..224 * 224 * 3)
-            .map(|i| ((i * 7) as u8).wrapping_add(seed))
+            .map(|i| ((i * 7) as u8).wrapping_add(seed).wrapping_add(k as u8))
             .collect(),
     };
     RawObservation {
@@ -29,7 +44,7 @@ fn observation() -> RawObservation {
                 pixels: img(99),
             },
         ],
-        state: vec![0.1; 8],
+        state: vec![0.1 + 0.01 * k as f32; 8],
         instruction: String::new(),
         // 48 text tokens, as the preset's yardstick prompt.
         token_ids: (0..48).map(|i| 4 + i % 200).collect(),
@@ -77,6 +92,93 @@ fn benches(c: &mut Criterion) {
             bch.iter(|| policy.sample(&ctx, &noise, n, 10).unwrap())
         });
     }
+    g.finish();
+
+    // The scheduler's batched prefill: B different observations in one pass.
+    let prepared: Vec<PreparedObservation> = (0..64)
+        .map(|k| policy.preprocess(&observation_k(k)).unwrap())
+        .collect();
+    let mut g = c.benchmark_group("prefill_batch");
+    g.sample_size(10);
+    for b in [1usize, 2, 4, 8] {
+        let refs: Vec<&PreparedObservation> = prepared[..b].iter().collect();
+        g.throughput(Throughput::Elements(b as u64));
+        g.bench_with_input(BenchmarkId::from_parameter(b), &b, |bch, _| {
+            bch.iter(|| policy.prefill_batch(&refs, false).unwrap())
+        });
+    }
+    g.finish();
+
+    // One Euler step over R rows: R groups of one row on R different contexts, against one
+    // group of R rows on one context (both at step 0 of 10).
+    let contexts: OnceLock<Vec<PrefixContext>> = OnceLock::new();
+    let contexts = || {
+        contexts.get_or_init(|| {
+            prepared
+                .chunks(8)
+                .flat_map(|c| {
+                    let refs: Vec<&PreparedObservation> = c.iter().collect();
+                    policy.prefill_batch(&refs, false).unwrap()
+                })
+                .collect()
+        })
+    };
+    let per = 50 * 32;
+    let mut g = c.benchmark_group("step");
+    g.sample_size(10);
+    for r in [1usize, 16, 64] {
+        let noise = vla_attc_noise(r);
+        g.throughput(Throughput::Elements(r as u64));
+        g.bench_with_input(BenchmarkId::new("one_context", r), &r, |bch, &r| {
+            bch.iter(|| {
+                let mut groups = [policy.step_group(&ctx, &noise, r, 10, None).unwrap()];
+                policy.euler_step(&mut groups).unwrap();
+                groups
+            })
+        });
+        g.bench_with_input(BenchmarkId::new("contexts", r), &r, |bch, &r| {
+            let ctxs = contexts();
+            bch.iter(|| {
+                let mut groups: Vec<StepGroup<'_>> = (0..r)
+                    .map(|i| {
+                        let rows = &noise[i * per..(i + 1) * per];
+                        policy.step_group(&ctxs[i], rows, 1, 10, None).unwrap()
+                    })
+                    .collect();
+                policy.euler_step(&mut groups).unwrap();
+                groups
+            })
+        });
+    }
+    g.finish();
+
+    // RTC guidance cost: a NEVER-like sample (one chunk, 10 steps) with and without it.
+    let left = vla_attc_noise(1)[..25 * 7].to_vec();
+    let guidance = policy
+        .guidance(
+            &left,
+            25,
+            &RtcConfig {
+                schedule: RtcSchedule::Linear,
+                inference_delay: 3,
+                execution_horizon: 10,
+                max_guidance_weight: 10.0,
+            },
+        )
+        .unwrap();
+    let noise = vla_attc_noise(1);
+    let mut g = c.benchmark_group("rtc");
+    g.sample_size(10);
+    g.bench_function("sample_plain", |bch| {
+        bch.iter(|| policy.sample(&ctx, &noise, 1, 10).unwrap())
+    });
+    g.bench_function("sample_guided", |bch| {
+        bch.iter(|| {
+            policy
+                .sample_guided(&ctx, &noise, 1, 10, Some(&guidance))
+                .unwrap()
+        })
+    });
     g.finish();
 }
 

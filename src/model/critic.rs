@@ -188,6 +188,16 @@ impl CriticContext {
     }
 }
 
+/// One group of pairs for [`Critic::compare_groups`]: `n` pairs of normalized chunks `a`,
+/// `b` (`[n, H, action_dim]` each) judged in the context `ctx`.
+#[derive(Clone, Copy)]
+pub struct CriticGroup<'a> {
+    pub ctx: &'a CriticContext,
+    pub a: &'a [f32],
+    pub b: &'a [f32],
+    pub n: usize,
+}
+
 /// `[T, d]` -> `[heads, T, hd]`.
 fn heads(x: &Tensor, h: usize) -> Result<Tensor> {
     let (t, d) = x.dims2()?;
@@ -342,20 +352,80 @@ impl Critic {
 
     /// Logits for padded `[n, H*max_action_dim]` pairs (the training entry point).
     pub fn logits_padded(&self, cctx: &CriticContext, a: &Tensor, b: &Tensor) -> Result<Tensor> {
-        let n = a.dim(0)?;
+        self.logits_groups_padded(&[(cctx, a, b)])
+    }
+
+    /// Logits for padded pairs of several contexts in one pass: group `g` is `(context, a,
+    /// b)` with `a`, `b` `[n_g, H*max_action_dim]`. The input MLPs, every linear layer, the
+    /// self-attention over each pair's 4 tokens, the norms, the FFN and the head run over
+    /// the pairs of all groups at once; only the two cross-attentions read each group's own
+    /// context. Returns all logits `[sum n_g]`, group after group.
+    pub fn logits_groups_padded(
+        &self,
+        groups: &[(&CriticContext, &Tensor, &Tensor)],
+    ) -> Result<Tensor> {
+        let Some(&(ctx0, a0, b0)) = groups.first() else {
+            return Ok(Tensor::zeros(
+                0,
+                candle_core::DType::F32,
+                self.queries.device(),
+            )?);
+        };
+        let rows: Vec<usize> = groups
+            .iter()
+            .map(|g| g.1.dim(0))
+            .collect::<candle_core::Result<_>>()?;
+        let n: usize = rows.iter().sum();
         let d = self.cfg.d_model;
         let h = self.cfg.num_heads;
-        let diff = (a - b)?;
-        let s = self.inputs[3].forward(&cctx.state.unsqueeze(0)?)?;
+        let single = groups.len() == 1;
+        let (a, b) = if single {
+            (a0.clone(), b0.clone())
+        } else {
+            let a: Vec<&Tensor> = groups.iter().map(|g| g.1).collect();
+            let b: Vec<&Tensor> = groups.iter().map(|g| g.2).collect();
+            (Tensor::cat(&a, 0)?, Tensor::cat(&b, 0)?)
+        };
+        let diff = (&a - &b)?;
+        let s = if single {
+            self.inputs[3]
+                .forward(&ctx0.state.unsqueeze(0)?)?
+                .broadcast_as((n, d))?
+        } else {
+            let states: Vec<&Tensor> = groups.iter().map(|g| &g.0.state).collect();
+            let s = self.inputs[3].forward(&Tensor::stack(&states, 0)?)?;
+            let of_row: Vec<u32> = rows
+                .iter()
+                .enumerate()
+                .flat_map(|(g, &m)| std::iter::repeat_n(g as u32, m))
+                .collect();
+            s.index_select(&Tensor::new(of_row.as_slice(), s.device())?, 0)?
+        };
         let x = Tensor::stack(
             &[
-                self.inputs[0].forward(a)?,
-                self.inputs[1].forward(b)?,
+                self.inputs[0].forward(&a)?,
+                self.inputs[1].forward(&b)?,
                 self.inputs[2].forward(&diff)?,
-                s.broadcast_as((n, d))?,
+                s,
             ],
             1,
         )?;
+        // Cross-attention of each group's query rows over its own context's K/V.
+        let cross =
+            |q: &Tensor, kv: &dyn Fn(&CriticContext) -> &(Tensor, Tensor)| -> Result<Tensor> {
+                if single {
+                    let (k, v) = kv(ctx0);
+                    return attention(q, k, v, h);
+                }
+                let mut parts = Vec::with_capacity(groups.len());
+                let mut first = 0;
+                for (g, &m) in groups.iter().zip(&rows) {
+                    let (k, v) = kv(g.0);
+                    parts.push(attention(&q.narrow(0, first, m)?, k, v, h)?);
+                    first += m;
+                }
+                Ok(Tensor::cat(&parts, 0)?)
+            };
         let mut x = x;
         for (l, layer) in self.layers.iter().enumerate() {
             let sa = attention(
@@ -364,16 +434,68 @@ impl Critic {
                 &heads_b(&layer.sa.v.forward(&x)?, h)?,
                 h,
             )?;
-            let (rk, rv) = &cctx.raw[l];
-            let raw = attention(&layer.raw.q.forward(&x)?, rk, rv, h)?;
-            let (qk, qv) = &cctx.query[l];
+            let raw = cross(&layer.raw.q.forward(&x)?, &|c| &c.raw[l])?;
             let query =
-                attention(&layer.query.q.forward(&x)?, qk, qv, h)?.broadcast_mul(&layer.gate)?;
+                cross(&layer.query.q.forward(&x)?, &|c| &c.query[l])?.broadcast_mul(&layer.gate)?;
             let o = layer.fuse.forward(&Tensor::cat(&[&sa, &raw, &query], 2)?)?;
             let x1 = layer.ln1.forward(&(o + &x)?)?;
             x = layer.ln2.forward(&(layer.ffn.forward(&x1)? + &x1)?)?;
         }
         Ok(self.head.forward(&x.reshape((n, 4 * d))?)?.squeeze(1)?)
+    }
+
+    /// [`Critic::compare`] for pairs of several contexts in one pass
+    /// ([`Critic::logits_groups_padded`]; with `symmetric` both orders of every pair are in
+    /// that one pass). Returns each group's probabilities, equal to a separate `compare` of
+    /// that group up to the linear layers' summation order (within 1e-5).
+    pub fn compare_groups(
+        &self,
+        groups: &[CriticGroup<'_>],
+        symmetric: bool,
+    ) -> Result<Vec<Vec<f32>>> {
+        if groups.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut padded = Vec::with_capacity(groups.len());
+        for g in groups {
+            let a = self.pad(g.a, g.n)?;
+            let b = self.pad(g.b, g.n)?;
+            padded.push(if symmetric {
+                (Tensor::cat(&[&a, &b], 0)?, Tensor::cat(&[&b, &a], 0)?)
+            } else {
+                (a, b)
+            });
+        }
+        let inputs: Vec<(&CriticContext, &Tensor, &Tensor)> = groups
+            .iter()
+            .zip(&padded)
+            .map(|(g, (a, b))| (g.ctx, a, b))
+            .collect();
+        let logits = self.logits_groups_padded(&inputs)?.to_vec1::<f32>()?;
+        let mut out = Vec::with_capacity(groups.len());
+        let mut first = 0;
+        for g in groups {
+            let n = g.n;
+            if symmetric {
+                let (ab, ba) = logits[first..first + 2 * n].split_at(n);
+                out.push(
+                    ab.iter()
+                        .zip(ba)
+                        .map(|(&x, &y)| symmetric_p(x, y))
+                        .collect(),
+                );
+                first += 2 * n;
+            } else {
+                out.push(
+                    logits[first..first + n]
+                        .iter()
+                        .map(|&l| sigmoid(l))
+                        .collect(),
+                );
+                first += n;
+            }
+        }
+        Ok(out)
     }
 
     /// `p(a_k > b_k)` for each pair. With `symmetric`, `p = sigmoid((l(a,b) - l(b,a))/2)`,

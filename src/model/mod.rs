@@ -77,7 +77,9 @@ pub struct RawObservation {
 }
 
 mod policy;
-pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, MASK_VALUE};
+pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, StepGroup, MASK_VALUE};
+pub mod rtc;
+pub use rtc::{Guidance, RtcConfig, RtcSchedule};
 pub mod config;
 pub mod critic;
 pub mod gemma;
