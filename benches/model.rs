@@ -8,10 +8,15 @@
 //! `cargo bench --bench model` (`-- 'prefill_batch|step'` for the scheduler's parts); the
 //! checkpoint is written by `make-tiny --preset bench` into a temp dir at start. Contexts the
 //! filtered-out benchmarks would need are prefilled only when a benchmark that needs them
-//! runs.
+//! runs. With `VLA_ATTC_BENCH_CPU_TIME=1` every benchmark measures the process's CPU time
+//! (all threads) instead of wall time: on a machine shared with other work, wall time counts
+//! the time other processes hold the cores, CPU time counts only ours.
 
 use candle_core::{Device, Tensor};
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use std::time::Duration;
+
+use criterion::measurement::{Measurement, ValueFormatter};
+use criterion::{BenchmarkId, Criterion, Throughput};
 use std::sync::OnceLock;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 
@@ -51,7 +56,7 @@ fn observation_k(k: usize) -> RawObservation {
     }
 }
 
-fn benches(c: &mut Criterion) {
+fn benches<M: Measurement + 'static>(c: &mut Criterion<M>) {
     let dir = tempfile::tempdir().unwrap();
     write_checkpoint(&MakeTinyOptions {
         kind: PolicyKind::Pi0,
@@ -189,5 +194,90 @@ fn vla_attc_noise(n: usize) -> Vec<f32> {
         .unwrap()
 }
 
-criterion_group!(model, benches);
-criterion_main!(model);
+/// The CPU time of this process, all threads (`CLOCK_PROCESS_CPUTIME_ID`).
+fn process_cpu_time() -> Duration {
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: i64,
+        tv_nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, tp: *mut Timespec) -> i32;
+    }
+    const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid pointer to a timespec of the platform's layout (Linux x86-64/aarch64).
+    let rc = unsafe { clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_PROCESS_CPUTIME_ID)");
+    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+}
+
+/// Criterion measurement: CPU time of the process instead of wall time.
+struct CpuTime;
+
+impl Measurement for CpuTime {
+    type Intermediate = Duration;
+    type Value = Duration;
+    fn start(&self) -> Duration {
+        process_cpu_time()
+    }
+    fn end(&self, start: Duration) -> Duration {
+        process_cpu_time().saturating_sub(start)
+    }
+    fn add(&self, a: &Duration, b: &Duration) -> Duration {
+        *a + *b
+    }
+    fn zero(&self) -> Duration {
+        Duration::ZERO
+    }
+    fn to_f64(&self, v: &Duration) -> f64 {
+        v.as_nanos() as f64
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        &CpuFormatter
+    }
+}
+
+/// Values are CPU nanoseconds; shown as CPU milliseconds.
+struct CpuFormatter;
+
+impl ValueFormatter for CpuFormatter {
+    fn scale_values(&self, _typical: f64, values: &mut [f64]) -> &'static str {
+        for v in values.iter_mut() {
+            *v /= 1e6;
+        }
+        "ms(cpu)"
+    }
+    fn scale_throughputs(&self, _typical: f64, t: &Throughput, values: &mut [f64]) -> &'static str {
+        let n = match *t {
+            Throughput::Elements(n)
+            | Throughput::Bytes(n)
+            | Throughput::BytesDecimal(n)
+            | Throughput::Bits(n) => n,
+        } as f64;
+        for v in values.iter_mut() {
+            *v = n * 1e9 / *v;
+        }
+        "elem/s(cpu)"
+    }
+    fn scale_for_machines(&self, _values: &mut [f64]) -> &'static str {
+        "ns(cpu)"
+    }
+}
+
+fn main() {
+    if std::env::var_os("VLA_ATTC_BENCH_CPU_TIME").is_some() {
+        let mut c = Criterion::default()
+            .with_measurement(CpuTime)
+            .configure_from_args();
+        benches(&mut c);
+        c.final_summary();
+    } else {
+        let mut c = Criterion::default().configure_from_args();
+        benches(&mut c);
+        c.final_summary();
+    }
+}
