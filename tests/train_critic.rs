@@ -1,14 +1,20 @@
 //! The critic trained on curated pairs of the tiny LeRobot fixtures, on CPU: held-out
-//! pairwise accuracy far above chance, the loss falls, the query tokens get a gradient
-//! through the frozen VLM and move, the base model is untouched, a resumed run continues
-//! from its checkpoint's step with the same optimizer state, and `serve` loads the result
-//! and uses it in Act's tournament.
+//! pairwise accuracy far above chance (cross-noise pairs included), tournaments over
+//! independently drawn candidates won by a good one, the loss falls, the query tokens get
+//! a gradient through the frozen VLM and move, the base model is untouched, a resumed run
+//! continues from its checkpoint's step with the same optimizer state, the paper's
+//! ablations train and load everywhere, and progress lines on a piped stderr.
 
 use std::path::{Path, PathBuf};
 
+use vla_attc::engine::service::{
+    ActOptions, Caller, ClutchMode, CriticSource, Engine, EngineConfig, NoiseSpec, Selector,
+};
 use vla_attc::jobs::curate::{self, CurateOptions};
-use vla_attc::jobs::train::{self, latest_checkpoint, TrainOptions};
+use vla_attc::jobs::train::{self, latest_checkpoint, EvalOptions, Split, TrainOptions};
 use vla_attc::jobs::Interrupt;
+use vla_attc::model::critic::{Ablation, CriticConfig};
+use vla_attc::model::{LoadOptions, Policy};
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -31,6 +37,7 @@ async fn pairs(dir: &Path) -> PathBuf {
             mixture: curate::DEFAULT_MIXTURE.to_vec(),
             seed: 0,
             shard_frames: 8,
+            cross_noises: curate::DEFAULT_CROSS_NOISES,
         },
         &Interrupt::default(),
     )
