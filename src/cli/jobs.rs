@@ -219,9 +219,10 @@ pub struct TrainCriticArgs {
         env = "VLA_ATTC_MIN_LR"
     )]
     pub min_lr: f64,
-    /// Linear warm-up steps.
-    #[arg(long, value_name = "N", default_value_t = 500, env = "VLA_ATTC_WARMUP")]
-    pub warmup: usize,
+    /// Linear warm-up steps (default: 500, or a tenth of --train-steps when that is
+    /// shorter, so a short run reaches its peak rate and decays).
+    #[arg(long, value_name = "N", env = "VLA_ATTC_WARMUP")]
+    pub warmup: Option<usize>,
     /// AdamW weight decay (decoupled).
     #[arg(
         long,
@@ -285,7 +286,9 @@ pub async fn train_critic(args: TrainCriticArgs) -> anyhow::Result<()> {
         batch_size: args.batch_size,
         lr: args.lr,
         min_lr: args.min_lr,
-        warmup: args.warmup,
+        warmup: args
+            .warmup
+            .unwrap_or_else(|| train::default_warmup(args.train_steps)),
         weight_decay: args.weight_decay,
         clip: args.clip,
         gamma: args.gamma,
@@ -403,6 +406,9 @@ pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
     }
     if let Some(acc) = s.pairs.cross_noise {
         out.push_str(&format!("cross-noise accuracy: {acc:.3}\n"));
+    }
+    for (mix, acc) in &s.pairs.cross_good_bad_by_mixture {
+        out.push_str(&format!("cross_good_bad {mix} accuracy: {acc:.3}\n"));
     }
     out.push_str(&format!(
         "tournament good-winner rate: {:.3}\n",
@@ -542,7 +548,10 @@ mod tests {
             };
             assert_eq!(a.train_steps, 300);
             assert!(a.ablate.is_empty());
+            assert_eq!(a.warmup, None);
         }
+        assert_eq!(train::default_warmup(300), 30);
+        assert_eq!(train::default_warmup(30_000), 500);
         let mut argv = base.to_vec();
         argv.extend(["--ablate", "gate,queries", "--ablate", "action-diff"]);
         let Jobs::TrainCritic(a) = parse(&argv) else {

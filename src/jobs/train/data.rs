@@ -26,13 +26,21 @@ pub struct PairSet {
     pub label: Vec<f32>,
     pub frame: Vec<usize>,
     pub kind: Vec<i64>,
+    /// Index into the manifest's mixture.
+    pub mixture: Vec<usize>,
 }
 
 impl PairSet {
     pub fn load(dir: &Path) -> anyhow::Result<PairSet> {
         let manifest = Manifest::load(dir)?;
-        let (mut a, mut b, mut label, mut frame, mut kind) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut a, mut b, mut label, mut frame, mut kind, mut mixture) = (
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+        );
         for shard in &manifest.shards {
             let path = dir.join(&shard.file);
             let t = candle_core::safetensors::load(&path, &Device::Cpu)
@@ -59,9 +67,12 @@ impl PairSet {
             label.extend(f32s("label")?);
             frame.extend(i64s("frame")?.into_iter().map(|f| f as usize));
             kind.extend(i64s("pair_type")?);
+            mixture.extend(i64s("mixture")?.into_iter().map(|m| m as usize));
         }
         anyhow::ensure!(
-            label.len() == frame.len() && label.len() == kind.len(),
+            label.len() == frame.len()
+                && label.len() == kind.len()
+                && label.len() == mixture.len(),
             "{}: shard columns differ in length",
             dir.display()
         );
@@ -72,6 +83,7 @@ impl PairSet {
             label,
             frame,
             kind,
+            mixture,
         })
     }
 

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::data::{by_frame, Frames, PairSet, Split};
 use super::loss::focal_loss;
 use crate::engine::tournament::run_tournament;
-use crate::jobs::curate::{is_cross_noise, pair_type_name};
+use crate::jobs::curate::{is_cross_noise, pair_type_name, CROSS_GOOD_BAD};
 use crate::model::critic::Critic;
 
 /// Pairwise accuracy overall and by pair type.
@@ -28,6 +28,10 @@ pub struct Accuracy {
     /// together); `None` when there are none.
     #[serde(default)]
     pub cross_noise: Option<f64>,
+    /// Accuracy on the cross-noise good-bad pairs by mixture element (`"10:3"`): the
+    /// first is the setting of the tournaments.
+    #[serde(default)]
+    pub cross_good_bad_by_mixture: BTreeMap<String, f64>,
     /// Mean focal loss over the pairs.
     pub loss: f64,
 }
@@ -46,6 +50,7 @@ pub fn evaluate(
     let mut loss = 0f64;
     let mut by: BTreeMap<&'static str, (usize, usize)> = BTreeMap::new();
     let mut cross = (0usize, 0usize);
+    let mut by_mix: BTreeMap<usize, (usize, usize)> = BTreeMap::new();
     for (frame, group) in by_frame(pairs, idx) {
         let (policy, ctx) = frames.context(frame)?;
         let cctx = critic.context(policy, ctx)?;
@@ -66,6 +71,11 @@ pub fn evaluate(
                     cross.0 += ok as usize;
                     cross.1 += 1;
                 }
+                if pairs.kind[i] == CROSS_GOOD_BAD {
+                    let e = by_mix.entry(pairs.mixture[i]).or_default();
+                    e.0 += ok as usize;
+                    e.1 += 1;
+                }
             }
         }
     }
@@ -78,6 +88,16 @@ pub fn evaluate(
             .map(|(k, (r, t))| (k.to_string(), r as f64 / t.max(1) as f64))
             .collect(),
         cross_noise: (cross.1 > 0).then(|| cross.0 as f64 / cross.1 as f64),
+        cross_good_bad_by_mixture: by_mix
+            .into_iter()
+            .map(|(m, (r, t))| {
+                let name = match pairs.manifest.mixture.get(m) {
+                    Some((hi, lo)) => format!("{hi}:{lo}"),
+                    None => format!("#{m}"),
+                };
+                (name, r as f64 / t.max(1) as f64)
+            })
+            .collect(),
         loss: loss / n,
     })
 }

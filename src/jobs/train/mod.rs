@@ -184,6 +184,12 @@ pub struct TrainSummary {
     pub evals: Vec<(usize, Accuracy)>,
 }
 
+/// The warm-up of `train-critic` when none is given: 500 steps, or a tenth of the run when
+/// that is shorter (a warm-up longer than the run never reaches the peak rate).
+pub fn default_warmup(steps: usize) -> usize {
+    500.min(steps / 10)
+}
+
 /// Trains (or, with `resume`, continues) and writes the critic to `out`.
 pub fn run(o: &TrainOptions, stop: &Interrupt) -> anyhow::Result<TrainSummary> {
     let start = Instant::now();
