@@ -560,7 +560,7 @@ async fn openpi_connect(
     let result = match ca {
         None => within("ws connect", tokio_tungstenite::client_async(req, tcp))
             .await
-            .map(|(ws, _)| tokio_tungstenite::WebSocketStream::from(ws)),
+            .map(|(ws, _)| ws),
         Some(ca) => {
             let mut roots = rustls::RootCertStore::empty();
             for cert in rustls::pki_types::pem::PemObject::pem_slice_iter(ca.as_bytes()) {
