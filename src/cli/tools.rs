@@ -92,8 +92,9 @@ pub struct ParityArgs {
     pub model: PathBuf,
     #[command(flatten)]
     pub placement: PlacementArgs,
-    /// One JSON object instead of the table.
-    #[arg(long, env = "VLA_ATTC_JSON")]
+    /// One JSON object on stdout instead of the table. No environment variable: the
+    /// `VLA_ATTC_JSON` of the report-writing jobs names a file, this one is a switch.
+    #[arg(long)]
     pub json: bool,
 }
 
