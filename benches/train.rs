@@ -41,6 +41,7 @@ fn setup(preset: Preset, dir: &Path) -> (PathBuf, PathBuf) {
             mixture: curate::DEFAULT_MIXTURE.to_vec(),
             seed: 0,
             shard_frames: 8,
+            cross_noises: curate::DEFAULT_CROSS_NOISES,
         },
         &Interrupt::default(),
     ))

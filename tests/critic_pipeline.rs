@@ -78,6 +78,7 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
             mixture: curate::DEFAULT_MIXTURE.to_vec(),
             seed: 0,
             shard_frames: 8,
+            cross_noises: curate::DEFAULT_CROSS_NOISES,
         },
         &Interrupt::default(),
     )

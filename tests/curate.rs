@@ -1,7 +1,8 @@
 //! `curate` on the LeRobot fixtures: the number of pairs, their labels and mirrored
 //! copies, the expert chunk (normalized, padded at the episode's end), the `<N_high, N_low>`
 //! mixture (good and bad chunks are the engine's samples with those steps from the pair's
-//! noise), determinism for a seed, and resuming after the last written shard.
+//! noise), the cross-noise pairs (good of one noise vs bad of another), determinism for a
+//! seed, resuming after the last written shard, and progress lines on a piped stderr.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -11,7 +12,10 @@ use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::{
     Caller, ContextId, Engine, EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
 };
-use vla_attc::jobs::curate::{self, noise_seed, CurateOptions, Manifest, EXPERT_BAD, GOOD_BAD};
+use vla_attc::jobs::curate::{
+    self, cross_noise_seed, noise_seed, CurateOptions, Manifest, CROSS_EXPERT_BAD, CROSS_GOOD_BAD,
+    EXPERT_BAD, GOOD_BAD,
+};
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::processor::Normalizers;
 use vla_attc::model::{LoadOptions, Policy};
@@ -36,6 +40,7 @@ fn options(out: &Path, seed: u64) -> CurateOptions {
         mixture: curate::DEFAULT_MIXTURE.to_vec(),
         seed,
         shard_frames: 2,
+        cross_noises: 0,
     }
 }
 
@@ -241,4 +246,144 @@ async fn curation_is_deterministic_and_resumes_after_its_last_shard() {
     assert!(s.interrupted && !s.complete);
     assert_eq!((s.frames_done, s.pairs), (0, 0));
     assert!(!d.join(curate::MANIFEST).exists());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cross_noise_pairs_pit_a_good_chunk_against_a_bad_one_of_another_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pairs");
+    let k = 2;
+    let mut o = options(&out, 5);
+    o.frames = Some(2);
+    o.cross_noises = k;
+    let summary = curate::run(&o, &Interrupt::default()).await.unwrap();
+    // Per frame and mixture element: 2 paper pairs, k + 1 cross good-bad, k expert vs a
+    // cross-noise bad; each with its mirror.
+    let per = 2 * (2 + (k + 1) + k);
+    assert_eq!(summary.pairs, 2 * 2 * per);
+    let m = Manifest::load(&out).unwrap();
+    assert_eq!(m.cross_noises, k);
+    assert_eq!(m.pairs_by_type["cross_good_bad"], 2 * 2 * 2 * (k + 1));
+    assert_eq!(m.pairs_by_type["cross_expert_bad"], 2 * 2 * 2 * k);
+    assert_eq!(m.pairs_by_type["mirrored"], summary.pairs / 2);
+
+    let (h, d) = (m.horizon, m.action_dim);
+    let len = h * d;
+    let ds = Dataset::open_with(fixture("tiny_dataset"), FeatureMap::default()).unwrap();
+    let path = fixture("tiny_pi0");
+    let engine = Engine::start(EngineConfig::default(), move || {
+        Policy::load(&path, &LoadOptions::default())
+    })
+    .await
+    .unwrap();
+    let cameras = ds
+        .feature_map()
+        .resolve_cameras(&engine.info().policy.cameras, &ds.image_features())
+        .unwrap();
+    let caller = Caller::default();
+    let t = load_shard(&out.join(&m.shards[0].file));
+    let (a, b, label) = (f32s(&t["a"]), f32s(&t["b"]), f32s(&t["label"]));
+    let (kind, mirrored) = (i64s(&t["pair_type"]), i64s(&t["mirrored"]));
+    let chunk = |v: &[f32], j: usize| v[j * len..(j + 1) * len].to_vec();
+    let i = m.frames[0];
+    let req = PrefillRequest::new(
+        ds.observation(i, &cameras).unwrap(),
+        engine.info(),
+        &PlainNames,
+    )
+    .unwrap();
+    let ctx = engine.prefill(req, &caller).await.unwrap();
+    for (mi, &(hi, lo)) in m.mixture.iter().enumerate() {
+        let base = mi * per;
+        let mut want_kinds = vec![EXPERT_BAD, EXPERT_BAD, GOOD_BAD, GOOD_BAD];
+        want_kinds.extend(std::iter::repeat_n(CROSS_GOOD_BAD, 2 * (k + 1)));
+        want_kinds.extend(std::iter::repeat_n(CROSS_EXPERT_BAD, 2 * k));
+        assert_eq!(&kind[base..base + per], &want_kinds[..]);
+        for j in 0..per / 2 {
+            let p = base + 2 * j;
+            assert_eq!((label[p], label[p + 1]), (1.0, 0.0));
+            assert_eq!((mirrored[p], mirrored[p + 1]), (0, 1));
+            assert_eq!(chunk(&a, p), chunk(&b, p + 1));
+        }
+        // Noise 0 is the pair's own; noises 1..=k are the rows of the cross-noise stream.
+        let draw = |n, steps, seed| {
+            let (engine, id, caller) = (engine.clone(), ctx.context_id.clone(), caller.clone());
+            async move {
+                let req = SampleRequest::new(
+                    id,
+                    n,
+                    steps,
+                    NoiseSpec::Seed(seed),
+                    engine.info(),
+                    &PlainNames,
+                )
+                .unwrap();
+                engine.sample(req, &caller).await.unwrap().normalized.values
+            }
+        };
+        let own = noise_seed(m.seed, i, mi);
+        let cross = cross_noise_seed(m.seed, i, mi);
+        let mut goods = draw(1, hi, own).await;
+        goods.extend(draw(k, hi, cross).await);
+        let mut bads = draw(1, lo, own).await;
+        bads.extend(draw(k, lo, cross).await);
+        for j in 0..=k {
+            let p = base + 4 + 2 * j;
+            let next = (j + 1) % (k + 1);
+            assert_eq!(chunk(&a, p), chunk(&goods, j), "good of noise {j}");
+            assert_eq!(chunk(&b, p), chunk(&bads, next), "bad of noise {next}");
+            assert_ne!(
+                chunk(&b, p),
+                chunk(&bads, j),
+                "not the bad of its own noise"
+            );
+        }
+        let (expert, _) = ds.action_chunk(i, h).unwrap();
+        let norms = Normalizers::load(&fixture("tiny_pi0"), m.state_dim, d).unwrap();
+        for j in 1..=k {
+            let p = base + 4 + 2 * (k + 1) + 2 * (j - 1);
+            assert_eq!(chunk(&a, p), norms.action.normalize(&expert));
+            assert_eq!(
+                chunk(&b, p),
+                chunk(&bads, j),
+                "expert vs the bad of noise {j}"
+            );
+        }
+    }
+    let id = ContextId::new(ctx.context_id, &PlainNames).unwrap();
+    engine.release(&id, &caller).await.unwrap();
+
+    // Another --cross-noises on the same directory is refused, naming it.
+    o.cross_noises = 1;
+    let e = curate::run(&o, &Interrupt::default()).await.unwrap_err();
+    assert!(format!("{e:#}").contains("--cross-noises"), "{e:#}");
+}
+
+/// With stderr not a terminal, `curate` logs progress lines (the bar is hidden there).
+#[test]
+fn curate_logs_progress_lines_when_stderr_is_piped() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+        .args(["curate", "--model"])
+        .arg(fixture("tiny_pi0"))
+        .arg("--dataset")
+        .arg(fixture("tiny_dataset"))
+        .arg("--out")
+        .arg(dir.path().join("pairs"))
+        .args(["--frames", "3", "--cross-noises", "1"])
+        .env("VLA_ATTC_PROGRESS_EVERY", "0")
+        .env_remove("VLA_ATTC_PROGRESS")
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    for k in 1..=3 {
+        assert!(
+            stderr.contains(&format!("curate: {k}/3 (")),
+            "no progress line for frame {k}:\n{stderr}"
+        );
+    }
+    assert!(stderr.contains("eta "), "{stderr}");
 }

@@ -249,3 +249,115 @@ fn an_explicit_tokenizer_file_is_used_and_a_missing_one_is_an_error() {
         .to_string()
         .contains("nope.json"));
 }
+
+/// The file-backed weights (header read up front, each tensor read on demand) hand out
+/// exactly the tensors of the whole-file reader, for f32 and bf16 storage and placements.
+#[test]
+fn tensors_read_on_demand_equal_the_whole_file_reader() {
+    use vla_attc::model::{Placement, Precision};
+    let dir = tempfile::tempdir().unwrap();
+    let bf16_path = dir.path().join("bf16.safetensors");
+    let bf16: HashMap<String, Tensor> = raw()
+        .into_iter()
+        .map(|(k, v)| (k, v.to_dtype(DType::BF16).unwrap()))
+        .collect();
+    candle_core::safetensors::save(&bf16, &bf16_path).unwrap();
+    let f32_path = fixture_dir("tiny_pi0").join("model.safetensors");
+    for (path, precision) in [
+        (&f32_path, Precision::F32),
+        (&bf16_path, Precision::F32),
+        (&f32_path, Precision::Bf16),
+        (&bf16_path, Precision::Bf16),
+    ] {
+        let placement = Placement {
+            device: Device::Cpu,
+            precision,
+        };
+        let lazy = Weights::load_on(path, &placement).unwrap();
+        let all = candle_core::safetensors::load(path, &Device::Cpu).unwrap();
+        let keys: Vec<String> = all
+            .keys()
+            .map(|k| k.strip_prefix("model.").unwrap_or(k).to_string())
+            .filter(|k| !k.ends_with("lm_head.weight"))
+            .collect();
+        let eager = Weights::from_tensors_on(all, path, &placement).unwrap();
+        assert_eq!(lazy.fingerprint(), eager.fingerprint());
+        assert!(keys.len() > 50);
+        for k in &keys {
+            let shape = eager.shape(k).unwrap();
+            assert_eq!(lazy.shape(k).unwrap(), shape);
+            let (a, b) = (lazy.get(k, &shape).unwrap(), eager.get(k, &shape).unwrap());
+            assert_eq!(a.dtype(), b.dtype(), "{k}");
+            let (a, b) = (
+                a.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
+                b.to_dtype(DType::F32).unwrap().flatten_all().unwrap(),
+            );
+            assert_eq!(
+                a.to_vec1::<f32>().unwrap(),
+                b.to_vec1::<f32>().unwrap(),
+                "{k}"
+            );
+        }
+        assert_eq!(
+            lazy.count_layers("paligemma_with_expert.gemma_expert.model.layers"),
+            4
+        );
+    }
+}
+
+#[test]
+fn a_file_shorter_than_its_header_says_is_an_error_naming_it() {
+    let dir = copy_fixture();
+    let path = dir.path().join("model.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() - 100]).unwrap();
+    let msg = Policy::load(dir.path(), &LoadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(msg.contains("model.safetensors"), "{msg}");
+}
+
+/// A peak-RSS probe, run by hand under `/usr/bin/time -v` (ignored in `cargo test`):
+/// `VLA_ATTC_RSS_DIR=DIR cargo test --test loader -- --ignored --exact load_for_peak_rss`.
+/// Without `DIR/model.safetensors` it writes the `bench` preset there first (then run it
+/// again to measure). `VLA_ATTC_RSS_MODE=read-all` loads the way the loader did before the
+/// weights were read on demand: the whole file read into memory, every tensor copied out
+/// of it, all held while the model is built.
+#[test]
+#[ignore]
+fn load_for_peak_rss() {
+    use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
+    use vla_attc::model::PolicyKind;
+    let dir = std::path::PathBuf::from(std::env::var("VLA_ATTC_RSS_DIR").unwrap());
+    let file = dir.join("model.safetensors");
+    if !file.exists() {
+        write_checkpoint(&MakeTinyOptions {
+            kind: PolicyKind::Pi0,
+            preset: Preset::Bench,
+            seed: 0,
+            out: dir.clone(),
+        })
+        .unwrap();
+        eprintln!("wrote {}; run again to measure", dir.display());
+        return;
+    }
+    let opts = LoadOptions::default();
+    let p = if std::env::var("VLA_ATTC_RSS_MODE").as_deref() == Ok("read-all") {
+        let cfg = LeRobotConfig::load(&dir).unwrap();
+        let side = Sidecar::load(&dir).unwrap();
+        let w = {
+            let bytes = std::fs::read(&file).unwrap();
+            let raw = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+            Weights::from_tensors_on(raw, &file, &opts.placement).unwrap()
+        };
+        Policy::from_parts(&dir, &cfg, side.as_ref(), &w, &opts).unwrap()
+    } else {
+        Policy::load(&dir, &opts).unwrap()
+    };
+    eprintln!(
+        "loaded {} ({} bytes)",
+        p.fingerprint(),
+        std::fs::metadata(&file).unwrap().len()
+    );
+}

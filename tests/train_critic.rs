@@ -1,14 +1,21 @@
 //! The critic trained on curated pairs of the tiny LeRobot fixtures, on CPU: held-out
-//! pairwise accuracy far above chance, the loss falls, the query tokens get a gradient
-//! through the frozen VLM and move, the base model is untouched, a resumed run continues
-//! from its checkpoint's step with the same optimizer state, and `serve` loads the result
-//! and uses it in Act's tournament.
+//! pairwise accuracy far above chance (cross-noise pairs included), tournaments over
+//! independently drawn candidates won by a good one, the loss falls, the query tokens get
+//! a gradient through the frozen VLM and move, the base model is untouched, a resumed run
+//! continues from its checkpoint's step with the same optimizer state, the paper's
+//! ablations train and load everywhere, and progress lines on a piped stderr.
 
 use std::path::{Path, PathBuf};
 
+use vla_attc::engine::{
+    ActRequest, Caller, ClutchMode, ClutchOptions, CriticSource, Engine, EngineConfig, NoiseSpec,
+    PlainNames, Selector,
+};
 use vla_attc::jobs::curate::{self, CurateOptions};
-use vla_attc::jobs::train::{self, latest_checkpoint, TrainOptions};
+use vla_attc::jobs::train::{self, latest_checkpoint, EvalOptions, Split, TrainOptions};
 use vla_attc::jobs::Interrupt;
+use vla_attc::model::critic::{Ablation, CriticConfig};
+use vla_attc::model::{LoadOptions, Policy};
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -16,9 +23,8 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// Pairs from 24 frames of the fixture dataset (192 pairs).
-async fn pairs(dir: &Path) -> PathBuf {
-    let out = dir.join("pairs");
+/// Curated pairs of `frames` frames of the fixture dataset.
+async fn curate_into(out: PathBuf, frames: usize, cross_noises: usize) -> PathBuf {
     curate::run(
         &CurateOptions {
             model: fixture("tiny_pi0"),
@@ -27,16 +33,27 @@ async fn pairs(dir: &Path) -> PathBuf {
             dataset: fixture("tiny_dataset"),
             renames: vec![],
             out: out.clone(),
-            frames: Some(24),
+            frames: Some(frames),
             mixture: curate::DEFAULT_MIXTURE.to_vec(),
             seed: 0,
             shard_frames: 8,
+            cross_noises,
         },
         &Interrupt::default(),
     )
     .await
     .unwrap();
     out
+}
+
+/// The paper's same-noise pairs of 24 frames (192 pairs).
+async fn pairs(dir: &Path) -> PathBuf {
+    curate_into(dir.join("pairs"), 24, 0).await
+}
+
+/// A few frames with cross-noise pairs, for the quick tests.
+async fn small_pairs(dir: &Path) -> PathBuf {
+    curate_into(dir.join("small_pairs"), 8, 1).await
 }
 
 fn options(pairs: &Path, out: &Path, steps: usize) -> TrainOptions {
@@ -107,24 +124,36 @@ async fn training_lifts_heldout_accuracy_and_moves_the_queries() {
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["steps"], 120);
 
-    // eval-critic: pairwise accuracy by type, and tournaments over 4 good (10 steps) and 4
-    // bad (3 steps) candidates from independent noises. (Curated pairs share their noise;
-    // on this random-weight model the critic does not carry that over to independent
-    // draws, so the rate is reported, not bounded, here.)
-    let (m, o, p) = (fixture("tiny_pi0"), out.clone(), pairs.clone());
-    let e = tokio::task::spawn_blocking(move || train::evaluate_critic(&m, None, &o, &p, 8, 6, 0))
+    // The split is recorded beside the critic, for eval-critic and eval-clutch.
+    let split = Split::load(&out).unwrap().unwrap();
+    assert_eq!(split.heldout_frames.len(), s.frames_heldout);
+    assert_eq!(split.train_frames.len(), s.frames_train);
+
+    // eval-critic scores the held-out frames only (the split covers these pairs): the
+    // paper's pair types, each far above chance.
+    let o = EvalOptions {
+        tournaments: 4,
+        ..EvalOptions::new(fixture("tiny_pi0"), out.clone(), pairs.clone())
+    };
+    let e = tokio::task::spawn_blocking(move || train::evaluate_critic(&o))
         .await
         .unwrap()
         .unwrap();
     eprintln!("eval-critic: {e:?}");
-    assert_eq!(e.pairs.pairs, 192);
-    assert!(e.pairs.accuracy >= 0.8, "{e:?}");
-    assert_eq!(e.pairs.by_type.len(), 2);
-    assert_eq!((e.tournament_frames, e.tournament_candidates), (6, 8));
-    let wins = e.tournament_good_rate * 6.0;
+    assert_eq!(e.split, "heldout");
+    assert_eq!(
+        (e.frames, e.pairs.pairs),
+        (s.frames_heldout, s.pairs_heldout)
+    );
     assert!(
-        (wins - wins.round()).abs() < 1e-9 && (0.0..=6.0).contains(&wins),
+        (e.pairs.accuracy - s.heldout.accuracy).abs() < 1e-9,
         "{e:?}"
+    );
+    assert_eq!(e.pairs.by_type.len(), 2);
+    assert!(e.pairs.cross_noise.is_none());
+    assert_eq!(
+        e.tournament_good_rate,
+        e.tournament_good_wins as f64 / e.tournaments as f64
     );
 }
 
@@ -170,4 +199,179 @@ async fn resume_continues_from_the_checkpoint_with_its_optimizer_state() {
     o.resume = true;
     let e = train::run(&o, &Interrupt::default()).unwrap_err();
     assert!(format!("{e:#}").contains("no checkpoint"), "{e:#}");
+}
+
+/// The paper's RAC ablations: each trains, is recorded in the critic's config.json (its
+/// file holds only the tensors it uses), and loads in eval-critic and in the engine's
+/// tournament; a resumed run refuses another --ablate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ablated_critics_train_record_their_ablation_and_load_everywhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = small_pairs(dir.path()).await;
+    let full_dir = dir.path().join("full");
+    let mut o = options(&pairs, &full_dir, 6);
+    o.checkpoint_every = 0;
+    let full = tokio::task::spawn_blocking(move || train::run(&o, &Interrupt::default()))
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(full.ablate.is_empty());
+    let text = std::fs::read_to_string(full_dir.join("config.json")).unwrap();
+    assert!(
+        !text.contains("ablate"),
+        "a full critic's config is as before: {text}"
+    );
+    let all = tensors(&full_dir.join("model.safetensors"));
+    for ablate in [
+        vec![Ablation::Gate],
+        vec![Ablation::ActionDiff],
+        vec![Ablation::Queries],
+        vec![Ablation::Queries, Ablation::Gate, Ablation::ActionDiff],
+    ] {
+        let out = dir
+            .path()
+            .join(format!("ablate-{}", ablate.len() * 10 + ablate[0] as usize));
+        let mut o = options(&pairs, &out, 6);
+        o.checkpoint_every = 3;
+        o.ablate = ablate.clone();
+        let s = tokio::task::spawn_blocking(move || train::run(&o, &Interrupt::default()))
+            .await
+            .unwrap()
+            .unwrap();
+        let mut want = ablate.clone();
+        want.sort();
+        assert_eq!(s.ablate, want);
+        let cfg: CriticConfig =
+            serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap())
+                .unwrap();
+        assert_eq!(cfg.ablate, want);
+        let t = tensors(&out.join("model.safetensors"));
+        let has = |k: &str| t.contains_key(k);
+        let queries = !want.contains(&Ablation::Queries);
+        assert_eq!(has("queries"), queries);
+        assert_eq!(has("layers.0.query_attn.q.weight"), queries);
+        assert_eq!(
+            has("layers.0.gate"),
+            queries && !want.contains(&Ablation::Gate)
+        );
+        assert_eq!(
+            has("input.diff.fc1.weight"),
+            !want.contains(&Ablation::ActionDiff)
+        );
+        assert!(
+            t.len() < all.len(),
+            "{} tensors, full has {}",
+            t.len(),
+            all.len()
+        );
+        if queries {
+            assert!(s.query_change > 0.0, "{ablate:?}: the queries did not move");
+        } else {
+            assert_eq!((s.query_grad_norm_max, s.query_change), (0.0, 0.0));
+        }
+        if want == [Ablation::Gate] {
+            // No gate at 0: the queries get a gradient from the first step on.
+            assert!(s.query_grad_norm_max > 0.0);
+        }
+
+        // eval-critic loads it ...
+        let e = {
+            let o = EvalOptions {
+                tournaments: 2,
+                candidates: 4,
+                ..EvalOptions::new(fixture("tiny_pi0"), out.clone(), pairs.clone())
+            };
+            tokio::task::spawn_blocking(move || train::evaluate_critic(&o))
+                .await
+                .unwrap()
+                .unwrap()
+        };
+        assert_eq!((e.split, e.tournaments), ("heldout", 2));
+        // ... and so does serve --critic, whose tournament runs on it.
+        let critic = out.clone();
+        let engine = Engine::start(
+            EngineConfig {
+                critic: Some(CriticSource::Dir(critic)),
+                ..EngineConfig::default()
+            },
+            || Policy::load(&fixture("tiny_pi0"), &LoadOptions::default()),
+        )
+        .await
+        .unwrap();
+        let ds = vla_attc::dataset::Dataset::open(fixture("tiny_dataset")).unwrap();
+        let cameras = ds
+            .feature_map()
+            .resolve_cameras(&engine.info().policy.cameras, &ds.image_features())
+            .unwrap();
+        let clutch = ClutchOptions {
+            num_candidates: 4,
+            selector: Selector::Critic,
+            ..ClutchOptions::mode(ClutchMode::Always)
+        };
+        let req = ActRequest::new(
+            ds.observation(3, &cameras).unwrap(),
+            clutch,
+            NoiseSpec::Seed(1),
+            false,
+            &engine,
+            &PlainNames,
+        )
+        .unwrap();
+        let acted = engine.act(req, &Caller::default()).await.unwrap();
+        assert_eq!(
+            (acted.deliberation.rounds, acted.deliberation.comparisons),
+            (2, 3)
+        );
+
+        // Resuming with another --ablate is refused, naming it.
+        let mut o = options(&pairs, &out, 9);
+        o.resume = true;
+        let e = train::run(&o, &Interrupt::default()).unwrap_err();
+        assert!(format!("{e:#}").contains("--ablate"), "{e:#}");
+    }
+}
+
+/// With stderr not a terminal, `train-critic` logs progress lines with the step, loss,
+/// rate and ETA (the bar is hidden there); `--steps` is an alias of `--train-steps`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn train_critic_logs_progress_lines_when_stderr_is_piped() {
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = small_pairs(dir.path()).await;
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+        .args(["train-critic", "--model"])
+        .arg(fixture("tiny_pi0"))
+        .arg("--pairs")
+        .arg(&pairs)
+        .arg("--out")
+        .arg(dir.path().join("critic"))
+        .args(["--steps", "4", "--d-model", "32", "--batch-size", "8"])
+        .args([
+            "--warmup",
+            "2",
+            "--eval-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+        ])
+        .env("VLA_ATTC_PROGRESS_EVERY", "0")
+        .env_remove("VLA_ATTC_PROGRESS")
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    for k in 1..=4 {
+        assert!(
+            stderr.contains(&format!("train: {k}/4 (")),
+            "no progress line for step {k}:\n{stderr}"
+        );
+    }
+    assert!(
+        stderr.contains(", loss ") && stderr.contains("/s, elapsed ") && stderr.contains("eta "),
+        "{stderr}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(summary["steps"], 4);
 }

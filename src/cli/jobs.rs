@@ -6,8 +6,10 @@ use clap::Args;
 
 use crate::jobs::calibrate::{self, CalibrateOptions};
 use crate::jobs::curate::{self, CurateOptions};
-use crate::jobs::train::{self, TrainOptions};
+use crate::jobs::eval_clutch::{self, EvalClutchOptions, EvalSelector};
+use crate::jobs::train::{self, EvalOptions, EvalSplit, TrainOptions};
 use crate::jobs::Interrupt;
+use crate::model::critic::Ablation;
 
 /// The checkpoint and the dataset of `calibrate` and `curate`.
 #[derive(Debug, Args)]
@@ -114,6 +116,12 @@ pub struct CurateArgs {
     /// Frames per shard (a Ctrl-C loses at most the shard in progress).
     #[arg(long, value_name = "N", default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..), env = "VLA_ATTC_SHARD_FRAMES")]
     pub shard_frames: u64,
+    /// Extra noises per frame and mixture element for cross-noise pairs (good of one noise
+    /// vs bad of another, expert vs bad of another noise), so the critic learns to rank
+    /// independent candidates as a tournament asks; 0: the paper's same-noise pairs only.
+    #[arg(long, value_name = "K", default_value_t = curate::DEFAULT_CROSS_NOISES as u64,
+          value_parser = clap::value_parser!(u64).range(0..=32), env = "VLA_ATTC_CROSS_NOISES")]
+    pub cross_noises: u64,
 }
 
 /// `vla-attc curate`: the pair shards and manifest, and a JSON summary line on stdout.
@@ -129,6 +137,7 @@ pub async fn curate(args: CurateArgs) -> anyhow::Result<()> {
         mixture: args.mixture,
         seed: args.seed,
         shard_frames: args.shard_frames as usize,
+        cross_noises: args.cross_noises as usize,
     };
     let summary = curate::run(&opts, &Interrupt::on_signals()).await?;
     tracing::info!(
@@ -174,14 +183,23 @@ pub struct TrainCriticArgs {
         env = "VLA_ATTC_D_MODEL"
     )]
     pub d_model: usize,
-    /// Optimizer steps (the paper: 30000).
+    /// Optimizer steps (the paper: 30000). `--steps` is an alias (elsewhere `--steps` and
+    /// VLA_ATTC_STEPS are Euler steps).
     #[arg(
-        long,
+        long = "train-steps",
+        visible_alias = "steps",
         value_name = "N",
         default_value_t = 30_000,
-        env = "VLA_ATTC_STEPS"
+        env = "VLA_ATTC_TRAIN_STEPS"
     )]
-    pub steps: usize,
+    pub train_steps: usize,
+    /// Remove RAC components (the paper's ablations): `gate` (no learnable gate g_l on
+    /// the query branch), `action-diff` (no a_i - a_j token), `queries` (no learnable
+    /// queries through the VLM, no query branch). Repeatable or comma-separated; recorded
+    /// in the critic's config.json.
+    #[arg(long, value_name = "PART", value_delimiter = ',', value_parser = Ablation::parse,
+          env = "VLA_ATTC_ABLATE")]
+    pub ablate: Vec<Ablation>,
     /// Pairs per step.
     #[arg(
         long,
@@ -201,9 +219,10 @@ pub struct TrainCriticArgs {
         env = "VLA_ATTC_MIN_LR"
     )]
     pub min_lr: f64,
-    /// Linear warm-up steps.
-    #[arg(long, value_name = "N", default_value_t = 500, env = "VLA_ATTC_WARMUP")]
-    pub warmup: usize,
+    /// Linear warm-up steps (default: 500, or a tenth of --train-steps when that is
+    /// shorter, so a short run reaches its peak rate and decays).
+    #[arg(long, value_name = "N", env = "VLA_ATTC_WARMUP")]
+    pub warmup: Option<usize>,
     /// AdamW weight decay (decoupled).
     #[arg(
         long,
@@ -262,11 +281,14 @@ pub async fn train_critic(args: TrainCriticArgs) -> anyhow::Result<()> {
         tokenizer: args.tokenizer,
         init: args.init,
         d_model: args.d_model,
-        steps: args.steps,
+        steps: args.train_steps,
+        ablate: args.ablate,
         batch_size: args.batch_size,
         lr: args.lr,
         min_lr: args.min_lr,
-        warmup: args.warmup,
+        warmup: args
+            .warmup
+            .unwrap_or_else(|| train::default_warmup(args.train_steps)),
         weight_decay: args.weight_decay,
         clip: args.clip,
         gamma: args.gamma,
@@ -317,14 +339,19 @@ pub struct EvalCriticArgs {
         env = "VLA_ATTC_CANDIDATES"
     )]
     pub candidates: usize,
-    /// Frames to run tournaments on.
+    /// Tournaments to run, over the evaluated frames in turn (each with its own noise).
     #[arg(
         long,
+        visible_alias = "tournaments",
         value_name = "N",
         default_value_t = 32,
         env = "VLA_ATTC_TOURNAMENT_FRAMES"
     )]
     pub tournament_frames: usize,
+    /// Which frames to score: `auto` (the held-out ones when the critic's split.json
+    /// covers these pairs, else all), `heldout` or `all`.
+    #[arg(long, value_enum, default_value_t = SplitArg::Auto, env = "VLA_ATTC_SPLIT")]
+    pub split: SplitArg,
     /// Seed of the tournaments' noise and candidate order.
     #[arg(long, value_name = "S", default_value_t = 0, env = "VLA_ATTC_SEED")]
     pub seed: u64,
@@ -333,33 +360,323 @@ pub struct EvalCriticArgs {
     pub json: Option<PathBuf>,
 }
 
-/// `vla-attc eval-critic`: `accuracy: 0.NNN` lines (overall, then by pair type) and the
-/// tournament's good-winner rate.
+/// `--split` of `eval-critic`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SplitArg {
+    Auto,
+    Heldout,
+    All,
+}
+
+/// `vla-attc eval-critic`: `accuracy: 0.NNN` (over the scored pairs: the held-out frames
+/// when known), then by pair type and on the cross-noise pairs, and the tournament's
+/// good-winner rate with its setting.
 pub async fn eval_critic(args: EvalCriticArgs) -> anyhow::Result<()> {
     let json = args.json.clone();
-    let summary = tokio::task::spawn_blocking(move || {
-        train::evaluate_critic(
-            &args.model,
-            args.tokenizer,
-            &args.critic,
-            &args.pairs,
-            args.candidates,
-            args.tournament_frames,
-            args.seed,
-        )
-    })
-    .await??;
-    println!("accuracy: {:.3}", summary.pairs.accuracy);
-    for (kind, acc) in &summary.pairs.by_type {
-        println!("{kind} accuracy: {acc:.3}");
-    }
-    println!(
-        "tournament good-winner rate: {:.3} ({} frames, {} candidates, half good)",
-        summary.tournament_good_rate, summary.tournament_frames, summary.tournament_candidates
-    );
+    let o = EvalOptions {
+        tokenizer: args.tokenizer,
+        candidates: args.candidates,
+        tournaments: args.tournament_frames,
+        seed: args.seed,
+        split: match args.split {
+            SplitArg::Auto => EvalSplit::Auto,
+            SplitArg::Heldout => EvalSplit::Heldout,
+            SplitArg::All => EvalSplit::All,
+        },
+        ..EvalOptions::new(args.model, args.critic, args.pairs)
+    };
+    let summary = tokio::task::spawn_blocking(move || train::evaluate_critic(&o)).await??;
+    print!("{}", eval_critic_lines(&summary));
     if let Some(path) = json {
         std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
             .map_err(|e| anyhow::anyhow!("cannot write --json {}: {e}", path.display()))?;
     }
     Ok(())
+}
+
+/// What `eval-critic` prints.
+pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
+    let mut out = format!(
+        "pairs scored: {} ({} frames, {})\n",
+        s.pairs.pairs, s.frames, s.split
+    );
+    out.push_str(&format!("accuracy: {:.3}\n", s.pairs.accuracy));
+    for (kind, acc) in &s.pairs.by_type {
+        out.push_str(&format!("{kind} accuracy: {acc:.3}\n"));
+    }
+    if let Some(acc) = s.pairs.cross_noise {
+        out.push_str(&format!("cross-noise accuracy: {acc:.3}\n"));
+    }
+    for (mix, acc) in &s.pairs.cross_good_bad_by_mixture {
+        out.push_str(&format!("cross_good_bad {mix} accuracy: {acc:.3}\n"));
+    }
+    out.push_str(&format!(
+        "tournament good-winner rate: {:.3}\n",
+        s.tournament_good_rate
+    ));
+    out.push_str(&format!(
+        "tournament setting: {} tournaments over {} {} frames, {} candidates each ({} good: {} \
+         Euler steps, {} bad: {} steps, every one from its own noise, seeded order, seed {}), \
+         {} good winners\n",
+        s.tournaments,
+        s.tournament_frames,
+        s.split,
+        s.tournament_candidates,
+        s.tournament_candidates / 2,
+        s.good_steps,
+        s.tournament_candidates - s.tournament_candidates / 2,
+        s.bad_steps,
+        s.seed,
+        s.tournament_good_wins
+    ));
+    out
+}
+
+/// Flags of `eval-clutch`.
+#[derive(Debug, Args)]
+pub struct EvalClutchArgs {
+    #[command(flatten)]
+    pub input: ModelDatasetArgs,
+    /// The critic directory (for the `critic` selector; its split.json names the frames it
+    /// never trained on, which are the ones evaluated).
+    #[arg(long, value_name = "DIR", env = "VLA_ATTC_CRITIC")]
+    pub critic: Option<PathBuf>,
+    /// The calibration file (`vla-attc calibrate`) the percentiles resolve through.
+    #[arg(long, value_name = "FILE", env = "VLA_ATTC_CALIBRATION")]
+    pub calibration: PathBuf,
+    /// Frames to evaluate: a seeded choice among the held-out ones (default: all).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..), env = "VLA_ATTC_FRAMES")]
+    pub frames: Option<u64>,
+    /// Percentiles of the percentile sweep (AUTO's threshold from the calibration).
+    #[arg(
+        long,
+        value_name = "P",
+        value_delimiter = ',',
+        default_value = "0,40,60,80,95",
+        env = "VLA_ATTC_PERCENTILES"
+    )]
+    pub percentiles: Vec<f32>,
+    /// Candidate counts of the candidate sweep.
+    #[arg(
+        long,
+        value_name = "N",
+        value_delimiter = ',',
+        default_value = "2,4,8,16",
+        env = "VLA_ATTC_CANDIDATES"
+    )]
+    pub candidates: Vec<usize>,
+    /// Selectors: critic (the RAC tournament), medoid, random (a seeded random candidate).
+    #[arg(long, value_name = "S", value_delimiter = ',', default_value = "critic,medoid,random",
+          value_parser = EvalSelector::parse, env = "VLA_ATTC_SELECTORS")]
+    pub selectors: Vec<EvalSelector>,
+    /// Candidates of the percentile sweep (default: 16 if listed, else the largest).
+    #[arg(long, value_name = "N", env = "VLA_ATTC_AT_CANDIDATES")]
+    pub at_candidates: Option<usize>,
+    /// Percentile of the candidate sweep (default: 80 if listed, else the largest).
+    #[arg(long, value_name = "P", env = "VLA_ATTC_AT_PERCENTILE")]
+    pub at_percentile: Option<f32>,
+    /// Euler steps per sample (default: the calibration's).
+    #[arg(long, value_name = "S", value_parser = clap::value_parser!(u64).range(1..=100), env = "VLA_ATTC_STEPS")]
+    pub steps: Option<u64>,
+    /// Seed of the frame choice and of every frame's noise.
+    #[arg(long, value_name = "S", default_value_t = 0, env = "VLA_ATTC_SEED")]
+    pub seed: u64,
+    /// Also write every number (per setting and per frame) as JSON.
+    #[arg(long, value_name = "FILE", env = "VLA_ATTC_JSON")]
+    pub json: Option<PathBuf>,
+}
+
+// `Command::EvalClutch(jobs::EvalClutchArgs)` and its arm `runtime()?.block_on(
+// jobs::eval_clutch(args))` belong in cli/mod.rs (owned by the lead's refactor); until
+// they are there these are reached only from the tests.
+#[allow(dead_code)]
+impl EvalClutchArgs {
+    /// The job's options (resolves the placement).
+    pub fn options(self) -> anyhow::Result<EvalClutchOptions> {
+        Ok(EvalClutchOptions {
+            tokenizer: self.input.tokenizer,
+            placement: self.input.placement.resolve()?,
+            renames: self.input.rename,
+            frames: self.frames.map(|n| n as usize),
+            percentiles: self.percentiles,
+            candidates: self.candidates,
+            selectors: self.selectors,
+            at_candidates: self.at_candidates,
+            at_percentile: self.at_percentile,
+            steps: self.steps.map(|n| n as usize),
+            seed: self.seed,
+            ..EvalClutchOptions::new(
+                self.input.model,
+                self.critic,
+                self.calibration,
+                self.input.dataset,
+            )
+        })
+    }
+}
+
+/// `vla-attc eval-clutch`: the percentile and candidate sweep tables on stdout (and every
+/// number with `--json FILE`).
+#[allow(dead_code)]
+pub async fn eval_clutch(args: EvalClutchArgs) -> anyhow::Result<()> {
+    let json = args.json.clone();
+    let opts = args.options()?;
+    let report = eval_clutch::run(&opts, &Interrupt::on_signals()).await?;
+    print!("{}", report.tables());
+    if let Some(path) = json {
+        std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+            .map_err(|e| anyhow::anyhow!("cannot write --json {}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    enum Jobs {
+        TrainCritic(TrainCriticArgs),
+        Curate(CurateArgs),
+        EvalCritic(EvalCriticArgs),
+        EvalClutch(EvalClutchArgs),
+    }
+
+    fn parse(args: &[&str]) -> Jobs {
+        Jobs::try_parse_from(std::iter::once("jobs").chain(args.iter().copied())).unwrap()
+    }
+
+    #[test]
+    fn train_steps_keeps_steps_as_an_alias_and_ablations_parse() {
+        let base = [
+            "train-critic",
+            "--model",
+            "/m",
+            "--pairs",
+            "/p",
+            "--out",
+            "/o",
+        ];
+        for flag in ["--train-steps", "--steps"] {
+            let mut argv = base.to_vec();
+            argv.extend([flag, "300"]);
+            let Jobs::TrainCritic(a) = parse(&argv) else {
+                panic!()
+            };
+            assert_eq!(a.train_steps, 300);
+            assert!(a.ablate.is_empty());
+            assert_eq!(a.warmup, None);
+        }
+        assert_eq!(train::default_warmup(300), 30);
+        assert_eq!(train::default_warmup(30_000), 500);
+        let mut argv = base.to_vec();
+        argv.extend(["--ablate", "gate,queries", "--ablate", "action-diff"]);
+        let Jobs::TrainCritic(a) = parse(&argv) else {
+            panic!()
+        };
+        assert_eq!(
+            a.ablate,
+            vec![Ablation::Gate, Ablation::Queries, Ablation::ActionDiff]
+        );
+        let mut argv = base.to_vec();
+        argv.extend(["--ablate", "heads"]);
+        let argv = std::iter::once("jobs").chain(argv.iter().copied());
+        let e = Jobs::try_parse_from(argv).unwrap_err().to_string();
+        assert!(e.contains("gate, action-diff, queries"), "{e}");
+    }
+
+    #[test]
+    fn curate_has_cross_noises_and_eval_critic_a_split() {
+        let Jobs::Curate(c) = parse(&["curate", "--model", "/m", "--dataset", "/d", "--out", "/o"])
+        else {
+            panic!()
+        };
+        assert_eq!(c.cross_noises as usize, curate::DEFAULT_CROSS_NOISES);
+        let Jobs::EvalCritic(e) = parse(&[
+            "eval-critic",
+            "--model",
+            "/m",
+            "--critic",
+            "/c",
+            "--pairs",
+            "/p",
+            "--split",
+            "all",
+            "--tournaments",
+            "64",
+        ]) else {
+            panic!()
+        };
+        assert_eq!((e.split, e.tournament_frames), (SplitArg::All, 64));
+    }
+
+    #[test]
+    fn eval_clutch_flags() {
+        let Jobs::EvalClutch(a) = parse(&[
+            "eval-clutch",
+            "--model",
+            "/m",
+            "--critic",
+            "/c",
+            "--calibration",
+            "/cal.json",
+            "--dataset",
+            "/d",
+            "--frames",
+            "20",
+            "--percentiles",
+            "0,80",
+            "--candidates",
+            "4,16",
+            "--selectors",
+            "medoid,random",
+            "--json",
+            "/r.json",
+            "--rename",
+            "observation.images.top=base_0_rgb",
+            "--seed",
+            "3",
+        ]) else {
+            panic!()
+        };
+        assert_eq!(a.frames, Some(20));
+        assert_eq!(a.percentiles, vec![0.0, 80.0]);
+        assert_eq!(a.candidates, vec![4, 16]);
+        assert_eq!(
+            a.selectors,
+            vec![EvalSelector::Medoid, EvalSelector::Random]
+        );
+        assert_eq!(a.input.rename, vec!["observation.images.top=base_0_rgb"]);
+        let o = a.options().unwrap();
+        assert_eq!((o.seed, o.critic), (3, Some(PathBuf::from("/c"))));
+        // The defaults are the paper's sweeps.
+        let Jobs::EvalClutch(a) = parse(&[
+            "eval-clutch",
+            "--model",
+            "/m",
+            "--calibration",
+            "/c.json",
+            "--dataset",
+            "/d",
+        ]) else {
+            panic!()
+        };
+        assert_eq!(a.percentiles, vec![0.0, 40.0, 60.0, 80.0, 95.0]);
+        assert_eq!(a.candidates, vec![2, 4, 8, 16]);
+        assert_eq!(a.selectors.len(), 3);
+        let argv = [
+            "jobs",
+            "eval-clutch",
+            "--model",
+            "/m",
+            "--calibration",
+            "/c",
+            "--dataset",
+            "/d",
+            "--selectors",
+            "best",
+        ];
+        assert!(Jobs::try_parse_from(argv).is_err());
+    }
 }

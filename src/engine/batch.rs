@@ -1,11 +1,13 @@
 //! The scheduler's three batched model calls, in one place: a prefill over several
-//! observations, one Euler step over rows of several contexts (each with its own time),
-//! and one critic pass over pairs of several contexts.
+//! observations ([`Policy::prefill_batch`]), one Euler step over rows of several contexts,
+//! each at its own time ([`Policy::euler_step`]), and one critic pass over pairs of several
+//! contexts ([`Critic::compare_groups`]). Here the scheduler's own row state (it outlives
+//! any borrow of its contexts) meets the model's borrowed groups.
 
 use candle_core::Tensor;
 
-use crate::model::critic::{Critic, CriticContext};
-use crate::model::{ModelError, Policy, PrefixContext, PreparedObservation};
+use crate::model::critic::{Critic, CriticContext, CriticGroup};
+use crate::model::{ModelError, Policy, PrefixContext, PreparedObservation, StepGroup};
 
 /// Rows of one context at Euler step `k` of `steps`.
 pub(crate) struct StepRows<'a> {
@@ -16,40 +18,62 @@ pub(crate) struct StepRows<'a> {
     pub steps: usize,
 }
 
-/// One Euler step for every group, as `Policy::sample` takes them (LeRobot's
-/// `dt = -1/steps`, `t = 1 + k dt`).
-pub(crate) fn euler_step(policy: &Policy, groups: &mut [StepRows<'_>]) -> Result<(), ModelError> {
-    for g in groups.iter_mut() {
-        let dt = -1.0f64 / g.steps as f64;
-        let dt32 = dt as f32 as f64;
-        let t = (1.0 + g.k as f64 * dt) as f32;
-        let v = policy.velocity(g.ctx, g.x, t)?;
-        *g.x = (&*g.x + (v * dt32)?)?;
+/// One Euler step for every group in one pass through the expert. The scheduler counts
+/// the steps itself (its `k`); only `x` is written back.
+pub(crate) fn euler_step(policy: &Policy, rows: &mut [StepRows<'_>]) -> Result<(), ModelError> {
+    let mut groups: Vec<StepGroup<'_>> = rows
+        .iter()
+        .map(|r| StepGroup {
+            ctx: r.ctx,
+            // A handle to the same storage: the step replaces it, nothing is copied.
+            x: r.x.clone(),
+            k: r.k,
+            steps: r.steps,
+            guidance: None,
+        })
+        .collect();
+    policy.euler_step(&mut groups)?;
+    for (r, g) in rows.iter_mut().zip(groups) {
+        *r.x = g.x;
     }
     Ok(())
 }
 
-/// One prefill per observation, in order.
+/// The contexts of several observations, in order, from one batched prefill.
 pub(crate) fn prefill(
     policy: &Policy,
     obs: &[&PreparedObservation],
     keep_hidden: bool,
 ) -> Result<Vec<PrefixContext>, ModelError> {
-    obs.iter()
-        .map(|o| policy.prefill_with(o, keep_hidden))
-        .collect()
+    policy.prefill_batch(obs, keep_hidden)
 }
 
 /// One context's pairs for the critic: `(context, a, b, n, symmetric)`, normalized chunks.
 pub(crate) type PairGroup<'a> = (&'a CriticContext, &'a [f32], &'a [f32], usize, bool);
 
-/// Critic probabilities for each group's pairs.
+/// Critic probabilities for each group's pairs: the symmetric groups in one pass, the
+/// one-sided ones in another (a pass is symmetric or not as a whole).
 pub(crate) fn compare(
     critic: &Critic,
     groups: &[PairGroup<'_>],
 ) -> Result<Vec<Vec<f32>>, ModelError> {
-    groups
-        .iter()
-        .map(|(ctx, a, b, n, symmetric)| critic.compare(ctx, a, b, *n, *symmetric))
-        .collect()
+    let mut out: Vec<Vec<f32>> = vec![Vec::new(); groups.len()];
+    for symmetric in [true, false] {
+        let (index, part): (Vec<usize>, Vec<CriticGroup<'_>>) = groups
+            .iter()
+            .enumerate()
+            .filter(|(_, g)| g.4 == symmetric)
+            .map(|(i, &(ctx, a, b, n, _))| (i, CriticGroup { ctx, a, b, n }))
+            .unzip();
+        if part.is_empty() {
+            continue;
+        }
+        for (i, p) in index
+            .into_iter()
+            .zip(critic.compare_groups(&part, symmetric)?)
+        {
+            out[i] = p;
+        }
+    }
+    Ok(out)
 }

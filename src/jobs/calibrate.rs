@@ -110,9 +110,10 @@ pub async fn run(opts: &CalibrateOptions, stop: &Interrupt) -> anyhow::Result<Ca
             .await
             .with_context(|| format!("frame {i}"))?;
         values.push(acted.deliberation.uncertainty);
+        bar.set_message(format!("U {:.4}", acted.deliberation.uncertainty));
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     anyhow::ensure!(
         !values.is_empty(),
         "interrupted before the first frame: nothing written"

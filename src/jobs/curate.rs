@@ -8,10 +8,20 @@
 //! `(bad, expert, 0)`, `(good, bad, 1)`, `(bad, good, 0)` -- a label of 1 says `a` is better.
 //! Chunks are normalized (the critic's space), real action dims, `[H, action_dim]`.
 //!
+//! Cross-noise pairs (`cross_noises` = K > 0, beyond the paper): a good and a bad chunk of
+//! one noise differ only by the step count, so a critic trained on them alone learns what
+//! differs *within* a noise and fails *between* noises, which is what a tournament over
+//! independent candidates asks. So per frame and mixture element K more noises are drawn
+//! (one batch of K for `N_high`, one for `N_low`, rows `j` sharing noise `j`); with the
+//! pair's own noise as noise 0 that gives goods `g_0..g_K` and bads `b_0..b_K`, and the
+//! pairs (after the four above) `(g_j, b_{j+1 mod K+1})` (`cross_good_bad`, K+1 of them)
+//! and `(expert, b_j)` for `j = 1..=K` (`cross_expert_bad`), each followed by its mirror.
+//!
 //! Output directory: `pairs-NNNNN.safetensors` shards of `shard_frames` frames each
 //! (tensors `a`, `b` `[n, H, action_dim]` f32, `label` `[n]` f32, `episode` and `frame`
 //! `[n]` i64 (the frame reference: episode index and global frame index), `pair_type` `[n]`
-//! i64 (0 expert-bad, 1 good-bad), `mirrored` `[n]` i64, `mixture` `[n]` i64 (index into
+//! i64 (0 expert-bad, 1 good-bad, 2 cross-noise good-bad, 3 expert vs a cross-noise bad),
+//! `mirrored` `[n]` i64, `mixture` `[n]` i64 (index into
 //! the manifest's mixture), `expert_pad` `[n, H]` u8 (1 where the expert chunk is padding)),
 //! and `manifest.json`.
 //!
@@ -42,6 +52,32 @@ const FORMAT: &str = "vla-attc-preference-pairs";
 /// Pair types (`pair_type`).
 pub const EXPERT_BAD: i64 = 0;
 pub const GOOD_BAD: i64 = 1;
+/// A good chunk of one noise against a bad chunk of another.
+pub const CROSS_GOOD_BAD: i64 = 2;
+/// The expert chunk against a bad chunk of one of the extra noises.
+pub const CROSS_EXPERT_BAD: i64 = 3;
+
+/// Extra noises per frame and mixture element for the cross-noise pairs, by default.
+/// Chosen by measurement on the fixtures (see `docs` in the final report of issue 17): 0
+/// leaves tournaments near chance between noises; 2 lifts them to the same level as the
+/// pairwise accuracy at about 1.6 times the curation cost of 0.
+pub const DEFAULT_CROSS_NOISES: usize = 2;
+
+/// The name of a pair type in manifests and reports.
+pub fn pair_type_name(kind: i64) -> &'static str {
+    match kind {
+        EXPERT_BAD => "expert_bad",
+        GOOD_BAD => "good_bad",
+        CROSS_GOOD_BAD => "cross_good_bad",
+        CROSS_EXPERT_BAD => "cross_expert_bad",
+        _ => "other",
+    }
+}
+
+/// Whether pairs of this type compare chunks from different noises.
+pub fn is_cross_noise(kind: i64) -> bool {
+    kind == CROSS_GOOD_BAD || kind == CROSS_EXPERT_BAD
+}
 
 /// What to curate.
 #[derive(Debug, Clone)]
@@ -60,6 +96,9 @@ pub struct CurateOptions {
     pub seed: u64,
     /// Frames per shard.
     pub shard_frames: usize,
+    /// Extra noises per frame and mixture element for cross-noise pairs (0: the paper's
+    /// pairs only).
+    pub cross_noises: usize,
 }
 
 /// One written shard.
@@ -83,6 +122,10 @@ pub struct Manifest {
     pub renames: Vec<String>,
     pub mixture: Vec<(usize, usize)>,
     pub seed: u64,
+    /// Extra noises per frame and mixture element for the cross-noise pairs (absent in
+    /// manifests written before they existed: 0).
+    #[serde(default)]
+    pub cross_noises: usize,
     pub horizon: usize,
     pub action_dim: usize,
     pub state_dim: usize,
@@ -90,7 +133,8 @@ pub struct Manifest {
     /// Global frame indices, in order; shards cover consecutive runs of them.
     pub frames: Vec<usize>,
     pub shards: Vec<Shard>,
-    /// Pairs written, in total and by type (`expert_bad`, `good_bad`, `mirrored`).
+    /// Pairs written, in total and by type (`expert_bad`, `good_bad`, `cross_good_bad`,
+    /// `cross_expert_bad`; `mirrored` counts the mirrored copies among them).
     pub pairs: usize,
     pub pairs_by_type: BTreeMap<String, usize>,
     /// Every frame is in a shard.
@@ -129,6 +173,7 @@ impl Manifest {
             ("--rename", self.renames != new.renames),
             ("--mixture", self.mixture != new.mixture),
             ("--seed", self.seed != new.seed),
+            ("--cross-noises", self.cross_noises != new.cross_noises),
             ("--frames", self.frames != new.frames),
             ("--shard-frames", self.shard_frames != new.shard_frames),
         ]
@@ -161,7 +206,17 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 /// The noise seed of frame `frame` (global index), mixture element `m` (splitmix64 of both
 /// and the run seed): the good and the bad chunk of a pair share it.
 pub fn noise_seed(seed: u64, frame: usize, m: usize) -> u64 {
-    let mut z = seed ^ (frame as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((m as u64) << 56);
+    splitmix(seed ^ (frame as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((m as u64) << 56))
+}
+
+/// The seed of the extra noises of frame `frame`, mixture element `m` (the cross-noise
+/// pairs): row `j` of its stream is noise `j + 1`.
+pub fn cross_noise_seed(seed: u64, frame: usize, m: usize) -> u64 {
+    noise_seed(seed ^ 0xC505_5A17_0000_0000, frame, m)
+}
+
+fn splitmix(z: u64) -> u64 {
+    let mut z = z;
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -283,6 +338,7 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
         renames: opts.renames.clone(),
         mixture: opts.mixture.clone(),
         seed: opts.seed,
+        cross_noises: opts.cross_noises,
         horizon: h,
         action_dim: d,
         state_dim: info.state_dim,
@@ -339,16 +395,17 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
                 .with_context(|| format!("frame {i}"))?;
             for (m, &(hi, lo)) in manifest.mixture.iter().enumerate() {
                 let noise = noise_seed(manifest.seed, i, m);
-                let draw = |steps| {
+                // `n` draws of `steps` Euler steps from the frame's context.
+                let draw = |n: usize, steps: usize, seed: u64| {
                     let engine = engine.clone();
                     let id = ctx.context_id.clone();
                     let caller = caller.clone();
                     async move {
                         let req = SampleRequest::new(
                             id,
-                            1,
+                            n,
                             steps,
-                            NoiseSpec::Seed(noise),
+                            NoiseSpec::Seed(seed),
                             engine.info(),
                             &PlainNames,
                         )?;
@@ -358,13 +415,43 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
                             .map(|s| s.normalized.values)
                     }
                 };
-                let good = draw(hi).await.with_context(|| format!("frame {i}"))?;
-                let bad = draw(lo).await.with_context(|| format!("frame {i}"))?;
+                let good = draw(1, hi, noise)
+                    .await
+                    .with_context(|| format!("frame {i}"))?;
+                let bad = draw(1, lo, noise)
+                    .await
+                    .with_context(|| format!("frame {i}"))?;
                 let ep = frame.episode;
-                cols.push(&expert, &bad, 1.0, ep, i, EXPERT_BAD, false, m, &pad);
-                cols.push(&bad, &expert, 0.0, ep, i, EXPERT_BAD, true, m, &pad);
-                cols.push(&good, &bad, 1.0, ep, i, GOOD_BAD, false, m, &no_pad);
-                cols.push(&bad, &good, 0.0, ep, i, GOOD_BAD, true, m, &no_pad);
+                let mut pair = |a: &[f32], b: &[f32], kind, pad: &[u8]| {
+                    cols.push(a, b, 1.0, ep, i, kind, false, m, pad);
+                    cols.push(b, a, 0.0, ep, i, kind, true, m, pad);
+                };
+                pair(&expert, &bad, EXPERT_BAD, &pad);
+                pair(&good, &bad, GOOD_BAD, &no_pad);
+                let k = manifest.cross_noises;
+                if k > 0 {
+                    let cross = cross_noise_seed(manifest.seed, i, m);
+                    let goods = draw(k, hi, cross)
+                        .await
+                        .with_context(|| format!("frame {i}"))?;
+                    let bads = draw(k, lo, cross)
+                        .await
+                        .with_context(|| format!("frame {i}"))?;
+                    // Noise 0 is the pair's own; noise j >= 1 is row j - 1 of the extra draw.
+                    let len = h * d;
+                    let g: Vec<&[f32]> = std::iter::once(&good[..])
+                        .chain(goods.chunks_exact(len))
+                        .collect();
+                    let b: Vec<&[f32]> = std::iter::once(&bad[..])
+                        .chain(bads.chunks_exact(len))
+                        .collect();
+                    for (j, good_j) in g.iter().enumerate() {
+                        pair(good_j, b[(j + 1) % b.len()], CROSS_GOOD_BAD, &no_pad);
+                    }
+                    for bad_j in &b[1..] {
+                        pair(&expert, bad_j, CROSS_EXPERT_BAD, &pad);
+                    }
+                }
             }
             if let Ok(id) = ContextId::new(ctx.context_id, &PlainNames) {
                 let _ = engine.release(&id, &caller).await;
@@ -384,22 +471,17 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
             pairs: n,
         });
         manifest.pairs += n;
-        for (name, count) in [
-            (
-                "expert_bad",
-                cols.pair_type.iter().filter(|&&t| t == EXPERT_BAD).count(),
-            ),
-            (
-                "good_bad",
-                cols.pair_type.iter().filter(|&&t| t == GOOD_BAD).count(),
-            ),
-            (
-                "mirrored",
-                cols.mirrored.iter().filter(|&&m| m == 1).count(),
-            ),
-        ] {
-            *manifest.pairs_by_type.entry(name.into()).or_default() += count;
+        for kind in [EXPERT_BAD, GOOD_BAD, CROSS_GOOD_BAD, CROSS_EXPERT_BAD] {
+            let count = cols.pair_type.iter().filter(|&&t| t == kind).count();
+            if count > 0 || kind <= GOOD_BAD {
+                *manifest
+                    .pairs_by_type
+                    .entry(pair_type_name(kind).into())
+                    .or_default() += count;
+            }
         }
+        *manifest.pairs_by_type.entry("mirrored".into()).or_default() +=
+            cols.mirrored.iter().filter(|&&m| m == 1).count();
         manifest.complete = end == total;
         manifest.save(&opts.out)?;
         pos = end;
@@ -408,7 +490,7 @@ pub async fn run(opts: &CurateOptions, stop: &Interrupt) -> anyhow::Result<Curat
         manifest.complete = true;
         manifest.save(&opts.out)?;
     }
-    bar.finish_and_clear();
+    bar.finish();
     Ok(CurateSummary {
         out: opts.out.clone(),
         frames: total,

@@ -2,12 +2,17 @@
 //! [`crate::engine::Engine`] in-process, never the network.
 //!
 //! Shared here: a Ctrl-C flag (a job stops at the next frame and keeps what it has done),
-//! progress bars, and the identity of a base model (directory and a hash of its weights).
+//! progress (a bar on a terminal, log lines otherwise), and the identity of a base model
+//! (directory and a hash of its weights).
 
 pub mod calibrate;
 pub mod curate;
+pub mod eval_clutch;
 pub mod parity;
+pub mod progress;
 pub mod train;
+
+pub use progress::Progress;
 
 use std::io::Read as _;
 use std::path::Path;
@@ -40,6 +45,26 @@ pub async fn open(
     renames: &[String],
     need_actions: bool,
 ) -> anyhow::Result<Opened> {
+    open_with(
+        model,
+        load,
+        dataset,
+        renames,
+        need_actions,
+        EngineConfig::default(),
+    )
+    .await
+}
+
+/// [`open`] with an engine configuration (a calibration, a critic).
+pub async fn open_with(
+    model: &Path,
+    load: LoadOptions,
+    dataset: &Path,
+    renames: &[String],
+    need_actions: bool,
+    config: EngineConfig,
+) -> anyhow::Result<Opened> {
     let map = FeatureMap::parse(renames).context("bad --rename")?;
     let ds = Dataset::open_with(dataset, map)
         .with_context(|| format!("cannot open the dataset {}", dataset.display()))?;
@@ -49,7 +74,7 @@ pub async fn open(
         dataset.display()
     );
     let dir = model.to_path_buf();
-    let engine = Engine::start(EngineConfig::default(), move || Policy::load(&dir, &load))
+    let engine = Engine::start(config, move || Policy::load(&dir, &load))
         .await
         .with_context(|| format!("cannot load the model {}", model.display()))?;
     let info = engine.info().policy.clone();
@@ -106,17 +131,10 @@ impl Interrupt {
     }
 }
 
-/// A progress bar on stderr (hidden when stderr is not a terminal).
-pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg:>12} [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, eta {eta})",
-        )
-        .expect("a valid progress template"),
-    );
-    bar.set_message(what.to_string());
-    bar
+/// A job's progress: a bar on stderr when it is a terminal, else a log line every few
+/// seconds (see [`progress`]).
+pub fn progress(len: u64, what: &str) -> Progress {
+    Progress::new(len, what)
 }
 
 /// `sha256:<hex>` of a checkpoint's `model.safetensors`.

@@ -11,6 +11,13 @@
 //!   `O = W_fuse([O_sa, O_raw, g_l * O_query])`; `X' = LN(O + X)`; `X = LN(FFN(X') + X')`.
 //! - Head: Linear-GELU-Linear on the flattened `X^L` -> one logit.
 //!
+//! Ablations (the paper's RAC variants, `CriticConfig::ablate`, absent for the full critic):
+//! `gate` fixes every `g_l` to 1 (the query branch enters the fusion unmodulated, no
+//! learnable gate); `action-diff` drops the `a_i - a_j` token (3 tokens, no `input.diff`);
+//! `queries` drops the learnable queries and with them the query cross-attention branch
+//! (no pass through the VLM, `W_fuse` reads `[O_sa, O_raw]`). An ablated critic's file
+//! holds only the tensors it uses.
+//!
 //! Invariant: the K/V projections of the context features depend only on the context, so
 //! they are computed once per context ([`Critic::context`]) and shared by every pair and
 //! round; `Critic::context_builds` counts them.
@@ -46,6 +53,44 @@ pub struct CriticConfig {
     pub vlm_width: usize,
     /// What base model it was made or trained for.
     pub base_model: BaseModel,
+    /// Components removed (the paper's ablations); empty for the full critic, and then not
+    /// written, so a full critic's `config.json` is what it always was.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ablate: Vec<Ablation>,
+}
+
+/// A component of the RAC an ablated critic does without.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// No learnable gate `g_l`: the query branch is fused with weight 1.
+    Gate,
+    /// No `a_i - a_j` input token.
+    ActionDiff,
+    /// No learnable queries through the VLM, hence no query cross-attention branch.
+    Queries,
+}
+
+impl Ablation {
+    /// Every ablation, in a fixed order.
+    pub const ALL: [Ablation; 3] = [Ablation::Gate, Ablation::ActionDiff, Ablation::Queries];
+
+    /// The name in `config.json` and on the command line.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Ablation::Gate => "gate",
+            Ablation::ActionDiff => "action-diff",
+            Ablation::Queries => "queries",
+        }
+    }
+
+    /// Parses `gate`, `action-diff` or `queries`.
+    pub fn parse(s: &str) -> std::result::Result<Ablation, String> {
+        Ablation::ALL
+            .into_iter()
+            .find(|a| a.as_str() == s.trim())
+            .ok_or_else(|| format!("`{s}`: expected one of gate, action-diff, queries"))
+    }
 }
 
 /// The base checkpoint a critic belongs to.
@@ -77,6 +122,30 @@ impl CriticConfig {
                 model_type: info.kind.as_str().into(),
                 fingerprint: policy.fingerprint().to_string(),
             },
+            ablate: Vec::new(),
+        }
+    }
+
+    /// Whether this critic does without `a`.
+    pub fn ablates(&self, a: Ablation) -> bool {
+        self.ablate.contains(&a)
+    }
+
+    /// Input tokens of `X^0`: a, b, (a - b unless ablated), state.
+    fn tokens(&self) -> usize {
+        if self.ablates(Ablation::ActionDiff) {
+            3
+        } else {
+            4
+        }
+    }
+
+    /// Attention branches fused per layer: self, raw, (query unless ablated).
+    fn branches(&self) -> usize {
+        if self.ablates(Ablation::Queries) {
+            2
+        } else {
+            3
         }
     }
 
@@ -152,9 +221,11 @@ impl Branch {
 struct Layer {
     sa: Branch,
     raw: Branch,
-    query: Branch,
+    /// `None` without queries.
+    query: Option<Branch>,
     fuse: Linear,
-    gate: Tensor,
+    /// `None` with the gate ablated (weight 1) or without queries.
+    gate: Option<Tensor>,
     ln1: LayerNorm,
     ffn: Mlp,
     ln2: LayerNorm,
@@ -163,10 +234,14 @@ struct Layer {
 /// A loaded critic.
 pub struct Critic {
     cfg: CriticConfig,
-    queries: Tensor,
-    inputs: [Mlp; 4],
+    /// `None` with the queries ablated.
+    queries: Option<Tensor>,
+    /// a, b, (diff), state.
+    inputs: Vec<Mlp>,
     layers: Vec<Layer>,
     head: Mlp,
+    /// Where the critic's tensors live (the chunks are put there).
+    device: Device,
     builds: AtomicU64,
 }
 
@@ -186,6 +261,16 @@ impl CriticContext {
             .map(|(k, v)| (k.elem_count() + v.elem_count()) * 4)
             .sum()
     }
+}
+
+/// One group of pairs for [`Critic::compare_groups`]: `n` pairs of normalized chunks `a`,
+/// `b` (`[n, H, action_dim]` each) judged in the context `ctx`.
+#[derive(Clone, Copy)]
+pub struct CriticGroup<'a> {
+    pub ctx: &'a CriticContext,
+    pub a: &'a [f32],
+    pub b: &'a [f32],
+    pub n: usize,
 }
 
 /// `[T, d]` -> `[heads, T, hd]`.
@@ -242,29 +327,37 @@ impl Critic {
         let d = cfg.d_model;
         let chunk = cfg.horizon * cfg.max_action_dim;
         let input = |name: &str, n: usize| Mlp::load(w, &format!("input.{name}"), n, d, d);
-        let inputs = [
-            input("a", chunk)?,
-            input("b", chunk)?,
-            input("diff", chunk)?,
-            input("state", cfg.max_state_dim)?,
-        ];
+        let mut inputs = vec![input("a", chunk)?, input("b", chunk)?];
+        if !cfg.ablates(Ablation::ActionDiff) {
+            inputs.push(input("diff", chunk)?);
+        }
+        inputs.push(input("state", cfg.max_state_dim)?);
+        let queries = !cfg.ablates(Ablation::Queries);
+        let gated = queries && !cfg.ablates(Ablation::Gate);
         let mut layers = Vec::with_capacity(cfg.depth);
         for l in 0..cfg.depth {
             let p = format!("layers.{l}");
             layers.push(Layer {
                 sa: Branch::load(w, &format!("{p}.self_attn"), d, d)?,
                 raw: Branch::load(w, &format!("{p}.raw_attn"), d, cfg.vlm_width)?,
-                query: Branch::load(w, &format!("{p}.query_attn"), d, cfg.vlm_width)?,
-                fuse: Linear::load(w, &format!("{p}.fuse"), 3 * d, d, true)?,
-                gate: w.get(&format!("{p}.gate"), &[1])?,
+                query: queries
+                    .then(|| Branch::load(w, &format!("{p}.query_attn"), d, cfg.vlm_width))
+                    .transpose()?,
+                fuse: Linear::load(w, &format!("{p}.fuse"), cfg.branches() * d, d, true)?,
+                gate: gated
+                    .then(|| w.get(&format!("{p}.gate"), &[1]))
+                    .transpose()?,
                 ln1: LayerNorm::load(w, &format!("{p}.ln1"), d, LN_EPS)?,
                 ffn: Mlp::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim, d)?,
                 ln2: LayerNorm::load(w, &format!("{p}.ln2"), d, LN_EPS)?,
             });
         }
         Ok(Critic {
-            queries: w.get("queries", &[cfg.num_queries, cfg.vlm_width])?,
-            head: Mlp::load(w, "head", 4 * d, d, 1)?,
+            queries: queries
+                .then(|| w.get("queries", &[cfg.num_queries, cfg.vlm_width]))
+                .transpose()?,
+            head: Mlp::load(w, "head", cfg.tokens() * d, d, 1)?,
+            device: w.get("head.fc2.bias", &[1])?.device().clone(),
             inputs,
             layers,
             cfg,
@@ -291,7 +384,10 @@ impl Critic {
                 "the critic needs a context prefilled with its hidden states (prefill_with(.., true))",
             ));
         }
-        let queries = policy.vlm_block_hidden(ctx, &self.queries)?;
+        let queries = match &self.queries {
+            Some(q) => policy.vlm_block_hidden(ctx, q)?,
+            None => Vec::new(),
+        };
         let h = self.cfg.num_heads;
         let mut raw = Vec::with_capacity(self.cfg.depth);
         let mut query = Vec::with_capacity(self.cfg.depth);
@@ -300,10 +396,12 @@ impl Critic {
                 heads(&layer.raw.k.forward(&hidden[l])?, h)?,
                 heads(&layer.raw.v.forward(&hidden[l])?, h)?,
             ));
-            query.push((
-                heads(&layer.query.k.forward(&queries[l])?, h)?,
-                heads(&layer.query.v.forward(&queries[l])?, h)?,
-            ));
+            if let Some(branch) = &layer.query {
+                query.push((
+                    heads(&branch.k.forward(&queries[l])?, h)?,
+                    heads(&branch.v.forward(&queries[l])?, h)?,
+                ));
+            }
         }
         self.builds.fetch_add(1, Ordering::Relaxed);
         Ok(CriticContext {
@@ -330,7 +428,7 @@ impl Critic {
         for (dst, src) in out.chunks_exact_mut(pd).zip(x.chunks_exact(ad)) {
             dst[..ad].copy_from_slice(src);
         }
-        Ok(Tensor::from_vec(out, (n, h * pd), self.queries.device())?)
+        Ok(Tensor::from_vec(out, (n, h * pd), &self.device)?)
     }
 
     /// Raw logits for pairs: `a` and `b` are `[n, H, action_dim]` normalized actions.
@@ -342,21 +440,74 @@ impl Critic {
 
     /// Logits for padded `[n, H*max_action_dim]` pairs (the training entry point).
     pub fn logits_padded(&self, cctx: &CriticContext, a: &Tensor, b: &Tensor) -> Result<Tensor> {
-        let n = a.dim(0)?;
+        self.logits_groups_padded(&[(cctx, a, b)])
+    }
+
+    /// Logits for padded pairs of several contexts in one pass: group `g` is `(context, a,
+    /// b)` with `a`, `b` `[n_g, H*max_action_dim]`. The input MLPs, every linear layer, the
+    /// self-attention over each pair's tokens, the norms, the FFN and the head run over
+    /// the pairs of all groups at once; only the two cross-attentions read each group's own
+    /// context. Returns all logits `[sum n_g]`, group after group.
+    pub fn logits_groups_padded(
+        &self,
+        groups: &[(&CriticContext, &Tensor, &Tensor)],
+    ) -> Result<Tensor> {
+        let Some(&(ctx0, a0, b0)) = groups.first() else {
+            return Ok(Tensor::zeros(0, candle_core::DType::F32, &self.device)?);
+        };
+        let rows: Vec<usize> = groups
+            .iter()
+            .map(|g| g.1.dim(0))
+            .collect::<candle_core::Result<_>>()?;
+        let n: usize = rows.iter().sum();
         let d = self.cfg.d_model;
         let h = self.cfg.num_heads;
-        let diff = (a - b)?;
-        let s = self.inputs[3].forward(&cctx.state.unsqueeze(0)?)?;
-        let x = Tensor::stack(
-            &[
-                self.inputs[0].forward(a)?,
-                self.inputs[1].forward(b)?,
-                self.inputs[2].forward(&diff)?,
-                s.broadcast_as((n, d))?,
-            ],
-            1,
-        )?;
-        let mut x = x;
+        let single = groups.len() == 1;
+        let (a, b) = if single {
+            (a0.clone(), b0.clone())
+        } else {
+            let a: Vec<&Tensor> = groups.iter().map(|g| g.1).collect();
+            let b: Vec<&Tensor> = groups.iter().map(|g| g.2).collect();
+            (Tensor::cat(&a, 0)?, Tensor::cat(&b, 0)?)
+        };
+        let tokens = self.cfg.tokens();
+        let state = &self.inputs[tokens - 1];
+        let s = if single {
+            state
+                .forward(&ctx0.state.unsqueeze(0)?)?
+                .broadcast_as((n, d))?
+        } else {
+            let states: Vec<&Tensor> = groups.iter().map(|g| &g.0.state).collect();
+            let s = state.forward(&Tensor::stack(&states, 0)?)?;
+            let of_row: Vec<u32> = rows
+                .iter()
+                .enumerate()
+                .flat_map(|(g, &m)| std::iter::repeat_n(g as u32, m))
+                .collect();
+            s.index_select(&Tensor::new(of_row.as_slice(), s.device())?, 0)?
+        };
+        let mut x0 = vec![self.inputs[0].forward(&a)?, self.inputs[1].forward(&b)?];
+        if tokens == 4 {
+            x0.push(self.inputs[2].forward(&(&a - &b)?)?);
+        }
+        x0.push(s);
+        let mut x = Tensor::stack(&x0, 1)?;
+        // Cross-attention of each group's query rows over its own context's K/V.
+        let cross =
+            |q: &Tensor, kv: &dyn Fn(&CriticContext) -> &(Tensor, Tensor)| -> Result<Tensor> {
+                if single {
+                    let (k, v) = kv(ctx0);
+                    return attention(q, k, v, h);
+                }
+                let mut parts = Vec::with_capacity(groups.len());
+                let mut first = 0;
+                for (g, &m) in groups.iter().zip(&rows) {
+                    let (k, v) = kv(g.0);
+                    parts.push(attention(&q.narrow(0, first, m)?, k, v, h)?);
+                    first += m;
+                }
+                Ok(Tensor::cat(&parts, 0)?)
+            };
         for (l, layer) in self.layers.iter().enumerate() {
             let sa = attention(
                 &layer.sa.q.forward(&x)?,
@@ -364,16 +515,79 @@ impl Critic {
                 &heads_b(&layer.sa.v.forward(&x)?, h)?,
                 h,
             )?;
-            let (rk, rv) = &cctx.raw[l];
-            let raw = attention(&layer.raw.q.forward(&x)?, rk, rv, h)?;
-            let (qk, qv) = &cctx.query[l];
-            let query =
-                attention(&layer.query.q.forward(&x)?, qk, qv, h)?.broadcast_mul(&layer.gate)?;
-            let o = layer.fuse.forward(&Tensor::cat(&[&sa, &raw, &query], 2)?)?;
+            let raw = cross(&layer.raw.q.forward(&x)?, &|c| &c.raw[l])?;
+            let o = match &layer.query {
+                Some(branch) => {
+                    let query = cross(&branch.q.forward(&x)?, &|c| &c.query[l])?;
+                    let query = match &layer.gate {
+                        Some(g) => query.broadcast_mul(g)?,
+                        None => query,
+                    };
+                    layer.fuse.forward(&Tensor::cat(&[&sa, &raw, &query], 2)?)?
+                }
+                None => layer.fuse.forward(&Tensor::cat(&[&sa, &raw], 2)?)?,
+            };
             let x1 = layer.ln1.forward(&(o + &x)?)?;
             x = layer.ln2.forward(&(layer.ffn.forward(&x1)? + &x1)?)?;
         }
-        Ok(self.head.forward(&x.reshape((n, 4 * d))?)?.squeeze(1)?)
+        Ok(self
+            .head
+            .forward(&x.reshape((n, tokens * d))?)?
+            .squeeze(1)?)
+    }
+
+    /// [`Critic::compare`] for pairs of several contexts in one pass
+    /// ([`Critic::logits_groups_padded`]; with `symmetric` both orders of every pair are in
+    /// that one pass). Returns each group's probabilities, equal to a separate `compare` of
+    /// that group up to the linear layers' summation order (within 1e-5).
+    pub fn compare_groups(
+        &self,
+        groups: &[CriticGroup<'_>],
+        symmetric: bool,
+    ) -> Result<Vec<Vec<f32>>> {
+        if groups.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut padded = Vec::with_capacity(groups.len());
+        for g in groups {
+            let a = self.pad(g.a, g.n)?;
+            let b = self.pad(g.b, g.n)?;
+            padded.push(if symmetric {
+                (Tensor::cat(&[&a, &b], 0)?, Tensor::cat(&[&b, &a], 0)?)
+            } else {
+                (a, b)
+            });
+        }
+        let inputs: Vec<(&CriticContext, &Tensor, &Tensor)> = groups
+            .iter()
+            .zip(&padded)
+            .map(|(g, (a, b))| (g.ctx, a, b))
+            .collect();
+        let logits = self.logits_groups_padded(&inputs)?.to_vec1::<f32>()?;
+        let mut out = Vec::with_capacity(groups.len());
+        let mut first = 0;
+        for g in groups {
+            let n = g.n;
+            if symmetric {
+                let (ab, ba) = logits[first..first + 2 * n].split_at(n);
+                out.push(
+                    ab.iter()
+                        .zip(ba)
+                        .map(|(&x, &y)| symmetric_p(x, y))
+                        .collect(),
+                );
+                first += 2 * n;
+            } else {
+                out.push(
+                    logits[first..first + n]
+                        .iter()
+                        .map(|&l| sigmoid(l))
+                        .collect(),
+                );
+                first += n;
+            }
+        }
+        Ok(out)
     }
 
     /// `p(a_k > b_k)` for each pair. With `symmetric`, `p = sigmoid((l(a,b) - l(b,a))/2)`,
@@ -406,9 +620,25 @@ impl Critic {
         seed: u64,
         out: &Path,
     ) -> Result<CriticConfig> {
+        Self::write_random_ablated(policy, d_model, seed, &[], out)
+    }
+
+    /// [`Critic::write_random`] without the components in `ablate` (their tensors are not
+    /// written; `config.json` lists them). With no ablation the bytes are those of
+    /// `write_random`.
+    pub fn write_random_ablated(
+        policy: &Policy,
+        d_model: usize,
+        seed: u64,
+        ablate: &[Ablation],
+        out: &Path,
+    ) -> Result<CriticConfig> {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
-        let cfg = CriticConfig::for_policy(policy, d_model);
+        let mut cfg = CriticConfig::for_policy(policy, d_model);
+        cfg.ablate = ablate.to_vec();
+        cfg.ablate.sort();
+        cfg.ablate.dedup();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut map = std::collections::HashMap::new();
         let mut put = |key: String, shape: Vec<usize>, std: f32, offset: f32| -> Result<()> {
@@ -443,6 +673,9 @@ impl Critic {
             ("diff", chunk),
             ("state", cfg.max_state_dim),
         ] {
+            if name == "diff" && cfg.ablates(Ablation::ActionDiff) {
+                continue;
+            }
             linear(&mut put, &format!("input.{name}.fc1"), n, d)?;
             linear(&mut put, &format!("input.{name}.fc2"), d, d)?;
         }
@@ -453,12 +686,17 @@ impl Critic {
                 ("raw_attn", cfg.vlm_width),
                 ("query_attn", cfg.vlm_width),
             ] {
+                if br == "query_attn" && cfg.ablates(Ablation::Queries) {
+                    continue;
+                }
                 linear(&mut put, &format!("{p}.{br}.q"), d, d)?;
                 linear(&mut put, &format!("{p}.{br}.k"), kv_in, d)?;
                 linear(&mut put, &format!("{p}.{br}.v"), kv_in, d)?;
             }
-            linear(&mut put, &format!("{p}.fuse"), 3 * d, d)?;
-            put(format!("{p}.gate"), vec![1], 0.0, 0.0)?;
+            linear(&mut put, &format!("{p}.fuse"), cfg.branches() * d, d)?;
+            if !cfg.ablates(Ablation::Queries) && !cfg.ablates(Ablation::Gate) {
+                put(format!("{p}.gate"), vec![1], 0.0, 0.0)?;
+            }
             for ln in ["ln1", "ln2"] {
                 put(format!("{p}.{ln}.weight"), vec![d], 0.0, 1.0)?;
                 put(format!("{p}.{ln}.bias"), vec![d], 0.0, 0.0)?;
@@ -466,14 +704,16 @@ impl Critic {
             linear(&mut put, &format!("{p}.ffn.fc1"), d, cfg.ffn_dim)?;
             linear(&mut put, &format!("{p}.ffn.fc2"), cfg.ffn_dim, d)?;
         }
-        linear(&mut put, "head.fc1", 4 * d, d)?;
+        linear(&mut put, "head.fc1", cfg.tokens() * d, d)?;
         linear(&mut put, "head.fc2", d, 1)?;
-        put(
-            "queries".into(),
-            vec![cfg.num_queries, cfg.vlm_width],
-            1.0 / (cfg.vlm_width as f32).sqrt(),
-            0.0,
-        )?;
+        if !cfg.ablates(Ablation::Queries) {
+            put(
+                "queries".into(),
+                vec![cfg.num_queries, cfg.vlm_width],
+                1.0 / (cfg.vlm_width as f32).sqrt(),
+                0.0,
+            )?;
+        }
         std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
             path: out.to_path_buf(),
             source,

@@ -397,6 +397,7 @@ fn cpu_f32<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
 /// block, the bias, an in-place softmax, two gemms out. Same arithmetic as the unfused ops
 /// (one softmax over all `P + T` keys) up to summation order. `None` off the CPU f32 fast path
 /// (other devices and dtypes, tensors that carry gradients): the caller composes ops.
+#[cfg(test)]
 pub fn prefix_attention(
     q: &Tensor,
     kp: &Tensor,
@@ -405,45 +406,94 @@ pub fn prefix_attention(
     vs: &Tensor,
     bias: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    if ![q, kp, vp, ks, vs].into_iter().all(fast_path) || bias.is_some_and(|b| !fast_path(b)) {
+    let block = PrefixBlock {
+        k: kp,
+        v: vp,
+        samples: q.dim(0)?,
+    };
+    prefix_attention_groups(q, &[block], ks, vs, bias)
+}
+
+/// The prefix that `samples` consecutive samples of [`prefix_attention_groups`] read:
+/// keys and values `[P, hd]` (P may differ between blocks).
+#[derive(Clone, Copy)]
+pub struct PrefixBlock<'a> {
+    pub k: &'a Tensor,
+    pub v: &'a Tensor,
+    pub samples: usize,
+}
+
+/// [`prefix_attention`] for samples of several groups, each group reading its own prefix:
+/// `prefixes` cover the `B` samples in order. All blocks of all samples are spread over the
+/// threads in one parallel loop. A sample's result depends only on its own rows, its own
+/// keys and its group's prefix, computed with the same kernels as alone; only the row
+/// blocking (by the total number of samples, to keep every thread busy) can change the
+/// gemm blocking, so results agree with a group alone to rounding.
+pub fn prefix_attention_groups(
+    q: &Tensor,
+    prefixes: &[PrefixBlock<'_>],
+    ks: &Tensor,
+    vs: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    let fast = [q, ks, vs].into_iter().all(fast_path)
+        && prefixes.iter().all(|p| fast_path(p.k) && fast_path(p.v))
+        && bias.is_none_or(fast_path);
+    if !fast {
         return Ok(None);
     }
     let (b, r, hd) = q.dims3()?;
-    let (p, t) = (kp.dim(0)?, ks.dim(1)?);
+    let t = ks.dim(1)?;
     let shape_err = || {
         candle_core::Error::Msg(format!(
-            "prefix attention: q {:?}, prefix k {:?} v {:?}, own k {:?} v {:?}, bias {:?}",
+            "prefix attention: q {:?}, prefixes {:?}, own k {:?} v {:?}, bias {:?}",
             q.dims(),
-            kp.dims(),
-            vp.dims(),
+            prefixes
+                .iter()
+                .map(|p| (p.k.dims().to_vec(), p.v.dims().to_vec(), p.samples))
+                .collect::<Vec<_>>(),
             ks.dims(),
             vs.dims(),
             bias.map(|b| b.dims().to_vec())
         ))
     };
-    if kp.dims() != [p, hd]
-        || vp.dims() != [p, hd]
+    let prefix_ok = |p: &PrefixBlock<'_>| {
+        let n = p.k.dims().first().copied().unwrap_or(0);
+        p.k.dims() == [n, hd] && p.v.dims() == [n, hd]
+    };
+    if !prefixes.iter().all(prefix_ok)
+        || prefixes.iter().map(|p| p.samples).sum::<usize>() != b
         || ks.dims() != [b, t, hd]
         || vs.dims() != [b, t, hd]
         || bias.is_some_and(|x| x.dims() != [t, t])
     {
         return Err(shape_err());
     }
-    let (q, kp, vp, ks, vs) = (
-        q.contiguous()?,
-        kp.contiguous()?,
-        vp.contiguous()?,
-        ks.contiguous()?,
-        vs.contiguous()?,
-    );
+    let (q, ks, vs) = (q.contiguous()?, ks.contiguous()?, vs.contiguous()?);
+    let kvs: Vec<(Tensor, Tensor)> = prefixes
+        .iter()
+        .map(|p| Ok((p.k.contiguous()?, p.v.contiguous()?)))
+        .collect::<Result<_>>()?;
     let bias = bias.map(|x| x.contiguous()).transpose()?;
     let (qs, ql) = q.storage_and_layout();
-    let (kps, kpl) = kp.storage_and_layout();
-    let (vps, vpl) = vp.storage_and_layout();
     let (kss, ksl) = ks.storage_and_layout();
     let (vss, vsl) = vs.storage_and_layout();
-    let (qv, kpv, vpv) = (cpu_f32(&qs, ql)?, cpu_f32(&kps, kpl)?, cpu_f32(&vps, vpl)?);
+    let qv = cpu_f32(&qs, ql)?;
     let (ksv, vsv) = (cpu_f32(&kss, ksl)?, cpu_f32(&vss, vsl)?);
+    let guards: Vec<_> = kvs
+        .iter()
+        .map(|(k, v)| (k.storage_and_layout(), v.storage_and_layout()))
+        .collect();
+    let slices: Vec<(&[f32], &[f32])> = guards
+        .iter()
+        .map(|((ks, kl), (vs, vl))| Ok((cpu_f32(ks, kl)?, cpu_f32(vs, vl)?)))
+        .collect::<Result<_>>()?;
+    // Each sample's group.
+    let group_of: Vec<usize> = prefixes
+        .iter()
+        .enumerate()
+        .flat_map(|(g, p)| std::iter::repeat_n(g, p.samples))
+        .collect();
     let bias_guard = bias.as_ref().map(|x| x.storage_and_layout());
     let biasv = match &bias_guard {
         Some((s, l)) => Some(cpu_f32(s, l)?),
@@ -458,9 +508,10 @@ pub fn prefix_attention(
     let block_rows = r.div_ceil(blocks).max(1);
     if r * hd > 0 {
         out.par_chunks_mut(r * hd).enumerate().for_each(|(bi, o)| {
+            let (kp, vp) = slices[group_of[bi]];
             let own = AttentionKeys {
-                kp: kpv,
-                vp: vpv,
+                kp,
+                vp,
                 ks: &ksv[bi * t * hd..(bi + 1) * t * hd],
                 vs: &vsv[bi * t * hd..(bi + 1) * t * hd],
                 bias: biasv,

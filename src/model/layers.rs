@@ -123,12 +123,23 @@ impl AdaRmsNorm {
 
     /// `cond` is `[cond_dim]`.
     pub fn modulation(&self, cond: &Tensor) -> Result<Modulation> {
-        let m = self.dense.forward(&cond.unsqueeze(0)?)?.squeeze(0)?;
-        Ok(Modulation {
-            one_plus_scale: (m.narrow(0, 0, self.dim)? + 1.0)?,
-            shift: m.narrow(0, self.dim, self.dim)?,
-            gate: m.narrow(0, 2 * self.dim, self.dim)?,
-        })
+        let mut all = self.modulation_groups(&cond.unsqueeze(0)?)?;
+        Ok(all.pop().expect("one condition"))
+    }
+
+    /// One modulation per row of `cond` `[G, cond_dim]`, from one matmul over all rows.
+    pub fn modulation_groups(&self, cond: &Tensor) -> Result<Vec<Modulation>> {
+        let all = self.dense.forward(cond)?;
+        (0..all.dim(0)?)
+            .map(|g| {
+                let m = all.get(g)?;
+                Ok(Modulation {
+                    one_plus_scale: (m.narrow(0, 0, self.dim)? + 1.0)?,
+                    shift: m.narrow(0, self.dim, self.dim)?,
+                    gate: m.narrow(0, 2 * self.dim, self.dim)?,
+                })
+            })
+            .collect()
     }
 
     /// Normalizes and modulates in f32 and returns `x`'s dtype.

@@ -48,7 +48,9 @@ pub struct PolicyInfo {
 pub use crate::domain::{Pixels, RawImage, RawObservation};
 
 mod policy;
-pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, MASK_VALUE};
+pub use policy::{LoadOptions, Policy, PrefixContext, PreparedObservation, StepGroup, MASK_VALUE};
+pub mod rtc;
+pub use rtc::{Guidance, RtcConfig, RtcSchedule};
 pub mod config;
 pub mod critic;
 pub mod gemma;

@@ -11,10 +11,11 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 
 use super::config::{keys, ArchConfig, LeRobotConfig, Sidecar};
-use super::gemma::{Gemma, KvCache};
+use super::gemma::{Gemma, KvCache, StepModulation, SuffixGroup};
 use super::layers::{sincos_time, Linear};
 use super::placement::Placement;
 use super::processor::{Normalizers, PromptTokenizer};
+use super::rtc::{Guidance, RtcConfig};
 use super::siglip::Siglip;
 use super::weights::Weights;
 use super::{ModelError, PolicyInfo, PolicyKind, RawObservation, Result};
@@ -83,6 +84,58 @@ impl PrefixContext {
     /// `keep_hidden`).
     pub fn hidden(&self) -> &[Tensor] {
         &self.hidden
+    }
+}
+
+/// A group of sampling rows that share one context, time and step count: the unit of
+/// [`Policy::euler_step`]. Make one with [`Policy::step_group`].
+pub struct StepGroup<'a> {
+    /// The prefix the rows read.
+    pub ctx: &'a PrefixContext,
+    /// The rows' current `x_t`, `[n, horizon, max_action_dim]` f32 on the policy's device.
+    pub x: Tensor,
+    /// Euler steps taken so far (`0..=steps`).
+    pub k: usize,
+    /// The group's number of Euler steps.
+    pub steps: usize,
+    /// Optional real-time-chunking guidance.
+    pub guidance: Option<&'a Guidance>,
+}
+
+impl StepGroup<'_> {
+    /// The flow time of the next step, LeRobot's Python float `1 + k * (-1/steps)`.
+    pub fn time(&self) -> f64 {
+        1.0 + self.k as f64 * (-1.0 / self.steps as f64)
+    }
+
+    /// [`StepGroup::time`] as the f32 the model sees.
+    pub fn t(&self) -> f32 {
+        self.time() as f32
+    }
+
+    /// Whether all `steps` were taken.
+    pub fn is_done(&self) -> bool {
+        self.k >= self.steps
+    }
+
+    /// The number of rows.
+    pub fn rows(&self) -> usize {
+        self.x.dims().first().copied().unwrap_or(0)
+    }
+
+    /// The rows' current values, `[n, horizon, max_action_dim]` row-major: the normalized,
+    /// padded actions once [`StepGroup::is_done`].
+    pub fn actions(&self) -> Result<Vec<f32>> {
+        Ok(self
+            .x
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?)
+    }
+
+    /// [`StepGroup::actions`], consuming the group.
+    pub fn into_actions(self) -> Result<Vec<f32>> {
+        self.actions()
     }
 }
 
@@ -324,16 +377,63 @@ impl Policy {
     /// The prefix embeddings `[P, width]`: image tokens of each present camera in config
     /// order, then the language embeddings scaled by sqrt(width).
     pub fn embed_prefix(&self, obs: &PreparedObservation) -> Result<Tensor> {
-        let present: Vec<&[f32]> = obs.images.iter().flatten().map(|v| v.as_slice()).collect();
+        let mut all = self.embed_prefix_batch(&[obs])?;
+        Ok(all.pop().expect("one observation, one prefix"))
+    }
+
+    /// [`Policy::embed_prefix`] of several observations: SigLIP runs once over all their
+    /// images, the token embedding once over all their tokens.
+    pub fn embed_prefix_batch(&self, obs: &[&PreparedObservation]) -> Result<Vec<Tensor>> {
+        let present: Vec<&[f32]> = obs
+            .iter()
+            .flat_map(|o| o.images.iter().flatten().map(|v| v.as_slice()))
+            .collect();
         let w = self.arch.vlm.width;
-        let img = self.siglip.forward(&present)?;
-        let img = img.reshape((present.len() * self.arch.vision.num_patches, w))?;
-        if obs.tokens.is_empty() {
-            return Ok(img);
+        let np = self.arch.vision.num_patches;
+        let img = if present.is_empty() {
+            None
+        } else {
+            let img = self.siglip.forward(&present)?;
+            Some(img.reshape((present.len() * np, w))?)
+        };
+        let ids: Vec<u32> = obs.iter().flat_map(|o| o.tokens.iter().copied()).collect();
+        let lang = if ids.is_empty() {
+            None
+        } else {
+            let ids = Tensor::new(ids.as_slice(), self.device())?;
+            Some((self.embed.index_select(&ids, 0)? * self.embed_scale)?)
+        };
+        let (mut first_img, mut first_tok) = (0, 0);
+        let mut out = Vec::with_capacity(obs.len());
+        for o in obs {
+            let cams = o.images.iter().flatten().count();
+            let part = |t: &Option<Tensor>, first: usize, len: usize| -> Result<Option<Tensor>> {
+                Ok(match t {
+                    Some(t) if len > 0 => Some(if len == t.dim(0)? {
+                        t.clone()
+                    } else {
+                        t.narrow(0, first, len)?
+                    }),
+                    _ => None,
+                })
+            };
+            let img_o = part(&img, first_img * np, cams * np)?;
+            let lang_o = part(&lang, first_tok, o.tokens.len())?;
+            first_img += cams;
+            first_tok += o.tokens.len();
+            out.push(match (img_o, lang_o) {
+                (Some(img), Some(lang)) => Tensor::cat(&[&img.to_dtype(lang.dtype())?, &lang], 0)?,
+                (Some(img), None) => img,
+                (None, Some(lang)) => lang,
+                (None, None) => {
+                    return Err(ModelError::invalid(
+                        "observation",
+                        "nothing to prefill: no image and no token",
+                    ))
+                }
+            });
         }
-        let ids = Tensor::new(obs.tokens.as_slice(), self.device())?;
-        let lang = (self.embed.index_select(&ids, 0)? * self.embed_scale)?;
-        Ok(Tensor::cat(&[&img.to_dtype(lang.dtype())?, &lang], 0)?)
+        Ok(out)
     }
 
     /// Runs SigLIP and the VLM once over the prefix.
@@ -348,15 +448,39 @@ impl Policy {
         obs: &PreparedObservation,
         keep_hidden: bool,
     ) -> Result<PrefixContext> {
-        let x = self.embed_prefix(obs)?;
-        let (cache, hidden) = self.vlm.prefill(&x, keep_hidden)?;
-        let mut state = obs.state_norm.clone();
-        state.resize(self.info.max_state_dim, 0.0);
-        Ok(PrefixContext {
-            cache,
-            state: Tensor::from_vec(state, self.info.max_state_dim, self.device())?,
-            hidden,
-        })
+        let mut all = self.prefill_batch(&[obs], keep_hidden)?;
+        Ok(all.pop().expect("one observation, one context"))
+    }
+
+    /// [`Policy::prefill_with`] of several observations (of any valid lengths) in one pass:
+    /// SigLIP over all their images as one batch, the VLM's norms and linear layers over
+    /// the concatenation of all their valid tokens as one matrix, attention and RoPE per
+    /// observation (no padding is computed). Each context equals its observation prefilled
+    /// alone up to the linear layers' summation order (within 1e-5 on K/V and actions; see
+    /// `tests/batched.rs`) and owns its tensors.
+    pub fn prefill_batch(
+        &self,
+        obs: &[&PreparedObservation],
+        keep_hidden: bool,
+    ) -> Result<Vec<PrefixContext>> {
+        if obs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let xs = self.embed_prefix_batch(obs)?;
+        let refs: Vec<&Tensor> = xs.iter().collect();
+        let done = self.vlm.prefill_batch(&refs, keep_hidden)?;
+        obs.iter()
+            .zip(done)
+            .map(|(o, (cache, hidden))| {
+                let mut state = o.state_norm.clone();
+                state.resize(self.info.max_state_dim, 0.0);
+                Ok(PrefixContext {
+                    cache,
+                    state: Tensor::from_vec(state, self.info.max_state_dim, self.device())?,
+                    hidden,
+                })
+            })
+            .collect()
     }
 
     /// Runs `tokens` `[T, vlm_width]` through the VLM as an extra block after the prefix
@@ -372,17 +496,68 @@ impl Policy {
 
     /// The velocity `v(x, t)` `[n, H, max_action_dim]` for `x` of the same shape.
     pub fn velocity(&self, ctx: &PrefixContext, x: &Tensor, t: f32) -> Result<Tensor> {
-        let (n, h, _) = x.dims3()?;
+        let mut all = self.velocity_groups(&[(ctx, x, t)])?;
+        Ok(all.pop().expect("one group, one velocity"))
+    }
+
+    /// [`Policy::velocity`] of several groups `(context, x [n_g, H, max_action_dim], t)` in
+    /// one pass: the suffix tokens of all groups go through the action projections, the
+    /// time MLPs and every linear layer of the expert as one matrix; each group attends to
+    /// its own prefix K/V at its own positions, with its own time (PI0: the time embedding
+    /// concatenated to its rows; PI0.5: its adaRMS modulation) and, for PI0, its own state
+    /// token. Returns one velocity per group.
+    pub fn velocity_groups(
+        &self,
+        groups: &[(&PrefixContext, &Tensor, f32)],
+    ) -> Result<Vec<Tensor>> {
+        let Some(&(_, x0, _)) = groups.first() else {
+            return Ok(Vec::new());
+        };
+        let (_, h, d) = x0.dims3()?;
+        let mut rows = Vec::with_capacity(groups.len());
+        for (_, x, _) in groups {
+            let (n, hx, dx) = x.dims3()?;
+            if (hx, dx) != (h, d) || n == 0 {
+                return Err(ModelError::invalid(
+                    "x",
+                    format!(
+                        "every group needs [n >= 1, {h}, {d}] rows, got {:?}",
+                        x.dims()
+                    ),
+                ));
+            }
+            rows.push(n);
+        }
+        let r: usize = rows.iter().sum();
+        let x = if groups.len() == 1 {
+            x0.clone()
+        } else {
+            Tensor::cat(&groups.iter().map(|g| g.1).collect::<Vec<_>>(), 0)?
+        };
         let ew = self.arch.expert.width;
-        let temb = sincos_time(
-            t,
-            ew,
-            self.arch.min_period,
-            self.arch.max_period,
-            self.device(),
-        )?;
-        let actions = self.action_in.forward(x)?;
-        let p = ctx.cache.len;
+        let temb = groups
+            .iter()
+            .map(|g| {
+                sincos_time(
+                    g.2,
+                    ew,
+                    self.arch.min_period,
+                    self.arch.max_period,
+                    self.device(),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let temb = Tensor::stack(&temb, 0)?; // [G, ew]
+        let actions = self.action_in.forward(&x)?;
+        let suffix_groups: Vec<SuffixGroup<'_>> = groups
+            .iter()
+            .zip(&rows)
+            .map(|((ctx, _, _), &n)| SuffixGroup {
+                cache: &ctx.cache,
+                start: ctx.cache.len,
+                rows: n,
+            })
+            .collect();
         let out = match &self.head {
             Head::Pi0 {
                 state_proj,
@@ -390,27 +565,120 @@ impl Policy {
                 mlp_out,
                 suffix_bias,
             } => {
-                let state = state_proj.forward(&ctx.state.unsqueeze(0)?)?;
-                let temb = temb.reshape((1, 1, ew))?.broadcast_as((n, h, ew))?;
+                // Each row's group, to give it its group's time embedding and state token.
+                let of_row: Vec<u32> = rows
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(g, &n)| std::iter::repeat_n(g as u32, n))
+                    .collect();
+                let of_row = Tensor::new(of_row.as_slice(), self.device())?;
+                let temb = temb
+                    .index_select(&of_row, 0)?
+                    .unsqueeze(1)?
+                    .broadcast_as((r, h, ew))?;
                 let at = Tensor::cat(&[&actions, &temb], 2)?;
                 let at = mlp_out.forward(&candle_nn::ops::silu(&mlp_in.forward(&at)?)?)?;
-                let state = state.reshape((1, 1, ew))?.broadcast_as((n, 1, ew))?;
+                let states: Vec<&Tensor> = groups.iter().map(|g| &g.0.state).collect();
+                let state = state_proj.forward(&Tensor::stack(&states, 0)?)?; // [G, ew]
+                let state = state.index_select(&of_row, 0)?.unsqueeze(1)?;
                 let suffix = Tensor::cat(&[&state, &at], 1)?;
-                let y =
-                    self.expert
-                        .forward_suffix(&suffix, &ctx.cache, p, Some(suffix_bias), None)?;
+                let y = self.expert.forward_suffix_groups(
+                    &suffix,
+                    &suffix_groups,
+                    Some(suffix_bias),
+                    None,
+                )?;
                 y.narrow(1, 1, h)?
             }
             Head::Pi05 { time_in, time_out } => {
-                let cond = candle_nn::ops::silu(&time_in.forward(&temb.unsqueeze(0)?)?)?;
-                let cond = candle_nn::ops::silu(&time_out.forward(&cond)?)?.squeeze(0)?;
-                let m = self.expert.modulation(&cond)?;
+                let cond = candle_nn::ops::silu(&time_in.forward(&temb)?)?;
+                let cond = candle_nn::ops::silu(&time_out.forward(&cond)?)?;
+                let mods = self.expert.modulation_groups(&cond)?;
+                let mods: Vec<&StepModulation> = mods.iter().collect();
                 // ar = [1, 0, 0, ...]: the 50 action tokens attend to each other freely.
                 self.expert
-                    .forward_suffix(&actions, &ctx.cache, p, None, Some(&m))?
+                    .forward_suffix_groups(&actions, &suffix_groups, None, Some(&mods))?
             }
         };
-        self.action_out.forward(&out.contiguous()?)
+        let v = self.action_out.forward(&out.contiguous()?)?;
+        if groups.len() == 1 {
+            return Ok(vec![v]);
+        }
+        let mut first = 0;
+        rows.iter()
+            .map(|&n| {
+                let part = v.narrow(0, first, n)?;
+                first += n;
+                Ok(part)
+            })
+            .collect()
+    }
+
+    /// A group of `n` sampling rows on `ctx` at the start of its integration (step 0 of
+    /// `steps`), from the initial noise `[n, horizon, max_action_dim]` (row-major), with
+    /// optional RTC guidance. Advance it with [`Policy::euler_step`].
+    pub fn step_group<'a>(
+        &self,
+        ctx: &'a PrefixContext,
+        noise: &[f32],
+        n: usize,
+        steps: usize,
+        guidance: Option<&'a Guidance>,
+    ) -> Result<StepGroup<'a>> {
+        let (h, d) = (self.info.horizon, self.info.max_action_dim);
+        if noise.len() != n * h * d || n == 0 {
+            return Err(ModelError::invalid(
+                "noise",
+                format!("expected {n} x {h} x {d} values, got {}", noise.len()),
+            ));
+        }
+        if steps == 0 {
+            return Err(ModelError::invalid("num_steps", "must be at least 1"));
+        }
+        // The noise comes from the host, so every device draws the same samples.
+        Ok(StepGroup {
+            ctx,
+            x: Tensor::from_slice(noise, (n, h, d), self.device())?,
+            k: 0,
+            steps,
+            guidance,
+        })
+    }
+
+    /// One Euler step for every group, in one pass through the expert
+    /// ([`Policy::velocity_groups`]): group `g` at step `k` of `steps` is evaluated at LeRobot's
+    /// `t = 1 + k*dt` (`dt = -1/steps`, a Python float, then an f32 tensor), its velocity is
+    /// guided if it has RTC guidance, and `x <- x + dt*v` (dt rounded to f32, as LeRobot's
+    /// f32 tensor times a Python float); then `k` is incremented. Groups may be at different
+    /// steps and have different step counts and contexts.
+    ///
+    /// A group stepped together with others equals it stepped alone up to the linear layers'
+    /// summation order (gemm's blocking follows the total row count) and, on the CPU, the
+    /// attention's row blocking: within 1e-5 (`tests/batched.rs`); every other operation is
+    /// per row or per group with the same shapes as alone.
+    pub fn euler_step(&self, groups: &mut [StepGroup<'_>]) -> Result<()> {
+        if groups.is_empty() {
+            return Ok(());
+        }
+        if let Some(g) = groups.iter().find(|g| g.is_done()) {
+            return Err(ModelError::invalid(
+                "step",
+                format!("a group already took all its {} steps", g.steps),
+            ));
+        }
+        let inputs: Vec<(&PrefixContext, &Tensor, f32)> =
+            groups.iter().map(|g| (g.ctx, &g.x, g.t())).collect();
+        let vs = self.velocity_groups(&inputs)?;
+        for (g, v) in groups.iter_mut().zip(vs) {
+            let v = match g.guidance {
+                Some(guidance) => guidance.guide(&g.x, &v, g.time())?,
+                None => v,
+            };
+            let dt32 = (-1.0f64 / g.steps as f64) as f32 as f64;
+            g.x = (&g.x + (v * dt32)?)?;
+            g.k += 1;
+        }
+        Ok(())
     }
 
     /// Draws `n` action chunks from one context with the given initial noise
@@ -423,27 +691,40 @@ impl Policy {
         n: usize,
         steps: usize,
     ) -> Result<Vec<f32>> {
-        let (h, d) = (self.info.horizon, self.info.max_action_dim);
-        if noise.len() != n * h * d || n == 0 {
-            return Err(ModelError::invalid(
-                "noise",
-                format!("expected {n} x {h} x {d} values, got {}", noise.len()),
-            ));
+        self.sample_guided(ctx, noise, n, steps, None)
+    }
+
+    /// [`Policy::sample`] with optional RTC guidance: a loop of [`Policy::euler_step`] on one
+    /// group (the code the scheduler runs for many).
+    pub fn sample_guided(
+        &self,
+        ctx: &PrefixContext,
+        noise: &[f32],
+        n: usize,
+        steps: usize,
+        guidance: Option<&Guidance>,
+    ) -> Result<Vec<f32>> {
+        let mut group = [self.step_group(ctx, noise, n, steps, guidance)?];
+        while !group[0].is_done() {
+            self.euler_step(&mut group)?;
         }
-        if steps == 0 {
-            return Err(ModelError::invalid("num_steps", "must be at least 1"));
-        }
-        // The noise comes from the host, so every device draws the same samples.
-        let mut x = Tensor::from_slice(noise, (n, h, d), self.device())?;
-        // LeRobot: dt = -1/steps; t = 1 + k*dt (a Python float, then an f32 tensor).
-        let dt = -1.0f64 / steps as f64;
-        let dt32 = dt as f32 as f64;
-        for k in 0..steps {
-            let t = (1.0 + k as f64 * dt) as f32;
-            let v = self.velocity(ctx, &x, t)?;
-            x = (x + (v * dt32)?)?;
-        }
-        Ok(x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+        let [group] = group;
+        group.into_actions()
+    }
+
+    /// RTC guidance for this policy from a normalized left-over `prev` `[len, dim]` (`dim`
+    /// the real or the padded action dim); see [`Guidance::new`] for what it assumes.
+    pub fn guidance(&self, prev: &[f32], len: usize, config: &RtcConfig) -> Result<Guidance> {
+        let dim = if len == 0 { 0 } else { prev.len() / len };
+        Guidance::new(
+            prev,
+            len,
+            dim,
+            self.info.horizon,
+            self.info.max_action_dim,
+            config,
+            self.device(),
+        )
     }
 
     /// Slices padded normalized actions `[n, H, max_action_dim]` to the real action dims:
