@@ -222,6 +222,7 @@ fn act_req(obs: pb::Observation) -> pb::ActRequest {
         noise: None,
         sequence: 7,
         keep_context: false,
+        rtc: None,
     }
 }
 
@@ -471,6 +472,7 @@ async fn another_identity_gets_not_found_for_a_context() {
                 num_steps: 0,
                 seed: Some(1),
                 noise: None,
+                rtc: None,
             },
             Some(token),
         )

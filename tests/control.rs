@@ -64,6 +64,7 @@ fn step(info: &pb::ModelInfo, sequence: u64) -> pb::ActRequest {
         noise: None,
         sequence,
         keep_context: false,
+        rtc: None,
     }
 }
 
@@ -235,6 +236,7 @@ async fn a_client_that_goes_away_frees_its_contexts() {
         num_steps: 0,
         seed: Some(1),
         noise: None,
+        rtc: None,
     };
     assert_eq!(
         c.sample(sample(&ids[0])).await.unwrap_err().code(),

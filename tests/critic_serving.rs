@@ -323,6 +323,7 @@ async fn compare_over_grpc() {
             num_steps: 0,
             seed: Some(4),
             noise: None,
+            rtc: None,
         })
         .await
         .expect("Sample")
@@ -427,6 +428,7 @@ async fn compare_over_grpc() {
             seed: Some(2),
             noise: None,
             sequence: 1,
+            rtc: None,
         })
         .await
         .expect("Act")

@@ -169,6 +169,7 @@ fn grpc_request(o: &Obs, c: &ClutchOptions) -> pb::ActRequest {
         noise: None,
         sequence: 7,
         keep_context: false,
+        rtc: None,
     }
 }
 

@@ -216,6 +216,7 @@ async fn lerobot_fixture_actions_over_grpc() {
                 dim: pd,
                 values: noise.clone(),
             }),
+            rtc: None,
         })
         .await
         .expect("Sample")
@@ -241,6 +242,7 @@ async fn lerobot_fixture_actions_over_grpc() {
                 values: noise,
             }),
             sequence: 1,
+            rtc: None,
         })
         .await
         .expect("Act")
@@ -263,6 +265,7 @@ async fn lerobot_fixture_actions_over_grpc() {
                 dim: pd,
                 values: ttc_noise,
             }),
+            rtc: None,
         })
         .await
         .expect("Sample ttc")

@@ -85,6 +85,7 @@ fn sample_req(id: &str, n: u32, seed: Option<u64>) -> pb::SampleRequest {
         num_steps: 0,
         seed,
         noise: None,
+        rtc: None,
     }
 }
 
@@ -99,6 +100,7 @@ fn act_req(obs: pb::Observation, seed: Option<u64>) -> pb::ActRequest {
         noise: None,
         sequence: 42,
         keep_context: false,
+        rtc: None,
     }
 }
 
@@ -238,6 +240,7 @@ async fn sample_with_explicit_noise_is_reproducible() {
         num_steps: 5,
         seed: Some(1),
         noise: Some(noise.clone()),
+        rtc: None,
     };
     let a = c.sample(req()).await.expect("Sample").into_inner();
     let b = c.sample(req()).await.expect("Sample").into_inner();

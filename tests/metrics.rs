@@ -39,6 +39,7 @@ fn act_req(obs: pb::Observation, mode: pb::ClutchMode, clutch: pb::Clutch) -> pb
         noise: None,
         sequence: 7,
         keep_context: false,
+        rtc: None,
     }
 }
 
@@ -84,6 +85,7 @@ async fn traffic(c: &mut PolicyServiceClient<Channel>) -> String {
         num_steps: 0,
         seed: Some(1),
         noise: None,
+        rtc: None,
     };
     c.sample(sample(2)).await.expect("Sample");
     let err = c.sample(sample(0)).await.unwrap_err();

@@ -204,6 +204,7 @@ fn grpc_act(k: usize, seed: u64, clutch: Option<pb::Clutch>, cameras: &[String])
         noise: None,
         sequence: 0,
         keep_context: false,
+        rtc: None,
     }
 }
 

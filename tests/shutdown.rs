@@ -125,6 +125,7 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         noise: None,
         sequence: 41,
         keep_context: false,
+        rtc: None,
     };
     let (tx, rx) = mpsc::channel(4);
     let mut stream = c

@@ -122,6 +122,7 @@ fn act_req(obs: pb::Observation, clutch: pb::Clutch, noise: Option<pb::Noise>) -
         noise,
         sequence: 1,
         keep_context: false,
+        rtc: None,
     }
 }
 
@@ -250,6 +251,7 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             num_steps: steps,
             seed: Some(3),
             noise,
+            rtc: None,
         })
     };
     let compare = |ctx: &str, pairs: Vec<pb::ChunkPair>| {
@@ -989,6 +991,7 @@ async fn every_rule_answers_its_code_naming_the_field_and_neighbours_are_unharme
             num_steps: 0,
             seed: Some(5),
             noise: None,
+            rtc: None,
         })
         .await
         .expect("good Sample after the table")

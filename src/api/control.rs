@@ -25,7 +25,7 @@ use tonic::{Status, Streaming};
 use tracing::Instrument;
 
 use super::{convert, pb, validate};
-use crate::engine::{Caller, ContextId, Engine};
+use crate::engine::{Caller, ChunkInput, ContextId, Engine, RtcStream};
 use crate::telemetry::Metrics;
 
 /// Kept contexts a session holds at most; older ones are released as new ones come.
@@ -99,6 +99,8 @@ pub async fn run(
         hooks.clone(),
     )));
     let mut kept: VecDeque<ContextId> = VecDeque::new();
+    // The last answer and recent step latencies, for `rtc` left to the stream.
+    let mut rtc = RtcStream::default();
     loop {
         let next = tokio::select! {
             biased;
@@ -123,11 +125,15 @@ pub async fn run(
             mode = tracing::field::Empty,
             deliberated = tracing::field::Empty
         );
+        let started = Instant::now();
         let step = async {
-            let v = validate::act(req, &engine)?;
+            let v = validate::act(req, &engine, Some(&rtc))?;
             step_span.record("mode", v.request.clutch().mode.as_str());
-            let out = engine.act(v.request, &caller).await?;
+            let mut out = engine.act(v.request, &caller).await?;
             step_span.record("deliberated", out.deliberation.triggered);
+            if v.unguided.is_some() {
+                out.rtc = v.unguided;
+            }
             Ok::<_, Status>(out)
         }
         .instrument(step_span.clone());
@@ -138,6 +144,13 @@ pub async fn run(
         };
         let response = match result {
             Ok(acted) => {
+                let c = &acted.chunk;
+                let chunk = ChunkInput {
+                    horizon: c.horizon,
+                    action_dim: c.action_dim,
+                    values: c.chunk(0).to_vec(),
+                };
+                rtc.answered(chunk, started.elapsed());
                 if let Some(id) = acted.context_id.clone() {
                     kept.push_back(id);
                     while kept.len() > KEPT_PER_SESSION {

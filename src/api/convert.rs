@@ -7,7 +7,7 @@
 use super::pb;
 use crate::engine::{
     ActOutput, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
-    PrefillOutput, SampleOutput, Selector, Timing,
+    PrefillOutput, RtcReport, SampleOutput, Selector, Timing,
 };
 
 fn u32_of(v: usize) -> u32 {
@@ -173,11 +173,13 @@ impl From<SampleOutput> for pb::SampleResponse {
             normalized: _,
             uncertainty,
             timing,
+            rtc,
         } = o;
         pb::SampleResponse {
             chunks: chunks(&real),
             uncertainty,
             timing: Some(timing.into()),
+            rtc: rtc.map(Into::into),
         }
     }
 }
@@ -196,6 +198,7 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
         deliberation,
         timing,
         context_id,
+        rtc,
     } = o;
     pb::ActResponse {
         chunk: chunks(&chunk).into_iter().next(),
@@ -207,6 +210,26 @@ pub fn act_response(o: ActOutput, sequence: u64, superseded: u64) -> pb::ActResp
             .map(|id| id.as_str().to_owned())
             .unwrap_or_default(),
         error: None,
+        rtc: rtc.map(Into::into),
+    }
+}
+
+impl From<RtcReport> for pb::RtcReport {
+    fn from(r: RtcReport) -> Self {
+        let RtcReport {
+            guided,
+            inference_delay,
+            execution_horizon,
+            left_over,
+            reason,
+        } = r;
+        pb::RtcReport {
+            guided,
+            inference_delay: u32_of(inference_delay),
+            execution_horizon: u32_of(execution_horizon),
+            left_over: u32_of(left_over),
+            reason,
+        }
     }
 }
 

@@ -130,7 +130,7 @@ impl PolicyService for PolicyApi {
     ) -> Result<Response<pb::ActResponse>, Status> {
         let (engine, _busy) = self.engine()?;
         let caller = caller::of(&request)?;
-        let v = validate::act(request.into_inner(), engine)?;
+        let v = validate::act(request.into_inner(), engine, None)?;
         let span = tracing::Span::current();
         span.record("sequence", v.sequence);
         span.record("mode", v.request.clutch().mode.as_str());

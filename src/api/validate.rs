@@ -12,7 +12,8 @@ use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::engine::request::{chunk_part, image_part, noise_part, plain_name, Field, ImagePart};
 use crate::engine::{
     ActRequest, ChunkInput, ClutchMode, ClutchOptions, CompareRequest, ContextId, Engine,
-    EngineError, EngineInfo, FieldNames, NoiseSpec, PrefillRequest, SampleRequest, Selector,
+    EngineError, EngineInfo, FieldNames, NoiseSpec, PrefillRequest, Rtc, RtcOptions, RtcReport,
+    RtcSchedule, RtcStream, SampleRequest, Selector, StreamRtc,
 };
 
 /// Field names as paths in the proto request.
@@ -73,15 +74,22 @@ pub fn sample(req: pb::SampleRequest, info: &EngineInfo) -> Result<SampleRequest
         num_steps,
         seed,
         noise,
+        rtc,
     } = req;
-    SampleRequest::new(
+    let names = ProtoNames::Other;
+    let rtc = match rtc {
+        None => None,
+        Some(r) => Some(Rtc::new(rtc_of(r)?, info, &names)?),
+    };
+    Ok(SampleRequest::new(
         context_id,
         num_samples as usize,
         num_steps as usize,
         noise_of(noise, seed),
         info,
-        &ProtoNames::Other,
-    )
+        &names,
+    )?
+    .with_rtc(rtc))
 }
 
 /// An `ActRequest`'s parts in the engine's terms, before the engine's rules.
@@ -92,6 +100,7 @@ pub struct ActParts {
     pub noise: NoiseSpec,
     pub keep_context: bool,
     pub sequence: u64,
+    pub rtc: Option<RtcOptions>,
 }
 
 /// The proto-only part of decoding an `ActRequest` (enum values, the pixels `oneof`, a
@@ -104,8 +113,10 @@ pub fn act_parts(req: pb::ActRequest) -> Result<ActParts, EngineError> {
         noise,
         sequence,
         keep_context,
+        rtc,
     } = req;
     let observation = observation_of(observation)?;
+    let rtc = rtc.map(rtc_of).transpose()?;
     // No clutch message: the server's default clutch.
     let clutch = match clutch {
         None => ClutchOptions::default(),
@@ -133,6 +144,7 @@ pub fn act_parts(req: pb::ActRequest) -> Result<ActParts, EngineError> {
         noise: noise_of(noise, seed),
         keep_context,
         sequence,
+        rtc,
     })
 }
 
@@ -141,22 +153,78 @@ pub fn act_parts(req: pb::ActRequest) -> Result<ActParts, EngineError> {
 pub struct DecodedAct {
     pub request: ActRequest,
     pub sequence: u64,
+    /// Set when the request asked for RTC and it runs unguided (a stream's first step).
+    pub unguided: Option<RtcReport>,
 }
 
-/// Decodes an `ActRequest`.
-pub fn act(req: pb::ActRequest, engine: &Engine) -> Result<DecodedAct, EngineError> {
+/// Decodes an `ActRequest`; on a Control stream (`stream`) an `rtc` may leave its
+/// `prev_chunk` and `inference_delay` to the stream's memory.
+pub fn act(
+    req: pb::ActRequest,
+    engine: &Engine,
+    stream: Option<&RtcStream>,
+) -> Result<DecodedAct, EngineError> {
     let p = act_parts(req)?;
+    let names = ProtoNames::Act;
+    let (rtc, unguided) = match (p.rtc, stream) {
+        (None, _) => (None, None),
+        (Some(o), None) => (Some(Rtc::new(o, engine.info(), &names)?), None),
+        (Some(o), Some(s)) => match s.resolve(o, engine.info(), &names)? {
+            StreamRtc::Guided(r) => (Some(r), None),
+            StreamRtc::Unguided(report) => (None, Some(report)),
+        },
+    };
     let request = ActRequest::new(
         p.observation,
         p.clutch,
         p.noise,
         p.keep_context,
         engine,
-        &ProtoNames::Act,
-    )?;
+        &names,
+    )?
+    .with_rtc(rtc);
     Ok(DecodedAct {
         request,
         sequence: p.sequence,
+        unguided,
+    })
+}
+
+/// An `Rtc` in the engine's terms: the proto enum checked, an empty `prev_chunk` (absent,
+/// or no steps and no values) left to the stream.
+fn rtc_of(r: pb::Rtc) -> Result<RtcOptions, EngineError> {
+    let pb::Rtc {
+        prev_chunk,
+        inference_delay,
+        execution_horizon,
+        schedule,
+        max_guidance_weight,
+        executed_steps,
+        control_period_s,
+    } = r;
+    let schedule = match pb::RtcSchedule::try_from(schedule) {
+        Ok(pb::RtcSchedule::Linear) => RtcSchedule::Linear,
+        Ok(pb::RtcSchedule::Zeros) => RtcSchedule::Zeros,
+        Ok(pb::RtcSchedule::Ones) => RtcSchedule::Ones,
+        Ok(pb::RtcSchedule::Exp) => RtcSchedule::Exp,
+        Err(_) => {
+            return Err(invalid(
+                "rtc.schedule",
+                format!("must be an RtcSchedule value (0..=3), got {schedule}"),
+            ))
+        }
+    };
+    let prev_chunk = prev_chunk
+        .filter(|c| !(c.horizon == 0 && c.values.is_empty()))
+        .map(chunk_of);
+    Ok(RtcOptions {
+        prev_chunk,
+        inference_delay: inference_delay.map(|d| d as usize),
+        execution_horizon: execution_horizon as usize,
+        schedule,
+        max_guidance_weight,
+        executed_steps: executed_steps as usize,
+        control_period_s,
     })
 }
 

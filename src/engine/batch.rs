@@ -7,7 +7,7 @@
 use candle_core::Tensor;
 
 use crate::model::critic::{Critic, CriticContext, CriticGroup};
-use crate::model::{ModelError, Policy, PrefixContext, PreparedObservation, StepGroup};
+use crate::model::{Guidance, ModelError, Policy, PrefixContext, PreparedObservation, StepGroup};
 
 /// Rows of one context at Euler step `k` of `steps`.
 pub(crate) struct StepRows<'a> {
@@ -16,6 +16,8 @@ pub(crate) struct StepRows<'a> {
     pub x: &'a mut Tensor,
     pub k: usize,
     pub steps: usize,
+    /// Real-time chunking guidance of the rows' request.
+    pub guidance: Option<&'a Guidance>,
 }
 
 /// One Euler step for every group in one pass through the expert. The scheduler counts
@@ -29,7 +31,7 @@ pub(crate) fn euler_step(policy: &Policy, rows: &mut [StepRows<'_>]) -> Result<(
             x: r.x.clone(),
             k: r.k,
             steps: r.steps,
-            guidance: None,
+            guidance: r.guidance,
         })
         .collect();
     policy.euler_step(&mut groups)?;

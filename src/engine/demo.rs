@@ -83,6 +83,7 @@ pub(crate) async fn calibration(
                         pick: Pick::Medoid,
                     },
                     keep: false,
+                    rtc: None,
                     reply,
                 },
                 None,

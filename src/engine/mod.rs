@@ -12,12 +12,14 @@ pub mod dtw;
 pub mod error;
 pub mod noise;
 pub mod request;
+pub mod rtc;
 pub mod scheduler;
 pub mod service;
 pub mod tournament;
 pub mod types;
 pub mod worker;
 
+pub use crate::model::RtcSchedule;
 pub use clutch::Shed;
 pub use config::{CriticSource, DemoCalibration, EngineConfig};
 pub use error::EngineError;
@@ -25,6 +27,7 @@ pub use request::{
     ActRequest, ChunkInput, Clutch, ClutchOptions, CompareRequest, ContextId, Field, FieldNames,
     Noise, NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
 };
+pub use rtc::{Rtc, RtcOptions, RtcPart, RtcReport, RtcStream, StreamRtc};
 pub use scheduler::SchedulerConfig;
 pub use service::{ClutchDefaults, Engine};
 pub use types::{

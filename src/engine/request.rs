@@ -14,6 +14,7 @@ use super::calibration::{
     resolve_threshold, valid_percentile, valid_threshold, Calibration, ThresholdError,
 };
 use super::error::EngineError;
+use super::rtc::{rtc_part, Rtc, RtcPart};
 use super::service::{ClutchDefaults, Engine};
 use super::types::{ClutchMode, EngineInfo, Selector};
 use crate::domain::{Pixels, RawImage, RawObservation};
@@ -50,6 +51,8 @@ pub enum Field {
         b: bool,
         part: ChunkPart,
     },
+    /// Part of the real-time chunking settings.
+    Rtc(RtcPart),
 }
 
 /// Which part of an image.
@@ -124,6 +127,7 @@ pub fn plain_name(field: Field) -> String {
             if b { "b" } else { "a" },
             chunk_part(part)
         ),
+        Field::Rtc(part) => format!("rtc.{}", rtc_part(part)),
     }
 }
 
@@ -671,6 +675,7 @@ pub struct ActRequest {
     pub(crate) clutch: Clutch,
     pub(crate) noise: Noise,
     pub(crate) keep_context: bool,
+    pub(crate) rtc: Option<Rtc>,
 }
 
 impl ActRequest {
@@ -717,7 +722,18 @@ impl ActRequest {
             clutch,
             noise,
             keep_context,
+            rtc: None,
         })
+    }
+
+    /// With real-time chunking: every draw of the step gets the same guidance.
+    pub fn with_rtc(mut self, rtc: Option<Rtc>) -> Self {
+        self.rtc = rtc;
+        self
+    }
+
+    pub fn rtc(&self) -> Option<&Rtc> {
+        self.rtc.as_ref()
     }
 
     pub fn clutch(&self) -> &Clutch {
@@ -805,6 +821,7 @@ pub struct SampleRequest {
     pub(crate) n: usize,
     pub(crate) steps: usize,
     pub(crate) noise: Noise,
+    pub(crate) rtc: Option<Rtc>,
 }
 
 impl SampleRequest {
@@ -851,7 +868,18 @@ impl SampleRequest {
             n,
             steps,
             noise,
+            rtc: None,
         })
+    }
+
+    /// With real-time chunking: every sample gets the same guidance.
+    pub fn with_rtc(mut self, rtc: Option<Rtc>) -> Self {
+        self.rtc = rtc;
+        self
+    }
+
+    pub fn rtc(&self) -> Option<&Rtc> {
+        self.rtc.as_ref()
     }
 }
 

@@ -52,7 +52,7 @@ use super::worker::{
 };
 use crate::model::critic::Critic;
 use crate::model::preprocess::prefix_tokens;
-use crate::model::{Policy, PrefixContext, PreparedObservation};
+use crate::model::{Guidance, Policy, PrefixContext, PreparedObservation};
 use crate::telemetry::Metrics;
 
 /// The scheduler's budgets (`serve --max-batch-prefill-tokens --max-batch-rows
@@ -135,6 +135,8 @@ struct Job {
     sample_start: Option<Instant>,
     critic_start: Option<Instant>,
     done: bool,
+    /// Real-time chunking guidance for every row of the job.
+    guidance: Option<Guidance>,
     work: Work,
 }
 
@@ -428,7 +430,7 @@ impl<'a> Scheduler<'a> {
         } = e;
         let info = self.policy.info();
         let (h, ad) = (info.horizon, info.action_dim);
-        let (steps, preprocess_us, work) = match cmd {
+        let (steps, preprocess_us, rtc, work) = match cmd {
             Command::Prefill {
                 obs,
                 preprocess_us,
@@ -436,6 +438,7 @@ impl<'a> Scheduler<'a> {
             } => (
                 0,
                 preprocess_us,
+                None,
                 Work::Prefill {
                     input: Some(obs),
                     reply,
@@ -446,10 +449,12 @@ impl<'a> Scheduler<'a> {
                 n,
                 steps,
                 noise,
+                rtc,
                 reply,
             } => (
                 steps,
                 0,
+                rtc,
                 Work::Sample {
                     ctx,
                     n,
@@ -464,10 +469,12 @@ impl<'a> Scheduler<'a> {
                 noise,
                 plan,
                 keep,
+                rtc,
                 reply,
             } => (
                 steps,
                 preprocess_us,
+                rtc,
                 Work::Act {
                     input: Some(obs),
                     ctx: None,
@@ -492,6 +499,7 @@ impl<'a> Scheduler<'a> {
             } => (
                 0,
                 0,
+                None,
                 Work::Compare {
                     ctx,
                     a: self.policy.normalize_actions(&a),
@@ -501,6 +509,18 @@ impl<'a> Scheduler<'a> {
                     reply,
                 },
             ),
+        };
+        // The left-over in the model's normalized space, on its device, once per job.
+        let guidance = rtc.map(|r| {
+            let prev = self.policy.normalize_actions(&r.left_over);
+            self.policy
+                .guidance(&prev, r.len, &r.config)
+                .map_err(EngineError::from)
+        });
+        let (guidance, failed) = match guidance {
+            None => (None, None),
+            Some(Ok(g)) => (Some(g), None),
+            Some(Err(e)) => (None, Some(e)),
         };
         self.jobs.push(Job {
             seq: self.next_seq,
@@ -517,9 +537,15 @@ impl<'a> Scheduler<'a> {
             sample_start: None,
             critic_start: None,
             done: false,
+            guidance,
             work,
         });
         self.next_seq += 1;
+        if let Some(e) = failed {
+            if let Some(job) = self.jobs.last_mut() {
+                job.fail(self.stats, e);
+            }
+        }
     }
 
     /// One iteration: prefill, one Euler step, one critic pass; then answers and removes
@@ -781,6 +807,7 @@ impl<'a> Scheduler<'a> {
                 }) else {
                     continue;
                 };
+                let guidance = job.guidance.as_ref();
                 for (g, group) in job.groups.iter_mut().enumerate() {
                     if chosen.contains(&(i, g)) {
                         step.push(StepRows {
@@ -788,6 +815,7 @@ impl<'a> Scheduler<'a> {
                             x: &mut group.x,
                             k: group.k,
                             steps,
+                            guidance,
                         });
                     }
                 }

@@ -28,6 +28,7 @@ use super::request::{
     ActRequest, ClutchOptions, CompareRequest, ContextId, NoiseSpec, PlainNames, PrefillRequest,
     SampleRequest,
 };
+use super::rtc::Rtc;
 use super::types::{
     ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
     EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
@@ -224,8 +225,10 @@ impl Engine {
             n,
             steps,
             noise,
+            rtc,
         } = req;
         let ctx = self.context(&context_id, caller)?;
+        let report = rtc.as_ref().map(Rtc::report);
         let s = self
             .inner
             .worker
@@ -235,6 +238,7 @@ impl Engine {
                     n,
                     steps,
                     noise,
+                    rtc,
                     reply,
                 },
                 caller.deadline,
@@ -250,6 +254,7 @@ impl Engine {
             normalized,
             uncertainty: s.uncertainty,
             timing,
+            rtc: report,
         })
     }
 
@@ -280,7 +285,9 @@ impl Engine {
             clutch,
             noise,
             keep_context,
+            rtc,
         } = req;
+        let report = rtc.as_ref().map(Rtc::report);
         let plan = match clutch.mode {
             ClutchMode::Never => ActPlan::Single,
             ClutchMode::Auto | ClutchMode::Always => ActPlan::Deliberate {
@@ -312,6 +319,7 @@ impl Engine {
                     noise,
                     plan,
                     keep: keep_context,
+                    rtc,
                     reply,
                 },
                 caller.deadline,
@@ -338,6 +346,7 @@ impl Engine {
             },
             timing,
             context_id,
+            rtc: report,
         })
     }
 

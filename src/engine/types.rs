@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use super::clutch::Shed;
 use super::contexts::Evictions;
 use super::request::ContextId;
+use super::rtc::RtcReport;
 use super::worker::WorkerCounters;
 use crate::model::PolicyInfo;
 use crate::telemetry::{Frontend, StageTimes};
@@ -162,6 +163,8 @@ pub struct SampleOutput {
     /// DTW of the first two normalized chunks; 0 with one sample.
     pub uncertainty: f32,
     pub timing: Timing,
+    /// What real-time chunking did, when the request had it.
+    pub rtc: Option<RtcReport>,
 }
 
 /// Pairs of chunks for [`Engine::compare`]: `a` and `b` are each `[count, horizon,
@@ -225,6 +228,8 @@ pub struct ActOutput {
     pub timing: Timing,
     /// The kept prefix context, when the request asked to keep it.
     pub context_id: Option<ContextId>,
+    /// What real-time chunking did, when the request had it.
+    pub rtc: Option<RtcReport>,
 }
 
 /// Counters and gauges of an engine.

@@ -33,6 +33,7 @@ use super::clutch::{ActPlan, Shed};
 use super::config::CriticSource;
 use super::error::EngineError;
 use super::request::Noise;
+use super::rtc::Rtc;
 use super::scheduler::{Scheduler, SchedulerConfig};
 use crate::model::critic::{Critic, CriticContext};
 use crate::model::{
@@ -57,6 +58,7 @@ pub(crate) enum Command {
         n: usize,
         steps: usize,
         noise: Noise,
+        rtc: Option<Rtc>,
         reply: Reply<Sampled>,
     },
     /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
@@ -68,6 +70,7 @@ pub(crate) enum Command {
         noise: Noise,
         plan: ActPlan,
         keep: bool,
+        rtc: Option<Rtc>,
         reply: Reply<Acted>,
     },
     /// Critic `p(a_k > b_k)` for `n` pairs of real-unit chunks `[n, H, action_dim]`.

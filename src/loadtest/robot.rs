@@ -319,6 +319,7 @@ impl Robot {
             noise: None,
             sequence: seq,
             keep_context: false,
+            rtc: None,
         };
         let at = Instant::now();
         // The stream reads eagerly; a send that cannot go out within a second means it is
