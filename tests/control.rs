@@ -354,3 +354,91 @@ async fn a_short_deadline_is_deadline_exceeded_and_the_job_is_skipped() {
         .expect("Act within its deadline");
     s.handle.shutdown().await.expect("shutdown");
 }
+
+/// Real-time chunking on a stream: the first step with `rtc` has no previous answer and is
+/// sampled unguided (and says so); the next one is guided by the chunk the stream was last
+/// answered minus `executed_steps`, with the delay estimated from the stream's latencies
+/// and the control period, and equals a unary Act given that left-over and delay
+/// explicitly. With RTC, NEVER's chunk is still AUTO's first chunk.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_guides_by_its_last_answer_with_an_estimated_delay() {
+    let s = start(ServerConfig::default()).await;
+    let info = info(s.addr).await;
+    let h = info.horizon;
+    let stream_rtc = pb::Rtc {
+        executed_steps: 3,
+        control_period_s: 0.001,
+        ..Default::default()
+    };
+    // The same observation and seed at every step; only the rtc differs.
+    let with_rtc = |sequence: u64, rtc: pb::Rtc| {
+        let mut r = step(&info, 1);
+        r.seed = Some(7);
+        r.rtc = Some(rtc);
+        r.sequence = sequence;
+        r
+    };
+    let (tx, mut rx) = open(s.addr).await;
+    tx.send(with_rtc(1, stream_rtc.clone())).await.unwrap();
+    let first = rx.message().await.unwrap().expect("first answer");
+    assert!(first.error.is_none(), "{:?}", first.error);
+    let r = first.rtc.expect("an rtc report");
+    assert!(!r.guided && r.reason.contains("no previous chunk"), "{r:?}");
+    let c1 = first.chunk.expect("chunk");
+
+    tx.send(with_rtc(2, stream_rtc.clone())).await.unwrap();
+    let second = rx.message().await.unwrap().expect("second answer");
+    assert!(second.error.is_none(), "{:?}", second.error);
+    let r = second.rtc.expect("an rtc report");
+    assert!(r.guided, "{r:?}");
+    assert_eq!(r.left_over, h - 3);
+    // A step takes well over the 1 ms control period: the estimate is at least 1, and
+    // never more than the left-over.
+    assert!(
+        (1..=h - 3).contains(&r.inference_delay),
+        "d = {}",
+        r.inference_delay
+    );
+    let guided = second.chunk.expect("chunk").values;
+    assert_ne!(guided, c1.values, "the guidance changed nothing");
+
+    // The same left-over and delay given explicitly to unary Act.
+    let explicit = pb::Rtc {
+        prev_chunk: Some(c1.clone()),
+        inference_delay: Some(r.inference_delay),
+        ..stream_rtc
+    };
+    let mut c = client(s.addr).await;
+    let unary = c
+        .act(with_rtc(3, explicit.clone()))
+        .await
+        .expect("Act")
+        .into_inner();
+    let u = unary.rtc.expect("report");
+    assert!(u.guided && u.inference_delay == r.inference_delay);
+    let unary = unary.chunk.expect("chunk").values;
+    let off = unary
+        .iter()
+        .zip(&guided)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(off < 1e-5, "stream and unary RTC differ by {off}");
+
+    // AUTO that does not deliberate answers NEVER's chunk, guided the same way.
+    let auto = c
+        .act(pb::ActRequest {
+            clutch: Some(pb::Clutch {
+                mode: pb::ClutchMode::Auto as i32,
+                threshold: Some(f32::MAX),
+                ..Default::default()
+            }),
+            ..with_rtc(4, explicit)
+        })
+        .await
+        .expect("Act AUTO")
+        .into_inner();
+    assert!(!auto.deliberation.expect("deliberation").triggered);
+    assert_eq!(auto.chunk.expect("chunk").values, unary);
+    drop(tx);
+    s.handle.shutdown().await.expect("shutdown");
+}

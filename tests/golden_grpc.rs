@@ -22,7 +22,13 @@ use vla_attc::proto::policy_service_client::PolicyServiceClient;
 const TOL: f32 = 1e-4;
 
 fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/tiny_pi0")
+    fixture_of("tiny_pi0")
+}
+
+fn fixture_of(kind: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/lerobot")
+        .join(kind)
 }
 
 struct Golden {
@@ -31,8 +37,12 @@ struct Golden {
 
 impl Golden {
     fn load(dir: &Path) -> Self {
+        Self::load_file(dir, "golden_io.safetensors")
+    }
+
+    fn load_file(dir: &Path, name: &str) -> Self {
         Golden {
-            bytes: std::fs::read(dir.join("golden_io.safetensors")).expect("golden_io.safetensors"),
+            bytes: std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}")),
         }
     }
 
@@ -51,9 +61,17 @@ impl Golden {
 
     /// Row 0 of a `[B, ...]` tensor.
     fn row0(&self, key: &str) -> (Vec<usize>, Vec<f32>) {
+        self.row(key, 0)
+    }
+
+    /// Row `b` of a `[B, ...]` tensor.
+    fn row(&self, key: &str, b: usize) -> (Vec<usize>, Vec<f32>) {
         let (shape, values) = self.f32(key);
         let per_row: usize = shape[1..].iter().product();
-        (shape[1..].to_vec(), values[..per_row].to_vec())
+        (
+            shape[1..].to_vec(),
+            values[b * per_row..(b + 1) * per_row].to_vec(),
+        )
     }
 }
 
@@ -74,11 +92,16 @@ fn to_rgb8(shape: &[usize], chw: &[f32]) -> (u32, u32, Vec<u8>) {
 }
 
 fn observation(dir: &Path, golden: &Golden) -> pb::Observation {
+    observation_row(dir, golden, 0)
+}
+
+/// Row `b` of the golden batch as a client sends it.
+fn observation_row(dir: &Path, golden: &Golden, b: usize) -> pb::Observation {
     let meta: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.join("golden_meta.json")).expect("golden_meta.json"),
     )
     .expect("meta json");
-    let task = meta["tasks"][0].as_str().expect("tasks[0]").to_owned();
+    let task = meta["tasks"][b].as_str().expect("tasks[b]").to_owned();
     let present = meta["cameras"]["present"]
         .as_array()
         .expect("cameras.present");
@@ -86,7 +109,7 @@ fn observation(dir: &Path, golden: &Golden) -> pb::Observation {
         .iter()
         .map(|key| {
             let key = key.as_str().expect("camera key");
-            let (shape, chw) = golden.row0(&format!("in.{key}"));
+            let (shape, chw) = golden.row(&format!("in.{key}"), b);
             let (height, width, rgb8) = to_rgb8(&shape, &chw);
             pb::Image {
                 camera: key.trim_start_matches("observation.images.").to_owned(),
@@ -96,7 +119,7 @@ fn observation(dir: &Path, golden: &Golden) -> pb::Observation {
             }
         })
         .collect();
-    let (_, state) = golden.row0("in.state_raw");
+    let (_, state) = golden.row("in.state_raw", b);
     pb::Observation {
         images,
         state,
@@ -124,7 +147,8 @@ fn assert_close(what: &str, got: &[f32], want: &[f32]) {
     );
 }
 
-/// `x * std + mean` per action dim (PI0 MEAN_STD unnormalization).
+/// LeRobot's action unnormalization per action dim, from the checkpoint's stats file:
+/// MEAN_STD `x * std + mean` (PI0), QUANTILES `(x + 1) / 2 * (q99 - q01) + q01` (PI0.5).
 fn unnormalize(dir: &Path, norm: &[f32], dim: usize) -> Vec<f32> {
     let bytes =
         std::fs::read(dir.join("policy_postprocessor_step_0_unnormalizer_processor.safetensors"))
@@ -138,6 +162,14 @@ fn unnormalize(dir: &Path, norm: &[f32], dim: usize) -> Vec<f32> {
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect()
     };
+    if st.names().iter().any(|k| *k == "action.q01") {
+        let (lo, hi) = (vec("action.q01"), vec("action.q99"));
+        return norm
+            .iter()
+            .enumerate()
+            .map(|(i, x)| (x + 1.0) / 2.0 * (hi[i % dim] - lo[i % dim]) + lo[i % dim])
+            .collect();
+    }
     let (mean, std) = (vec("action.mean"), vec("action.std"));
     norm.iter()
         .enumerate()
@@ -282,4 +314,101 @@ async fn lerobot_fixture_actions_over_grpc() {
     );
 
     handle.shutdown().await.expect("shutdown");
+}
+
+/// Real-time chunking over gRPC: every case of both fixtures' `rtc_golden` (LeRobot 0.6.1's
+/// RTC), both batch rows, through Prefill + Sample with explicit noise and `rtc` (the
+/// left-over sent in robot units); the chunks equal LeRobot's, unnormalized, within 1e-4.
+#[tokio::test]
+async fn rtc_goldens_over_grpc() {
+    for kind in ["tiny_pi0", "tiny_pi05"] {
+        let dir = fixture_of(kind);
+        let golden = Golden::load(&dir);
+        let rtc = Golden::load_file(&dir, "rtc_golden.safetensors");
+        let doc: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("rtc_golden.json")).unwrap()).unwrap();
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let load_dir = dir.clone();
+        let handle = server::start(listener, ServerConfig::default(), move || {
+            Policy::load(&load_dir, &LoadOptions::default())
+        })
+        .await
+        .expect("server");
+        let mut c = serving_client(handle.local_addr()).await;
+        let info = c
+            .get_info(pb::GetInfoRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        let (h, ad, pd) = (info.horizon, info.action_dim, info.max_action_dim);
+        let rows = golden.f32("in.noise").0[0];
+        for b in 0..rows {
+            let p = c
+                .prefill(pb::PrefillRequest {
+                    observation: Some(observation_row(&dir, &golden, b)),
+                })
+                .await
+                .expect("Prefill")
+                .into_inner();
+            for case in doc["cases"].as_array().unwrap() {
+                let i = case["case"].as_u64().unwrap();
+                let int = |k: &str| case[k].as_u64().unwrap() as u32;
+                let schedule = match case["schedule"].as_str().unwrap() {
+                    "LINEAR" => pb::RtcSchedule::Linear,
+                    "ZEROS" => pb::RtcSchedule::Zeros,
+                    "ONES" => pb::RtcSchedule::Ones,
+                    "EXP" => pb::RtcSchedule::Exp,
+                    other => panic!("schedule {other}"),
+                };
+                let (_, noise) = rtc.row(&format!("case{i}.noise"), b);
+                let (prev_shape, prev) = rtc.row(&format!("case{i}.prev"), b);
+                let (_, want) = rtc.row(&format!("case{i}.actions_norm"), b);
+                let s = c
+                    .sample(pb::SampleRequest {
+                        context_id: p.context_id.clone(),
+                        num_samples: 1,
+                        num_steps: int("num_steps"),
+                        seed: None,
+                        noise: Some(pb::Noise {
+                            count: 1,
+                            horizon: h,
+                            dim: pd,
+                            values: noise,
+                        }),
+                        rtc: Some(pb::Rtc {
+                            prev_chunk: Some(pb::Chunk {
+                                horizon: prev_shape[0] as u32,
+                                action_dim: ad,
+                                values: unnormalize(&dir, &prev, ad as usize),
+                            }),
+                            inference_delay: Some(int("inference_delay")),
+                            execution_horizon: int("execution_horizon"),
+                            schedule: schedule as i32,
+                            max_guidance_weight: Some(
+                                case["max_guidance_weight"].as_f64().unwrap() as f32,
+                            ),
+                            executed_steps: 0,
+                            control_period_s: 0.0,
+                        }),
+                    })
+                    .await
+                    .unwrap_or_else(|e| panic!("{kind} case {i} row {b}: {e}"))
+                    .into_inner();
+                assert_close(
+                    &format!("{kind} RTC case {i} row {b}"),
+                    &s.chunks[0].values,
+                    &unnormalize(&dir, &want, ad as usize),
+                );
+                let r = s.rtc.expect("an rtc report");
+                assert!(r.guided && r.reason.is_empty());
+                assert_eq!(r.inference_delay, int("inference_delay"));
+                assert_eq!(r.left_over, prev_shape[0] as u32);
+                assert_eq!(
+                    r.execution_horizon,
+                    int("execution_horizon").min(prev_shape[0] as u32)
+                );
+            }
+        }
+        handle.shutdown().await.expect("shutdown");
+    }
 }

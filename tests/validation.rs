@@ -254,6 +254,36 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             rtc: None,
         })
     };
+    // A good rtc: 10 steps of the previous chunk, d = 2.
+    let prev = |steps: u32, dim: u32| pb::Chunk {
+        horizon: steps,
+        action_dim: dim,
+        values: (0..steps * dim).map(|k| (k % 7) as f32 * 0.05).collect(),
+    };
+    let rtc_with = |f: &dyn Fn(&mut pb::Rtc)| {
+        let mut r = pb::Rtc {
+            prev_chunk: Some(prev(10, ad)),
+            inference_delay: Some(2),
+            ..Default::default()
+        };
+        f(&mut r);
+        r
+    };
+    let sample_rtc = |ctx: &str, rtc: pb::Rtc| {
+        Call::Sample(pb::SampleRequest {
+            context_id: ctx.into(),
+            num_samples: 1,
+            num_steps: 0,
+            seed: Some(3),
+            noise: None,
+            rtc: Some(rtc),
+        })
+    };
+    let act_rtc = |rtc: pb::Rtc| {
+        let mut r = act_req(good(), never(), None);
+        r.rtc = Some(rtc);
+        Call::Act(r)
+    };
     let compare = |ctx: &str, pairs: Vec<pb::ChunkPair>| {
         Call::Compare(pb::CompareRequest {
             context_id: ctx.into(),
@@ -806,6 +836,87 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             Code::NotFound,
             "context_id: ",
             unknown_ctx,
+        ),
+        // --- Real-time chunking (Sample and Act share the rules) ---
+        bad(
+            "rtc prev_chunk of 0 steps",
+            sample_rtc(
+                ctx,
+                rtc_with(&|r| {
+                    r.prev_chunk = Some(pb::Chunk {
+                        horizon: 0,
+                        action_dim: ad,
+                        values: vec![0.5; ad as usize],
+                    })
+                }),
+            ),
+            "rtc.prev_chunk.horizon",
+            &format!("must be in 1..={h}"),
+        ),
+        bad(
+            "rtc prev_chunk longer than the horizon",
+            sample_rtc(ctx, rtc_with(&|r| r.prev_chunk = Some(prev(h + 1, ad)))),
+            "rtc.prev_chunk.horizon",
+            &format!("must be in 1..={h}"),
+        ),
+        bad(
+            "rtc prev_chunk of the wrong action_dim",
+            act_rtc(rtc_with(&|r| r.prev_chunk = Some(prev(10, ad + 1)))),
+            "rtc.prev_chunk.action_dim",
+            "must be the model's action_dim",
+        ),
+        bad(
+            "rtc prev_chunk with a NaN",
+            sample_rtc(
+                ctx,
+                rtc_with(&|r| {
+                    r.prev_chunk.as_mut().unwrap().values[5] = f32::NAN;
+                }),
+            ),
+            "rtc.prev_chunk.values",
+            "must be finite, got NaN at index 5",
+        ),
+        bad(
+            "rtc inference_delay past the left-over",
+            act_rtc(rtc_with(&|r| r.inference_delay = Some(11))),
+            "rtc.inference_delay",
+            "must be at most the left-over's 10 steps",
+        ),
+        bad(
+            "rtc max_guidance_weight of 0",
+            sample_rtc(ctx, rtc_with(&|r| r.max_guidance_weight = Some(0.0))),
+            "rtc.max_guidance_weight",
+            "must be finite and > 0",
+        ),
+        bad(
+            "rtc max_guidance_weight not finite",
+            act_rtc(rtc_with(&|r| r.max_guidance_weight = Some(f32::NAN))),
+            "rtc.max_guidance_weight",
+            "must be finite and > 0",
+        ),
+        bad(
+            "rtc unknown schedule",
+            sample_rtc(ctx, rtc_with(&|r| r.schedule = 9)),
+            "rtc.schedule",
+            "must be an RtcSchedule value (0..=3), got 9",
+        ),
+        bad(
+            "rtc executed_steps past the previous chunk",
+            act_rtc(rtc_with(&|r| r.executed_steps = 10)),
+            "rtc.executed_steps",
+            "must be below the previous chunk's 10 steps",
+        ),
+        bad(
+            "rtc without prev_chunk on unary Sample",
+            sample_rtc(ctx, rtc_with(&|r| r.prev_chunk = None)),
+            "rtc.prev_chunk",
+            "is required",
+        ),
+        bad(
+            "rtc without prev_chunk on unary Act",
+            act_rtc(rtc_with(&|r| r.prev_chunk = None)),
+            "rtc.prev_chunk",
+            "is required",
         ),
         // --- Release ---
         bad(
