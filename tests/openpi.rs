@@ -457,3 +457,74 @@ async fn emit_grpc_act_json() {
     });
     std::fs::write(env("VLA_ATTC_ACT_JSON"), json.to_string()).expect("write the JSON");
 }
+
+/// Real-time chunking over openpi: `rtc/...` observation keys. The first step has no
+/// previous answer on the connection (unguided, `rtc.guided` false); the second is guided
+/// by the connection's last answer minus `rtc/executed_steps` with the given delay, and
+/// equals gRPC Act given that left-over explicitly. A plain observation has no `rtc`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rtc_keys_guide_by_the_connections_last_answer() {
+    let s = start().await;
+    let mut g = grpc(s.grpc).await;
+    let info = g
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let (h, d) = (info.horizon as usize, info.action_dim as usize);
+    let (mut ws, _) = connect(s.openpi, "?mode=never&seed=5").await;
+    let plain = infer(&mut ws, libero(0, None)).await;
+    let Value::Map(m) = &plain else { panic!() };
+    assert!(codec::get(m, "rtc").is_none(), "rtc without rtc keys");
+
+    let with_rtc = || {
+        let Value::Map(mut m) = codec::decode(&libero(0, None)).unwrap() else {
+            panic!()
+        };
+        m.push((Value::from("rtc/executed_steps"), Value::from(4)));
+        m.push((Value::from("rtc/inference_delay"), Value::from(2)));
+        codec::encode(&Value::Map(m))
+    };
+    // Fresh connection: no previous answer yet.
+    let (mut ws, _) = connect(s.openpi, "?mode=never&seed=5").await;
+    let first = infer(&mut ws, with_rtc()).await;
+    let r = field(&first, "rtc");
+    assert_eq!(field(r, "guided").as_bool(), Some(false));
+    assert!(field(r, "reason")
+        .as_str()
+        .unwrap()
+        .contains("no previous chunk"));
+    let prev = actions(&first, h, d);
+    assert_eq!(prev, actions(&plain, h, d), "unguided is the plain chunk");
+
+    let second = infer(&mut ws, with_rtc()).await;
+    let r = field(&second, "rtc");
+    assert_eq!(field(r, "guided").as_bool(), Some(true));
+    assert_eq!(field(r, "inference_delay").as_u64(), Some(2));
+    assert_eq!(field(r, "left_over").as_u64(), Some(h as u64 - 4));
+    let guided = actions(&second, h, d);
+    assert_ne!(guided, prev, "the guidance changed nothing");
+
+    let mut req = grpc_act(
+        0,
+        5,
+        Some(pb::Clutch {
+            mode: pb::ClutchMode::Never as i32,
+            ..Default::default()
+        }),
+        &info.cameras,
+    );
+    req.rtc = Some(pb::Rtc {
+        prev_chunk: Some(pb::Chunk {
+            horizon: h as u32,
+            action_dim: d as u32,
+            values: prev,
+        }),
+        inference_delay: Some(2),
+        executed_steps: 4,
+        ..Default::default()
+    });
+    let want = g.act(req).await.expect("Act").into_inner();
+    assert_eq!(want.chunk.expect("chunk").values, guided);
+    s.handle.shutdown().await.expect("shutdown");
+}

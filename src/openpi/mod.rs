@@ -21,7 +21,11 @@ use rmpv::Value;
 
 use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::engine::request::plain_name;
-use crate::engine::{ClutchMode, ClutchOptions, EngineInfo, Field, FieldNames, Selector};
+use crate::engine::rtc::rtc_part;
+use crate::engine::{
+    ChunkInput, ClutchMode, ClutchOptions, EngineInfo, Field, FieldNames, RtcOptions, RtcSchedule,
+    Selector,
+};
 use codec::{err, CodecError};
 
 /// Observation layouts of openpi's example environments.
@@ -235,6 +239,7 @@ impl FieldNames for OpenpiNames {
             | Field::NumCandidates
             | Field::NumSteps
             | Field::Selector => format!("query {}", plain_name(field)),
+            Field::Rtc(part) => format!("{RTC_KEY}/{}", rtc_part(part)),
             other => plain_name(other),
         }
     }
@@ -265,6 +270,94 @@ pub struct Decoded {
     pub observation: RawObservation,
     pub seed: Option<u64>,
     pub names: OpenpiNames,
+    /// Real-time chunking, when the observation has any `rtc/...` key.
+    pub rtc: Option<RtcOptions>,
+}
+
+/// The observation keys of real-time chunking, under `rtc/` (flat `"rtc/prev_chunk"` or a
+/// nested `{"rtc": {"prev_chunk": ...}}`); any of them turns RTC on for the step
+/// (`docs/RTC.md#openpi`).
+pub const RTC_KEY: &str = "rtc";
+const RTC_KEYS: [&str; 7] = [
+    "prev_chunk",
+    "inference_delay",
+    "execution_horizon",
+    "schedule",
+    "max_guidance_weight",
+    "executed_steps",
+    "control_period_s",
+];
+
+/// The `rtc/...` keys of an observation (`None` without any). Only the encoding is
+/// checked here; the rules are the engine's ([`crate::engine::Rtc::new`]).
+fn rtc_options(map: &[(Value, Value)]) -> Result<Option<RtcOptions>, CodecError> {
+    let key = |k: &str| format!("{RTC_KEY}/{k}");
+    let found = |k: &str| lookup(map, &key(k)).filter(|v| !v.is_nil());
+    if !RTC_KEYS.iter().any(|k| found(k).is_some()) {
+        return Ok(None);
+    }
+    let int = |k: &str| -> Result<Option<usize>, CodecError> {
+        found(k)
+            .map(|v| {
+                codec::npgeneric(v)
+                    .unwrap_or(v)
+                    .as_u64()
+                    .and_then(|n| usize::try_from(n).ok())
+                    .ok_or_else(|| err(key(k), "must be an integer >= 0"))
+            })
+            .transpose()
+    };
+    let float = |k: &str| -> Result<Option<f32>, CodecError> {
+        found(k)
+            .map(|v| {
+                codec::npgeneric(v)
+                    .unwrap_or(v)
+                    .as_f64()
+                    .map(|x| x as f32)
+                    .ok_or_else(|| err(key(k), "must be a number"))
+            })
+            .transpose()
+    };
+    let prev_chunk = match found("prev_chunk") {
+        None => None,
+        Some(v) => {
+            let field = key("prev_chunk");
+            let a = codec::ndarray(&field, v)?
+                .ok_or_else(|| err(&field, "must be a msgpack-numpy array [L, action_dim]"))?;
+            let [l, dim] = a.shape[..] else {
+                return Err(err(
+                    &field,
+                    format!("must have shape [L, action_dim], got {:?}", a.shape),
+                ));
+            };
+            Some(ChunkInput {
+                horizon: l,
+                action_dim: dim,
+                values: a.to_f64().into_iter().map(|x| x as f32).collect(),
+            })
+        }
+    };
+    let schedule = match found("schedule") {
+        None => RtcSchedule::Linear,
+        Some(v) => {
+            let s = codec::string(&key("schedule"), v)?;
+            RtcSchedule::parse(&s).ok_or_else(|| {
+                err(
+                    key("schedule"),
+                    format!("must be one of ZEROS, ONES, LINEAR, EXP, got {s:?}"),
+                )
+            })?
+        }
+    };
+    Ok(Some(RtcOptions {
+        prev_chunk,
+        inference_delay: int("inference_delay")?,
+        execution_horizon: int("execution_horizon")?.unwrap_or(0),
+        schedule,
+        max_guidance_weight: float("max_guidance_weight")?,
+        executed_steps: int("executed_steps")?.unwrap_or(0),
+        control_period_s: float("control_period_s")?.unwrap_or(0.0),
+    }))
 }
 
 /// Decodes one openpi observation frame into the model's terms: the mapped images, the
@@ -315,7 +408,9 @@ pub fn decode_observation(
                 .ok_or_else(|| err("seed", "must be an integer >= 0"))?,
         ),
     };
+    let rtc = rtc_options(map)?;
     Ok(Decoded {
+        rtc,
         observation: RawObservation {
             images,
             // Out-of-range values become infinite: the engine's finiteness rule names them.
@@ -459,6 +554,88 @@ mod tests {
         };
         assert_eq!((*height, *width), (4, 5));
         assert_eq!(data[7], 7);
+    }
+
+    #[test]
+    fn rtc_keys_flat_or_nested_turn_rtc_on() {
+        let base = || {
+            vec![
+                ("observation/image", u8_image(&[4, 5, 3], |i| i as u8)),
+                ("observation/state", f64_array(&[0.5; 8])),
+            ]
+        };
+        let m = Preset::Libero.mapping();
+        let none = decode_observation(&codec::encode(&codec::map(base())), &m, &info()).unwrap();
+        assert!(none.rtc.is_none());
+        // A nested map: the left-over [2, 3] (f64), the delay as a plain int, a schedule.
+        let mut nested = base();
+        let prev = Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (
+                Value::Binary(b"data".to_vec()),
+                Value::Binary(
+                    [1.0f64, 2.0, 3.0, 4.0, 5.0, 6.0]
+                        .iter()
+                        .flat_map(|x| x.to_le_bytes())
+                        .collect(),
+                ),
+            ),
+            (Value::Binary(b"dtype".to_vec()), Value::from("<f8")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(vec![Value::from(2u64), Value::from(3u64)]),
+            ),
+        ]);
+        nested.push((
+            "rtc",
+            codec::map(vec![
+                ("prev_chunk", prev),
+                ("inference_delay", Value::from(1)),
+                ("schedule", Value::from("exp")),
+            ]),
+        ));
+        let d = decode_observation(&codec::encode(&codec::map(nested)), &m, &info()).unwrap();
+        let r = d.rtc.expect("rtc on");
+        let p = r.prev_chunk.expect("prev_chunk");
+        assert_eq!((p.horizon, p.action_dim), (2, 3));
+        assert_eq!(p.values, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(r.inference_delay, Some(1));
+        assert_eq!(r.schedule, RtcSchedule::Exp);
+        // A flat key alone turns it on, the left-over left to the connection.
+        let mut flat = base();
+        flat.push(("rtc/executed_steps", Value::from(4)));
+        let d = decode_observation(&codec::encode(&codec::map(flat)), &m, &info()).unwrap();
+        let r = d.rtc.expect("rtc on");
+        assert!(r.prev_chunk.is_none());
+        assert_eq!(r.executed_steps, 4);
+        // Bad encodings name the key.
+        for (key, v, want) in [
+            (
+                "rtc/schedule",
+                Value::from("CUBIC"),
+                "rtc/schedule: must be one of",
+            ),
+            (
+                "rtc/inference_delay",
+                Value::from(-1),
+                "rtc/inference_delay: must be an integer",
+            ),
+            (
+                "rtc/prev_chunk",
+                f64_array(&[1.0, 2.0]),
+                "rtc/prev_chunk: must have shape [L, action_dim]",
+            ),
+        ] {
+            let mut bad = base();
+            bad.push((key, v));
+            let e = decode_observation(&codec::encode(&codec::map(bad)), &m, &info()).unwrap_err();
+            assert!(e.to_string().contains(want), "{e}");
+        }
+        // The engine's rules name the openpi key.
+        assert_eq!(
+            OpenpiNames::default().name(Field::Rtc(crate::engine::RtcPart::InferenceDelay)),
+            "rtc/inference_delay"
+        );
     }
 
     #[test]

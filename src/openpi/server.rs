@@ -19,7 +19,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
@@ -40,8 +40,8 @@ use crate::auth::{
 };
 use crate::engine::request::Pick;
 use crate::engine::{
-    ActOutput, ActRequest, Caller, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec, Observation,
-    Selector,
+    ActOutput, ActRequest, Caller, ChunkInput, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
+    Observation, RtcStream, Selector, StreamRtc,
 };
 use crate::telemetry::Frontend;
 
@@ -315,6 +315,8 @@ async fn session(
     let mut pending: VecDeque<(axum::body::Bytes, Instant)> = VecDeque::new();
     let mut in_flight: Option<JoinHandle<Step>> = None;
     let mut prev_total: Option<Duration> = None;
+    // The connection's last answer and step latencies, for `rtc/...` left to the server.
+    let rtc = Arc::new(Mutex::new(RtcStream::default()));
     let mut closing = *shutdown.borrow();
     loop {
         if in_flight.is_none() {
@@ -327,6 +329,7 @@ async fn session(
                     engine.clone(),
                     Arc::clone(&shared),
                     Arc::clone(&clutch),
+                    Arc::clone(&rtc),
                     caller.clone(),
                     frame,
                     received,
@@ -405,6 +408,7 @@ fn spawn_step(
     engine: Engine,
     shared: Arc<Shared>,
     clutch: Arc<(Clutch, Option<u64>)>,
+    rtc: Arc<Mutex<RtcStream>>,
     caller: Caller,
     frame: axum::body::Bytes,
     received: Instant,
@@ -417,12 +421,35 @@ fn spawn_step(
                 let (clutch, conn_seed) = *clutch;
                 let noise = NoiseSpec::seed_or_random(d.seed.or(conn_seed));
                 let info = engine.info();
-                let req = Observation::new(d.observation, info, &d.names)
-                    .and_then(|obs| ActRequest::with(obs, clutch, noise, false, info, &d.names));
+                let stream = || rtc.lock().unwrap_or_else(PoisonError::into_inner);
+                let guided = match d.rtc {
+                    None => Ok((None, None)),
+                    Some(o) => stream().resolve(o, info, &d.names).map(|r| match r {
+                        StreamRtc::Guided(r) => (Some(r), None),
+                        StreamRtc::Unguided(report) => (None, Some(report)),
+                    }),
+                };
+                let req = guided.and_then(|(guided, unguided)| {
+                    let obs = Observation::new(d.observation, info, &d.names)?;
+                    let req = ActRequest::with(obs, clutch, noise, false, info, &d.names)?;
+                    Ok((req.with_rtc(guided), unguided))
+                });
                 match req {
                     Err(e) => Err(format!("{} error: {e}", e.kind())),
-                    Ok(req) => match engine.act(req, &caller).await {
-                        Ok(out) => Ok(response(info, &out)),
+                    Ok((req, unguided)) => match engine.act(req, &caller).await {
+                        Ok(mut out) => {
+                            if unguided.is_some() {
+                                out.rtc = unguided;
+                            }
+                            let c = &out.chunk;
+                            let chunk = ChunkInput {
+                                horizon: c.horizon,
+                                action_dim: c.action_dim,
+                                values: c.chunk(0).to_vec(),
+                            };
+                            stream().answered(chunk, start.elapsed());
+                            Ok(response(info, &out))
+                        }
                         Err(e) => Err(format!("{} error: {e}", e.kind())),
                     },
                 }
@@ -458,7 +485,7 @@ fn response(info: &EngineInfo, out: &ActOutput) -> Vec<(&'static str, Value)> {
     let t = &out.timing;
     let us = |v: u64| Value::F64(v as f64 / 1000.0);
     let d = &out.deliberation;
-    vec![
+    let mut fields = vec![
         (
             "actions",
             codec::f32_array(&[c.horizon, c.action_dim], c.chunk(0)),
@@ -487,7 +514,20 @@ fn response(info: &EngineInfo, out: &ActOutput) -> Vec<(&'static str, Value)> {
                 ("shed", Value::from(d.shed.map_or("", |s| s.as_str()))),
             ]),
         ),
-    ]
+    ];
+    if let Some(r) = &out.rtc {
+        fields.push((
+            "rtc",
+            map(vec![
+                ("guided", Value::Boolean(r.guided)),
+                ("inference_delay", Value::from(r.inference_delay as u64)),
+                ("execution_horizon", Value::from(r.execution_horizon as u64)),
+                ("left_over", Value::from(r.left_over as u64)),
+                ("reason", Value::from(r.reason.as_str())),
+            ]),
+        ));
+    }
+    fields
 }
 
 fn clutch_map(
