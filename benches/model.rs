@@ -1,4 +1,4 @@
-//! Model benchmarks on the `bench` preset (SPEC section 7/10): vision, prefill, and sample
+//! Model benchmarks on the `bench` preset (`docs/MODEL.md#bench-preset`, `#performance-arithmetic`): vision, prefill, and sample
 //! for N = 1, 2, 4, 8, 16, 32 on one shared prefix, plus a plain 1024^3 matmul in the same
 //! run as the machine's yardstick; for the iteration-level scheduler, `prefill_batch` of
 //! B = 1, 2, 4, 8 observations and one Euler step over R rows from R different contexts
@@ -78,7 +78,7 @@ fn benches<M: Measurement + 'static>(c: &mut Criterion<M>) {
 
     let mut g = c.benchmark_group("model");
     g.sample_size(10);
-    // 10.45 GFLOP for SigLIP + projector, 60.55 GFLOP for the whole prefix (SPEC section 10).
+    // 10.45 GFLOP for SigLIP + projector, 60.55 GFLOP for the whole prefix (`docs/MODEL.md#performance-arithmetic`).
     g.throughput(Throughput::Elements(10_450_000_000));
     g.bench_function("vision", |bch| {
         bch.iter(|| policy.embed_prefix(&obs).unwrap())

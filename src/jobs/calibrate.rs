@@ -2,7 +2,7 @@
 //!
 //! For each chosen frame: one prefill, two samples with `steps` Euler steps from a seeded
 //! noise, their DTW on the normalized real action dims (exactly the value AUTO compares
-//! with its threshold), then the 101 percentiles of all of them (SPEC section 8).
+//! with its threshold), then the 101 percentiles of all of them (`docs/FORMATS.md#calibration-file`).
 //!
 //! Invariant: the same model, dataset, frames, steps and seed give the same file.
 

@@ -1,5 +1,5 @@
 //! `vla-attc curate`: automated action preference pairs (the paper's "Automated Action
-//! Preference Pair Curation", SPEC section 8).
+//! Preference Pair Curation", `docs/FORMATS.md#preference-pairs`).
 //!
 //! For each chosen frame: one prefill; for each `<N_high, N_low>` of the mixture, a good
 //! chunk (`N_high` Euler steps) and a bad one (`N_low` steps) from the same noise; the

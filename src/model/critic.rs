@@ -1,4 +1,4 @@
-//! The Relative Action Critic (RAC, SPEC section 3): `p(a_i > a_j | context, state)`.
+//! The Relative Action Critic (RAC, `docs/MODEL.md#relative-action-critic`): `p(a_i > a_j | context, state)`.
 //!
 //! - Inputs: `a_i`, `a_j`, `a_i - a_j` (normalized actions restricted to the real action
 //!   dims, zero-padded to `[H, max_action_dim]`) and the normalized padded state, each
@@ -102,7 +102,7 @@ pub struct BaseModel {
 }
 
 impl CriticConfig {
-    /// A critic sized for `policy` with the given width (SPEC default N_q = 8).
+    /// A critic sized for `policy` with the given width (the documented default N_q = 8, `docs/MODEL.md#relative-action-critic`).
     pub fn for_policy(policy: &Policy, d_model: usize) -> Self {
         let info = policy.info();
         let arch = policy.arch();

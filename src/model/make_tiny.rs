@@ -22,7 +22,7 @@ use super::{ModelError, PolicyKind, Result};
 pub enum Preset {
     /// The fixture-sized `dummy` Gemma (64 wide, 4 deep) with a 32-wide SigLIP.
     Tiny,
-    /// PI0 proportions at 1/4 width and 1/3 depth (SPEC section 7): the performance yardstick.
+    /// PI0 proportions at 1/4 width and 1/3 depth (`docs/MODEL.md#bench-preset`): the performance yardstick.
     Bench,
     /// The real PI0 shapes (SigLIP So400m, Gemma 2B VLM, Gemma 300M expert, the full
     /// 257152-token vocabulary; about 3.5B parameters) with random weights, stored as

@@ -1,6 +1,6 @@
 //! Where the model runs and in which dtype: resolved once when a checkpoint is loaded.
 //!
-//! `f32` computes everything in f32 (the only mode on CPU in serving, SPEC section 9). `bf16`
+//! `f32` computes everything in f32 (the only mode on CPU in serving, `docs/MODEL.md#precision`). `bf16`
 //! follows LeRobot's mixed rule: the VLM and action-expert matrices (attention and MLP
 //! projections, the token embedding) are held and multiplied in bf16, while SigLIP, the
 //! multi-modal projector, every norm (the adaptive norms' dense layers too) and the small

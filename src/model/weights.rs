@@ -1,7 +1,7 @@
 //! Checkpoint tensors: indexes `model.safetensors`, applies LeRobot's key fallbacks and
 //! hands out tensors by key with the expected shape checked.
 //!
-//! Fallbacks (SPEC section 2): keys may lack the `model.` prefix; a missing
+//! Fallbacks (`docs/MODEL.md#loader-fallbacks`): keys may lack the `model.` prefix; a missing
 //! `language_model.embed_tokens` is taken from `paligemma.lm_head.weight`; both `lm_head`s
 //! are otherwise skipped. Whatever the storage dtype (F32, BF16, F16), each tensor is held
 //! in the dtype its [`Placement`] rule gives (f32 unless `--dtype bf16` picks it for the

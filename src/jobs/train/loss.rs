@@ -1,4 +1,4 @@
-//! The binary focal loss of the critic's pair logits (SPEC section 3: gamma 2, alpha 0.5).
+//! The binary focal loss of the critic's pair logits (`docs/MODEL.md#relative-action-critic`: gamma 2, alpha 0.5).
 
 use candle_core::Tensor;
 

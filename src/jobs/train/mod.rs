@@ -1,5 +1,5 @@
 //! `vla-attc train-critic` and `vla-attc eval-critic`: the Relative Action Critic trained on
-//! curated preference pairs (SPEC section 3), the base model frozen.
+//! curated preference pairs (`docs/MODEL.md#relative-action-critic`), the base model frozen.
 //!
 //! Data flow per step: a batch of pairs drawn from the training frames (seeded by the run
 //! seed and the step, so a resumed run draws the same batches) -> grouped by frame -> each
@@ -86,7 +86,7 @@ pub struct TrainOptions {
 }
 
 impl TrainOptions {
-    /// The defaults of the paper and SPEC (30000 steps, focal gamma 2 / alpha 0.5).
+    /// The defaults of the paper and `docs/MODEL.md#relative-action-critic` (30000 steps, focal gamma 2 / alpha 0.5).
     pub fn new(model: PathBuf, pairs: PathBuf, out: PathBuf) -> TrainOptions {
         TrainOptions {
             model,
