@@ -15,7 +15,7 @@ use vla_attc::api::validate::{self, ProtoNames};
 use vla_attc::api::convert;
 use vla_attc::engine::{
     ActOutput, ActRequest, Chunks, Clutch, ClutchDefaults, ClutchMode, Deliberation, EngineError,
-    EngineInfo, Observation, Selector, Timing,
+    EngineInfo, Observation, Rtc, Selector, Timing,
 };
 use vla_attc::proto as pb;
 use vla_attc::model::image::{decode, resize_with_pad, to_chw_signed};
@@ -48,6 +48,17 @@ fuzz_target!(|data: &[u8]| {
     };
     let sequence = parts.sequence;
     let names = ProtoNames::Act;
+    let rtc = match parts.rtc.clone().map(|o| Rtc::new(o, info, &names)).transpose() {
+        Ok(r) => r,
+        Err(e) => return check_rejection(e),
+    };
+    // A validated rtc's left-over is within the horizon and holds the delay.
+    let report = rtc.as_ref().map(Rtc::report);
+    if let Some(r) = &report {
+        assert!((1..=info.policy.horizon).contains(&r.left_over));
+        assert!(r.inference_delay <= r.left_over && r.execution_horizon <= r.left_over);
+        assert!(r.execution_horizon >= 1 && r.guided);
+    }
     let valid = Observation::new(parts.observation, info, &names)
         .and_then(|obs| {
             let clutch = Clutch::resolve(parts.clutch, info, None, defaults, &names)?;
@@ -164,6 +175,7 @@ fuzz_target!(|data: &[u8]| {
         },
         timing: Timing::default(),
         context_id: None,
+        rtc: report,
     };
     let resp = convert::act_response(out, sequence, 0);
     assert_eq!(resp.sequence, sequence);

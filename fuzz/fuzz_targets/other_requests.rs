@@ -12,7 +12,9 @@ use std::time::Duration;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 use vla_attc::api::validate;
-use vla_attc::engine::{Chunks, CompareOutput, EngineInfo, PrefillOutput, SampleOutput, Timing};
+use vla_attc::engine::{
+    Chunks, CompareOutput, EngineInfo, PrefillOutput, Rtc, SampleOutput, Timing,
+};
 use vla_attc::proto as pb;
 use vla_attc_fuzz::{
     check_chunks_round_trip, check_proto_round_trip, check_rejection, engine_info, noise_chunks,
@@ -53,9 +55,11 @@ fn sample(data: &[u8], info: &EngineInfo) {
         chunks,
         uncertainty: 0.0,
         timing: Timing::default(),
+        rtc: v.rtc().map(Rtc::report),
     }
     .into();
     assert_eq!(resp.chunks.len(), n_samples);
+    assert_eq!(resp.rtc.is_some(), v.rtc().is_some());
     check_proto_round_trip(&resp);
 }
 
