@@ -4,7 +4,8 @@
 //!
 //! Data flow: [`connect::Target`] (URL, TLS, token) -> `GetInfo` (retried until the server
 //! answers) -> [`source::Source`] (synthetic or dataset observations shaped by it) -> for
-//! each run (a robot count x a clutch mode) K [`robot`] tasks send, count and reconnect ->
+//! each run (a robot count x a clutch mode) K [`robot`] tasks send, count and reconnect
+//! (with `--control-hz`, each also executing its answers from a [`queue::ActionQueue`]) ->
 //! [`report::RunReport`] (merged counts, hdrhistogram latencies) -> [`report::Report`]
 //! (table and JSON).
 //!
@@ -12,6 +13,7 @@
 //! touches the engine or the model.
 
 pub mod connect;
+pub mod queue;
 pub mod report;
 pub mod robot;
 pub mod source;
@@ -26,6 +28,7 @@ use tokio::time::Instant;
 
 use crate::proto as pb;
 use connect::Target;
+pub use queue::ControlPlan;
 use report::{Latency, Report, RunReport};
 use robot::{Live, RobotPlan};
 use source::Source;
@@ -68,6 +71,8 @@ pub struct Plan {
     pub wait_ready: Duration,
     /// Print a live line this often (`None`: no live lines).
     pub live_every: Option<Duration>,
+    /// Each robot's control loop (`--control-hz`, `--rtc`); `None`: none.
+    pub control: Option<ControlPlan>,
 }
 
 impl Default for Plan {
@@ -85,6 +90,7 @@ impl Default for Plan {
             backoff: (Duration::from_millis(100), Duration::from_secs(2)),
             wait_ready: Duration::from_secs(60),
             live_every: Some(Duration::from_secs(1)),
+            control: None,
         }
     }
 }
@@ -117,6 +123,13 @@ pub async fn run(
         anyhow::ensure!(
             hz.is_finite() && hz > 0.0 && hz <= 10_000.0,
             "--hz must be in (0, 10000], got {hz}"
+        );
+    }
+    if let Some(c) = plan.control {
+        anyhow::ensure!(
+            c.hz.is_finite() && c.hz > 0.0 && c.hz <= 10_000.0,
+            "--control-hz must be in (0, 10000], got {}",
+            c.hz
         );
     }
     let info = get_info(&target, plan.wait_ready).await?;
@@ -212,6 +225,7 @@ async fn run_one(
             drain_timeout: plan.drain_timeout,
             backoff: plan.backoff,
             open_timeout: Duration::from_secs(5),
+            control: plan.control,
         });
         for _ in 0..k {
             tasks.push((
@@ -255,7 +269,14 @@ async fn run_one(
         .map(|(_, s)| s.elapsed)
         .max()
         .unwrap_or_else(|| t0.elapsed());
-    RunReport::new(&label, plan.hz, plan.duration, elapsed, &stats)
+    RunReport::new(
+        &label,
+        plan.hz,
+        plan.control,
+        plan.duration,
+        elapsed,
+        &stats,
+    )
 }
 
 /// A run's mode label: `never` for one mode, `never=4,always=1` for a mix.

@@ -14,6 +14,8 @@ use std::time::Duration;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 
+use super::queue::{ControlCounts, ControlPlan};
+
 /// Latencies are recorded in microseconds, 1 us .. 1 h, 3 significant digits.
 pub fn new_histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("valid histogram bounds")
@@ -49,6 +51,8 @@ pub struct RobotStats {
     pub elapsed: Duration,
     /// First and last error, since the run's start.
     pub error_window: Option<(Duration, Duration)>,
+    /// What its action queue counted (`--control-hz`; `None` without).
+    pub control: Option<ControlCounts>,
 }
 
 impl RobotStats {
@@ -67,6 +71,7 @@ impl RobotStats {
             server_us: [0; 4],
             elapsed: Duration::ZERO,
             error_window: None,
+            control: None,
         }
     }
 
@@ -150,6 +155,56 @@ pub struct RobotReport {
     pub latency: Latency,
 }
 
+/// The boundary jumps of a run's switches (robot units): at each switch, max over the
+/// action dims of |the new chunk's first executed action - the old queue's action for
+/// that tick|; switches where the old queue had run dry (or the new chunk was dropped
+/// entirely) are not counted. All 0 when `count` is 0.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BoundaryJump {
+    pub mean: f64,
+    /// Nearest rank: the `ceil(0.99 n)`-th smallest.
+    pub p99: f64,
+    pub count: u64,
+}
+
+impl BoundaryJump {
+    pub fn of<'a>(robots: impl Iterator<Item = &'a ControlCounts>) -> BoundaryJump {
+        let mut v: Vec<f32> = robots
+            .flat_map(|c| c.boundary_jumps.iter().copied())
+            .collect();
+        if v.is_empty() {
+            return BoundaryJump {
+                mean: 0.0,
+                p99: 0.0,
+                count: 0,
+            };
+        }
+        v.sort_by(f32::total_cmp);
+        let rank = (0.99 * v.len() as f64).ceil() as usize;
+        BoundaryJump {
+            mean: v.iter().map(|&j| f64::from(j)).sum::<f64>() / v.len() as f64,
+            p99: f64::from(v[rank.clamp(1, v.len()) - 1]),
+            count: v.len() as u64,
+        }
+    }
+}
+
+/// `boundary_jump` and `starved_steps` of some robots: `None` when the run had no control
+/// loop, so the report says null rather than a misleading 0.
+fn control_summary(
+    control: Option<ControlPlan>,
+    robots: &[&RobotStats],
+) -> (Option<BoundaryJump>, Option<u64>) {
+    if control.is_none() {
+        return (None, None);
+    }
+    let counts = || robots.iter().filter_map(|r| r.control.as_ref());
+    (
+        Some(BoundaryJump::of(counts())),
+        Some(counts().map(|c| c.starved_steps).sum()),
+    )
+}
+
 /// Min / mean / max over the robots.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Spread {
@@ -185,6 +240,10 @@ pub struct RunReport {
     /// The per-robot send rate asked for; `None` for closed loop.
     pub target_hz: Option<f64>,
     pub closed_loop: bool,
+    /// Actions each robot executes per second (`--control-hz`); `None`: no control loop.
+    pub control_hz: Option<f64>,
+    /// Whether the robots asked for real-time chunking (`--rtc`).
+    pub rtc: bool,
     /// The sending time asked for.
     pub duration_s: f64,
     /// From the start until the last robot finished (sending time plus the drain).
@@ -212,6 +271,11 @@ pub struct RunReport {
     pub server_ms: ServerSplit,
     /// First and last error in seconds since the start, over all robots.
     pub error_window_s: Option<(f64, f64)>,
+    /// The switches' boundary jumps (`--control-hz`; null without).
+    pub boundary_jump: Option<BoundaryJump>,
+    /// Control ticks, after a robot's first answer, with no action left (`--control-hz`;
+    /// null without).
+    pub starved_steps: Option<u64>,
     /// The robots of each clutch mode (one entry unless the run was a `--mix`).
     pub by_mode: BTreeMap<String, ModeReport>,
     pub per_robot: Vec<RobotReport>,
@@ -226,6 +290,9 @@ pub struct ModeReport {
     /// Answered observations per second, these robots together.
     pub achieved_hz: f64,
     pub latency: Latency,
+    /// As the run's, these robots only.
+    pub boundary_jump: Option<BoundaryJump>,
+    pub starved_steps: Option<u64>,
 }
 
 /// Mean milliseconds per answered step, as the server measured them.
@@ -242,6 +309,7 @@ impl RunReport {
     pub fn new(
         mode: &str,
         target_hz: Option<f64>,
+        control: Option<ControlPlan>,
         duration: Duration,
         elapsed: Duration,
         with_modes: &[(&str, RobotStats)],
@@ -266,6 +334,7 @@ impl RunReport {
             }
             let answered: u64 = mine.iter().map(|r| r.answered).sum();
             let deliberated: u64 = mine.iter().map(|r| r.deliberated).sum();
+            let (boundary_jump, starved_steps) = control_summary(control, &mine);
             by_mode.insert(
                 m.to_string(),
                 ModeReport {
@@ -278,6 +347,8 @@ impl RunReport {
                     },
                     achieved_hz: rate(answered, elapsed),
                     latency: Latency::of(&latency),
+                    boundary_jump,
+                    starved_steps,
                 },
             );
         }
@@ -307,11 +378,15 @@ impl RunReport {
         let sum = |f: fn(&RobotStats) -> u64| robots.iter().map(f).sum::<u64>();
         let answered = sum(|r| r.answered);
         let deliberated = sum(|r| r.deliberated);
+        let (boundary_jump, starved_steps) =
+            control_summary(control, &robots.iter().collect::<Vec<_>>());
         RunReport {
             robots: robots.len(),
             mode: mode.to_string(),
             target_hz,
             closed_loop: target_hz.is_none(),
+            control_hz: control.map(|c| c.hz),
+            rtc: control.is_some_and(|c| c.rtc),
             duration_s: duration.as_secs_f64(),
             elapsed_s: elapsed.as_secs_f64(),
             sent: sum(|r| r.sent),
@@ -348,6 +423,8 @@ impl RunReport {
                 }
             },
             error_window_s: window.map(|(a, b)| (a.as_secs_f64(), b.as_secs_f64())),
+            boundary_jump,
+            starved_steps,
             by_mode,
             per_robot: robots
                 .iter()
@@ -396,10 +473,27 @@ const HEADER: [&str; 15] = [
     "server ms prefill/sample/critic",
 ];
 
+/// The columns added when a run had a control loop (`--control-hz`).
+const CONTROL_HEADER: [&str; 2] = ["jump mean / p99", "starved"];
+
+/// The control columns of a row: blank without a control loop.
+fn control_cells(jump: &Option<BoundaryJump>, starved: Option<u64>) -> [String; 2] {
+    [
+        jump.as_ref()
+            .map(|j| format!("{:.3} / {:.3}", j.mean, j.p99))
+            .unwrap_or_default(),
+        starved.map(|s| s.to_string()).unwrap_or_default(),
+    ]
+}
+
 impl Report {
     /// The final table: one row per run, and with `per_robot` a row per robot under it.
     pub fn table(&self, per_robot: bool) -> String {
+        let control = self.runs.iter().any(|r| r.control_hz.is_some());
         let mut rows: Vec<Vec<String>> = vec![HEADER.iter().map(|s| s.to_string()).collect()];
+        if control {
+            rows[0].extend(CONTROL_HEADER.iter().map(|s| s.to_string()));
+        }
         for run in &self.runs {
             let target = match run.target_hz {
                 Some(hz) => format!("{hz:.1}"),
@@ -426,6 +520,10 @@ impl Report {
                     run.server_ms.prefill_ms, run.server_ms.sample_ms, run.server_ms.critic_ms
                 ),
             ]);
+            if control {
+                let cells = control_cells(&run.boundary_jump, run.starved_steps);
+                rows.last_mut().expect("just pushed").extend(cells);
+            }
             if run.by_mode.len() > 1 {
                 for (mode, m) in &run.by_mode {
                     rows.push(vec![
@@ -445,6 +543,10 @@ impl Report {
                         String::new(),
                         String::new(),
                     ]);
+                    if control {
+                        let cells = control_cells(&m.boundary_jump, m.starved_steps);
+                        rows.last_mut().expect("just pushed").extend(cells);
+                    }
                 }
             }
             if per_robot {
@@ -534,6 +636,7 @@ mod tests {
         let run = RunReport::new(
             "never=1,always=1",
             Some(5.0),
+            None,
             Duration::from_secs(8),
             Duration::from_secs(10),
             &rs,
@@ -586,12 +689,14 @@ mod tests {
                 RunReport::new(
                     "never",
                     Some(10.0),
+                    None,
                     Duration::from_secs(5),
                     Duration::from_secs(5),
                     &[("never", robot(0, 5, 0, 0, 0))],
                 ),
                 RunReport::new(
                     "always",
+                    None,
                     None,
                     Duration::from_secs(5),
                     Duration::from_secs(10),
@@ -623,5 +728,106 @@ mod tests {
                 .count(),
             3
         );
+    }
+
+    fn controlled(id: usize, starved: u64, jumps: &[f32]) -> RobotStats {
+        let mut r = robot(id, 4, 0, 0, 0);
+        r.control = Some(ControlCounts {
+            starved_steps: starved,
+            boundary_jumps: jumps.to_vec(),
+        });
+        r
+    }
+
+    #[test]
+    fn control_runs_report_jumps_and_starved_steps_per_run_and_mode() {
+        // 100 jumps 0.01 .. 1.00 over two robots of one mode, and one robot of another.
+        let low: Vec<f32> = (1..=50).map(|i| i as f32 / 100.0).collect();
+        let high: Vec<f32> = (51..=100).map(|i| i as f32 / 100.0).collect();
+        let rs = [
+            ("never", controlled(0, 3, &low)),
+            ("never", controlled(1, 4, &high)),
+            ("always", controlled(2, 10, &[2.0, 4.0])),
+        ];
+        let control = ControlPlan {
+            hz: 50.0,
+            rtc: true,
+        };
+        let run = RunReport::new(
+            "never=2,always=1",
+            Some(5.0),
+            Some(control),
+            Duration::from_secs(8),
+            Duration::from_secs(10),
+            &rs,
+        );
+        assert_eq!((run.control_hz, run.rtc), (Some(50.0), true));
+        assert_eq!(run.starved_steps, Some(17));
+        let j = run.boundary_jump.clone().unwrap();
+        // 102 jumps: the 101st smallest (ceil(0.99 * 102)) is 2.0; the mean is
+        // (50.5 + 6) / 102.
+        assert_eq!(j.count, 102);
+        assert_eq!(j.p99, 2.0);
+        assert!((j.mean - 56.5 / 102.0).abs() < 1e-6, "{j:?}");
+        let never = &run.by_mode["never"];
+        let nj = never.boundary_jump.clone().unwrap();
+        // 100 jumps: the 99th smallest is 0.99; the mean 50.5 / 100.
+        assert_eq!((nj.count, never.starved_steps), (100, Some(7)));
+        assert!(
+            (nj.p99 - 0.99).abs() < 1e-6 && (nj.mean - 0.505).abs() < 1e-6,
+            "{nj:?}"
+        );
+        let always = &run.by_mode["always"];
+        assert_eq!(
+            always.boundary_jump,
+            Some(BoundaryJump {
+                mean: 3.0,
+                p99: 4.0,
+                count: 2
+            })
+        );
+        let report = Report {
+            target: "http://x".into(),
+            model_type: "pi0".into(),
+            cameras: vec![],
+            observations: "synthetic".into(),
+            runs: vec![run],
+        };
+        let t = report.table(false);
+        assert!(t.lines().next().unwrap().contains("starved"), "{t}");
+        assert!(
+            t.contains("0.554 / 2.000") && t.contains("3.000 / 4.000"),
+            "{t}"
+        );
+    }
+
+    #[test]
+    fn without_a_control_loop_the_control_fields_are_null() {
+        let run = RunReport::new(
+            "never",
+            Some(10.0),
+            None,
+            Duration::from_secs(5),
+            Duration::from_secs(5),
+            &[("never", robot(0, 5, 0, 0, 0))],
+        );
+        let json = serde_json::to_value(&run).unwrap();
+        assert!(json["boundary_jump"].is_null() && json["starved_steps"].is_null());
+        assert!(json["by_mode"]["never"]["starved_steps"].is_null());
+        assert_eq!(json["rtc"], false);
+        // No jumps at all with a control loop: zeros and a count of 0, not null.
+        let run = RunReport::new(
+            "never",
+            Some(10.0),
+            Some(ControlPlan {
+                hz: 10.0,
+                rtc: false,
+            }),
+            Duration::from_secs(5),
+            Duration::from_secs(5),
+            &[("never", controlled(0, 0, &[]))],
+        );
+        assert_eq!(run.boundary_jump.unwrap().count, 0);
+        assert_eq!(run.starved_steps, Some(0));
     }
 }

@@ -12,6 +12,9 @@
 //!   and drained (the server answers the newest unserved observation and ends the
 //!   stream) for at most `drain_timeout`.
 //! - A robot never waits past `duration + drain_timeout` plus one connect/open timeout.
+//! - With a control loop (`--control-hz`) the robot's [`ActionQueue`] outlives its streams
+//!   (a reconnecting robot keeps executing, or starving) and is advanced to the wall clock
+//!   before every send and answer and at the robot's end.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -26,6 +29,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
 use super::connect::Target;
+use super::queue::{ticks_by, ActionQueue, ControlPlan};
 use super::report::{new_histogram, RobotStats};
 use super::source::Source;
 use crate::proto as pb;
@@ -48,6 +52,8 @@ pub struct RobotPlan {
     pub backoff: (Duration, Duration),
     /// Limit for opening a stream on a new connection.
     pub open_timeout: Duration,
+    /// The robot's control loop; `None`: the robot only sends and counts.
+    pub control: Option<ControlPlan>,
 }
 
 /// Counters all robots of a run add to, read by the live table.
@@ -109,6 +115,9 @@ enum End {
     Broken,
 }
 
+/// An observation on the wire: its sequence, when it was sent, and the control tick then.
+type Pending = VecDeque<(u64, Instant, u64)>;
+
 /// Per-stream accounting.
 #[derive(Default)]
 struct Segment {
@@ -129,6 +138,7 @@ struct Robot {
     stop_sending: Instant,
     next_seq: u64,
     stats: RobotStats,
+    queue: Option<ActionQueue>,
 }
 
 /// Runs robot `id` from `t0` until its plan is done; returns its counts.
@@ -141,6 +151,7 @@ pub async fn run(
     t0: Instant,
 ) -> RobotStats {
     let stop_sending = t0 + plan.duration;
+    let queue = plan.control.map(|c| ActionQueue::new(c.rtc));
     let mut robot = Robot {
         id,
         plan,
@@ -151,9 +162,12 @@ pub async fn run(
         stop_sending,
         next_seq: 0,
         stats: RobotStats::new(id),
+        queue,
     };
     robot.run().await;
     robot.stats.elapsed = robot.t0.elapsed();
+    robot.advance_queue();
+    robot.stats.control = robot.queue.take().map(ActionQueue::into_counts);
     robot.stats
 }
 
@@ -165,6 +179,28 @@ impl Robot {
 
     fn since_start(&self) -> Duration {
         self.t0.elapsed()
+    }
+
+    /// Runs the control ticks due by now.
+    fn advance_queue(&mut self) {
+        if let (Some(q), Some(c)) = (self.queue.as_mut(), self.plan.control) {
+            q.advance_to(ticks_by(self.t0.elapsed(), c.period()));
+        }
+    }
+
+    /// The `rtc` of the next request (`--rtc`): the server's last answer on this stream is
+    /// the previous chunk, the server estimates the delay, and `executed_steps` says how
+    /// far into that chunk the robot is. (With requests overlapping in open loop the
+    /// server's last answer can be newer than the robot's, which the robot cannot know.)
+    fn rtc_request(&self) -> Option<pb::Rtc> {
+        let control = self.plan.control.filter(|c| c.rtc)?;
+        Some(pb::Rtc {
+            prev_chunk: None,
+            inference_delay: None,
+            executed_steps: self.queue.as_ref().map_or(0, ActionQueue::executed_steps),
+            control_period_s: control.period().as_secs_f32(),
+            ..pb::Rtc::default()
+        })
     }
 
     fn stream_error(&mut self, code: &str, message: &str) {
@@ -242,7 +278,7 @@ impl Robot {
         }
         let mut tx = Some(tx);
         let mut seg = Segment::default();
-        let mut pending: VecDeque<(u64, Instant)> = VecDeque::new();
+        let mut pending = Pending::new();
         let mut ticker = self.plan.period.map(|p| {
             let mut i = tokio::time::interval(p);
             i.set_missed_tick_behavior(MissedTickBehavior::Skip);
@@ -306,12 +342,14 @@ impl Robot {
     async fn send(
         &mut self,
         tx: Option<&mpsc::Sender<pb::ActRequest>>,
-        pending: &mut VecDeque<(u64, Instant)>,
+        pending: &mut Pending,
         seg: &mut Segment,
     ) {
         let Some(tx) = tx else { return };
         let seq = self.next_seq;
         self.next_seq += 1;
+        self.advance_queue();
+        let tick = self.queue.as_ref().map_or(0, ActionQueue::ticks);
         let req = pb::ActRequest {
             observation: Some(self.source.observation(self.id, self.plan.robots, seq)),
             clutch: Some(self.plan.clutch),
@@ -319,33 +357,28 @@ impl Robot {
             noise: None,
             sequence: seq,
             keep_context: false,
-            rtc: None,
+            rtc: self.rtc_request(),
         };
         let at = Instant::now();
         // The stream reads eagerly; a send that cannot go out within a second means it is
         // broken, which the receiving side reports.
         if let Ok(Ok(())) = tokio::time::timeout(Duration::from_secs(1), tx.send(req)).await {
-            pending.push_back((seq, at));
+            pending.push_back((seq, at, tick));
             seg.sent += 1;
             self.stats.sent += 1;
             self.live.sent.fetch_add(1, Ordering::Relaxed);
         }
     }
 
-    fn on_response(
-        &mut self,
-        resp: pb::ActResponse,
-        pending: &mut VecDeque<(u64, Instant)>,
-        seg: &mut Segment,
-    ) {
+    fn on_response(&mut self, resp: pb::ActResponse, pending: &mut Pending, seg: &mut Segment) {
         let mut sent_at = None;
-        while let Some(&(s, t)) = pending.front() {
+        while let Some(&(s, t, tick)) = pending.front() {
             if s > resp.sequence {
                 break;
             }
             pending.pop_front();
             if s == resp.sequence {
-                sent_at = Some(t);
+                sent_at = Some((t, tick));
                 break;
             }
         }
@@ -375,11 +408,12 @@ impl Robot {
                 *sum += us;
             }
         }
+        self.execute(&resp, sent_at.map(|(_, tick)| tick));
         if resp.deliberation.is_some_and(|d| d.triggered) {
             self.stats.deliberated += 1;
             self.live.deliberated.fetch_add(1, Ordering::Relaxed);
         }
-        if let Some(t) = sent_at {
+        if let Some((t, _)) = sent_at {
             let us = t.elapsed().as_micros().clamp(1, u64::MAX as u128) as u64;
             let _ = self.stats.latency_us.record(us);
             let _ = self
@@ -388,6 +422,19 @@ impl Robot {
                 .lock()
                 .unwrap_or_else(PoisonError::into_inner)
                 .record(us);
+        }
+    }
+
+    /// Hands an answered chunk to the action queue (sent at control tick `sent_at_tick`).
+    fn execute(&mut self, resp: &pb::ActResponse, sent_at_tick: Option<u64>) {
+        let Some(chunk) = &resp.chunk else { return };
+        self.advance_queue();
+        if let Some(q) = self.queue.as_mut() {
+            q.answer(
+                chunk,
+                resp.rtc.as_ref().map(|r| r.inference_delay),
+                sent_at_tick,
+            );
         }
     }
 
