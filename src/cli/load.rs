@@ -12,7 +12,7 @@ use crate::cli::serve::{self as server, ServerConfig};
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
-use crate::loadtest::{self, LiveSink, Plan, SourceSpec};
+use crate::loadtest::{self, ControlPlan, LiveSink, Plan, SourceSpec};
 use crate::proto as pb;
 
 /// A clutch mode on the command line.
@@ -96,6 +96,23 @@ pub struct TrafficArgs {
         env = "VLA_ATTC_DRAIN_TIMEOUT"
     )]
     pub drain_timeout: f64,
+    /// Each robot executes one action per 1/F s from a queue that every answer replaces
+    /// (0 = no control loop): without --rtc by the new chunk minus the actions that were
+    /// due while its request was in flight (time-aligned; unlike LeRobot's non-RTC append,
+    /// which suits only a robot that asks when its queue runs low); the report gains
+    /// boundary_jump and starved_steps.
+    #[arg(
+        help_heading = "Control",
+        long,
+        value_name = "F",
+        env = "VLA_ATTC_CONTROL_HZ"
+    )]
+    pub control_hz: Option<f64>,
+    /// Real-time chunking (needs --control-hz): requests carry `rtc` (the stream's last
+    /// answer, executed_steps, the control period; the server estimates the delay d) and
+    /// each answer replaces the queue minus its first d actions, as LeRobot's RTC.
+    #[arg(help_heading = "Control", long, env = "VLA_ATTC_RTC")]
+    pub rtc: bool,
     /// The clutch percentile (AUTO; via the server's calibration).
     #[arg(
         help_heading = "Clutch",
@@ -352,6 +369,24 @@ fn seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(s))
 }
 
+/// The robots' control loop: `--control-hz` (absent or 0: none) and `--rtc`.
+fn control(t: &TrafficArgs) -> anyhow::Result<Option<ControlPlan>> {
+    let hz = t.control_hz.filter(|&hz| hz != 0.0);
+    let Some(hz) = hz else {
+        anyhow::ensure!(
+            !t.rtc,
+            "--rtc needs --control-hz: real-time chunking guides by what the robot is \
+             executing, which only a control loop simulates"
+        );
+        return Ok(None);
+    };
+    anyhow::ensure!(
+        hz.is_finite() && hz > 0.0 && hz <= 10_000.0,
+        "--control-hz must be in (0, 10000] (0 = off), got {hz}"
+    );
+    Ok(Some(ControlPlan { hz, rtc: t.rtc }))
+}
+
 fn plan(
     robots: &[usize],
     modes: &[ModeArg],
@@ -376,6 +411,7 @@ fn plan(
         "--hz must be in (0, 10000], got {}",
         t.hz
     );
+    let control = control(t)?;
     Ok(Plan {
         robots: robots.to_vec(),
         modes: modes.iter().map(|&m| m.into()).collect(),
@@ -402,6 +438,7 @@ fn plan(
         live_every: (t.live_interval > 0.0)
             .then(|| seconds("live-interval", t.live_interval))
             .transpose()?,
+        control,
         ..Plan::default()
     })
 }
@@ -540,4 +577,56 @@ pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let report = result?;
     println!();
     finish(&report, &args.traffic)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser as _;
+
+    use super::*;
+    use crate::cli::{Cli, Command};
+
+    fn traffic(args: &[&str]) -> TrafficArgs {
+        let argv = ["vla-attc", "loadtest"]
+            .into_iter()
+            .chain(args.iter().copied());
+        match Cli::try_parse_from(argv).unwrap().command {
+            Command::Loadtest(l) => l.traffic,
+            _ => panic!("not loadtest"),
+        }
+    }
+
+    fn control_of(args: &[&str]) -> anyhow::Result<Option<ControlPlan>> {
+        plan(&[1], &[ModeArg::Auto], 1.0, &traffic(args), Duration::ZERO).map(|p| p.control)
+    }
+
+    #[test]
+    fn control_hz_and_rtc_make_the_control_plan() {
+        assert_eq!(control_of(&[]).unwrap(), None);
+        assert_eq!(control_of(&["--control-hz", "0"]).unwrap(), None);
+        assert_eq!(
+            control_of(&["--control-hz", "50"]).unwrap(),
+            Some(ControlPlan {
+                hz: 50.0,
+                rtc: false
+            })
+        );
+        assert_eq!(
+            control_of(&["--control-hz", "30", "--rtc"]).unwrap(),
+            Some(ControlPlan {
+                hz: 30.0,
+                rtc: true
+            })
+        );
+    }
+
+    #[test]
+    fn rtc_without_control_hz_is_an_error_naming_both() {
+        for args in [&["--rtc"][..], &["--rtc", "--control-hz", "0"]] {
+            let e = control_of(args).unwrap_err().to_string();
+            assert!(e.contains("--rtc") && e.contains("--control-hz"), "{e}");
+        }
+        let e = control_of(&["--control-hz=-5"]).unwrap_err().to_string();
+        assert!(e.contains("--control-hz"), "{e}");
+    }
 }
