@@ -6,8 +6,9 @@
 # in NEVER, AUTO and ALWAYS, with --json and --video. Checks: exit 0, the report has every
 # field, each episode ran to its cap without error, the deliberation rates are NEVER 0 and
 # ALWAYS 1, one MP4 per episode. Random weights: success 0 is expected; the harness is what
-# is tested. With the full profile it also runs tests/test_libero_mapping.py (LeRobot's
-# wrapper vs ours).
+# is tested. First, tests/test_libero_golden.py in the venv (the mapping vs LeRobot's recorded
+# outputs, no torch needed); with the full profile it also runs tests/test_libero_mapping.py
+# (LeRobot's wrapper vs ours, live).
 #
 #   scripts/libero-smoke.sh
 #   LIBERO_VENV=DIR        the venv (default ~/.cache/vla-attc/libero-<profile>: kept between
@@ -42,6 +43,11 @@ phase "setup ($profile profile) into $venv"
 t=$SECONDS
 if [ "$profile" = full ]; then bash scripts/libero-setup.sh "$venv"; else bash scripts/libero-setup.sh --lean "$venv"; fi
 setup_s=$((SECONDS - t))
+
+phase "tests/test_libero_golden.py (the mapping vs LeRobot 0.6.1's recorded outputs, numpy only)"
+# In the venv eval_libero runs in (the lean profile has no pytest: the file runs itself);
+# ~2 s, before the eval so a wrong mapping fails fast.
+(cd "$work" && "$venv/bin/python" "$repo/clients/python/tests/test_libero_golden.py")
 
 phase "server binary"
 if [ ! -x "$bin" ]; then cargo build --bin vla-attc; fi
