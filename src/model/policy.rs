@@ -715,7 +715,7 @@ impl Policy {
     /// RTC guidance for this policy from a normalized left-over `prev` `[len, dim]` (`dim`
     /// the real or the padded action dim); see [`Guidance::new`] for what it assumes.
     pub fn guidance(&self, prev: &[f32], len: usize, config: &RtcConfig) -> Result<Guidance> {
-        let dim = if len == 0 { 0 } else { prev.len() / len };
+        let dim = prev.len().checked_div(len).unwrap_or(0);
         Guidance::new(
             prev,
             len,
