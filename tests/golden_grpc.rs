@@ -162,7 +162,7 @@ fn unnormalize(dir: &Path, norm: &[f32], dim: usize) -> Vec<f32> {
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect()
     };
-    if st.names().iter().any(|k| *k == "action.q01") {
+    if st.names().contains(&"action.q01") {
         let (lo, hi) = (vec("action.q01"), vec("action.q99"));
         return norm
             .iter()

@@ -186,12 +186,12 @@ mod tests {
         let mut opt = AdamW::new(&vars).unwrap();
         opt.step(&vars, &[grad(&[0.5, 0.0])], 0.1, &C).unwrap();
         let v1 = values(&vars[0]);
-        assert!((v1[0] - 0.899_000_002).abs() < 1e-6, "{v1:?}");
+        assert!((f64::from(v1[0]) - 0.899_000_002).abs() < 1e-6, "{v1:?}");
         assert!((v1[1] + 1.998).abs() < 1e-6, "{v1:?}");
         opt.step(&vars, &[grad(&[-0.25, 1.0])], 0.1, &C).unwrap();
         let v2 = values(&vars[0]);
-        assert!((v2[0] - 0.871_467_298_7).abs() < 1e-6, "{v2:?}");
-        assert!((v2[1] + 2.070_415_681_3).abs() < 1e-6, "{v2:?}");
+        assert!((f64::from(v2[0]) - 0.871_467_298_7).abs() < 1e-6, "{v2:?}");
+        assert!((f64::from(v2[1]) + 2.070_415_681_3).abs() < 1e-6, "{v2:?}");
         assert_eq!(opt.steps(), 2);
         let m: Vec<f32> = opt.m[0].to_vec1().unwrap();
         let v: Vec<f32> = opt.v[0].to_vec1().unwrap();
