@@ -3,6 +3,7 @@ answer replaces the action queue, in-band errors, reconnect after a server resta
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Iterator
@@ -12,7 +13,7 @@ import pytest
 from _util import lerobot_obs, short_obs
 from conftest import TINY_PI0, Server
 
-from vla_attc_client import ActResult, InvalidArgument, NotFound, PolicyClient, RTCNotSupported
+from vla_attc_client import ActResult, InvalidArgument, NotFound, PolicyClient
 
 
 def until(what: str, cond, timeout: float = 60.0) -> None:
@@ -111,10 +112,32 @@ def test_client_side_errors_raise_from_observe(tiny: PolicyClient) -> None:
         assert s.stats().observed == 0
 
 
-def test_rtc_is_refused_clearly(demo: PolicyClient) -> None:
-    with pytest.raises(RTCNotSupported, match="server version lacks") as e:
-        demo.session(control_hz=10, rtc=True)
-    assert isinstance(e.value, NotImplementedError)
+def test_rtc_sends_the_left_over_and_drops_the_delayed_actions(demo: PolicyClient) -> None:
+    info = demo.info()
+    obs = lerobot_obs(info, k=1)
+    unguided = demo.act(obs, mode="never", seed=42).actions
+    with demo.session(control_hz=10, mode="never", rtc=True) as s:
+        seq1 = s.observe(obs, seed=41)
+        assert s.wait(seq1, timeout=60)
+        first = s.last_result
+        assert first is not None and first.rtc is None  # no left-over yet: sent without rtc
+        assert s.queue_size() == info.horizon
+        for _ in range(3):
+            assert s.next_action() is not None
+        latency_s = s.stats().latency_p99_ms * 1e-3  # the one answer so far
+        seq2 = s.observe(obs, seed=42)
+        # Consumed while the chunk is computed: dropped from the new chunk's front (or, if
+        # the answer came first, popped from it): the queue is the new chunk minus one.
+        assert s.next_action() is not None
+        assert s.wait(seq2, timeout=60)
+        r = s.last_result
+        assert r is not None and r.sequence == seq2
+        assert r.rtc is not None and r.rtc.guided and r.rtc.reason == ""
+        assert r.rtc.left_over == info.horizon - 3
+        assert r.rtc.inference_delay == min(info.horizon - 3, math.ceil(latency_s * 10))
+        assert s.queue_size() == info.horizon - 1
+    # Same seed, same observation: the guidance is what changed the chunk.
+    assert r.actions.shape == unguided.shape and not np.array_equal(r.actions, unguided)
 
 
 def test_bad_options_fail_at_once(demo: PolicyClient) -> None:
@@ -122,6 +145,8 @@ def test_bad_options_fail_at_once(demo: PolicyClient) -> None:
         demo.session(selector="best")
     with pytest.raises(ValueError, match="control_hz"):
         demo.session(control_hz=0)
+    with pytest.raises(ValueError, match="rtc_schedule"):
+        demo.session(rtc=True, rtc_schedule="cubic")
 
 
 def test_close_is_clean_and_final(demo: PolicyClient) -> None:

@@ -21,7 +21,6 @@ from .errors import (
     PermissionDenied,
     PolicyError,
     ResourceExhausted,
-    RTCNotSupported,
     Unauthenticated,
     Unavailable,
 )
@@ -32,6 +31,7 @@ from .results import (
     Deliberation,
     ModelInfo,
     PrefillResult,
+    RtcReport,
     SampleResult,
     SessionStats,
     Timing,
@@ -53,6 +53,7 @@ __all__ = [
     "Deliberation",
     "ModelInfo",
     "PrefillResult",
+    "RtcReport",
     "SampleResult",
     "SessionStats",
     "Timing",
@@ -68,5 +69,4 @@ __all__ = [
     "NotFound",
     "Internal",
     "Cancelled",
-    "RTCNotSupported",
 ]

@@ -26,7 +26,6 @@ __all__ = [
     "NotFound",
     "Internal",
     "Cancelled",
-    "RTCNotSupported",
     "error_from_rpc",
     "error_from_code",
 ]
@@ -129,10 +128,6 @@ class Internal(PolicyError):
 
 class Cancelled(PolicyError):
     code = grpc.StatusCode.CANCELLED
-
-
-class RTCNotSupported(NotImplementedError):
-    """``session(rtc=True)``: the server's API has no real-time-chunking fields yet."""
 
 
 _BY_CODE: dict[grpc.StatusCode, type[PolicyError]] = {

@@ -18,7 +18,9 @@ __all__ = [
     "PrefillResult",
     "SampleResult",
     "SessionStats",
+    "RtcReport",
     "MODES",
+    "RTC_SCHEDULES",
     "SELECTORS",
 ]
 
@@ -32,6 +34,12 @@ SELECTORS: dict[str, int] = {
     "default": pb.SELECTOR_DEFAULT,
     "critic": pb.SELECTOR_CRITIC,
     "medoid": pb.SELECTOR_MEDOID,
+}
+RTC_SCHEDULES: dict[str, int] = {
+    "linear": pb.RTC_SCHEDULE_LINEAR,
+    "zeros": pb.RTC_SCHEDULE_ZEROS,
+    "ones": pb.RTC_SCHEDULE_ONES,
+    "exp": pb.RTC_SCHEDULE_EXP,
 }
 _MODE_NAMES = {v: k for k, v in MODES.items()}
 _SELECTOR_NAMES = {v: k for k, v in SELECTORS.items()}
@@ -172,6 +180,25 @@ def chunk_array(c: Any) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class RtcReport:
+    """What real-time chunking did for one answer."""
+
+    #: False when the step was answered unguided; ``reason`` says why.
+    guided: bool
+    #: The d used: the robot executed that many actions while the chunk was computed.
+    inference_delay: int
+    #: The execution horizon used, after clamping to the left-over.
+    execution_horizon: int
+    #: Steps of the left-over the guidance read.
+    left_over: int
+    reason: str
+
+    @classmethod
+    def from_pb(cls, r: Any) -> "RtcReport":
+        return cls(r.guided, r.inference_delay, r.execution_horizon, r.left_over, r.reason)
+
+
+@dataclass(frozen=True)
 class ActResult:
     """One served step: the chosen chunk and how it was chosen."""
 
@@ -185,6 +212,8 @@ class ActResult:
     superseded: int = 0
     #: The kept prefix context (``keep_context=True``), else None.
     context_id: Optional[str] = None
+    #: The request asked for real-time chunking: what it did; else None.
+    rtc: Optional[RtcReport] = None
 
     @classmethod
     def from_pb(cls, r: Any) -> "ActResult":
@@ -195,6 +224,7 @@ class ActResult:
             sequence=r.sequence,
             superseded=r.superseded,
             context_id=r.context_id or None,
+            rtc=RtcReport.from_pb(r.rtc) if r.HasField("rtc") else None,
         )
 
 

@@ -18,10 +18,15 @@ Data flow::
 * when the stream breaks (server restart, network), the session opens a new one after an
   exponential backoff with jitter and goes on; the newest observation that was sent but
   not answered is sent again.
-* real-time chunking (``rtc=True``) needs fields the server's API does not have yet, and is
-  refused with :class:`~vla_attc_client.RTCNotSupported`. The queue already keeps what RTC
-  needs: the actions consumed since each observation (the delay to drop, as LeRobot's
-  ``ActionQueue`` does) and the unexecuted rest of the current chunk (the left-over to send).
+* real-time chunking (``rtc=True``, docs/RTC.md): each observation carries the unexecuted
+  rest of the current chunk (the left-over, robot units) as ``rtc.prev_chunk`` and a delay
+  d = ceil(max of the last 100 observe-to-answer latencies * control_hz), clamped to the
+  left-over (the server estimates it from its own latencies before the first answer). The
+  server pulls the new chunk towards the left-over; on the answer the queue drops the actions
+  the robot consumed since that observation, as LeRobot's ``ActionQueue`` does. With no
+  left-over (the first step, or the queue ran dry) the step is sent without ``rtc``. The left-over
+  is sent explicitly rather than left to the stream's memory: the server's last answer may
+  still be on its way to the client when the next observation leaves.
 """
 
 from __future__ import annotations
@@ -39,9 +44,10 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional, Union
 import grpc
 import numpy as np
 
-from .errors import PolicyError, RTCNotSupported, error_from_code, error_from_rpc
-from .observation import KeyMap
-from .results import ActResult, SessionStats
+from ._pb import policy_pb2 as pb
+from .errors import PolicyError, error_from_code, error_from_rpc
+from .observation import KeyMap, chunk_to_proto
+from .results import RTC_SCHEDULES, ActResult, SessionStats
 
 if TYPE_CHECKING:
     from .client import PolicyClient
@@ -51,6 +57,8 @@ __all__ = ["Session", "ActionQueue"]
 log = logging.getLogger("vla_attc_client")
 
 _LATENCY_WINDOW = 4096
+#: The latencies the RTC delay is estimated from (LeRobot's ``LatencyTracker`` window).
+_RTC_DELAY_WINDOW = 100
 
 
 class ActionQueue:
@@ -117,8 +125,12 @@ class Session:
     Args:
         control_hz: the robot's control rate. It is not used to pace anything (the robot
             calls ``next_action`` at its own rate); it turns latencies into control steps
-            (``latency_steps``) and will size RTC's delay.
-        rtc: real-time chunking; refused until the server supports it.
+            (``latency_steps``) and sizes RTC's delay.
+        rtc: real-time chunking: send the left-over, drop the delayed actions (see above).
+        rtc_execution_horizon: how far into the new chunk the left-over guides (0 = the
+            server's default, 10).
+        rtc_schedule: the prefix weights, "linear" (default), "exp", "ones" or "zeros".
+        rtc_max_guidance_weight: the cap of the guidance weight (None = the server's, 10).
         reconnect: open a new stream when one breaks (default True).
         backoff_initial, backoff_max: seconds; the wait before reconnect attempt k is
             ``min(backoff_max, backoff_initial * 2**k)`` times a random factor in [0.5, 1].
@@ -136,6 +148,9 @@ class Session:
         control_hz: float = 10.0,
         mode: Union[str, int] = "auto",
         rtc: bool = False,
+        rtc_execution_horizon: int = 0,
+        rtc_schedule: str = "linear",
+        rtc_max_guidance_weight: Optional[float] = None,
         reconnect: bool = True,
         backoff_initial: float = 0.05,
         backoff_max: float = 2.0,
@@ -147,16 +162,15 @@ class Session:
     ) -> None:
         from .client import ActOptions
 
-        if rtc:
-            raise RTCNotSupported(
-                "rtc=True: real-time chunking needs server support that this server version "
-                "lacks (vla_attc.v1 ActRequest has no field for the previous chunk's left-over "
-                "actions or the inference delay); use rtc=False"
-            )
+        if rtc_schedule not in RTC_SCHEDULES:
+            raise ValueError(f"rtc_schedule must be one of {sorted(RTC_SCHEDULES)}, got {rtc_schedule!r}")
+        if not (isinstance(rtc_execution_horizon, int) and rtc_execution_horizon >= 0):
+            raise ValueError(f"rtc_execution_horizon must be an int >= 0, got {rtc_execution_horizon!r}")
+        self._rtc_settings = (rtc_execution_horizon, RTC_SCHEDULES[rtc_schedule], rtc_max_guidance_weight)
         if not (control_hz > 0 and math.isfinite(control_hz)):
             raise ValueError(f"control_hz must be a positive number, got {control_hz!r}")
         self.control_hz = float(control_hz)
-        self.rtc = rtc
+        self.rtc = bool(rtc)
         self.options = ActOptions(mode=mode, **clutch)
         self.options.clutch()  # bad mode / selector names fail here, not in the thread
         self._client = client
@@ -211,12 +225,31 @@ class Session:
             self._seq += 1
             seq = self._seq
             req = self.options.request(msg, seq, seed=seed, noise=noise)
+            if self.rtc:
+                self._attach_rtc(req)
             if self._mailbox is not None:
                 self._dropped += 1
             self._mailbox = _Pending(seq, req, keys, time.monotonic(), self._queue.consumed)
             self._observed += 1
             self._cv.notify_all()
         return seq
+
+    def _attach_rtc(self, req: Any) -> None:
+        """Under the lock: the left-over and the delay estimate onto an ``ActRequest``."""
+        left = self._queue.left_over()
+        if left is None or len(left) == 0:
+            return  # nothing to continue: an unguided step, as LeRobot without a left-over
+        horizon, schedule, max_w = self._rtc_settings
+        rtc = req.rtc
+        rtc.prev_chunk.CopyFrom(chunk_to_proto(left, "rtc.prev_chunk"))
+        rtc.control_period_s = 1.0 / self.control_hz
+        rtc.execution_horizon = horizon
+        rtc.schedule = schedule
+        if max_w is not None:
+            rtc.max_guidance_weight = float(max_w)
+        if self._latencies:
+            recent = list(self._latencies)[-_RTC_DELAY_WINDOW:]
+            rtc.inference_delay = min(len(left), math.ceil(max(recent) * self.control_hz))
 
     def next_action(self) -> Optional[np.ndarray]:
         """The next action, float32 ``[action_dim]`` in robot units; None when the queue is dry."""
@@ -402,9 +435,11 @@ class Session:
                 self.last_error = err
             else:
                 result = ActResult.from_pb(resp)
-                # Without RTC the chunk replaces the queue whole (delay 0); with RTC it would
-                # be self._queue.consumed - p.consumed_at.
-                self._queue.replace(result.actions, 0)
+                # Without RTC the chunk replaces the queue whole; with RTC its first actions
+                # stand for the time the robot went on meanwhile: drop as many as it consumed
+                # since the observation (LeRobot's ActionQueue._replace_actions_queue).
+                delay = self._queue.consumed - p.consumed_at if self.rtc and p is not None else 0
+                self._queue.replace(result.actions, delay)
                 self.last_result = result
                 self._answered += 1
                 self._deliberated += int(result.deliberation.triggered)
