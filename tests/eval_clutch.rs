@@ -278,30 +278,3 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
         .unwrap_err();
     assert!(format!("{e:#}").contains("--critic"), "{e:#}");
 }
-
-/// The tables on any checkpoint, for measurements (e.g. the bench preset), the same code
-/// `vla-attc eval-clutch` runs: `EVAL_CLUTCH_MODEL`, `EVAL_CLUTCH_CRITIC` (optional),
-/// `EVAL_CLUTCH_CALIBRATION`, `EVAL_CLUTCH_DATASET`, `EVAL_CLUTCH_FRAMES`,
-/// `EVAL_CLUTCH_JSON` (optional), then
-/// `cargo test --release --test eval_clutch -- --ignored --nocapture`.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "a measurement run on paths from the environment"]
-async fn tables_from_the_environment() {
-    let var = |k: &str| std::env::var(k).ok();
-    let path = |k: &str| PathBuf::from(var(k).unwrap_or_else(|| panic!("set {k}")));
-    let mut o = EvalClutchOptions::new(
-        path("EVAL_CLUTCH_MODEL"),
-        var("EVAL_CLUTCH_CRITIC").map(PathBuf::from),
-        path("EVAL_CLUTCH_CALIBRATION"),
-        path("EVAL_CLUTCH_DATASET"),
-    );
-    o.frames = var("EVAL_CLUTCH_FRAMES").map(|f| f.parse().unwrap());
-    if o.critic.is_none() {
-        o.selectors.retain(|s| *s != EvalSelector::Critic);
-    }
-    let report = eval_clutch::run(&o, &Interrupt::default()).await.unwrap();
-    println!("{}", report.tables());
-    if let Some(json) = var("EVAL_CLUTCH_JSON") {
-        std::fs::write(json, serde_json::to_string_pretty(&report).unwrap()).unwrap();
-    }
-}

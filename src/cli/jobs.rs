@@ -486,10 +486,6 @@ pub struct EvalClutchArgs {
     pub json: Option<PathBuf>,
 }
 
-// `Command::EvalClutch(jobs::EvalClutchArgs)` and its arm `runtime()?.block_on(
-// jobs::eval_clutch(args))` belong in cli/mod.rs (owned by the lead's refactor); until
-// they are there these are reached only from the tests.
-#[allow(dead_code)]
 impl EvalClutchArgs {
     /// The job's options (resolves the placement).
     pub fn options(self) -> anyhow::Result<EvalClutchOptions> {
@@ -517,7 +513,6 @@ impl EvalClutchArgs {
 
 /// `vla-attc eval-clutch`: the percentile and candidate sweep tables on stdout (and every
 /// number with `--json FILE`).
-#[allow(dead_code)]
 pub async fn eval_clutch(args: EvalClutchArgs) -> anyhow::Result<()> {
     let json = args.json.clone();
     let opts = args.options()?;

@@ -56,6 +56,10 @@ pub enum Command {
     TrainCritic(jobs::TrainCriticArgs),
     /// Score a critic on curated pairs (pairwise accuracy by pair type) and in tournaments.
     EvalCritic(jobs::EvalCriticArgs),
+    /// The clutch offline on held-out dataset frames: per percentile, candidate count and
+    /// selector, the chosen chunk's error against the expert's, the deliberation rate and
+    /// the ms per step (the paper's tables).
+    EvalClutch(jobs::EvalClutchArgs),
     /// Run a checkpoint's LeRobot golden cases (golden_io.safetensors beside the weights) on
     /// --device / --dtype and report max and mean |ours - LeRobot|; exits 1 over budget.
     Parity(ParityArgs),
@@ -74,6 +78,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Curate(args) => runtime()?.block_on(jobs::curate(args)),
         Command::TrainCritic(args) => runtime()?.block_on(jobs::train_critic(args)),
         Command::EvalCritic(args) => runtime()?.block_on(jobs::eval_critic(args)),
+        Command::EvalClutch(args) => runtime()?.block_on(jobs::eval_clutch(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::Parity(args) => tools::parity(args),
         Command::MakeTiny(args) => tools::make_tiny(args),
