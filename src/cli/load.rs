@@ -109,8 +109,8 @@ pub struct TrafficArgs {
     )]
     pub control_hz: Option<f64>,
     /// Real-time chunking (needs --control-hz): requests carry `rtc` (the stream's last
-    /// answer, executed_steps, the control period; the server estimates the delay d) and
-    /// each answer replaces the queue minus its first d actions, as LeRobot's RTC.
+    /// answer, executed_steps, the control period; the server estimates the delay d the
+    /// guidance assumes); the queue is replaced as without --rtc.
     #[arg(help_heading = "Control", long, env = "VLA_ATTC_RTC")]
     pub rtc: bool,
     /// The clutch percentile (AUTO; via the server's calibration).
@@ -380,10 +380,7 @@ fn control(t: &TrafficArgs) -> anyhow::Result<Option<ControlPlan>> {
         );
         return Ok(None);
     };
-    anyhow::ensure!(
-        hz.is_finite() && hz > 0.0 && hz <= 10_000.0,
-        "--control-hz must be in (0, 10000] (0 = off), got {hz}"
-    );
+    // Its range is checked where every caller passes (`loadtest::run`).
     Ok(Some(ControlPlan { hz, rtc: t.rtc }))
 }
 

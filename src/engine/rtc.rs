@@ -97,7 +97,7 @@ pub struct Rtc {
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct RtcReport {
     pub guided: bool,
-    /// The delay used: the robot drops the new chunk's first `inference_delay` actions.
+    /// The delay d the guidance assumed (the robot's estimate or the stream's).
     pub inference_delay: usize,
     /// The execution horizon used, clamped to the left-over.
     pub execution_horizon: usize,
@@ -187,14 +187,7 @@ impl Rtc {
                 ),
             ));
         }
-        let max_w = max_guidance_weight.unwrap_or(DEFAULT_MAX_GUIDANCE_WEIGHT);
-        if !(max_w.is_finite() && max_w > 0.0) {
-            return Err(bad(
-                RtcPart::MaxGuidanceWeight,
-                format!("must be finite and > 0, got {max_w}"),
-            ));
-        }
-        check_period(control_period_s, &bad)?;
+        let max_w = check_scalars(max_guidance_weight, control_period_s, &bad)?;
         let execution_horizon = match execution_horizon {
             0 => DEFAULT_EXECUTION_HORIZON,
             h => h,
@@ -227,17 +220,27 @@ impl Rtc {
     }
 }
 
-fn check_period(
+/// The rules that need no previous chunk (checked on every step, a stream's first
+/// unguided one too); returns the guidance weight cap.
+fn check_scalars(
+    max_guidance_weight: Option<f32>,
     period: f32,
     bad: &dyn Fn(RtcPart, String) -> EngineError,
-) -> Result<(), EngineError> {
+) -> Result<f32, EngineError> {
+    let max_w = max_guidance_weight.unwrap_or(DEFAULT_MAX_GUIDANCE_WEIGHT);
+    if !(max_w.is_finite() && max_w > 0.0) {
+        return Err(bad(
+            RtcPart::MaxGuidanceWeight,
+            format!("must be finite and > 0, got {max_w}"),
+        ));
+    }
     if !(period.is_finite() && period >= 0.0) {
         return Err(bad(
             RtcPart::ControlPeriod,
             format!("must be finite and >= 0 (0 = unknown), got {period}"),
         ));
     }
-    Ok(())
+    Ok(max_w)
 }
 
 /// A robot stream's RTC memory: the chunk it was last answered and its recent step
@@ -274,7 +277,9 @@ impl RtcStream {
                     let bad = |part, rule: String| {
                         EngineError::invalid(names.name(Field::Rtc(part)), rule)
                     };
-                    check_period(opts.control_period_s, &bad)?;
+                    // executed_steps and inference_delay are rules about a previous
+                    // chunk, which there is none of yet.
+                    check_scalars(opts.max_guidance_weight, opts.control_period_s, &bad)?;
                     return Ok(StreamRtc::Unguided(RtcReport {
                         reason: "no previous chunk on this stream yet: sampled without \
                                  guidance"
@@ -426,6 +431,19 @@ mod tests {
             panic!("guided without a previous chunk")
         };
         assert!(!rep.guided && rep.reason.contains("no previous chunk"));
+        // The rules that need no previous chunk hold on the first step too.
+        let bad_w = RtcOptions {
+            max_guidance_weight: Some(f32::NAN),
+            ..o.clone()
+        };
+        let e = s
+            .resolve(bad_w, &info(), &PlainNames)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("rtc.max_guidance_weight: must be finite and > 0"),
+            "{e}"
+        );
         s.answered(prev(50), Duration::from_millis(150));
         s.answered(prev(50), Duration::from_millis(230));
         s.answered(prev(50), Duration::from_millis(90));

@@ -5,13 +5,14 @@
 //! clock ([`ticks_by`]) whenever it sends or is answered, so a robot costs no timer
 //! wake-ups per control tick and no tick is lost to a busy runtime.
 //!
-//! Each answer replaces the queue (both modes are time-aligned; only the guidance differs):
-//! - with RTC: the new chunk minus its first `d` actions, `d` the `inference_delay` the
-//!   server reports (LeRobot's `ActionQueue._replace_actions_queue`);
-//! - without: the new chunk minus the actions that were due while its request was in
-//!   flight (control ticks between sending and the answer). LeRobot without RTC appends
-//!   the new chunk to the queue instead, which only makes sense for a robot that asks for
-//!   a chunk when its queue runs low, not for one that sends on a schedule.
+//! Each answer replaces the queue by the new chunk minus the actions that were due while its
+//! request was in flight (control ticks between sending and the answer), with or without
+//! RTC; only the guidance differs. With RTC that is LeRobot's
+//! `ActionQueue._replace_actions_queue(.., real_delay)`: the delay measured for this request,
+//! not the `inference_delay` the server guided with (an estimate from earlier latencies,
+//! which leaves out the network). LeRobot without RTC appends the new chunk to the queue
+//! instead, which only makes sense for a robot that asks for a chunk when its queue runs
+//! low, not for one that sends on a schedule.
 //!
 //! Invariants:
 //! - Ticks before the first answer are neither executed nor starved (the robot has not
@@ -28,8 +29,7 @@ use crate::proto as pb;
 pub struct ControlPlan {
     /// Actions each robot executes per second.
     pub hz: f64,
-    /// Guide each chunk by the robot's left-over (`ActRequest.rtc`) and drop the first `d`
-    /// actions of each answer.
+    /// Guide each chunk by the robot's left-over (`ActRequest.rtc`).
     pub rtc: bool,
 }
 
@@ -56,9 +56,8 @@ pub struct ControlCounts {
 }
 
 /// One robot's action queue.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct ActionQueue {
-    rtc: bool,
     /// The chunk last answered, robot units, `[horizon, action_dim]` row-major; empty
     /// before the first answer.
     chunk: Vec<f32>,
@@ -72,18 +71,6 @@ pub struct ActionQueue {
 }
 
 impl ActionQueue {
-    pub fn new(rtc: bool) -> ActionQueue {
-        ActionQueue {
-            rtc,
-            chunk: Vec::new(),
-            horizon: 0,
-            action_dim: 0,
-            next: 0,
-            ticks: 0,
-            counts: ControlCounts::default(),
-        }
-    }
-
     /// Control ticks run so far.
     pub fn ticks(&self) -> u64 {
         self.ticks
@@ -122,27 +109,18 @@ impl ActionQueue {
         u32::try_from(steps).unwrap_or(u32::MAX)
     }
 
-    /// How many of an answer's first actions to drop: with RTC the `inference_delay` the
-    /// server reports, else (or when it reports none) the ticks since the request was sent
+    /// How many of an answer's first actions to drop: the ticks since its request was sent
     /// (none known: 0).
-    pub fn skip(&self, reported_delay: Option<u32>, sent_at_tick: Option<u64>) -> usize {
-        match (self.rtc, reported_delay) {
-            (true, Some(d)) => d as usize,
-            _ => sent_at_tick.map_or(0, |s| {
-                usize::try_from(self.ticks.saturating_sub(s)).unwrap_or(usize::MAX)
-            }),
-        }
+    pub fn skip(&self, sent_at_tick: Option<u64>) -> usize {
+        sent_at_tick.map_or(0, |s| {
+            usize::try_from(self.ticks.saturating_sub(s)).unwrap_or(usize::MAX)
+        })
     }
 
     /// Replaces the queue by an answer (see [`ActionQueue::skip`]); returns the boundary
     /// jump when it is measured. A chunk whose values do not match its shape is ignored.
-    pub fn answer(
-        &mut self,
-        chunk: &pb::Chunk,
-        reported_delay: Option<u32>,
-        sent_at_tick: Option<u64>,
-    ) -> Option<f32> {
-        let skip = self.skip(reported_delay, sent_at_tick);
+    pub fn answer(&mut self, chunk: &pb::Chunk, sent_at_tick: Option<u64>) -> Option<f32> {
+        let skip = self.skip(sent_at_tick);
         self.replace(chunk, skip)
     }
 
@@ -207,52 +185,41 @@ mod tests {
 
     #[test]
     fn ticks_before_the_first_answer_are_not_starved() {
-        let mut q = ActionQueue::new(false);
+        let mut q = ActionQueue::default();
         q.advance_to(7);
         assert_eq!((q.ticks(), q.executed_steps()), (7, 0));
         assert_eq!(q.into_counts(), ControlCounts::default());
     }
 
     #[test]
-    fn without_rtc_the_actions_due_in_flight_are_dropped() {
-        let mut q = ActionQueue::new(false);
+    fn the_actions_due_in_flight_are_dropped() {
+        let mut q = ActionQueue::default();
         // Sent at tick 2, answered at tick 5: 3 actions were due meanwhile.
         q.advance_to(5);
-        assert_eq!(q.skip(Some(9), Some(2)), 3, "a reported delay is not used");
-        assert_eq!(q.answer(&chunk(10, 0.0), Some(9), Some(2)), None);
+        assert_eq!(q.skip(Some(2)), 3);
+        assert_eq!(q.answer(&chunk(10, 0.0), Some(2)), None);
         assert_eq!(q.len(), 7);
         assert_eq!(q.executed_steps(), 3);
         q.advance_to(6);
         assert_eq!(q.executed_steps(), 4);
         // Unknown send tick: nothing dropped.
-        assert_eq!(q.skip(None, None), 0);
-    }
-
-    #[test]
-    fn with_rtc_the_reported_delay_is_dropped() {
-        let mut q = ActionQueue::new(true);
-        q.advance_to(5);
-        assert_eq!(q.skip(Some(2), Some(0)), 2);
-        // No report (a server without RTC): time-aligned like the plain mode.
-        assert_eq!(q.skip(None, Some(1)), 4);
-        q.answer(&chunk(10, 0.0), Some(2), Some(0));
-        assert_eq!((q.len(), q.executed_steps()), (8, 2));
-        // Three executed since the answer: executed_steps = d + 3.
-        q.advance_to(8);
-        assert_eq!((q.len(), q.executed_steps()), (5, 5));
+        assert_eq!(q.skip(None), 0);
+        // Four executed since the answer (ticks 6..=9): executed_steps = 3 dropped + 4.
+        q.advance_to(9);
+        assert_eq!((q.len(), q.executed_steps()), (3, 7));
     }
 
     #[test]
     fn the_boundary_jump_compares_the_same_tick() {
-        let mut q = ActionQueue::new(true);
-        q.answer(&chunk(10, 0.0), Some(0), None);
+        let mut q = ActionQueue::default();
+        q.answer(&chunk(10, 0.0), None);
         q.advance_to(4); // executed old[0..4]; old[4] = (4, -4) is due next
-                         // New chunk: action i = (100 + i, -(100 + i)); d = 3: new[3] = (103, -103).
+                         // New chunk: action i = (100 + i, -(100 + i)); sent at tick 1: new[3] = (103, -103).
                          // |4 - 103| = 99 = |-4 + 103|.
-        assert_eq!(q.answer(&chunk(10, 100.0), Some(3), Some(1)), Some(99.0));
+        assert_eq!(q.answer(&chunk(10, 100.0), Some(1)), Some(99.0));
         assert_eq!(q.executed_steps(), 3);
         // The max over dims: old (103.5, -103) vs new (100, -100) after d = 0.
-        let mut q = ActionQueue::new(false);
+        let mut q = ActionQueue::default();
         q.replace(
             &pb::Chunk {
                 horizon: 1,
@@ -267,7 +234,7 @@ mod tests {
 
     #[test]
     fn an_empty_old_queue_or_a_fully_dropped_new_one_is_not_a_jump() {
-        let mut q = ActionQueue::new(false);
+        let mut q = ActionQueue::default();
         assert_eq!(q.replace(&chunk(3, 0.0), 0), None, "the first answer");
         q.advance_to(3); // ran dry exactly
         assert_eq!(
@@ -286,19 +253,19 @@ mod tests {
 
     #[test]
     fn starved_ticks_count_after_the_queue_runs_dry() {
-        let mut q = ActionQueue::new(true);
+        let mut q = ActionQueue::default();
         q.advance_to(2);
-        q.answer(&chunk(4, 0.0), Some(1), None); // 3 actions left, at tick 2
+        q.answer(&chunk(4, 0.0), Some(1)); // sent at tick 1: 3 actions left, at tick 2
         q.advance_to(9); // ticks 3..=5 execute, 6..=9 starve
         assert_eq!(q.executed_steps(), 3, "the last action, horizon - 1");
-        q.answer(&chunk(4, 0.0), Some(0), None);
+        q.answer(&chunk(4, 0.0), None);
         q.advance_to(11);
         assert_eq!(q.into_counts().starved_steps, 4);
     }
 
     #[test]
     fn a_malformed_chunk_leaves_the_queue_alone() {
-        let mut q = ActionQueue::new(false);
+        let mut q = ActionQueue::default();
         q.replace(&chunk(5, 0.0), 1);
         let bad = pb::Chunk {
             horizon: 5,

@@ -151,7 +151,7 @@ pub async fn run(
     t0: Instant,
 ) -> RobotStats {
     let stop_sending = t0 + plan.duration;
-    let queue = plan.control.map(|c| ActionQueue::new(c.rtc));
+    let queue = plan.control.map(|_| ActionQueue::default());
     let mut robot = Robot {
         id,
         plan,
@@ -430,11 +430,7 @@ impl Robot {
         let Some(chunk) = &resp.chunk else { return };
         self.advance_queue();
         if let Some(q) = self.queue.as_mut() {
-            q.answer(
-                chunk,
-                resp.rtc.as_ref().map(|r| r.inference_delay),
-                sent_at_tick,
-            );
+            q.answer(chunk, sent_at_tick);
         }
     }
 
