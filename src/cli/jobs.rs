@@ -447,13 +447,13 @@ pub struct EvalClutchArgs {
     /// Frames to evaluate: a seeded choice among the held-out ones (default: all).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..), env = "VLA_ATTC_FRAMES")]
     pub frames: Option<u64>,
-    /// Percentiles of the percentile sweep (AUTO's threshold from the calibration).
+    /// Percentiles of the percentile sweep (AUTO's threshold from the calibration). The
+    /// three lists have no environment variable: `VLA_ATTC_CANDIDATES` is one count elsewhere.
     #[arg(
         long,
         value_name = "P",
         value_delimiter = ',',
-        default_value = "0,40,60,80,95",
-        env = "VLA_ATTC_PERCENTILES"
+        default_value = "0,40,60,80,95"
     )]
     pub percentiles: Vec<f32>,
     /// Candidate counts of the candidate sweep.
@@ -461,13 +461,12 @@ pub struct EvalClutchArgs {
         long,
         value_name = "N",
         value_delimiter = ',',
-        default_value = "2,4,8,16",
-        env = "VLA_ATTC_CANDIDATES"
+        default_value = "2,4,8,16"
     )]
     pub candidates: Vec<usize>,
     /// Selectors: critic (the RAC tournament), medoid, random (a seeded random candidate).
     #[arg(long, value_name = "S", value_delimiter = ',', default_value = "critic,medoid,random",
-          value_parser = EvalSelector::parse, env = "VLA_ATTC_SELECTORS")]
+          value_parser = EvalSelector::parse)]
     pub selectors: Vec<EvalSelector>,
     /// Candidates of the percentile sweep (default: 16 if listed, else the largest).
     #[arg(long, value_name = "N", env = "VLA_ATTC_AT_CANDIDATES")]

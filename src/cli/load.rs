@@ -380,8 +380,9 @@ fn control(t: &TrafficArgs) -> anyhow::Result<Option<ControlPlan>> {
         );
         return Ok(None);
     };
-    // Its range is checked where every caller passes (`loadtest::run`).
-    Ok(Some(ControlPlan { hz, rtc: t.rtc }))
+    let plan = ControlPlan { hz, rtc: t.rtc };
+    plan.check()?;
+    Ok(Some(plan))
 }
 
 fn plan(

@@ -252,6 +252,7 @@ pub struct RtcStream {
 }
 
 /// What a stream makes of one step's `rtc`.
+#[derive(Debug)]
 pub enum StreamRtc {
     /// Guide with this.
     Guided(Rtc),

@@ -126,11 +126,7 @@ pub async fn run(
         );
     }
     if let Some(c) = plan.control {
-        anyhow::ensure!(
-            c.hz.is_finite() && c.hz > 0.0 && c.hz <= 10_000.0,
-            "--control-hz must be in (0, 10000], got {}",
-            c.hz
-        );
+        c.check()?;
     }
     let info = get_info(&target, plan.wait_ready).await?;
     let source = match source {

@@ -34,6 +34,16 @@ pub struct ControlPlan {
 }
 
 impl ControlPlan {
+    /// The rule on `hz` (the one owner: the CLI and `loadtest::run` both ask).
+    pub fn check(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.hz.is_finite() && self.hz > 0.0 && self.hz <= 10_000.0,
+            "--control-hz must be in (0, 10000] (0 = off), got {}",
+            self.hz
+        );
+        Ok(())
+    }
+
     pub fn period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.hz)
     }
