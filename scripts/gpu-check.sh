@@ -12,7 +12,9 @@
 # 2. the `bench` preset (f32) and a full-size-shaped PI0 (2 cameras, random weights written
 #    there by `make-tiny --preset full`, bf16): a random critic, a calibration on the tiny
 #    dataset, `serve --device cuda:0`, and one closed-loop robot for NEVER / AUTO (p80) /
-#    ALWAYS (16 candidates);
+#    ALWAYS (16 candidates); then the scheduler's loadtests (`--mix never=4,always=1`,
+#    `--robots 1,4,16 --mode never,auto`) and NEVER at a 10 Hz control loop with and without
+#    `--rtc` (4 robots: the boundary jump);
 # 3. last, a short table: ms per Act, Hz, and the server's prefill / sample / critic split.
 # Everything it writes goes to $OUT (the device tool brings back gpu-check.log and
 # gpu-check.json). Budget: well inside 10 minutes on an H100.
@@ -113,6 +115,18 @@ serve_and_load() { # name model critic_dir calibration dtype
   "$bin" loadtest --target "$addr" --robots 1 --mode never,auto,always --closed-loop \
     --duration "$secs" --percentile 80 --candidates 16 --dataset "$dataset" \
     --json "$work/load-$name.json" | tail -n +1
+  # The scheduler: NEVER robots beside an ALWAYS one, and the fleet sizes; real-time
+  # chunking against none at a 10 Hz control loop. A run that fails is reported, not fatal.
+  local common=(--target "$addr" --closed-loop --duration "$secs" --percentile 80 --candidates 16
+    --dataset "$dataset")
+  "$bin" loadtest "${common[@]}" --mix never=4,always=1 --json "$work/mix-$name.json" | tail -n 2 \
+    || echo "loadtest --mix on $name FAILED"
+  "$bin" loadtest "${common[@]}" --robots 1,4,16 --mode never,auto --json "$work/robots-$name.json" \
+    | tail -n 7 || echo "loadtest --robots 1,4,16 on $name FAILED"
+  for rtc in "" --rtc; do
+    "$bin" loadtest "${common[@]}" --robots 4 --mode never --control-hz 10 $rtc \
+      --json "$work/rtc${rtc:+-on}-$name.json" | tail -n 2 || echo "loadtest $rtc on $name FAILED"
+  done
   kill "$pid"; wait "$pid" 2>/dev/null || true
 }
 
@@ -140,22 +154,30 @@ work, card, dest = sys.argv[1:4]
 rows = []
 import os
 for name, dt in (("bench", "f32"), ("full", "bf16")):
-    if not os.path.exists(f"{work}/load-{name}.json"):
-        continue
-    rep = json.load(open(f"{work}/load-{name}.json"))
-    for run in rep["runs"]:
-        s = run["server_ms"]
-        rows.append({"preset": name, "dtype": dt, "mode": run["mode"], "answered": run["answered"],
-                     "ms_per_act": 1000.0 / run["achieved_hz"] if run["achieved_hz"] else None,
-                     "hz": run["achieved_hz"], "p50_ms": run["latency"]["p50_ms"],
-                     "deliberated": run["deliberation_rate"], **s})
+    for kind in ("load", "mix", "robots", "rtc", "rtc-on"):
+        path = f"{work}/{kind}-{name}.json"
+        if not os.path.exists(path):
+            continue
+        for run in json.load(open(path))["runs"]:
+            s = run["server_ms"]
+            rows.append({"preset": name, "dtype": dt, "run": kind, "robots": run["robots"],
+                         "mode": run["mode"], "rtc": run.get("rtc"), "answered": run["answered"],
+                         "ms_per_act": 1000.0 / run["achieved_hz"] if run["achieved_hz"] else None,
+                         "hz": run["achieved_hz"], "p50_ms": run["latency"]["p50_ms"],
+                         "p99_ms": run["latency"]["p99_ms"], "deliberated": run["deliberation_rate"],
+                         "boundary_jump": (run.get("boundary_jump") or {}).get("mean"),
+                         "starved_steps": run.get("starved_steps"), "by_mode": run.get("by_mode"), **s})
 json.dump({"card": card, "rows": rows}, open(dest, "w"), indent=1)
 print(f"card: {card}")
-print(f"{'preset':<7}{'dtype':<6}{'mode':<8}{'ms/Act':>9}{'Hz':>8}{'delib':>7}"
-      f"{'prefill':>9}{'sample':>9}{'critic':>9}{'server':>9}  (ms, server means)")
+print(f"{'preset':<7}{'dtype':<6}{'robots':>6} {'mode':<18}{'ms/Act':>9}{'Hz':>8}{'p99':>9}{'delib':>7}"
+      f"{'prefill':>9}{'sample':>9}{'critic':>9}{'server':>9}{'jump':>8}  (ms, server means)")
 for r in rows:
-    print(f"{r['preset']:<7}{r['dtype']:<6}{r['mode']:<8}{r['ms_per_act'] or 0:>9.1f}{r['hz']:>8.1f}"
-          f"{100*r['deliberated']:>6.0f}%{r['prefill_ms']:>9.1f}{r['sample_ms']:>9.1f}"
-          f"{r['critic_ms']:>9.1f}{r['total_ms']:>9.1f}")
+    mode = r["mode"] + (" rtc" if r["rtc"] else "") + (" 10Hz" if r["run"].startswith("rtc") else "")
+    jump = "" if r["boundary_jump"] is None else f"{r['boundary_jump']:.3f}"
+    print(f"{r['preset']:<7}{r['dtype']:<6}{r['robots']:>6} {mode:<18}{r['ms_per_act'] or 0:>9.1f}"
+          f"{r['hz']:>8.2f}{r['p99_ms']:>9.0f}{100*r['deliberated']:>6.0f}%{r['prefill_ms']:>9.1f}"
+          f"{r['sample_ms']:>9.1f}{r['critic_ms']:>9.1f}{r['total_ms']:>9.1f}{jump:>8}")
+    for m, b in sorted((r["by_mode"] or {}).items()) if r["run"] == "mix" else []:
+        print(f"{'':<13}{b['robots']:>6}   {m:<16}{'':>9}{b['achieved_hz']:>8.2f}{b['latency']['p99_ms']:>9.0f}")
 PY
 stamp "done"
