@@ -86,6 +86,11 @@ impl ActionQueue {
         self.ticks
     }
 
+    /// The last answered chunk's horizon (0 before the first answer).
+    pub fn horizon(&self) -> u32 {
+        u32::try_from(self.horizon).unwrap_or(u32::MAX)
+    }
+
     /// Actions left to execute.
     pub fn len(&self) -> usize {
         self.horizon - self.next

@@ -194,10 +194,16 @@ impl Robot {
     /// server's last answer can be newer than the robot's, which the robot cannot know.)
     fn rtc_request(&self) -> Option<pb::Rtc> {
         let control = self.plan.control.filter(|c| c.rtc)?;
+        let queue = self.queue.as_ref();
         Some(pb::Rtc {
             prev_chunk: None,
             inference_delay: None,
-            executed_steps: self.queue.as_ref().map_or(0, ActionQueue::executed_steps),
+            executed_steps: queue.map_or(0, ActionQueue::executed_steps),
+            // The whole left-over guides (the server clamps to it), not LeRobot's default
+            // 10 steps: a simulated robot's delay, seconds on a CPU, is often longer than
+            // that, and the switch happens at the delay, where a 10-step horizon no longer
+            // pulls (docs/RTC.md).
+            execution_horizon: queue.map_or(0, ActionQueue::horizon),
             control_period_s: control.period().as_secs_f32(),
             ..pb::Rtc::default()
         })
