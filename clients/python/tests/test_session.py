@@ -134,6 +134,7 @@ def test_rtc_sends_the_left_over_and_drops_the_delayed_actions(demo: PolicyClien
         assert r is not None and r.sequence == seq2
         assert r.rtc is not None and r.rtc.guided and r.rtc.reason == ""
         assert r.rtc.left_over == info.horizon - 3
+        assert r.rtc.execution_horizon == info.horizon - 3  # all of the left-over
         assert r.rtc.inference_delay == min(info.horizon - 3, math.ceil(latency_s * 10))
         assert s.queue_size() == info.horizon - 1
     # Same seed, same observation: the guidance is what changed the chunk.

@@ -127,8 +127,9 @@ class Session:
             calls ``next_action`` at its own rate); it turns latencies into control steps
             (``latency_steps``) and sizes RTC's delay.
         rtc: real-time chunking: send the left-over, drop the delayed actions (see above).
-        rtc_execution_horizon: how far into the new chunk the left-over guides (0 = the
-            server's default, 10).
+        rtc_execution_horizon: how far into the new chunk the left-over guides. None (the
+            default): all of it; past this many steps nothing pulls, so keep it above the
+            delay (LeRobot's default 10 suits delays of a few steps).
         rtc_schedule: the prefix weights, "linear" (default), "exp", "ones" or "zeros".
         rtc_max_guidance_weight: the cap of the guidance weight (None = the server's, 10).
         reconnect: open a new stream when one breaks (default True).
@@ -148,7 +149,7 @@ class Session:
         control_hz: float = 10.0,
         mode: Union[str, int] = "auto",
         rtc: bool = False,
-        rtc_execution_horizon: int = 0,
+        rtc_execution_horizon: Optional[int] = None,
         rtc_schedule: str = "linear",
         rtc_max_guidance_weight: Optional[float] = None,
         reconnect: bool = True,
@@ -164,8 +165,10 @@ class Session:
 
         if rtc_schedule not in RTC_SCHEDULES:
             raise ValueError(f"rtc_schedule must be one of {sorted(RTC_SCHEDULES)}, got {rtc_schedule!r}")
-        if not (isinstance(rtc_execution_horizon, int) and rtc_execution_horizon >= 0):
-            raise ValueError(f"rtc_execution_horizon must be an int >= 0, got {rtc_execution_horizon!r}")
+        if rtc_execution_horizon is not None and not (
+            isinstance(rtc_execution_horizon, int) and rtc_execution_horizon >= 1
+        ):
+            raise ValueError(f"rtc_execution_horizon must be None or an int >= 1, got {rtc_execution_horizon!r}")
         self._rtc_settings = (rtc_execution_horizon, RTC_SCHEDULES[rtc_schedule], rtc_max_guidance_weight)
         if not (control_hz > 0 and math.isfinite(control_hz)):
             raise ValueError(f"control_hz must be a positive number, got {control_hz!r}")
@@ -243,7 +246,7 @@ class Session:
         rtc = req.rtc
         rtc.prev_chunk.CopyFrom(chunk_to_proto(left, "rtc.prev_chunk"))
         rtc.control_period_s = 1.0 / self.control_hz
-        rtc.execution_horizon = horizon
+        rtc.execution_horizon = len(left) if horizon is None else horizon
         rtc.schedule = schedule
         if max_w is not None:
             rtc.max_guidance_weight = float(max_w)
