@@ -57,8 +57,9 @@ dtypes="f32 bf16"
 dataset=tests/fixtures/lerobot/tiny_dataset
 pids=()
 cleanup() {
-  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-  wait 2>/dev/null || true
+  # Only the servers: a bare `wait` would also wait for the `tee` below, which waits for
+  # this shell's output to close (the check then hung after "done" until its timeout).
+  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done
   rm -rf "$work"
 }
 trap cleanup EXIT
