@@ -3,6 +3,8 @@
 //! draws the same first two noise rows), deterministic for a seed, and a clear error for a
 //! dataset that does not fit the model.
 
+mod common;
+
 use std::path::PathBuf;
 
 use vla_attc::dataset::{Dataset, FeatureMap};
@@ -130,30 +132,17 @@ async fn an_interrupted_calibration_writes_nothing_and_a_bad_mapping_is_named() 
 #[test]
 fn calibrate_logs_progress_lines_when_stderr_is_piped() {
     let dir = tempfile::tempdir().unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
-        .args(["calibrate", "--model"])
-        .arg(fixture("tiny_pi0"))
-        .arg("--dataset")
-        .arg(fixture("tiny_dataset"))
-        .arg("--out")
-        .arg(dir.path().join("cal.json"))
-        .args(["--frames", "4", "--steps", "2"])
-        .env("VLA_ATTC_PROGRESS_EVERY", "0")
-        .env_remove("VLA_ATTC_PROGRESS")
-        .stderr(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    for k in 1..=4 {
-        assert!(
-            stderr.contains(&format!("calibrate: {k}/4 (")),
-            "no progress line for frame {k}:\n{stderr}"
-        );
-    }
-    assert!(
-        stderr.contains("/s, elapsed ") && stderr.contains("eta "),
-        "{stderr}"
+    let (_, stderr) = common::progress_lines(
+        std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+            .args(["calibrate", "--model"])
+            .arg(fixture("tiny_pi0"))
+            .arg("--dataset")
+            .arg(fixture("tiny_dataset"))
+            .arg("--out")
+            .arg(dir.path().join("cal.json"))
+            .args(["--frames", "4", "--steps", "2"]),
+        "calibrate",
+        4,
     );
+    assert!(stderr.contains("/s, elapsed "), "{stderr}");
 }

@@ -4,6 +4,8 @@
 //! noise), the cross-noise pairs (good of one noise vs bad of another), determinism for a
 //! seed, resuming after the last written shard, and progress lines on a piped stderr.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -363,27 +365,16 @@ async fn cross_noise_pairs_pit_a_good_chunk_against_a_bad_one_of_another_noise()
 #[test]
 fn curate_logs_progress_lines_when_stderr_is_piped() {
     let dir = tempfile::tempdir().unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
-        .args(["curate", "--model"])
-        .arg(fixture("tiny_pi0"))
-        .arg("--dataset")
-        .arg(fixture("tiny_dataset"))
-        .arg("--out")
-        .arg(dir.path().join("pairs"))
-        .args(["--frames", "3", "--cross-noises", "1"])
-        .env("VLA_ATTC_PROGRESS_EVERY", "0")
-        .env_remove("VLA_ATTC_PROGRESS")
-        .stderr(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    for k in 1..=3 {
-        assert!(
-            stderr.contains(&format!("curate: {k}/3 (")),
-            "no progress line for frame {k}:\n{stderr}"
-        );
-    }
-    assert!(stderr.contains("eta "), "{stderr}");
+    common::progress_lines(
+        std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+            .args(["curate", "--model"])
+            .arg(fixture("tiny_pi0"))
+            .arg("--dataset")
+            .arg(fixture("tiny_dataset"))
+            .arg("--out")
+            .arg(dir.path().join("pairs"))
+            .args(["--frames", "3", "--cross-noises", "1"]),
+        "curate",
+        3,
+    );
 }

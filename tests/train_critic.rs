@@ -5,6 +5,8 @@
 //! continues from its checkpoint's step with the same optimizer state, the paper's
 //! ablations train and load everywhere, and progress lines on a piped stderr.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use vla_attc::engine::{
@@ -337,41 +339,30 @@ async fn ablated_critics_train_record_their_ablation_and_load_everywhere() {
 async fn train_critic_logs_progress_lines_when_stderr_is_piped() {
     let dir = tempfile::tempdir().unwrap();
     let pairs = small_pairs(dir.path()).await;
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
-        .args(["train-critic", "--model"])
-        .arg(fixture("tiny_pi0"))
-        .arg("--pairs")
-        .arg(&pairs)
-        .arg("--out")
-        .arg(dir.path().join("critic"))
-        .args(["--steps", "4", "--d-model", "32", "--batch-size", "8"])
-        .args([
-            "--warmup",
-            "2",
-            "--eval-every",
-            "0",
-            "--checkpoint-every",
-            "0",
-        ])
-        .env("VLA_ATTC_PROGRESS_EVERY", "0")
-        .env_remove("VLA_ATTC_PROGRESS")
-        .stderr(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    for k in 1..=4 {
-        assert!(
-            stderr.contains(&format!("train: {k}/4 (")),
-            "no progress line for step {k}:\n{stderr}"
-        );
-    }
+    let (stdout, stderr) = common::progress_lines(
+        std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+            .args(["train-critic", "--model"])
+            .arg(fixture("tiny_pi0"))
+            .arg("--pairs")
+            .arg(&pairs)
+            .arg("--out")
+            .arg(dir.path().join("critic"))
+            .args(["--steps", "4", "--d-model", "32", "--batch-size", "8"])
+            .args([
+                "--warmup",
+                "2",
+                "--eval-every",
+                "0",
+                "--checkpoint-every",
+                "0",
+            ]),
+        "train",
+        4,
+    );
     assert!(
-        stderr.contains(", loss ") && stderr.contains("/s, elapsed ") && stderr.contains("eta "),
+        stderr.contains(", loss ") && stderr.contains("/s, elapsed "),
         "{stderr}"
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(summary["steps"], 4);
 }

@@ -49,3 +49,27 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f32::max)
 }
+
+/// Runs a `vla-attc` command line with stderr piped (not a terminal, so the bar is
+/// hidden) and a progress line per unit of work (`VLA_ATTC_PROGRESS_EVERY=0`); asserts it
+/// succeeded and logged `"{job}: k/{n} ("` for every k in 1..=n and an ETA; returns its
+/// (stdout, stderr).
+pub fn progress_lines(cmd: &mut std::process::Command, job: &str, n: usize) -> (String, String) {
+    let out = cmd
+        .env("VLA_ATTC_PROGRESS_EVERY", "0")
+        .env_remove("VLA_ATTC_PROGRESS")
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{stderr}");
+    for k in 1..=n {
+        assert!(
+            stderr.contains(&format!("{job}: {k}/{n} (")),
+            "no {job} progress line {k}/{n}:\n{stderr}"
+        );
+    }
+    assert!(stderr.contains("eta "), "{stderr}");
+    (String::from_utf8_lossy(&out.stdout).into_owned(), stderr)
+}
