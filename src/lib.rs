@@ -3,6 +3,17 @@
 //! front ends (`api`, `openpi`, `jobs`) -> `engine` -> `model`, with the leaves `domain`,
 //! `telemetry`, `shutdown` and `proto` shared; `cli` composes them.
 
+/// The allocator of every binary built on this crate (the server, the tests, the benches:
+/// they measure what ships). glibc's malloc serves each block over its mmap threshold (at
+/// most 32 MiB) with a fresh `mmap` and unmaps it on `free`, so the activations of a batched
+/// prefill (`[sum P, mlp]`: 37 MB for 4 bench observations) were page-faulted in again at
+/// every layer; mimalloc keeps freed memory for reuse (on the bench preset: a NEVER step at
+/// one robot about a quarter faster, the page faults of an 8-observation prefill cut 20-fold).
+/// The `mimalloc` feature (default) owns it; the fuzz targets build without it.
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 pub mod api;
 pub mod auth;
 pub mod cli;
