@@ -373,6 +373,43 @@ async fn compare_over_grpc() {
         "every Compare on one context shares one critic context"
     );
 
+    // A NEVER Act that keeps its context keeps the critic's features too (a NEVER step
+    // that does not keep it skips them): Compare on it answers as on the Prefill's context
+    // of the same observation.
+    let kept = c
+        .act(pb::ActRequest {
+            keep_context: true,
+            observation: Some(pb_observation(&i)),
+            clutch: Some(pb::Clutch {
+                mode: pb::ClutchMode::Never as i32,
+                ..Default::default()
+            }),
+            seed: Some(1),
+            noise: None,
+            sequence: 1,
+            rtc: None,
+        })
+        .await
+        .expect("Act NEVER keeping its context")
+        .into_inner()
+        .context_id;
+    assert!(!kept.is_empty());
+    let on_prefill = c
+        .compare(compare(forward.clone(), false, &ctx))
+        .await
+        .expect("Compare")
+        .into_inner()
+        .p;
+    let on_kept = c
+        .compare(compare(forward.clone(), false, &kept))
+        .await
+        .expect("Compare on the context a NEVER Act kept")
+        .into_inner()
+        .p;
+    for (k, (x, y)) in on_prefill.iter().zip(&on_kept).enumerate() {
+        assert!((x - y).abs() < 1e-6, "pair {k}: {x} vs {y}");
+    }
+
     // Unknown context.
     let err = c
         .compare(compare(

@@ -213,6 +213,19 @@ impl Job {
         }
     }
 
+    /// Whether its context must keep the VLM's hidden states (the critic's raw features):
+    /// a context stored for later calls (a Prefill, or an Act that keeps it) may be
+    /// compared on, and an Act whose clutch may play a critic tournament needs them. A
+    /// NEVER step or a medoid pick does not, and its prefill skips the last VLM layer's
+    /// attention and MLP and the copies.
+    fn needs_hidden(&self) -> bool {
+        match &self.work {
+            Work::Prefill { .. } => true,
+            Work::Act { keep, machine, .. } => *keep || machine.round_count() > 0,
+            Work::Sample { .. } | Work::Compare { .. } => false,
+        }
+    }
+
     fn context(&self) -> Option<&StoredContext> {
         match &self.work {
             Work::Prefill { .. } => None,
@@ -656,7 +669,7 @@ impl<'a> Scheduler<'a> {
             }
         }
         let start = Instant::now();
-        let keep_hidden = self.critic.is_some();
+        let keep_hidden = self.critic.is_some() && chosen.iter().any(|&i| self.jobs[i].needs_hidden());
         let (chosen, prepared): (Vec<usize>, Vec<PreparedObservation>) = chosen
             .into_iter()
             .filter_map(|i| self.jobs[i].input().and_then(Option::take).map(|p| (i, p)))
