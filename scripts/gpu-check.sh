@@ -25,8 +25,8 @@
 # gpu-check.json); it exits 1 when a step failed.
 #
 # A dry run of the same steps on this CPU machine (f32 only, no full-size model; the steps
-# that need CUDA are reported as skipped, with the reason):
-#   GPU_CHECK_DEVICE=cpu VLA_ATTC_BIN=target/release/vla-attc scripts/gpu-check.sh
+# that need CUDA are reported as skipped, with the reason; a CPU needs a longer budget):
+#   GPU_CHECK_DEVICE=cpu GPU_CHECK_BUDGET=1800 VLA_ATTC_BIN=target/release/vla-attc scripts/gpu-check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -201,7 +201,8 @@ serve_and_load() { # name model critic_dir calibration dtype
       && load --robots 4 --mode never --control-hz 10 --rtc --json "$work/rtc-on-$name.json"
   }
   step "loadtest rtc $name" rtc_pair || true
-  kill "$pid"; wait "$pid" 2>/dev/null || true
+  kill "$pid" 2>/dev/null || true
+  wait "$pid" 2>/dev/null || true
   if [ "$gpu" = 1 ]; then
     record "peak GPU memory $name" "$(cat "$work/peak-$name" 2>/dev/null || echo '?') MiB" 0
   else
@@ -236,7 +237,7 @@ else
 fi
 
 stamp "== table ($card)"
-python3 - "$work" "$card" "$out/gpu-check.json" "$steps" <<'PY'
+if python3 - "$work" "$card" "$out/gpu-check.json" "$steps" <<'PY'
 import json, os, sys
 work, card, dest, steps_file = sys.argv[1:5]
 steps = []
@@ -284,4 +285,6 @@ print(f"{len(steps)} steps: {sum(st['status'] == 'ok' for st in steps)} ok, {len
       + f", {sum(st['status'].startswith('skipped') for st in steps)} skipped")
 sys.exit(1 if failed else 0)
 PY
+then rc=0; else rc=$?; fi
 stamp "done"
+exit "$rc"
