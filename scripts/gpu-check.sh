@@ -86,21 +86,22 @@ steps="$work/steps.tsv"
 : > "$steps"
 record() { printf '%s\t%s\t%s\n' "$1" "$2" "$3" >> "$steps"; }
 skip() { stamp "-- $1: skipped ($2)"; record "$1" "skipped: $2" 0; }
-step() { # name command...
-  local name="$1" t rc=0
+step() { # label command...
+  # Its locals have names no step body uses: bash functions see their caller's locals.
+  local step_label="$1" step_t step_rc=0
   shift
   if [ $(($(date +%s) - t0)) -ge "$budget" ]; then
-    skip "$name" "past the time budget of ${budget} s"
+    skip "$step_label" "past the time budget of ${budget} s"
     return 1
   fi
-  stamp "-- $name"
-  t=$(date +%s)
-  "$@" || rc=$?
-  if [ "$rc" = 0 ]; then record "$name" ok $(($(date +%s) - t)); else
-    stamp "$name FAILED (rc $rc)"
-    record "$name" "FAILED (rc $rc)" $(($(date +%s) - t))
+  stamp "-- $step_label"
+  step_t=$(date +%s)
+  "$@" || step_rc=$?
+  if [ "$step_rc" = 0 ]; then record "$step_label" ok $(($(date +%s) - step_t)); else
+    stamp "$step_label FAILED (rc $step_rc)"
+    record "$step_label" "FAILED (rc $step_rc)" $(($(date +%s) - step_t))
   fi
-  return "$rc"
+  return "$step_rc"
 }
 
 # The binary: VLA_ATTC_BIN, else gpu/vla-attc.xz (what --build writes), unpacked here.
