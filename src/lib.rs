@@ -7,8 +7,8 @@
 /// they measure what ships). glibc's malloc serves each block over its mmap threshold (at
 /// most 32 MiB) with a fresh `mmap` and unmaps it on `free`, so the activations of a batched
 /// prefill (`[sum P, mlp]`: 37 MB for 4 bench observations) were page-faulted in again at
-/// every layer; mimalloc keeps freed memory for reuse (on the bench preset: a NEVER step at
-/// one robot about a quarter faster, the page faults of an 8-observation prefill cut 20-fold).
+/// every layer; mimalloc keeps freed memory for reuse (bench preset: a prefill of 4
+/// observations ~10 % faster in adjacent runs, its page faults cut 28-fold; docs/MODEL.md).
 /// The `mimalloc` feature (default) owns it; the fuzz targets build without it.
 #[cfg(feature = "mimalloc")]
 #[global_allocator]

@@ -669,7 +669,8 @@ impl<'a> Scheduler<'a> {
             }
         }
         let start = Instant::now();
-        let keep_hidden = self.critic.is_some() && chosen.iter().any(|&i| self.jobs[i].needs_hidden());
+        let keep_hidden =
+            self.critic.is_some() && chosen.iter().any(|&i| self.jobs[i].needs_hidden());
         let (chosen, prepared): (Vec<usize>, Vec<PreparedObservation>) = chosen
             .into_iter()
             .filter_map(|i| self.jobs[i].input().and_then(Option::take).map(|p| (i, p)))
