@@ -285,6 +285,30 @@ fn pb_observation(i: &pb::ModelInfo) -> pb::Observation {
     }
 }
 
+/// An Act on the test observation: `mode` with `num_candidates` (0 = default), `seed`, and
+/// whether the server keeps the context.
+fn act_request(
+    i: &pb::ModelInfo,
+    mode: pb::ClutchMode,
+    num_candidates: u32,
+    seed: u64,
+    keep_context: bool,
+) -> pb::ActRequest {
+    pb::ActRequest {
+        keep_context,
+        observation: Some(pb_observation(i)),
+        clutch: Some(pb::Clutch {
+            mode: mode as i32,
+            num_candidates,
+            ..Default::default()
+        }),
+        seed: Some(seed),
+        noise: None,
+        sequence: 1,
+        rtc: None,
+    }
+}
+
 fn pair(a: &pb::Chunk, b: &pb::Chunk) -> pb::ChunkPair {
     pb::ChunkPair {
         a: Some(a.clone()),
@@ -337,6 +361,7 @@ async fn compare_over_grpc() {
     let builds = engine.stats().worker.critic_context_builds;
     let forward: Vec<_> = (0..3).map(|k| pair(&chunks[k], &chunks[k + 3])).collect();
     let backward: Vec<_> = (0..3).map(|k| pair(&chunks[k + 3], &chunks[k])).collect();
+    let mut one_sided = Vec::new();
     for symmetric in [false, true] {
         let p = c
             .compare(compare(forward.clone(), symmetric, &ctx))
@@ -344,6 +369,9 @@ async fn compare_over_grpc() {
             .expect("Compare")
             .into_inner()
             .p;
+        if !symmetric {
+            one_sided = p.clone();
+        }
         assert_eq!(p.len(), 3);
         assert!(p.iter().all(|p| (0.0..=1.0).contains(p)), "{p:?}");
         for (k, pk) in p.iter().enumerate() {
@@ -377,36 +405,20 @@ async fn compare_over_grpc() {
     // that does not keep it skips them): Compare on it answers as on the Prefill's context
     // of the same observation.
     let kept = c
-        .act(pb::ActRequest {
-            keep_context: true,
-            observation: Some(pb_observation(&i)),
-            clutch: Some(pb::Clutch {
-                mode: pb::ClutchMode::Never as i32,
-                ..Default::default()
-            }),
-            seed: Some(1),
-            noise: None,
-            sequence: 1,
-            rtc: None,
-        })
+        .act(act_request(&i, pb::ClutchMode::Never, 0, 1, true))
         .await
         .expect("Act NEVER keeping its context")
         .into_inner()
         .context_id;
     assert!(!kept.is_empty());
-    let on_prefill = c
-        .compare(compare(forward.clone(), false, &ctx))
-        .await
-        .expect("Compare")
-        .into_inner()
-        .p;
     let on_kept = c
         .compare(compare(forward.clone(), false, &kept))
         .await
         .expect("Compare on the context a NEVER Act kept")
         .into_inner()
         .p;
-    for (k, (x, y)) in on_prefill.iter().zip(&on_kept).enumerate() {
+    assert_eq!(on_kept.len(), one_sided.len());
+    for (k, (x, y)) in one_sided.iter().zip(&on_kept).enumerate() {
         assert!((x - y).abs() < 1e-6, "pair {k}: {x} vs {y}");
     }
 
@@ -454,19 +466,7 @@ async fn compare_over_grpc() {
 
     // SELECTOR_DEFAULT is the critic tournament when a critic is loaded.
     let a = c
-        .act(pb::ActRequest {
-            keep_context: false,
-            observation: Some(pb_observation(&i)),
-            clutch: Some(pb::Clutch {
-                mode: pb::ClutchMode::Always as i32,
-                num_candidates: 4,
-                ..Default::default()
-            }),
-            seed: Some(2),
-            noise: None,
-            sequence: 1,
-            rtc: None,
-        })
+        .act(act_request(&i, pb::ClutchMode::Always, 4, 2, false))
         .await
         .expect("Act")
         .into_inner();
