@@ -3,13 +3,15 @@
 //! front ends (`api`, `openpi`, `jobs`) -> `engine` -> `model`, with the leaves `domain`,
 //! `telemetry`, `shutdown` and `proto` shared; `cli` composes them.
 
-/// The allocator of every binary built on this crate (the server, the tests, the benches:
-/// they measure what ships). glibc's malloc serves each block over its mmap threshold (at
-/// most 32 MiB) with a fresh `mmap` and unmaps it on `free`, so the activations of a batched
-/// prefill (`[sum P, mlp]`: 37 MB for 4 bench observations) were page-faulted in again at
-/// every layer; mimalloc keeps freed memory for reuse (bench preset: a prefill of 4
-/// observations ~10 % faster in adjacent runs, its page faults cut 28-fold; docs/MODEL.md).
-/// The `mimalloc` feature (default) owns it; the fuzz targets build without it.
+/// `--features mimalloc`: mimalloc as the allocator of every binary built on this crate.
+/// glibc's malloc serves each block over its mmap threshold (at most 32 MiB) with a fresh
+/// `mmap` and unmaps it on `free`, so the activations of a batched prefill (`[sum P, mlp]`:
+/// 37 MB for 4 bench observations) are page-faulted in again at every layer; mimalloc keeps
+/// freed memory for reuse (bench preset: a prefill of 4 observations ~10 % faster in
+/// adjacent runs, its page faults cut 28-fold; the debug test binaries about twice as
+/// fast). It also keeps what loading the model freed: resident memory after load 411 MB
+/// instead of 312 MB on the bench preset, past the server's memory bound, so it is not the
+/// default (docs/MODEL.md).
 #[cfg(feature = "mimalloc")]
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -6,6 +6,14 @@ use std::path::{Path, PathBuf};
 use candle_core::Tensor;
 
 pub mod serve;
+
+/// The integration tests that share these helpers run on mimalloc (a dev-dependency): the
+/// same behaviour, about half the time of glibc's malloc for the model-heavy tests (their
+/// activations are not page-faulted in again at every layer; `src/lib.rs`). The server's
+/// default allocator stays glibc's; with `--features mimalloc` the library declares it.
+#[cfg(not(feature = "mimalloc"))]
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use vla_attc::model::RawObservation;
 
 pub fn fixture_dir(kind: &str) -> PathBuf {
