@@ -13,9 +13,10 @@
 //! - Every job is answered: model errors become replies, and a panic inside the model is
 //!   caught, counted and answered as `Internal` so one bad job cannot stop the worker.
 //!
-//! - The optional [`Critic`] is loaded here too, right after the policy. With a critic
-//!   every prefill keeps the per-layer hidden states (`prefill_with(.., true)`; the K/V and
-//!   the samples are bit-identical), and the critic's per-context K/V projections are
+//! - The optional [`Critic`] is loaded here too, right after the policy. With a critic a
+//!   prefill keeps the per-layer hidden states when one of its jobs may need them (the
+//!   scheduler's `Job::needs_hidden`; the K/V and the samples are bit-identical either
+//!   way), and the critic's per-context K/V projections are
 //!   built at most once per prefix context ([`StoredContext`]) and shared by every
 //!   tournament round and every Compare on it.
 //!

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Tensor;
 
 pub mod serve;
+use vla_attc::model::RawObservation;
 
 /// The integration tests that share these helpers run on mimalloc (a dev-dependency): the
 /// same behaviour, about half the time of glibc's malloc for the model-heavy tests (their
@@ -14,7 +15,6 @@ pub mod serve;
 #[cfg(not(feature = "mimalloc"))]
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
-use vla_attc::model::RawObservation;
 
 pub fn fixture_dir(kind: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -252,8 +252,8 @@ class Session:
         if max_w is not None:
             rtc.max_guidance_weight = float(max_w)
         if self._latencies:
-            recent = max(itertools.islice(reversed(self._latencies), _RTC_DELAY_WINDOW))
-            rtc.inference_delay = min(len(left), math.ceil(recent * self.control_hz))
+            worst = max(itertools.islice(reversed(self._latencies), _RTC_DELAY_WINDOW))
+            rtc.inference_delay = min(len(left), math.ceil(worst * self.control_hz))
 
     def next_action(self) -> Optional[np.ndarray]:
         """The next action, float32 ``[action_dim]`` in robot units; None when the queue is dry."""
