@@ -157,6 +157,29 @@ async fn training_lifts_heldout_accuracy_and_moves_the_queries() {
         e.tournament_good_rate,
         e.tournament_good_wins as f64 / e.tournaments as f64
     );
+    let first = pairs_manifest_first_mixture(&pairs);
+    assert_eq!(
+        (e.good_steps, e.bad_steps, e.symmetric),
+        (first.0, first.1, false)
+    );
+    // Other candidate steps and symmetric judging are taken and recorded; the pairs'
+    // scores do not depend on them.
+    let o = EvalOptions {
+        tournaments: 2,
+        steps: Some((4, 1)),
+        symmetric: true,
+        ..EvalOptions::new(fixture("tiny_pi0"), out.clone(), pairs.clone())
+    };
+    let e2 = tokio::task::spawn_blocking(move || train::evaluate_critic(&o))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((e2.good_steps, e2.bad_steps, e2.symmetric), (4, 1, true));
+    assert_eq!(e2.pairs, e.pairs);
+}
+
+fn pairs_manifest_first_mixture(pairs: &Path) -> (usize, usize) {
+    curate::Manifest::load(pairs).unwrap().mixture[0]
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

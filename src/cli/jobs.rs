@@ -344,7 +344,7 @@ pub struct EvalCriticArgs {
         long,
         visible_alias = "tournaments",
         value_name = "N",
-        default_value_t = 32,
+        default_value_t = 128,
         env = "VLA_ATTC_TOURNAMENT_FRAMES"
     )]
     pub tournament_frames: usize,
@@ -355,6 +355,14 @@ pub struct EvalCriticArgs {
     /// Seed of the tournaments' noise and candidate order.
     #[arg(long, value_name = "S", default_value_t = 0, env = "VLA_ATTC_SEED")]
     pub seed: u64,
+    /// Euler steps of the tournaments' good and bad candidates (default: the first
+    /// `<N_high, N_low>` of the pairs' mixture).
+    #[arg(long, value_name = "HIGH:LOW", value_parser = parse_mix, env = "VLA_ATTC_TOURNAMENT_STEPS")]
+    pub tournament_steps: Option<(usize, usize)>,
+    /// Judge the tournaments' pairs in both orders (`p = sigmoid((l(a,b) - l(b,a)) / 2)`),
+    /// as `Act` with `symmetric` does.
+    #[arg(long, env = "VLA_ATTC_SYMMETRIC")]
+    pub symmetric: bool,
     /// Also write the results as JSON.
     #[arg(long, value_name = "FILE", env = "VLA_ATTC_JSON")]
     pub json: Option<PathBuf>,
@@ -378,6 +386,8 @@ pub async fn eval_critic(args: EvalCriticArgs) -> anyhow::Result<()> {
         candidates: args.candidates,
         tournaments: args.tournament_frames,
         seed: args.seed,
+        symmetric: args.symmetric,
+        steps: args.tournament_steps,
         split: match args.split {
             SplitArg::Auto => EvalSplit::Auto,
             SplitArg::Heldout => EvalSplit::Heldout,
@@ -416,8 +426,8 @@ pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
     ));
     out.push_str(&format!(
         "tournament setting: {} tournaments over {} {} frames, {} candidates each ({} good: {} \
-         Euler steps, {} bad: {} steps, every one from its own noise, seeded order, seed {}), \
-         {} good winners\n",
+         Euler steps, {} bad: {} steps, every one from its own noise, seeded order, seed {}, \
+         {} judge), {} good winners\n",
         s.tournaments,
         s.tournament_frames,
         s.split,
@@ -427,6 +437,11 @@ pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
         s.tournament_candidates - s.tournament_candidates / 2,
         s.bad_steps,
         s.seed,
+        if s.symmetric {
+            "symmetric"
+        } else {
+            "one-sided"
+        },
         s.tournament_good_wins
     ));
     out
@@ -599,10 +614,46 @@ mod tests {
             "all",
             "--tournaments",
             "64",
+            "--tournament-steps",
+            "9:2",
+            "--symmetric",
         ]) else {
             panic!()
         };
         assert_eq!((e.split, e.tournament_frames), (SplitArg::All, 64));
+        assert_eq!((e.tournament_steps, e.symmetric), (Some((9, 2)), true));
+        let Jobs::EvalCritic(e) = parse(&[
+            "eval-critic",
+            "--model",
+            "/m",
+            "--critic",
+            "/c",
+            "--pairs",
+            "/p",
+        ]) else {
+            panic!()
+        };
+        assert_eq!(
+            (e.tournament_frames, e.tournament_steps, e.symmetric),
+            (128, None, false)
+        );
+        let argv = [
+            "jobs",
+            "eval-critic",
+            "--model",
+            "/m",
+            "--critic",
+            "/c",
+            "--pairs",
+            "/p",
+            "--tournament-steps",
+            "3:9",
+        ];
+        let e = Jobs::try_parse_from(argv).unwrap_err().to_string();
+        assert!(
+            e.contains("--tournament-steps") && e.contains("N_HIGH > N_LOW"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -280,21 +280,32 @@ fn heads(x: &Tensor, h: usize) -> Result<Tensor> {
 }
 
 /// Multi-head attention of `q` `[B, 4, d]` over `k`, `v` (`[B, h, T, hd]` own, or shared
-/// `[h, T, hd]` broadcast over B). Returns `[B, 4, d]`.
+/// `[h, T, hd]`). Returns `[B, 4, d]`.
+///
+/// Shared K/V (a context's, read by every pair) are not copied per pair: the queries of
+/// all B pairs are stacked per head, `[h, B*4, hd]`, and attend in one matmul per head.
+/// Materialising `[B, h, T, hd]` copies of a long prefix's K/V (and summing their
+/// gradients back in training) made the critic memory-bound: about 3x slower per pair.
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, h: usize) -> Result<Tensor> {
     let (b, t, d) = q.dims3()?;
     let hd = d / h;
-    let q =
-        (q.reshape((b, t, h, hd))?.transpose(1, 2)?.contiguous()? * (1.0 / (hd as f64).sqrt()))?;
-    let (k, v) = if k.rank() == 3 {
-        let s = k.dim(1)?;
-        (
-            k.unsqueeze(0)?.broadcast_as((b, h, s, hd))?,
-            v.unsqueeze(0)?.broadcast_as((b, h, s, hd))?,
-        )
-    } else {
-        (k.clone(), v.clone())
-    };
+    let scale = 1.0 / (hd as f64).sqrt();
+    if k.rank() == 3 {
+        // [B, t, h, hd] -> [h, B*t, hd]
+        let q = (q
+            .reshape((b, t, h, hd))?
+            .permute((2, 0, 1, 3))?
+            .contiguous()?
+            .reshape((h, b * t, hd))?
+            * scale)?;
+        let att = super::layers::softmax(&q.matmul(&k.t()?)?)?.matmul(v)?;
+        return Ok(att
+            .reshape((h, b, t, hd))?
+            .permute((1, 2, 0, 3))?
+            .contiguous()?
+            .reshape((b, t, d))?);
+    }
+    let q = (q.reshape((b, t, h, hd))?.transpose(1, 2)?.contiguous()? * scale)?;
     let s = k.dim(2)?;
     let q = q.reshape((b * h, t, hd))?;
     let k = k.reshape((b * h, s, hd))?;

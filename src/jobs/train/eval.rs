@@ -126,11 +126,16 @@ pub struct EvalOptions {
     /// Tournaments, over the evaluated frames in turn (each with its own noise).
     pub tournaments: usize,
     pub seed: u64,
+    /// Judge each tournament pair in both orders (the `symmetric` of `Act`).
+    pub symmetric: bool,
+    /// `(good, bad)` Euler steps of the candidates; `None`: the first mixture element.
+    pub steps: Option<(usize, usize)>,
     pub split: EvalSplit,
 }
 
 impl EvalOptions {
-    /// 8 candidates, 32 tournaments, seed 0, the held-out split when known.
+    /// 8 candidates, 128 tournaments (a rate's standard error about 0.035), seed 0,
+    /// one-sided judging, the first mixture element's steps, the held-out split when known.
     pub fn new(model: PathBuf, critic: PathBuf, pairs: PathBuf) -> EvalOptions {
         EvalOptions {
             model,
@@ -138,8 +143,10 @@ impl EvalOptions {
             critic,
             pairs,
             candidates: 8,
-            tournaments: 32,
+            tournaments: 128,
             seed: 0,
+            symmetric: false,
+            steps: None,
             split: EvalSplit::Auto,
         }
     }
@@ -164,6 +171,8 @@ pub struct EvalSummary {
     pub tournament_good_wins: usize,
     pub tournament_good_rate: f64,
     pub seed: u64,
+    /// Whether the tournaments judged every pair in both orders.
+    pub symmetric: bool,
 }
 
 /// Pairwise accuracy on the pairs of `o.pairs` (the held-out frames when known) and
@@ -203,11 +212,14 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         .filter(|&i| in_pool.contains(&pairs.frame[i]))
         .collect();
     let acc = evaluate(&critic, &mut frames, &pairs, &idx, 2.0, 0.5)?;
-    let (hi, lo) = *pairs
-        .manifest
-        .mixture
-        .first()
-        .context("the manifest has no mixture")?;
+    let (hi, lo) = match o.steps {
+        Some(steps) => steps,
+        None => *pairs
+            .manifest
+            .mixture
+            .first()
+            .context("the manifest has no mixture")?,
+    };
     let info = frames.policy.info().clone();
     let (h, pd, ad) = (info.horizon, info.max_action_dim, info.action_dim);
     let mut good_wins = 0usize;
@@ -242,7 +254,7 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         let result = run_tournament(n, |round| {
             let a: Vec<f32> = round.iter().flat_map(|&(x, _)| chunks[x].clone()).collect();
             let b: Vec<f32> = round.iter().flat_map(|&(_, y)| chunks[y].clone()).collect();
-            critic.compare(&cctx, &a, &b, round.len(), false)
+            critic.compare(&cctx, &a, &b, round.len(), o.symmetric)
         })?;
         good_wins += order[result.winner].0 as usize;
         bar.inc(1);
@@ -261,5 +273,6 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         tournament_good_wins: good_wins,
         tournament_good_rate: good_wins as f64 / o.tournaments.max(1) as f64,
         seed: o.seed,
+        symmetric: o.symmetric,
     })
 }
