@@ -285,7 +285,8 @@ fn heads(x: &Tensor, h: usize) -> Result<Tensor> {
 /// Shared K/V (a context's, read by every pair) are not copied per pair: the queries of
 /// all B pairs are stacked per head, `[h, B*4, hd]`, and attend in one matmul per head.
 /// Materialising `[B, h, T, hd]` copies of a long prefix's K/V (and summing their
-/// gradients back in training) made the critic memory-bound: about 3x slower per pair.
+/// gradients back in training) made the critic memory-bound: a training step at batch 32
+/// took 1.85x as long (tiny PI0).
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, h: usize) -> Result<Tensor> {
     let (b, t, d) = q.dims3()?;
     let hd = d / h;
