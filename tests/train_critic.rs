@@ -162,6 +162,19 @@ async fn training_lifts_heldout_accuracy_and_moves_the_queries() {
         (e.good_steps, e.bad_steps, e.symmetric),
         (first.0, first.1, false)
     );
+    // The premise: on this checkpoint the good steps' chunk is nearer a 100-step solution
+    // of the same noise than the bad steps' one (measured: 0.091 vs 0.102 at 10:3).
+    let p = &e.premise;
+    assert_eq!(p.reference_steps, 100);
+    assert!(p.frames >= 1 && p.frames <= s.frames_heldout, "{p:?}");
+    assert!(
+        p.good_distance > 0.0 && p.good_distance < p.bad_distance,
+        "{p:?}"
+    );
+    assert!(
+        (p.ratio - p.good_distance / p.bad_distance).abs() < 1e-12,
+        "{p:?}"
+    );
     // Other candidate steps and symmetric judging are taken and recorded; the pairs'
     // scores do not depend on them.
     let o = EvalOptions {
@@ -176,6 +189,7 @@ async fn training_lifts_heldout_accuracy_and_moves_the_queries() {
         .unwrap();
     assert_eq!((e2.good_steps, e2.bad_steps, e2.symmetric), (4, 1, true));
     assert_eq!(e2.pairs, e.pairs);
+    assert_ne!(e2.premise.good_distance, e.premise.good_distance);
 }
 
 fn pairs_manifest_first_mixture(pairs: &Path) -> (usize, usize) {

@@ -444,8 +444,34 @@ pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
         },
         s.tournament_good_wins
     ));
+    let p = &s.premise;
+    out.push_str(&format!(
+        "premise: the {}-step chunk is at RMS {:.4} and the {}-step one at {:.4} from a \
+         {}-step solution of the same noise (ratio {:.2}; the good one closer on {} of {} \
+         frames)\n",
+        s.good_steps,
+        p.good_distance,
+        s.bad_steps,
+        p.bad_distance,
+        p.reference_steps,
+        p.ratio,
+        p.good_closer,
+        p.frames
+    ));
+    if p.ratio.is_nan() || p.ratio >= PREMISE_WARN {
+        out.push_str(&format!(
+            "warning: {} Euler steps are hardly better than {} on this checkpoint (ratio >= \
+             {PREMISE_WARN}): the pairs mark step counts more than quality, so a low \
+             good-winner rate says little about the critic\n",
+            s.good_steps, s.bad_steps
+        ));
+    }
     out
 }
+
+/// Above this premise ratio `eval-critic` warns that the labels mean little (the shared
+/// tiny PI0 reads 0.88 at 10:3, the tiny PI0.5 and the bench preset about 0.5).
+const PREMISE_WARN: f64 = 0.8;
 
 /// Flags of `eval-clutch`.
 #[derive(Debug, Args)]
@@ -543,6 +569,50 @@ pub async fn eval_clutch(args: EvalClutchArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn eval_critic_warns_when_the_good_steps_are_hardly_better() {
+        let summary = |good: f64, bad: f64| train::EvalSummary {
+            split: "heldout",
+            frames: 14,
+            pairs: Default::default(),
+            tournaments: 128,
+            tournament_frames: 14,
+            tournament_candidates: 8,
+            good_steps: 10,
+            bad_steps: 3,
+            tournament_good_wins: 80,
+            tournament_good_rate: 0.625,
+            seed: 0,
+            symmetric: false,
+            premise: train::Premise {
+                frames: 8,
+                reference_steps: 100,
+                good_distance: good,
+                bad_distance: bad,
+                ratio: good / bad,
+                good_closer: 8,
+            },
+        };
+        let lines = eval_critic_lines(&summary(0.0906, 0.1018));
+        assert!(
+            lines.contains("tournament good-winner rate: 0.625\n"),
+            "{lines}"
+        );
+        assert!(
+            lines.contains("the 10-step chunk is at RMS 0.0906 and the 3-step one at 0.1018"),
+            "{lines}"
+        );
+        assert!(lines.contains("(ratio 0.89;"), "{lines}");
+        assert!(
+            lines.contains("warning: 10 Euler steps are hardly better than 3"),
+            "{lines}"
+        );
+        let lines = eval_critic_lines(&summary(0.15, 0.30));
+        assert!(!lines.contains("warning"), "{lines}");
+        // No distance to compare (a degenerate checkpoint): warned, not silent.
+        assert!(eval_critic_lines(&summary(0.0, 0.0)).contains("warning"));
+    }
 
     #[derive(Debug, Parser)]
     enum Jobs {

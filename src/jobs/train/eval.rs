@@ -173,10 +173,84 @@ pub struct EvalSummary {
     pub seed: u64,
     /// Whether the tournaments judged every pair in both orders.
     pub symmetric: bool,
+    /// The more-steps-is-better premise at the tournaments' steps.
+    pub premise: Premise,
 }
 
-/// Pairwise accuracy on the pairs of `o.pairs` (the held-out frames when known) and
-/// tournaments over good and bad candidates on those frames.
+/// The premise the curated labels rest on, measured: chunks of `good_steps` and of
+/// `bad_steps` Euler steps and one of [`PREMISE_STEPS`], all from the same noise, on up to
+/// [`PREMISE_FRAMES`] of the evaluated frames. `good_distance` / `bad_distance`: mean RMS
+/// distance (normalized real action dims) of the good and the bad chunk to the many-step
+/// one. When the good chunk is hardly closer (`ratio` = good / bad near 1) the labels mark
+/// step counts rather than quality, and no critic can be expected to win tournaments.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Premise {
+    pub frames: usize,
+    pub reference_steps: usize,
+    pub good_distance: f64,
+    pub bad_distance: f64,
+    pub ratio: f64,
+    /// Frames where the good chunk is the closer one.
+    pub good_closer: usize,
+}
+
+/// Euler steps of the premise's reference chunk (the most a request may ask for).
+pub const PREMISE_STEPS: usize = 100;
+/// Frames the premise is measured on.
+pub const PREMISE_FRAMES: usize = 8;
+
+fn premise(
+    frames: &mut Frames,
+    pool: &[usize],
+    (hi, lo): (usize, usize),
+    seed: u64,
+) -> anyhow::Result<Premise> {
+    let info = frames.policy.info().clone();
+    let (h, pd, ad) = (info.horizon, info.max_action_dim, info.action_dim);
+    let m = pool.len().min(PREMISE_FRAMES);
+    let (mut good, mut bad, mut closer) = (0f64, 0f64, 0usize);
+    for k in 0..m {
+        let frame = pool[k * pool.len() / m];
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5052_454D_4953_4500 ^ frame as u64);
+        let noise: Vec<f32> = (0..h * pd)
+            .map(|_| rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng))
+            .collect();
+        let (policy, ctx) = frames.context(frame)?;
+        let chunk = |steps: usize| -> anyhow::Result<Vec<f32>> {
+            Ok(policy
+                .sample(ctx, &noise, 1, steps)?
+                .chunks_exact(pd)
+                .flat_map(|row| row[..ad].to_vec())
+                .collect())
+        };
+        let reference = chunk(PREMISE_STEPS)?;
+        let rms = |x: &[f32]| {
+            let ss: f64 = x
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| ((a - b) as f64).powi(2))
+                .sum();
+            (ss / x.len() as f64).sqrt()
+        };
+        let (g, b) = (rms(&chunk(hi)?), rms(&chunk(lo)?));
+        good += g;
+        bad += b;
+        closer += (g < b) as usize;
+    }
+    let n = m.max(1) as f64;
+    let (good, bad) = (good / n, bad / n);
+    Ok(Premise {
+        frames: m,
+        reference_steps: PREMISE_STEPS,
+        good_distance: good,
+        bad_distance: bad,
+        ratio: if bad > 0.0 { good / bad } else { f64::NAN },
+        good_closer: closer,
+    })
+}
+
+/// Pairwise accuracy on the pairs of `o.pairs` (the held-out frames when known),
+/// tournaments over good and bad candidates on those frames, and the premise.
 pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
     anyhow::ensure!(o.candidates >= 2, "--candidates must be at least 2");
     let pairs = PairSet::load(&o.pairs)?;
@@ -261,6 +335,7 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         bar.set_message(format!("good wins {good_wins}/{}", t + 1));
     }
     bar.finish();
+    let premise = premise(&mut frames, &pool, (hi, lo), o.seed)?;
     Ok(EvalSummary {
         split: if held.is_some() { "heldout" } else { "all" },
         frames: pool.len(),
@@ -274,5 +349,6 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         tournament_good_rate: good_wins as f64 / o.tournaments.max(1) as f64,
         seed: o.seed,
         symmetric: o.symmetric,
+        premise,
     })
 }

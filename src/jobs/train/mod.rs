@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 
 pub use checkpoint::{latest_checkpoint, Params, TrainerState};
 pub use data::{split_frames, Frames, PairSet, Split, SPLIT_FILE};
-pub use eval::{evaluate, evaluate_critic, Accuracy, EvalOptions, EvalSplit, EvalSummary};
+pub use eval::{evaluate, evaluate_critic, Accuracy, EvalOptions, EvalSplit, EvalSummary, Premise};
 pub use loss::focal_loss;
 pub use optim::{clip_global_norm, AdamW, AdamWConfig, Schedule};
 
