@@ -458,20 +458,18 @@ pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
         p.good_closer,
         p.frames
     ));
-    if p.ratio.is_nan() || p.ratio >= PREMISE_WARN {
+    if p.is_weak() {
         out.push_str(&format!(
             "warning: {} Euler steps are hardly better than {} on this checkpoint (ratio >= \
-             {PREMISE_WARN}): the pairs mark step counts more than quality, so a low \
-             good-winner rate says little about the critic\n",
-            s.good_steps, s.bad_steps
+             {}): the pairs mark step counts more than quality, so a low good-winner rate \
+             says little about the critic\n",
+            s.good_steps,
+            s.bad_steps,
+            train::eval::PREMISE_WEAK_RATIO
         ));
     }
     out
 }
-
-/// Above this premise ratio `eval-critic` warns that the labels mean little (the shared
-/// tiny PI0 reads 0.88 at 10:3, the tiny PI0.5 and the bench preset about 0.5).
-const PREMISE_WARN: f64 = 0.8;
 
 /// Flags of `eval-clutch`.
 #[derive(Debug, Args)]
@@ -672,7 +670,7 @@ mod tests {
             panic!()
         };
         assert_eq!(c.cross_noises as usize, curate::DEFAULT_CROSS_NOISES);
-        let Jobs::EvalCritic(e) = parse(&[
+        let base = [
             "eval-critic",
             "--model",
             "/m",
@@ -680,6 +678,9 @@ mod tests {
             "/c",
             "--pairs",
             "/p",
+        ];
+        let with = |extra: &[&'static str]| [&base[..], extra].concat();
+        let Jobs::EvalCritic(e) = parse(&with(&[
             "--split",
             "all",
             "--tournaments",
@@ -687,39 +688,22 @@ mod tests {
             "--tournament-steps",
             "9:2",
             "--symmetric",
-        ]) else {
+        ])) else {
             panic!()
         };
         assert_eq!((e.split, e.tournament_frames), (SplitArg::All, 64));
         assert_eq!((e.tournament_steps, e.symmetric), (Some((9, 2)), true));
-        let Jobs::EvalCritic(e) = parse(&[
-            "eval-critic",
-            "--model",
-            "/m",
-            "--critic",
-            "/c",
-            "--pairs",
-            "/p",
-        ]) else {
+        let Jobs::EvalCritic(e) = parse(&base) else {
             panic!()
         };
         assert_eq!(
             (e.tournament_frames, e.tournament_steps, e.symmetric),
             (128, None, false)
         );
-        let argv = [
-            "jobs",
-            "eval-critic",
-            "--model",
-            "/m",
-            "--critic",
-            "/c",
-            "--pairs",
-            "/p",
-            "--tournament-steps",
-            "3:9",
-        ];
-        let e = Jobs::try_parse_from(argv).unwrap_err().to_string();
+        let argv = with(&["--tournament-steps", "3:9"]);
+        let e = Jobs::try_parse_from(std::iter::once("jobs").chain(argv))
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("--tournament-steps") && e.contains("N_HIGH > N_LOW"),
             "{e}"

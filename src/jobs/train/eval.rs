@@ -134,7 +134,7 @@ pub struct EvalOptions {
 }
 
 impl EvalOptions {
-    /// 8 candidates, 128 tournaments (a rate's standard error about 0.035), seed 0,
+    /// 8 candidates, 128 tournaments (standard error about 0.035 at a rate of 0.8), seed 0,
     /// one-sided judging, the first mixture element's steps, the held-out split when known.
     pub fn new(model: PathBuf, critic: PathBuf, pairs: PathBuf) -> EvalOptions {
         EvalOptions {
@@ -198,6 +198,25 @@ pub struct Premise {
 pub const PREMISE_STEPS: usize = 100;
 /// Frames the premise is measured on.
 pub const PREMISE_FRAMES: usize = 8;
+/// From this ratio on the premise is weak: the good steps are hardly better than the bad
+/// ones (the shared tiny PI0 reads 0.88-0.89 at 10:3; the tiny PI0.5 and the bench preset
+/// about 0.5).
+pub const PREMISE_WEAK_RATIO: f64 = 0.8;
+
+impl Premise {
+    /// The good steps' chunks are hardly closer than the bad steps' (or nothing could be
+    /// compared): the pairs mark step counts more than quality.
+    pub fn is_weak(&self) -> bool {
+        self.ratio.is_nan() || self.ratio >= PREMISE_WEAK_RATIO
+    }
+}
+
+/// `len` standard normal values.
+fn standard_normal(rng: &mut ChaCha8Rng, len: usize) -> Vec<f32> {
+    (0..len)
+        .map(|_| rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng))
+        .collect()
+}
 
 fn premise(
     frames: &mut Frames,
@@ -205,23 +224,16 @@ fn premise(
     (hi, lo): (usize, usize),
     seed: u64,
 ) -> anyhow::Result<Premise> {
-    let info = frames.policy.info().clone();
-    let (h, pd, ad) = (info.horizon, info.max_action_dim, info.action_dim);
+    let len = frames.policy.info().horizon * frames.policy.info().max_action_dim;
     let m = pool.len().min(PREMISE_FRAMES);
     let (mut good, mut bad, mut closer) = (0f64, 0f64, 0usize);
     for k in 0..m {
         let frame = pool[k * pool.len() / m];
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5052_454D_4953_4500 ^ frame as u64);
-        let noise: Vec<f32> = (0..h * pd)
-            .map(|_| rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, len);
         let (policy, ctx) = frames.context(frame)?;
         let chunk = |steps: usize| -> anyhow::Result<Vec<f32>> {
-            Ok(policy
-                .sample(ctx, &noise, 1, steps)?
-                .chunks_exact(pd)
-                .flat_map(|row| row[..ad].to_vec())
-                .collect())
+            Ok(policy.slice_actions(&policy.sample(ctx, &noise, 1, steps)?, 1))
         };
         let reference = chunk(PREMISE_STEPS)?;
         let rms = |x: &[f32]| {
@@ -244,7 +256,7 @@ fn premise(
         reference_steps: PREMISE_STEPS,
         good_distance: good,
         bad_distance: bad,
-        ratio: if bad > 0.0 { good / bad } else { f64::NAN },
+        ratio: good / bad,
         good_closer: closer,
     })
 }
@@ -303,13 +315,17 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         let mut rng =
             ChaCha8Rng::seed_from_u64(o.seed ^ (t as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let n = o.candidates;
-        let noise: Vec<f32> = (0..n * h * pd)
-            .map(|_| rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, n * h * pd);
         let (policy, ctx) = frames.context(frame)?;
         let half = n / 2;
-        let good = policy.sample(ctx, &noise[..half * h * pd], half, hi)?;
-        let bad = policy.sample(ctx, &noise[half * h * pd..], n - half, lo)?;
+        let good = policy.slice_actions(
+            &policy.sample(ctx, &noise[..half * h * pd], half, hi)?,
+            half,
+        );
+        let bad = policy.slice_actions(
+            &policy.sample(ctx, &noise[half * h * pd..], n - half, lo)?,
+            n - half,
+        );
         // Candidates in a seeded random order; `order[c].0` says whether c is a good one.
         let mut order: Vec<(bool, usize)> = (0..half)
             .map(|i| (true, i))
@@ -318,10 +334,7 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         order.shuffle(&mut rng);
         let chunk = |&(g, i): &(bool, usize)| -> Vec<f32> {
             let src = if g { &good } else { &bad };
-            src[i * h * pd..(i + 1) * h * pd]
-                .chunks_exact(pd)
-                .flat_map(|row| row[..ad].to_vec())
-                .collect()
+            src[i * h * ad..(i + 1) * h * ad].to_vec()
         };
         let chunks: Vec<Vec<f32>> = order.iter().map(chunk).collect();
         let cctx = critic.context(policy, ctx)?;
