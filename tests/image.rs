@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use safetensors::{Dtype, SafeTensors};
-use vla_attc::model::image::{decode, resize_with_pad, to_chw_signed, ImageF32};
+use vla_attc::model::image::{decode, resize_with_pad, to_chw_signed, Rgb8Image};
 use vla_attc::model::{ModelError, Pixels};
 
 const TOLERANCE: f32 = 1e-6;
@@ -75,7 +75,8 @@ fn resize_with_pad_matches_torch() {
         assert_eq!(output.shape(), &[224, 224, 3]);
 
         let field = format!("observation.images[{name}].rgb8");
-        let img = decode(&rgb8(h, w, input.data().to_vec()), &field).unwrap();
+        let img_pixels = rgb8(h, w, input.data().to_vec());
+        let img = decode(&img_pixels, &field).unwrap();
         let ours = resize_with_pad(&img, 224, 224);
         assert_eq!((ours.height, ours.width), (224, 224));
         let theirs = f32_values(output.data());
@@ -95,22 +96,24 @@ fn resize_with_pad_matches_torch() {
 
 #[test]
 fn same_size_is_returned_unchanged() {
-    let img = decode(&rgb8(224, 224, pattern(224, 224)), "f").unwrap();
+    let img_pixels = rgb8(224, 224, pattern(224, 224));
+    let img = decode(&img_pixels, "f").unwrap();
     let out = resize_with_pad(&img, 224, 224);
-    assert_eq!(out, img);
+    assert_eq!(out, img.to_f32());
 }
 
 #[test]
 fn one_side_matching_still_pads() {
     // 224x100: no interpolation along either axis, but padded to 224x224 (62 columns left).
-    let img = decode(&rgb8(224, 100, pattern(224, 100)), "f").unwrap();
+    let img_pixels = rgb8(224, 100, pattern(224, 100));
+    let img = decode(&img_pixels, "f").unwrap();
     let out = resize_with_pad(&img, 224, 224);
     for y in 0..224 {
         for x in 0..224 {
             for c in 0..3 {
                 let got = out.data[(y * 224 + x) * 3 + c];
                 let want = if (62..162).contains(&x) {
-                    img.data[(y * 100 + x - 62) * 3 + c]
+                    img.data[(y * 100 + x - 62) * 3 + c] as f32 / 255.0
                 } else {
                     0.0
                 };
@@ -128,12 +131,15 @@ fn png_decodes_to_the_same_pixels_as_rgb8() {
     let mut png = Vec::new();
     buf.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .unwrap();
-    let from_png = decode(&Pixels::Encoded(png), "observation.images[0].encoded").unwrap();
-    let from_raw = decode(&rgb8(h, w, raw), "observation.images[0].rgb8").unwrap();
+    let from_png_pixels = Pixels::Encoded(png);
+    let from_png = decode(&from_png_pixels, "observation.images[0].encoded").unwrap();
+    let from_raw_pixels = rgb8(h, w, raw);
+    let from_raw = decode(&from_raw_pixels, "observation.images[0].rgb8").unwrap();
     assert_eq!((from_png.height, from_png.width), (h, w));
     assert_eq!(from_png, from_raw);
-    // k / 255 exactly.
-    assert_eq!(from_raw.data[3], pattern(h, w)[3] as f32 / 255.0);
+    // Raw pixels are used as sent; they become k / 255 exactly.
+    assert_eq!(from_raw.data[3], pattern(h, w)[3]);
+    assert_eq!(from_raw.to_f32().data[3], pattern(h, w)[3] as f32 / 255.0);
 }
 
 #[test]
@@ -146,16 +152,14 @@ fn jpeg_decodes() {
         image::ImageFormat::Jpeg,
     )
     .unwrap();
-    let img = decode(&Pixels::Encoded(jpg), "f").unwrap();
+    let img_pixels = Pixels::Encoded(jpg);
+    let img = decode(&img_pixels, "f").unwrap();
     assert_eq!((img.height, img.width, img.data.len()), (h, w, h * w * 3));
     // A flat image survives JPEG almost exactly.
-    assert!(img
-        .data
-        .iter()
-        .all(|v| (v - 200.0 / 255.0).abs() < 3.0 / 255.0));
+    assert!(img.data.iter().all(|&v| (i32::from(v) - 200).abs() < 3));
 }
 
-fn expect_invalid(result: vla_attc::model::Result<ImageF32>, field: &str, rule_has: &str) {
+fn expect_invalid(result: vla_attc::model::Result<Rgb8Image<'_>>, field: &str, rule_has: &str) {
     match result {
         Err(ModelError::InvalidInput { field: f, rule }) => {
             assert_eq!(f, field);
@@ -210,8 +214,9 @@ fn garbage_bytes_are_invalid_input() {
 
 #[test]
 fn one_by_one_image_works() {
-    let img = decode(&rgb8(1, 1, vec![255, 0, 51]), "f").unwrap();
-    assert_eq!(img.data, vec![1.0, 0.0, 51.0 / 255.0]);
+    let img_pixels = rgb8(1, 1, vec![255, 0, 51]);
+    let img = decode(&img_pixels, "f").unwrap();
+    assert_eq!(img.data.as_ref(), &[255, 0, 51]);
     let out = resize_with_pad(&img, 224, 224);
     assert_eq!((out.height, out.width), (224, 224));
     // ratio = 1/224 on both sides: the whole output is the one pixel, no padding. Torch
@@ -234,7 +239,8 @@ fn large_input_resizes() {
     for (i, v) in data.iter_mut().enumerate() {
         *v = (i % 251) as u8;
     }
-    let img = decode(&rgb8(h, w, data), "f").unwrap();
+    let img_pixels = rgb8(h, w, data);
+    let img = decode(&img_pixels, "f").unwrap();
     let start = std::time::Instant::now();
     let out = resize_with_pad(&img, 224, 224);
     println!("4096x2048 resize_with_pad took {:?}", start.elapsed());

@@ -101,7 +101,6 @@ fuzz_target!(|data: &[u8]| {
                 (*height as usize, *width as usize)
             );
         }
-        assert!(decoded.data.iter().all(|v| (0.0..=1.0).contains(v)));
         let resized = resize_with_pad(&decoded, p.image_size, p.image_size);
         assert_eq!(
             (resized.height, resized.width),

@@ -1,8 +1,8 @@
 //! Camera-image preprocessing, exactly as LeRobot 0.6.1 / openpi do it for PI0 / PI0.5.
 //!
 //! This module owns the path from a client's pixels to the tensor layout SigLIP takes:
-//! [`decode`] (raw RGB8 or a JPEG / PNG file -> [`ImageF32`] in `[0, 1]`, `k / 255`),
-//! [`resize_with_pad`] (aspect-preserving resize with torch's bilinear
+//! [`decode`] (raw RGB8, borrowed, or a JPEG / PNG file -> [`Rgb8Image`]: the one full-size
+//! copy), [`resize_with_pad`] (reads the bytes as `k / 255`; aspect-preserving resize with torch's bilinear
 //! `align_corners=False`, no antialias, arithmetic in `f32` like torch's CPU kernel, then
 //! clamp to `[0, 1]` and centred zero padding) and [`to_chw_signed`] (HWC -> CHW and
 //! `x * 2 - 1`). Nothing here panics on client input: bad input is a
@@ -11,9 +11,34 @@
 //! Parity with torch is pinned by `tests/image.rs` against a fixture made with real torch
 //! (`tests/fixtures/resize/make_resize_fixture.py`).
 
+use std::borrow::Cow;
+
 use crate::model::{ModelError, Pixels, Result};
 
-/// A decoded camera image: HWC row-major RGB, `f32` values in `[0, 1]`.
+/// A decoded camera image: HWC row-major RGB8, borrowed from the request when it sent raw
+/// `rgb8`, else the decoder's own buffer. This is the only full-size copy of an image the
+/// server makes: [`resize_with_pad`] reads these bytes and writes the model-sized floats
+/// (a 4096x2048 image is 25 MB here; as floats it would be 100 MB more).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rgb8Image<'a> {
+    pub height: usize,
+    pub width: usize,
+    /// `height * width * 3` bytes, pixel `(y, x)` channel `c` at `(y * width + x) * 3 + c`.
+    pub data: Cow<'a, [u8]>,
+}
+
+impl Rgb8Image<'_> {
+    /// As `[0, 1]` floats (`k / 255`), the values [`resize_with_pad`] reads.
+    pub fn to_f32(&self) -> ImageF32 {
+        ImageF32 {
+            height: self.height,
+            width: self.width,
+            data: self.data.iter().map(|&k| unit_u8(k)).collect(),
+        }
+    }
+}
+
+/// A resized image: HWC row-major RGB, `f32` values in `[0, 1]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImageF32 {
     pub height: usize,
@@ -25,27 +50,64 @@ pub struct ImageF32 {
 /// Number of channels of every image here (RGB).
 const CHANNELS: usize = 3;
 
-impl ImageF32 {
-    /// Converts HWC RGB8 bytes to `[0, 1]` floats (`k as f32 / 255.0`, as `tensor.float() / 255`).
-    ///
-    /// The caller guarantees `data.len() == height * width * 3`.
-    fn from_rgb8(height: usize, width: usize, data: &[u8]) -> Self {
-        debug_assert_eq!(data.len(), height * width * CHANNELS);
-        ImageF32 {
-            height,
-            width,
-            data: data.iter().map(|&k| k as f32 / 255.0).collect(),
-        }
+/// `k / 255` as torch's `tensor.float() / 255` computes it.
+#[inline]
+fn unit_u8(k: u8) -> f32 {
+    k as f32 / 255.0
+}
+
+/// An HWC RGB image [`resize_with_pad`] can read: its samples as `[0, 1]` floats.
+pub trait Samples {
+    type Sample: Copy;
+    fn height(&self) -> usize;
+    fn width(&self) -> usize;
+    /// `height * width * 3` samples.
+    fn samples(&self) -> &[Self::Sample];
+    /// One sample in `[0, 1]`.
+    fn unit(s: Self::Sample) -> f32;
+}
+
+impl Samples for Rgb8Image<'_> {
+    type Sample = u8;
+    fn height(&self) -> usize {
+        self.height
+    }
+    fn width(&self) -> usize {
+        self.width
+    }
+    fn samples(&self) -> &[u8] {
+        &self.data
+    }
+    #[inline]
+    fn unit(s: u8) -> f32 {
+        unit_u8(s)
     }
 }
 
-/// Decodes one client image into an [`ImageF32`].
+impl Samples for ImageF32 {
+    type Sample = f32;
+    fn height(&self) -> usize {
+        self.height
+    }
+    fn width(&self) -> usize {
+        self.width
+    }
+    fn samples(&self) -> &[f32] {
+        &self.data
+    }
+    #[inline]
+    fn unit(s: f32) -> f32 {
+        s
+    }
+}
+
+/// Decodes one client image into RGB8 (no copy of raw `rgb8`).
 ///
 /// `Pixels::Rgb8` must have both sides `>= 1` and exactly `height * width * 3` bytes;
 /// `Pixels::Encoded` must be a PNG or JPEG file (any colour type; it is converted to RGB8,
-/// alpha dropped). `field` names the request field in the error
-/// (e.g. `observation.images[0].rgb8`).
-pub fn decode(pixels: &Pixels, field: &str) -> Result<ImageF32> {
+/// alpha dropped; an 8-bit RGB file is used as decoded). `field` names the request field in
+/// the error (e.g. `observation.images[0].rgb8`).
+pub fn decode<'a>(pixels: &'a Pixels, field: &str) -> Result<Rgb8Image<'a>> {
     match pixels {
         Pixels::Rgb8 {
             height,
@@ -61,7 +123,11 @@ pub fn decode(pixels: &Pixels, field: &str) -> Result<ImageF32> {
             }
             let expected = h.checked_mul(w).and_then(|n| n.checked_mul(CHANNELS));
             match expected {
-                Some(n) if n == data.len() => Ok(ImageF32::from_rgb8(h, w, data)),
+                Some(n) if n == data.len() => Ok(Rgb8Image {
+                    height: h,
+                    width: w,
+                    data: Cow::Borrowed(data),
+                }),
                 Some(n) => Err(ModelError::invalid(
                     field,
                     format!("expected {n} bytes ({h}x{w}x3), got {}", data.len()),
@@ -93,7 +159,8 @@ pub fn decode(pixels: &Pixels, field: &str) -> Result<ImageF32> {
             let img = image::load_from_memory_with_format(bytes, format).map_err(|e| {
                 ModelError::invalid(field, format!("cannot decode as PNG or JPEG: {e}"))
             })?;
-            let rgb = img.to_rgb8();
+            // Moves the decoder's buffer when it is RGB8 already; converts otherwise.
+            let rgb = img.into_rgb8();
             let (w, h) = (rgb.width() as usize, rgb.height() as usize);
             if h == 0 || w == 0 {
                 return Err(ModelError::invalid(
@@ -101,7 +168,11 @@ pub fn decode(pixels: &Pixels, field: &str) -> Result<ImageF32> {
                     format!("decoded image is empty ({h}x{w})"),
                 ));
             }
-            Ok(ImageF32::from_rgb8(h, w, rgb.as_raw()))
+            Ok(Rgb8Image {
+                height: h,
+                width: w,
+                data: Cow::Owned(rgb.into_raw()),
+            })
         }
     }
 }
@@ -181,13 +252,18 @@ fn lerp(a: f32, b: f32, w0: f32, w1: f32) -> f32 {
 /// (torch `F.interpolate(mode="bilinear", align_corners=False)`, no antialias, f32
 /// arithmetic in the order of torch's CPU kernel); clamp to `[0, 1]`; then zero padding with
 /// `(out_h - rh) / 2` rows on top (the rest at the bottom) and likewise left / right.
-/// An image already `out_h x out_w` is returned unchanged (a copy), as LeRobot skips the
+/// An image already `out_h x out_w` is returned as floats unchanged, as LeRobot skips the
 /// resize then.
-pub fn resize_with_pad(img: &ImageF32, out_h: usize, out_w: usize) -> ImageF32 {
-    if img.height == out_h && img.width == out_w {
-        return img.clone();
+pub fn resize_with_pad<I: Samples>(img: &I, out_h: usize, out_w: usize) -> ImageF32 {
+    let (h, w) = (img.height(), img.width());
+    let src = img.samples();
+    if h == out_h && w == out_w {
+        return ImageF32 {
+            height: h,
+            width: w,
+            data: src.iter().map(|&s| I::unit(s)).collect(),
+        };
     }
-    let (h, w) = (img.height, img.width);
     if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
         // Nothing to sample from (or into): an all-padding image.
         return ImageF32 {
@@ -210,17 +286,20 @@ pub fn resize_with_pad(img: &ImageF32, out_h: usize, out_w: usize) -> ImageF32 {
     let mut data = vec![0.0f32; out_h * out_w * CHANNELS];
     let row_len = w * CHANNELS;
     for (oy, t) in ty.iter().enumerate() {
-        let row0 = &img.data[t.i0 * row_len..(t.i0 + 1) * row_len];
-        let row1 = &img.data[t.i1 * row_len..(t.i1 + 1) * row_len];
+        let row0 = &src[t.i0 * row_len..(t.i0 + 1) * row_len];
+        let row1 = &src[t.i1 * row_len..(t.i1 + 1) * row_len];
         let out_start = ((pad_top + oy) * out_w + pad_left) * CHANNELS;
         let out_row = &mut data[out_start..out_start + rw * CHANNELS];
         for (out_px, s) in out_row.chunks_exact_mut(CHANNELS).zip(tx.iter()) {
             let (a0, a1) = (s.i0 * CHANNELS, s.i1 * CHANNELS);
             for (c, out) in out_px.iter_mut().enumerate() {
                 // torch's generic kernel: interpolate along W within each of the two rows,
-                // then combine the rows along H.
-                let top = lerp(row0[a0 + c], row0[a1 + c], s.w0, s.w1);
-                let bottom = lerp(row1[a0 + c], row1[a1 + c], s.w0, s.w1);
+                // then combine the rows along H. Samples become floats as they are read,
+                // the same `k / 255` torch computes for the whole image first.
+                let (p00, p01) = (I::unit(row0[a0 + c]), I::unit(row0[a1 + c]));
+                let (p10, p11) = (I::unit(row1[a0 + c]), I::unit(row1[a1 + c]));
+                let top = lerp(p00, p01, s.w0, s.w1);
+                let bottom = lerp(p10, p11, s.w0, s.w1);
                 *out = lerp(top, bottom, t.w0, t.w1).clamp(0.0, 1.0);
             }
         }

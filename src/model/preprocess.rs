@@ -92,6 +92,7 @@ pub(crate) fn prepare(
         };
         let decoded = image::decode(&img.pixels, &pixels_field)?;
         let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
+        drop(decoded);
         images[slot] = Some(image::to_chw_signed(&resized));
     }
     if images.iter().all(Option::is_none) {
@@ -118,9 +119,8 @@ pub(crate) fn prepare(
                 format!("must be below the vocabulary size {}", info.vocab_size),
             ));
         }
-        let mut t = obs.token_ids.clone();
-        t.truncate(info.tokenizer_max_length);
-        t
+        let n = obs.token_ids.len().min(info.tokenizer_max_length);
+        obs.token_ids[..n].to_vec()
     } else {
         let tok = tokenizer.ok_or_else(|| {
                 ModelError::invalid(
