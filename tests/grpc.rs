@@ -12,12 +12,13 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-use vla_attc::api::server::SERVICE_NAME;
+use vla_attc::api::server::{GrpcLimits, SERVICE_NAME};
 use vla_attc::cli::serve::{self as server, ServerConfig};
 use vla_attc::engine::error::EngineError;
 use vla_attc::engine::{
     ActRequest, Caller, ClutchMode, ClutchOptions, DemoCalibration, Engine, EngineConfig,
-    NoiseSpec, PlainNames, PrefillOutput, PrefillRequest, SampleOutput, SampleRequest,
+    IterationHook, NoiseSpec, PlainNames, PrefillOutput, PrefillRequest, SampleOutput,
+    SampleRequest,
 };
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 use vla_attc::proto as pb;
@@ -874,4 +875,231 @@ async fn contexts_expire_and_respect_the_budget() {
         .expect("engine");
     let err = engine_prefill(&engine).await.unwrap_err();
     assert!(matches!(err, EngineError::ResourceExhausted(_)), "{err:?}");
+}
+
+/// A server on the shared checkpoint with these gRPC limits and iteration hook.
+async fn limited_server(limits: GrpcLimits, hook: Option<IterationHook>) -> server::ServerHandle {
+    let dir = shared().dir.clone();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let config = ServerConfig {
+        grpc_limits: limits,
+        engine: EngineConfig {
+            iteration_hook: hook,
+            ..EngineConfig::default()
+        },
+        ..ServerConfig::default()
+    };
+    let handle = server::start(listener, config, move || {
+        Policy::load(&dir, &LoadOptions::default())
+    })
+    .await
+    .expect("start");
+    wait_serving(handle.local_addr()).await;
+    handle
+}
+
+/// Sends the HTTP/2 preface and an empty SETTINGS frame; returns the server's SETTINGS
+/// entries `(id, value)`, or `None` when the server closed the connection instead.
+async fn h2_settings(stream: &mut tokio::net::TcpStream) -> Option<Vec<(u16, u32)>> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut hello = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n".to_vec();
+    hello.extend_from_slice(&[0, 0, 0, 4, 0, 0, 0, 0, 0]);
+    stream.write_all(&hello).await.ok()?;
+    let mut header = [0u8; 9];
+    let read = tokio::time::timeout(Duration::from_secs(10), stream.read_exact(&mut header))
+        .await
+        .expect("the server answers or closes within 10 s");
+    read.ok()?;
+    assert_eq!(header[3], 4, "the server's first frame is SETTINGS");
+    let len = u32::from_be_bytes([0, header[0], header[1], header[2]]) as usize;
+    let mut body = vec![0u8; len];
+    stream.read_exact(&mut body).await.ok()?;
+    Some(
+        body.chunks_exact(6)
+            .map(|e| {
+                (
+                    u16::from_be_bytes([e[0], e[1]]),
+                    u32::from_be_bytes([e[2], e[3], e[4], e[5]]),
+                )
+            })
+            .collect(),
+    )
+}
+
+/// HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS (0x3) is advertised, so one connection cannot
+/// open thousands of calls; and a connection past `max_connections` is closed at once,
+/// its place freed when one closes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streams_per_connection_and_connections_are_capped() {
+    let limits = GrpcLimits {
+        max_connections: 2,
+        max_concurrent_streams: 3,
+        ..GrpcLimits::default()
+    };
+    let handle = limited_server(limits, None).await;
+    let addr = handle.local_addr();
+    // A served connection, retried while earlier ones (wait_serving's) still hold places.
+    let served = || async move {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
+            if let Some(settings) = h2_settings(&mut s).await {
+                return (s, settings);
+            }
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "no place under the cap was ever freed"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    };
+    let (a, settings) = served().await;
+    assert!(settings.contains(&(0x3, 3)), "{settings:?}");
+    let (b, _) = served().await;
+    let mut c = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    assert!(
+        h2_settings(&mut c).await.is_none(),
+        "the third is closed at once"
+    );
+    // A closed connection's place is taken by the next.
+    drop(a);
+    let (a, _) = served().await;
+    drop((a, b, c));
+    handle.shutdown().await.expect("clean shutdown");
+}
+
+/// A relay between a client and `server` that can go silent in both directions (a peer
+/// that vanished: nothing is answered, nothing is closed). Returns its address, the switch,
+/// and a receiver that fires when the server closes its side.
+async fn blackhole_relay(
+    server: SocketAddr,
+) -> (
+    SocketAddr,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    tokio::sync::oneshot::Receiver<()>,
+) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let silent = std::sync::Arc::new(AtomicBool::new(false));
+    let (closed_tx, closed) = tokio::sync::oneshot::channel();
+    let quiet = std::sync::Arc::clone(&silent);
+    tokio::spawn(async move {
+        let (client, _) = listener.accept().await.expect("accept");
+        let upstream = tokio::net::TcpStream::connect(server)
+            .await
+            .expect("connect");
+        let (mut cr, mut cw) = client.into_split();
+        let (mut sr, mut sw) = upstream.into_split();
+        let up_quiet = std::sync::Arc::clone(&quiet);
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 1 << 16];
+            while let Ok(n) = cr.read(&mut buf).await {
+                if n == 0 {
+                    break;
+                }
+                if !up_quiet.load(Ordering::SeqCst) && sw.write_all(&buf[..n]).await.is_err() {
+                    break;
+                }
+            }
+            // Keep the server side open: a vanished peer sends no FIN.
+            std::future::pending::<()>().await;
+        });
+        let mut buf = vec![0u8; 1 << 16];
+        loop {
+            match sr.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => {
+                    if !quiet.load(Ordering::SeqCst) && cw.write_all(&buf[..n]).await.is_err() {
+                        break;
+                    }
+                }
+            }
+        }
+        let _ = closed_tx.send(());
+        std::future::pending::<()>().await;
+    });
+    (addr, silent, closed)
+}
+
+/// HTTP/2 keepalive: a Control stream whose peer vanished (no answer to PINGs, no FIN) is
+/// ended by the server within the keepalive interval + timeout, freeing its session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keepalive_ends_a_dead_peers_control_stream() {
+    let limits = GrpcLimits {
+        keepalive_interval: Some(Duration::from_millis(500)),
+        keepalive_timeout: Duration::from_millis(500),
+        ..GrpcLimits::default()
+    };
+    let handle = limited_server(limits, None).await;
+    let (relay, silent, closed) = blackhole_relay(handle.local_addr()).await;
+    let mut c = PolicyServiceClient::new(channel(relay).await);
+    let info = info(&mut c).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(act_req(observation(&info), Some(1)))
+        .await
+        .expect("send");
+    let mut answers = c
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect("Control")
+        .into_inner();
+    answers.message().await.expect("answer").expect("one step");
+    // The robot's network goes away: no more bytes either way, no FIN.
+    silent.store(true, std::sync::atomic::Ordering::SeqCst);
+    tokio::time::timeout(Duration::from_secs(20), closed)
+        .await
+        .expect("the server closes a dead peer's connection within the keepalive bound")
+        .expect("relay");
+    drop((tx, answers));
+    handle.shutdown().await.expect("clean shutdown");
+}
+
+/// A model thread that ends (here: its iterations keep panicking) turns gRPC health
+/// NOT_SERVING, and the server stops with an error, so the process exits non-zero and its
+/// supervisor restarts it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_model_thread_turns_health_not_serving_and_stops_the_server() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let armed = std::sync::Arc::new(AtomicBool::new(false));
+    let fault = std::sync::Arc::clone(&armed);
+    let hook = IterationHook(std::sync::Arc::new(move |_| {
+        assert!(!fault.load(Ordering::SeqCst), "injected fault");
+    }));
+    let handle = limited_server(GrpcLimits::default(), Some(hook)).await;
+    let addr = handle.local_addr();
+    let mut health = HealthClient::new(channel(addr).await);
+    let mut watch = health
+        .watch(HealthCheckRequest {
+            service: SERVICE_NAME.into(),
+        })
+        .await
+        .expect("watch")
+        .into_inner();
+    let first = watch.message().await.expect("watch").expect("a status");
+    assert_eq!(first.status, ServingStatus::Serving as i32);
+    armed.store(true, Ordering::SeqCst);
+    let mut c = PolicyServiceClient::new(channel(addr).await);
+    let info = info(&mut c).await;
+    for _ in 0..3 {
+        let err = c
+            .act(act_req(observation(&info), Some(1)))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::Internal, "{err:?}");
+    }
+    let next = tokio::time::timeout(Duration::from_secs(30), watch.message())
+        .await
+        .expect("health changes")
+        .expect("watch")
+        .expect("a status");
+    assert_eq!(next.status, ServingStatus::NotServing as i32);
+    let stopped = tokio::time::timeout(Duration::from_secs(60), handle.wait())
+        .await
+        .expect("the server stops");
+    assert!(
+        matches!(stopped, Err(server::ServeError::ModelThread(_))),
+        "{stopped:?}"
+    );
 }

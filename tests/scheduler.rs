@@ -4,12 +4,13 @@
 //! of ALWAYS steps starves nobody and is not starved, and the load-aware clutch sheds an AUTO
 //! deliberation that cannot finish inside its deadline (ALWAYS never sheds).
 
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use vla_attc::engine::{
     ActOutput, ActRequest, Caller, ClutchMode, ClutchOptions, Engine, EngineConfig, EngineError,
-    NoiseSpec, PlainNames, SchedulerConfig, Shed,
+    IterationHook, NoiseSpec, PlainNames, SchedulerConfig, Shed,
 };
 use vla_attc::model::{LoadOptions, Policy, RawObservation};
 use vla_attc::telemetry::Metrics;
@@ -357,4 +358,83 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
         Ok(out) => assert!(out.deliberation.shed.is_none() && out.deliberation.triggered),
         Err(other) => panic!("{other:?}"),
     }
+}
+
+/// A hook that panics on the iterations where `armed` says so (`Always`: every one).
+fn panicking_hook(armed: &Arc<std::sync::atomic::AtomicUsize>) -> IterationHook {
+    let armed = Arc::clone(armed);
+    IterationHook(Arc::new(move |_| {
+        // usize::MAX: every iteration; n > 0: the next n.
+        let left = armed.load(Ordering::SeqCst);
+        if left > 0 {
+            if left != usize::MAX {
+                armed.fetch_sub(1, Ordering::SeqCst);
+            }
+            panic!("injected fault");
+        }
+    }))
+}
+
+/// A panic anywhere in an iteration (here: at its start, outside every model guard) fails
+/// that iteration's requests with INTERNAL, is counted, and the scheduler goes on: the next
+/// request is answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_in_an_iteration_fails_its_requests_and_the_next_is_answered() {
+    let armed = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let config = EngineConfig {
+        iteration_hook: Some(panicking_hook(&armed)),
+        ..EngineConfig::default()
+    };
+    let e = engine("tiny_pi0", config).await;
+    let g = Golden::load("tiny_pi0");
+    armed.store(1, Ordering::SeqCst);
+    let err = act(&e, golden_never(&e, &g, 0), &Caller::default())
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&err, EngineError::Internal(m) if m.contains("injected fault")),
+        "{err:?}"
+    );
+    let out = act(&e, golden_never(&e, &g, 0), &Caller::default())
+        .await
+        .expect("the request after the panic is answered");
+    assert_eq!(out.chunk.count, 1);
+    let stats = e.stats().worker;
+    assert_eq!((stats.panicked, stats.failed), (1, 1));
+    assert_eq!(e.model_thread_ended(), None);
+}
+
+/// A model thread whose iterations keep panicking ends after three in a row and says why;
+/// calls then fail UNAVAILABLE and `vla_attc_model_up` reads 0.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_thread_that_keeps_panicking_ends_and_says_why() {
+    let armed = Arc::new(std::sync::atomic::AtomicUsize::new(usize::MAX));
+    let metrics = Metrics::new("");
+    let config = EngineConfig {
+        iteration_hook: Some(panicking_hook(&armed)),
+        metrics: Arc::clone(&metrics),
+        ..EngineConfig::default()
+    };
+    let e = engine("tiny_pi0", config).await;
+    let g = Golden::load("tiny_pi0");
+    assert!(metrics.render().contains("vla_attc_model_up 1"));
+    for _ in 0..3 {
+        let err = act(&e, golden_never(&e, &g, 0), &Caller::default())
+            .await
+            .unwrap_err();
+        assert!(matches!(err, EngineError::Internal(_)), "{err:?}");
+    }
+    let why = tokio::time::timeout(Duration::from_secs(30), e.wait_model_thread_ended())
+        .await
+        .expect("the model thread ends");
+    assert!(
+        why.contains("3 scheduler iterations in a row panicked"),
+        "{why}"
+    );
+    assert_eq!(e.model_thread_ended(), Some(why));
+    let err = act(&e, golden_never(&e, &g, 0), &Caller::default())
+        .await
+        .unwrap_err();
+    assert!(matches!(err, EngineError::Unavailable(_)), "{err:?}");
+    assert!(metrics.render().contains("vla_attc_model_up 0"));
 }

@@ -57,6 +57,7 @@ pub fn of<T>(req: &Request<T>) -> Result<Caller, Status> {
         owner,
         deadline,
         frontend: Frontend::Grpc,
+        peer: req.remote_addr().map(|a| a.ip()),
     })
 }
 

@@ -9,6 +9,7 @@ pub mod auth;
 pub mod caller;
 pub mod control;
 pub mod convert;
+mod listener;
 pub mod metrics_layer;
 pub mod server;
 pub mod service;

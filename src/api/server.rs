@@ -19,14 +19,13 @@ use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
-use tokio_stream::StreamExt;
 use tonic::transport::Server;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 use super::auth::{apply_tls, AuthLayer};
 use super::caller;
+use super::listener;
 use super::metrics_layer::RequestMetricsLayer;
 use super::pb;
 use super::pb::policy_service_server::PolicyServiceServer;
@@ -50,6 +49,41 @@ pub struct GrpcOptions {
     pub tls: Option<TlsFiles>,
     /// Accepted bearer tokens; `None` turns auth off. Health never needs a token.
     pub auth: Option<Arc<AuthTokens>>,
+    /// Connection and HTTP/2 limits.
+    pub limits: GrpcLimits,
+}
+
+/// What one client can make the gRPC transport hold (`docs/API.md#limits-on-every-port`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GrpcLimits {
+    /// Connections open at once; more are closed as they are accepted
+    /// (`--grpc-max-connections`).
+    pub max_connections: usize,
+    /// Streams (calls) one connection may have open at once, advertised in HTTP/2's
+    /// SETTINGS_MAX_CONCURRENT_STREAMS; a client queues the rest (`--grpc-max-streams`).
+    pub max_concurrent_streams: u32,
+    /// HTTP/2 PING every this long on a connection; `None` sends none
+    /// (`--keepalive-interval`).
+    pub keepalive_interval: Option<Duration>,
+    /// A PING unanswered this long closes the connection, ending its calls and Control
+    /// streams (`--keepalive-timeout`).
+    pub keepalive_timeout: Duration,
+    /// Streams a client may make the server reset for protocol errors before the
+    /// connection is closed (hyper's guard against RUSTSEC-2024-0003, which tonic turns off
+    /// unless it is set).
+    pub max_local_error_reset_streams: usize,
+}
+
+impl Default for GrpcLimits {
+    fn default() -> Self {
+        GrpcLimits {
+            max_connections: 256,
+            max_concurrent_streams: 32,
+            keepalive_interval: Some(Duration::from_secs(20)),
+            keepalive_timeout: Duration::from_secs(10),
+            max_local_error_reset_streams: 1024,
+        }
+    }
 }
 
 /// Why the gRPC server could not start.
@@ -78,6 +112,11 @@ impl Health {
     /// Turns health SERVING: the model is loaded and warmed up.
     pub async fn serving(&self) {
         set_health(&self.0, ServingStatus::Serving).await;
+    }
+
+    /// Turns health NOT_SERVING: the model can no longer answer.
+    pub async fn not_serving(&self) {
+        set_health(&self.0, ServingStatus::NotServing).await;
     }
 }
 
@@ -115,14 +154,13 @@ pub async fn start(
         .max_decoding_message_size(options.max_message_bytes)
         .max_encoding_message_size(options.max_message_bytes);
 
-    // Robots send small messages at control rate: Nagle's delay would be pure latency.
-    let incoming = TcpListenerStream::new(listener).map(|conn| {
-        if let Ok(stream) = &conn {
-            let _ = stream.set_nodelay(true);
-        }
-        conn
-    });
-    let mut builder = Server::builder();
+    let limits = options.limits;
+    let incoming = listener::incoming(listener, limits.max_connections);
+    let mut builder = Server::builder()
+        .max_concurrent_streams(limits.max_concurrent_streams)
+        .http2_keepalive_interval(limits.keepalive_interval)
+        .http2_keepalive_timeout(Some(limits.keepalive_timeout))
+        .http2_max_local_error_reset_streams(Some(limits.max_local_error_reset_streams));
     if let Some(tls) = &options.tls {
         builder = apply_tls(tls, builder)?;
     }

@@ -32,7 +32,11 @@ impl FieldNames for ProtoNames {
             Field::Image { index, part } => {
                 format!("observation.images[{index}]{}", image_part(part))
             }
-            Field::State | Field::StateValue(_) | Field::Instruction | Field::TokenId(_) => {
+            Field::State
+            | Field::StateValue(_)
+            | Field::Instruction
+            | Field::TokenIds
+            | Field::TokenId(_) => {
                 format!("observation.{}", plain_name(field))
             }
             Field::Threshold

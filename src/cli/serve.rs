@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 
-use crate::api::server::{self as grpc, GrpcError, GrpcOptions, GrpcServer};
+use crate::api::server::{self as grpc, GrpcError, GrpcLimits, GrpcOptions, GrpcServer};
 use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::error::EngineError;
 use crate::engine::{Engine, EngineConfig};
@@ -47,6 +47,8 @@ pub struct ServerConfig {
     pub openpi_listen: Option<SocketAddr>,
     /// How the openpi endpoint maps observation keys to the model.
     pub openpi: OpenpiOptions,
+    /// The gRPC transport's connection and HTTP/2 limits.
+    pub grpc_limits: GrpcLimits,
 }
 
 impl Default for ServerConfig {
@@ -60,6 +62,7 @@ impl Default for ServerConfig {
             metrics_listen: None,
             openpi_listen: None,
             openpi: OpenpiOptions::default(),
+            grpc_limits: GrpcLimits::default(),
         }
     }
 }
@@ -83,6 +86,8 @@ pub enum ServeError {
     Grpc(#[from] GrpcError),
     #[error(transparent)]
     Openpi(#[from] crate::openpi::server::OpenpiServeError),
+    #[error("the model thread ended ({0}); restart the server")]
+    ModelThread(String),
 }
 
 /// A running server.
@@ -188,6 +193,7 @@ where
             shutdown_grace: config.shutdown_grace,
             tls: config.tls.clone(),
             auth: config.auth.clone(),
+            limits: config.grpc_limits,
         },
         Arc::clone(&slot),
         Arc::clone(&metrics),
@@ -304,9 +310,29 @@ where
             }
         }
     }
+    let engine = slot.get().cloned();
+    let died = async {
+        match &engine {
+            Some(engine) => engine.wait_model_thread_ended().await,
+            None => std::future::pending().await,
+        }
+    };
     tokio::select! {
         r = &mut task => return Ok(r??),
         () = crate::shutdown::begun(&mut shutdown_rx) => {}
+        why = died => {
+            // Every call would fail from now on: say so to health checks and load
+            // balancers at once, drain what can still answer, and exit non-zero so a
+            // supervisor (systemd, Kubernetes) restarts the process.
+            health.not_serving().await;
+            tracing::error!(
+                "the model thread ended: {why}; health is NOT_SERVING and the server \
+                 stops with an error"
+            );
+            shutdown.trigger();
+            drain(task, grace).await?;
+            return Err(ServeError::ModelThread(why));
+        }
     }
     drain(task, grace).await
 }

@@ -10,9 +10,12 @@ use tokio::net::TcpListener;
 
 use super::serve::{self as server, ServerConfig};
 use super::{demo_model, PlacementArgs};
+use crate::api::server::GrpcLimits;
 use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::calibration::Calibration;
-use crate::engine::{CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig};
+use crate::engine::{
+    AdmissionLimits, CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig,
+};
 use crate::model::{LoadOptions, Policy};
 
 /// Flags of `serve`.
@@ -100,6 +103,23 @@ pub struct ServeArgs {
     #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_QUEUE_CAPACITY")]
     pub queue_capacity: u32,
+    /// Requests the server holds at once (Prefill / Sample / Act / Compare and Control
+    /// steps, every front end), counted before any image is decoded; more are refused with
+    /// RESOURCE_EXHAUSTED at once.
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_MAX_IN_FLIGHT")]
+    pub max_in_flight: u32,
+    /// Bytes the requests in flight may hold together (their observations as received and
+    /// the model input they become); with the decode permits this bounds the memory
+    /// requests can take (docs/API.md#memory-per-request).
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 96 << 20, value_parser = clap::value_parser!(u64).range(1..),
+          env = "VLA_ATTC_MAX_IN_FLIGHT_BYTES")]
+    pub max_in_flight_bytes: u64,
+    /// Requests one caller (its token identity, else its address) may have in flight; its
+    /// share of --max-in-flight-bytes is the same fraction.
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_MAX_IN_FLIGHT_PER_CALLER")]
+    pub max_in_flight_per_caller: u32,
     /// Milliseconds a prefilled context lives after its last use.
     #[arg(help_heading = "Limits", long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..),
           env = "VLA_ATTC_CONTEXT_TTL_MS")]
@@ -107,10 +127,43 @@ pub struct ServeArgs {
     /// Bytes all prefilled contexts may hold together; the least recently used are evicted.
     #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 4 << 30, env = "VLA_ATTC_CONTEXT_BUDGET_BYTES")]
     pub context_budget_bytes: u64,
+    /// Bytes the contexts of one caller (its token identity; its address without auth) may
+    /// hold; past it that caller's own least recently used contexts are evicted.
+    #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 1 << 30, env = "VLA_ATTC_CONTEXT_QUOTA_BYTES")]
+    pub context_quota_bytes: u64,
     /// Largest gRPC request or response message, in bytes.
     #[arg(help_heading = "Limits", long, value_name = "BYTES", default_value_t = 16 << 20, value_parser = clap::value_parser!(u32).range(1024..),
           env = "VLA_ATTC_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: u32,
+    /// gRPC connections open at once; a connection past it is closed as it is accepted.
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_GRPC_MAX_CONNECTIONS")]
+    pub grpc_max_connections: u32,
+    /// Calls (streams) one gRPC connection may have open at once (HTTP/2
+    /// SETTINGS_MAX_CONCURRENT_STREAMS); a client queues the rest.
+    #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..),
+          env = "VLA_ATTC_GRPC_MAX_STREAMS")]
+    pub grpc_max_streams: u32,
+    /// Seconds between HTTP/2 PINGs on each gRPC connection (0: none). With
+    /// --keepalive-timeout it bounds how long a dead peer's Control stream holds its session.
+    #[arg(
+        help_heading = "Limits",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 20.0,
+        env = "VLA_ATTC_KEEPALIVE_INTERVAL"
+    )]
+    pub keepalive_interval: f64,
+    /// Seconds a PING may go unanswered before the connection is closed (its calls and
+    /// streams end).
+    #[arg(
+        help_heading = "Limits",
+        long,
+        value_name = "SECONDS",
+        default_value_t = 10.0,
+        env = "VLA_ATTC_KEEPALIVE_TIMEOUT"
+    )]
+    pub keepalive_timeout: f64,
     /// Prefix tokens one scheduler iteration may prefill together (at least one
     /// observation runs).
     #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..),
@@ -131,6 +184,13 @@ pub struct ServeArgs {
         env = "VLA_ATTC_MAX_WAIT_ITERATIONS"
     )]
     pub max_wait_iterations: u32,
+    /// Milliseconds after its arrival by which a request is due at the latest: the
+    /// scheduler serves earliest due first, a deadline counting when it is tighter; so
+    /// requests without a deadline (openpi, Control) and with lax ones share the model
+    /// first come, first served.
+    #[arg(help_heading = "Scheduler", long, value_name = "MS", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..),
+          env = "VLA_ATTC_DUE_WITHIN_MS")]
+    pub due_within_ms: u64,
     /// Decoded pixels (width x height, summed over the images) one observation may need;
     /// checked from the headers before anything is decoded.
     #[arg(help_heading = "Limits", long, value_name = "PIXELS", default_value_t = 1 << 23, value_parser = clap::value_parser!(u64).range(1..),
@@ -245,12 +305,21 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         openpi_state,
         openpi_prompt,
         queue_capacity,
+        max_in_flight,
+        max_in_flight_bytes,
+        max_in_flight_per_caller,
         context_ttl_ms,
         context_budget_bytes,
+        context_quota_bytes,
         max_message_bytes,
+        grpc_max_connections,
+        grpc_max_streams,
+        keepalive_interval,
+        keepalive_timeout,
         max_batch_prefill_tokens,
         max_batch_rows,
         max_wait_iterations,
+        due_within_ms,
         max_decoded_pixels,
         calibration,
         critic,
@@ -265,6 +334,14 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     } = args;
     if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
         anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
+    }
+    for (flag, v) in [
+        ("--keepalive-interval", keepalive_interval),
+        ("--keepalive-timeout", keepalive_timeout),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            anyhow::bail!("{flag} must be finite and >= 0 seconds, got {v}");
+        }
     }
     if !(0.0..=100.0).contains(&default_percentile) {
         anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
@@ -299,8 +376,14 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = ServerConfig {
         engine: EngineConfig {
             queue_capacity: queue_capacity as usize,
+            admission: AdmissionLimits {
+                max_requests: max_in_flight as usize,
+                max_bytes: usize::try_from(max_in_flight_bytes).unwrap_or(usize::MAX),
+                per_caller: max_in_flight_per_caller as usize,
+            },
             context_ttl: Duration::from_millis(context_ttl_ms),
             context_budget_bytes: usize::try_from(context_budget_bytes).unwrap_or(usize::MAX),
+            context_quota_bytes: usize::try_from(context_quota_bytes).unwrap_or(usize::MAX),
             calibration,
             demo_calibration,
             default_percentile: Some(default_percentile),
@@ -314,10 +397,19 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                 max_batch_prefill_tokens: max_batch_prefill_tokens as usize,
                 max_batch_rows: max_batch_rows as usize,
                 max_wait_iterations: max_wait_iterations as usize,
+                due_within: Duration::from_millis(due_within_ms),
             },
             ..EngineConfig::default()
         },
         max_message_bytes: max_message_bytes as usize,
+        grpc_limits: GrpcLimits {
+            max_connections: grpc_max_connections as usize,
+            max_concurrent_streams: grpc_max_streams,
+            keepalive_interval: (keepalive_interval > 0.0)
+                .then(|| Duration::from_secs_f64(keepalive_interval)),
+            keepalive_timeout: Duration::from_secs_f64(keepalive_timeout),
+            ..GrpcLimits::default()
+        },
         shutdown_grace: Duration::from_secs_f64(shutdown_grace),
         tls: security_tls(tls_cert, tls_key, tls_client_ca)?,
         auth: match auth_token_file {

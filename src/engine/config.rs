@@ -4,8 +4,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::admission::AdmissionLimits;
 use super::calibration::Calibration;
-use super::scheduler::SchedulerConfig;
+use super::scheduler::{IterationHook, SchedulerConfig};
 use super::types::Limits;
 use crate::telemetry::Metrics;
 
@@ -25,10 +26,18 @@ pub enum CriticSource {
 pub struct EngineConfig {
     /// Jobs that may wait for the model; more are refused with `ResourceExhausted`.
     pub queue_capacity: usize,
+    /// What the requests in flight may hold, from admission (before any decoding) to their
+    /// answer; past it they are refused with `ResourceExhausted` at once. With the decode
+    /// permits it bounds what requests can make the server hold
+    /// (`docs/API.md#memory-per-request`).
+    pub admission: AdmissionLimits,
     /// How long a context lives after its last use.
     pub context_ttl: Duration,
     /// Bytes all contexts may hold together; the least recently used go first.
     pub context_budget_bytes: usize,
+    /// Bytes the contexts of one caller (token identity, else peer address) may hold; past
+    /// it the caller's own least recently used go first (`--context-quota-bytes`).
+    pub context_quota_bytes: usize,
     pub limits: Limits,
     /// The clutch calibration (`serve --calibration`); percentiles need one.
     pub calibration: Option<Calibration>,
@@ -46,14 +55,20 @@ pub struct EngineConfig {
     pub metrics: Arc<Metrics>,
     /// The scheduler's budgets.
     pub scheduler: SchedulerConfig,
+    /// Called on the model thread at the start of every scheduler iteration with its
+    /// number (from 0). A seam for fault-injection tests: a hook that panics is an
+    /// iteration that panics (`tests/scheduler.rs`). `None` in every server.
+    pub iteration_hook: Option<IterationHook>,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
         EngineConfig {
             queue_capacity: 64,
+            admission: AdmissionLimits::default(),
             context_ttl: Duration::from_secs(30),
             context_budget_bytes: 4 << 30,
+            context_quota_bytes: 1 << 30,
             limits: Limits::default(),
             calibration: None,
             demo_calibration: None,
@@ -62,6 +77,7 @@ impl Default for EngineConfig {
             critic: None,
             metrics: Metrics::new(""),
             scheduler: SchedulerConfig::default(),
+            iteration_hook: None,
         }
     }
 }

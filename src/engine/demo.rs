@@ -12,7 +12,7 @@ use super::clutch::ActPlan;
 use super::config::DemoCalibration;
 use super::error::EngineError;
 use super::request::{Noise, Pick};
-use super::worker::{Command, Worker};
+use super::worker::{Command, Whose, Worker};
 use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::model::{PolicyInfo, Preprocessor};
 
@@ -86,7 +86,10 @@ pub(crate) async fn calibration(
                     rtc: None,
                     reply,
                 },
-                None,
+                Whose {
+                    deadline: None,
+                    tenant: "demo".into(),
+                },
             )
             .await?;
         values.push(acted.uncertainty);

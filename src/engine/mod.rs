@@ -2,6 +2,7 @@
 //! constructors ([`request`]), the [`Engine`] handle, the model worker and its queue, the
 //! clutch, DTW, the tournament, calibration and the context store.
 
+pub mod admission;
 mod batch;
 pub mod calibration;
 pub mod clutch;
@@ -20,6 +21,7 @@ pub mod types;
 pub mod worker;
 
 pub use crate::model::RtcSchedule;
+pub use admission::AdmissionLimits;
 pub use clutch::Shed;
 pub use config::{CriticSource, DemoCalibration, EngineConfig};
 pub use error::EngineError;
@@ -28,7 +30,7 @@ pub use request::{
     Noise, NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
 };
 pub use rtc::{Rtc, RtcOptions, RtcPart, RtcReport, RtcStream, StreamRtc};
-pub use scheduler::SchedulerConfig;
+pub use scheduler::{IterationHook, SchedulerConfig};
 pub use service::{ClutchDefaults, Engine};
 pub use types::{
     ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,

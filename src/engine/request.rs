@@ -34,6 +34,8 @@ pub enum Field {
     /// One state value.
     StateValue(usize),
     Instruction,
+    /// The token id list as a whole.
+    TokenIds,
     TokenId(usize),
     Threshold,
     Percentile,
@@ -112,6 +114,7 @@ pub fn plain_name(field: Field) -> String {
         Field::State => "state".into(),
         Field::StateValue(i) => format!("state[{i}]"),
         Field::Instruction => "instruction".into(),
+        Field::TokenIds => "token_ids".into(),
         Field::TokenId(i) => format!("token_ids[{i}]"),
         Field::Threshold => "threshold".into(),
         Field::Percentile => "percentile".into(),
@@ -174,7 +177,13 @@ fn invalid(names: &dyn FieldNames, field: Field, rule: impl Into<String>) -> Eng
 /// budget, the state of the model's dimension and finite, the instruction within its byte
 /// limit, token ids below the vocabulary size.
 #[derive(Debug, Clone)]
-pub struct Observation(RawObservation);
+pub struct Observation {
+    raw: RawObservation,
+    /// What it holds while in flight ([`Observation::in_flight_bytes`]).
+    bytes: usize,
+    /// Pixels its images decode to, all together (from the headers).
+    pixels: u64,
+}
 
 impl Observation {
     pub fn new(
@@ -243,6 +252,17 @@ impl Observation {
                 ),
             ));
         }
+        let max_ids = limits.max_token_ids;
+        if raw.token_ids.len() > max_ids {
+            return Err(invalid(
+                names,
+                Field::TokenIds,
+                format!(
+                    "must hold at most {max_ids} ids, got {}",
+                    raw.token_ids.len()
+                ),
+            ));
+        }
         if let Some((i, id)) = raw
             .token_ids
             .iter()
@@ -258,17 +278,45 @@ impl Observation {
                 ),
             ));
         }
-        Ok(Observation(raw))
+        let bytes = in_flight_bytes(&raw, p.image_size);
+        Ok(Observation { raw, bytes, pixels })
     }
 
     /// The observation as given.
     pub fn raw(&self) -> &RawObservation {
-        &self.0
+        &self.raw
+    }
+
+    /// The bytes a request with this observation holds while in flight, as admission
+    /// counts them: the observation as received, then the model input it becomes (each
+    /// image as `3 x S x S` f32 at the model's image size S).
+    pub fn in_flight_bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// The pixels its images decode to, all together (read from the headers).
+    pub fn decoded_pixels(&self) -> u64 {
+        self.pixels
     }
 
     pub(crate) fn into_raw(self) -> RawObservation {
-        self.0
+        self.raw
     }
+}
+
+/// See [`Observation::in_flight_bytes`].
+fn in_flight_bytes(raw: &RawObservation, image_size: usize) -> usize {
+    let received: usize = raw
+        .images
+        .iter()
+        .map(|i| match &i.pixels {
+            Pixels::Rgb8 { data, .. } | Pixels::Encoded(data) => data.len(),
+        })
+        .sum::<usize>()
+        + 4 * raw.state.len()
+        + raw.instruction.len()
+        + 4 * raw.token_ids.len();
+    received + raw.images.len() * 3 * image_size * image_size * 4
 }
 
 /// Checks one image; returns its `(width, height)`.
@@ -1117,6 +1165,13 @@ mod tests {
         let (f, r) = obs_err(o);
         assert_eq!(f, "token_ids[2]");
         assert!(r.contains("1024"), "{r}");
+
+        // The list's length is checked before its ids are looked at.
+        let mut o = observation();
+        o.token_ids = vec![1; crate::engine::types::Limits::default().max_token_ids + 1];
+        let (f, r) = obs_err(o);
+        assert_eq!(f, "token_ids");
+        assert!(r.contains("at most 4096 ids, got 4097"), "{r}");
     }
 
     #[test]

@@ -10,9 +10,12 @@
 //! the next step instead of waiting for the others to finish.
 //!
 //! Policy (`docs/ARCHITECTURE.md#the-scheduler`):
-//! - Prefill order is earliest deadline first (no deadline after those with one, FIFO
-//!   among equals), up to `max_batch_prefill_tokens` prefix tokens (at least one
-//!   observation).
+//! - Order is earliest due first (FIFO among equals): a request is due at its deadline,
+//!   but at most `due_within` after it arrived, which is also when a request without a
+//!   deadline is due. So a tight deadline goes ahead, while a lax one (a client's 60 s
+//!   timeout) and none (openpi, Control streams) share the model first come, first
+//!   served: every front end gets the same share in the same mode. Prefill takes up to
+//!   `max_batch_prefill_tokens` prefix tokens (at least one observation).
 //! - Rows: base rows (a request's first one or two: every step needs them) go ahead of
 //!   deliberation rows. Deliberation rows join an iteration that has base rows only while
 //!   it stays within `max_batch_rows`; an iteration without base rows takes every
@@ -65,6 +68,9 @@ pub struct SchedulerConfig {
     pub max_batch_rows: usize,
     /// Times in a row ready work may be left out of an iteration before it goes first.
     pub max_wait_iterations: usize,
+    /// A request is due at its deadline but at most this long after it arrived (and this
+    /// long after arrival without a deadline): the order of scheduling.
+    pub due_within: Duration,
 }
 
 impl Default for SchedulerConfig {
@@ -73,7 +79,19 @@ impl Default for SchedulerConfig {
             max_batch_prefill_tokens: 4096,
             max_batch_rows: 16,
             max_wait_iterations: 4,
+            due_within: Duration::from_secs(1),
         }
+    }
+}
+
+/// Called on the model thread at the start of every iteration with its number (from 0):
+/// the fault-injection seam of `EngineConfig::iteration_hook`.
+#[derive(Clone)]
+pub struct IterationHook(pub Arc<dyn Fn(u64) + Send + Sync>);
+
+impl std::fmt::Debug for IterationHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("IterationHook")
     }
 }
 
@@ -127,6 +145,10 @@ struct Job {
     span: Span,
     enqueued: Instant,
     deadline: Option<Instant>,
+    /// When it is due, for the order of scheduling ([`SchedulerConfig::due_within`]).
+    due: Instant,
+    /// Whose share of the model it uses ([`with_caller_ranks`]).
+    tenant: Arc<str>,
     steps: usize,
     /// Iterations its prefill was ready but left out, in a row.
     waited: usize,
@@ -268,21 +290,39 @@ pub(crate) struct Ready {
     pub base: bool,
     /// Iterations it was left out of, in a row.
     pub waited: usize,
-    pub deadline: Option<Instant>,
+    /// When it is due (its deadline, at most `due_within` after arrival).
+    pub due: Instant,
     /// Admission order.
     pub seq: u64,
+    /// How many of its caller's ready items of the same kind come before it (earliest due
+    /// first): [`with_caller_ranks`] sets it.
+    pub rank: usize,
+}
+
+/// Sets each item's [`Ready::rank`] among the items of the same caller (`tenants[k]` is
+/// item k's) and kind, ordered by due time then admission. Ordering by rank first is fair
+/// queuing between callers: each caller's most urgent ready work goes before anyone's
+/// second, so one client flooding requests delays another's by one item at most per
+/// iteration; within one caller the order stays earliest due first.
+pub(crate) fn with_caller_ranks(mut ready: Vec<Ready>, tenants: &[&str]) -> Vec<Ready> {
+    let mut order: Vec<usize> = (0..ready.len()).collect();
+    order.sort_by_key(|&k| (tenants[k], ready[k].base, ready[k].due, ready[k].seq));
+    let mut prev: Option<(&str, bool)> = None;
+    let mut rank = 0;
+    for k in order {
+        let class = (tenants[k], ready[k].base);
+        rank = if prev == Some(class) { rank + 1 } else { 0 };
+        prev = Some(class);
+        ready[k].rank = rank;
+    }
+    ready
 }
 
 /// Most urgent first: starving (left out `bound` times), then base before deliberation,
-/// then earliest deadline (none last), then admission order.
-fn urgency(r: &Ready, bound: usize) -> (bool, bool, bool, Option<Instant>, u64) {
-    (
-        r.waited < bound,
-        !r.base,
-        r.deadline.is_none(),
-        r.deadline,
-        r.seq,
-    )
+/// then each caller's first before anyone's second ([`with_caller_ranks`]), then earliest
+/// due, then admission order.
+fn urgency(r: &Ready, bound: usize) -> (bool, bool, usize, Instant, u64) {
+    (r.waited < bound, !r.base, r.rank, r.due, r.seq)
 }
 
 /// The observations of one prefill (indices into `ready`): the most urgent within
@@ -383,10 +423,17 @@ pub(crate) struct Scheduler<'a> {
     stats: &'a WorkerStats,
     metrics: &'a Metrics,
     config: SchedulerConfig,
+    hook: Option<IterationHook>,
     jobs: Vec<Job>,
     next_seq: u64,
+    /// Iterations started.
+    iterations: u64,
     costs: Costs,
 }
+
+/// Iterations in a row that may panic before the scheduler gives up and the model thread
+/// ends (one panic fails its requests and the next iteration goes on).
+pub(crate) const MAX_PANICKED_ITERATIONS: usize = 3;
 
 impl<'a> Scheduler<'a> {
     pub(crate) fn new(
@@ -395,6 +442,7 @@ impl<'a> Scheduler<'a> {
         stats: &'a WorkerStats,
         metrics: &'a Metrics,
         config: SchedulerConfig,
+        hook: Option<IterationHook>,
     ) -> Self {
         Scheduler {
             policy,
@@ -402,16 +450,21 @@ impl<'a> Scheduler<'a> {
             stats,
             metrics,
             config,
+            hook,
             jobs: Vec::new(),
             next_seq: 0,
+            iterations: 0,
             costs: Costs::default(),
         }
     }
 
-    /// Runs until every sender is gone and every admitted request is answered.
-    pub(crate) fn run(mut self, mut rx: mpsc::Receiver<Envelope>) {
+    /// Runs until every sender is gone and every admitted request is answered; or, with
+    /// an error saying why, after [`MAX_PANICKED_ITERATIONS`] iterations in a row panicked
+    /// (the model is broken: the process should be restarted, see `cli::serve`).
+    pub(crate) fn run(mut self, mut rx: mpsc::Receiver<Envelope>) -> Result<(), String> {
         tracing::debug!("model scheduler ready");
         let mut open = true;
+        let mut panicked_in_a_row = 0;
         loop {
             if self.jobs.is_empty() {
                 if !open {
@@ -429,9 +482,47 @@ impl<'a> Scheduler<'a> {
                     Err(mpsc::error::TryRecvError::Disconnected) => open = false,
                 }
             }
-            self.iterate();
+            match catch_unwind(AssertUnwindSafe(|| self.iterate())) {
+                Ok(()) => panicked_in_a_row = 0,
+                Err(panic) => {
+                    panicked_in_a_row += 1;
+                    let msg = panic_message(&*panic);
+                    self.abandon_iteration(&msg);
+                    if panicked_in_a_row >= MAX_PANICKED_ITERATIONS {
+                        let why = format!(
+                            "{panicked_in_a_row} scheduler iterations in a row panicked (the \
+                             last: {msg}); the model thread stops"
+                        );
+                        tracing::error!("{why}");
+                        return Err(why);
+                    }
+                }
+            }
         }
         tracing::debug!("model scheduler stopped");
+        Ok(())
+    }
+
+    /// After a panic anywhere in an iteration (a bug): every job of it is answered
+    /// INTERNAL and dropped, since its state may be half-updated; the next iteration starts
+    /// clean with the requests admitted after it.
+    fn abandon_iteration(&mut self, msg: &str) {
+        self.stats.panicked.fetch_add(1, Ordering::Relaxed);
+        let jobs = self.jobs.iter().filter(|j| !j.done).count();
+        tracing::error!(
+            jobs,
+            "a scheduler iteration panicked: {msg}; its requests fail"
+        );
+        for job in self.jobs.iter_mut().filter(|j| !j.done) {
+            job.fail(
+                self.stats,
+                EngineError::Internal(format!(
+                    "the model thread panicked in this request's iteration ({msg}); the \
+                     request was dropped and the server goes on: retry it"
+                )),
+            );
+        }
+        self.jobs.clear();
     }
 
     fn admit(&mut self, e: Envelope) {
@@ -440,6 +531,7 @@ impl<'a> Scheduler<'a> {
             span,
             enqueued,
             deadline,
+            tenant,
         } = e;
         let info = self.policy.info();
         let (h, ad) = (info.horizon, info.action_dim);
@@ -525,21 +617,24 @@ impl<'a> Scheduler<'a> {
         };
         // The left-over in the model's normalized space, on its device, once per job.
         let guidance = rtc.map(|r| {
-            let prev = self.policy.normalize_actions(&r.left_over);
-            self.policy
-                .guidance(&prev, r.len, &r.config)
-                .map_err(EngineError::from)
+            guarded(self.stats, || {
+                let prev = self.policy.normalize_actions(&r.left_over);
+                Ok(self.policy.guidance(&prev, r.len, &r.config)?)
+            })
         });
         let (guidance, failed) = match guidance {
             None => (None, None),
             Some(Ok(g)) => (Some(g), None),
             Some(Err(e)) => (None, Some(e)),
         };
+        let latest = enqueued + self.config.due_within;
         self.jobs.push(Job {
             seq: self.next_seq,
             span,
             enqueued,
             deadline,
+            due: deadline.map_or(latest, |d| d.min(latest)),
+            tenant,
             steps,
             waited: 0,
             groups: Vec::new(),
@@ -565,6 +660,10 @@ impl<'a> Scheduler<'a> {
     /// what finished.
     fn iterate(&mut self) {
         let start = Instant::now();
+        if let Some(hook) = &self.hook {
+            (hook.0)(self.iterations);
+        }
+        self.iterations += 1;
         for job in &mut self.jobs {
             if let Some(deadline) = job.gone_or_late() {
                 job.skip(self.stats, deadline);
@@ -650,11 +749,14 @@ impl<'a> Scheduler<'a> {
                     size,
                     base: true,
                     waited: job.waited,
-                    deadline: job.deadline,
+                    due: job.due,
                     seq: job.seq,
+                    rank: 0,
                 }
             })
             .collect();
+        let tenants: Vec<&str> = waiting.iter().map(|&i| &*self.jobs[i].tenant).collect();
+        let ready = with_caller_ranks(ready, &tenants);
         let chosen: Vec<usize> =
             choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound)
                 .into_iter()
@@ -794,11 +896,14 @@ impl<'a> Scheduler<'a> {
                     size: group.rows,
                     base: group.kind == RowKind::Base,
                     waited: group.waited,
-                    deadline: job.deadline,
+                    due: job.due,
                     seq: job.seq,
+                    rank: 0,
                 }
             })
             .collect();
+        let tenants: Vec<&str> = ready.iter().map(|&(i, _)| &*self.jobs[i].tenant).collect();
+        let candidates = with_caller_ranks(candidates, &tenants);
         let chosen: Vec<(usize, usize)> =
             choose_rows(&candidates, self.config.max_batch_rows, bound)
                 .into_iter()
@@ -1171,16 +1276,22 @@ impl<'a> Scheduler<'a> {
 mod tests {
     use super::*;
 
+    /// A ready item that arrived at `t0` with a deadline `deadline` ms later (or none),
+    /// due as the scheduler makes it with `due_within` = 1 s.
     fn ready(size: usize, base: bool, waited: usize, deadline: Option<u64>, seq: u64) -> Ready {
-        let t0 = Instant::now();
+        let t0 = *T0.get_or_init(Instant::now);
+        let latest = t0 + Duration::from_secs(1);
         Ready {
             size,
             base,
             waited,
-            deadline: deadline.map(|ms| t0 + Duration::from_millis(ms)),
+            due: deadline.map_or(latest, |ms| latest.min(t0 + Duration::from_millis(ms))),
             seq,
+            rank: 0,
         }
     }
+
+    static T0: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
 
     #[test]
     fn base_rows_go_ahead_of_deliberation_rows_within_the_budget() {
@@ -1253,5 +1364,34 @@ mod tests {
         ];
         assert_eq!(choose_prefill(&r, 600, 4), vec![1]);
         assert_eq!(choose_prefill(&r, 1200, 4), vec![1, 0]);
+        // A deadline later than `due_within` is due then, as if it had none: first come,
+        // first served among lax deadlines and none (every front end the same share).
+        let lax = [
+            ready(600, true, 0, None, 0),
+            ready(600, true, 0, Some(60_000), 1),
+            ready(600, true, 0, None, 2),
+        ];
+        assert_eq!(choose_prefill(&lax, 600, 4), vec![0]);
+        assert_eq!(choose_prefill(&lax, 1800, 4), vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn each_callers_first_item_goes_before_anyones_second() {
+        // A flood of four from one caller, then a robot's one and another caller's one.
+        let r: Vec<Ready> = (0..6).map(|k| ready(600, true, 0, None, k)).collect();
+        let tenants = ["flood", "flood", "flood", "flood", "robot", "other"];
+        let r = with_caller_ranks(r, &tenants);
+        assert_eq!(
+            r.iter().map(|x| x.rank).collect::<Vec<_>>(),
+            vec![0, 1, 2, 3, 0, 0]
+        );
+        assert_eq!(choose_prefill(&r, 1200, 4), vec![0, 4]);
+        assert_eq!(choose_prefill(&r, 3600, 4), vec![0, 4, 5, 1, 2, 3]);
+        // Within one caller the order stays earliest due first.
+        let one = with_caller_ranks(
+            vec![ready(1, true, 0, None, 0), ready(1, true, 0, Some(100), 1)],
+            &["a", "a"],
+        );
+        assert_eq!(choose_rows(&one, 1, 4), vec![1]);
     }
 }

@@ -17,6 +17,9 @@
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
+use tokio::sync::Semaphore;
+
+use super::admission::{Admission, Admitted};
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::clutch::ActPlan;
 use super::config::EngineConfig;
@@ -33,7 +36,7 @@ use super::types::{
     ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
     EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
 };
-use super::worker::{Acted, Command, Compared, Stages, StoredContext, Worker};
+use super::worker::{Acted, Command, Compared, Stages, StoredContext, Whose, Worker};
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
 use crate::telemetry::{Metrics, Snapshot};
 
@@ -48,9 +51,15 @@ pub struct ClutchDefaults {
 
 struct Inner {
     worker: Worker,
-    /// Preprocessing runs on tokio's blocking pool, at most one per core at a time.
+    /// What requests in flight may hold, taken before anything is decoded, so a flood is
+    /// refused at once instead of queueing memory.
+    admission: Arc<Admission>,
+    /// Preprocessing runs on tokio's blocking pool in two lanes of bounded decodes
+    /// ([`Lanes`]). The permit moves into the blocking task, so a caller whose deadline
+    /// passes mid-decode frees its admission but not the decode's permit: no more decodes
+    /// run than permits.
     preprocessor: Arc<Preprocessor>,
-    preprocessing: tokio::sync::Semaphore,
+    lanes: Lanes,
     contexts: Mutex<ContextStore<StoredContext>>,
     info: EngineInfo,
     calibration: Option<Calibration>,
@@ -75,6 +84,7 @@ impl Engine {
             config.queue_capacity,
             config.critic,
             config.scheduler,
+            config.iteration_hook,
             Arc::clone(&config.metrics),
             load,
         )
@@ -127,13 +137,13 @@ impl Engine {
         let engine = Engine {
             inner: Arc::new(Inner {
                 worker,
+                admission: Admission::new(config.admission),
                 preprocessor: Arc::new(preprocessor),
-                preprocessing: tokio::sync::Semaphore::new(
-                    std::thread::available_parallelism().map_or(2, |n| n.get()),
-                ),
+                lanes: Lanes::new(),
                 contexts: Mutex::new(ContextStore::new(
                     config.context_ttl,
                     config.context_budget_bytes,
+                    config.context_quota_bytes,
                 )),
                 info,
                 calibration,
@@ -156,6 +166,17 @@ impl Engine {
     /// What AUTO falls back on (see `docs/CLUTCH.md#threshold-order`).
     pub fn clutch_defaults(&self) -> ClutchDefaults {
         self.inner.defaults
+    }
+
+    /// Why the model thread has ended (a broken model: every call now fails); `None`
+    /// while it runs. The server turns NOT_SERVING and exits non-zero then (`cli::serve`).
+    pub fn model_thread_ended(&self) -> Option<String> {
+        self.inner.worker.ended()
+    }
+
+    /// Resolves once the model thread has ended, with why.
+    pub async fn wait_model_thread_ended(&self) -> String {
+        self.inner.worker.wait_ended().await
     }
 
     /// What this engine serves.
@@ -186,17 +207,17 @@ impl Engine {
         caller: &Caller,
     ) -> Result<PrefillOutput, EngineError> {
         let start = Instant::now();
+        let _admitted = self.admit(caller, req.observation.in_flight_bytes())?;
+        let slot = self.inner.worker.reserve()?;
         let (obs, preprocess_us) = self.preprocess(req.observation, caller).await?;
-        let p = self
-            .inner
-            .worker
+        let p = slot
             .call(
                 |reply| Command::Prefill {
                     obs,
                     preprocess_us,
                     reply,
                 },
-                caller.deadline,
+                whose(caller),
             )
             .await?;
         let context_id = self.store(p.ctx, p.bytes, caller)?;
@@ -227,6 +248,7 @@ impl Engine {
             noise,
             rtc,
         } = req;
+        let _admitted = self.admit(caller, self.chunk_bytes(n))?;
         let ctx = self.context(&context_id, caller)?;
         let report = rtc.as_ref().map(Rtc::report);
         let s = self
@@ -241,7 +263,7 @@ impl Engine {
                     rtc,
                     reply,
                 },
-                caller.deadline,
+                whose(caller),
             )
             .await?;
         let (chunks, normalized) = self.chunks(n, s.actions, s.normalized);
@@ -296,6 +318,9 @@ impl Engine {
                 pick: clutch.pick,
             },
         };
+        let bytes = observation.in_flight_bytes() + self.chunk_bytes(clutch.candidates);
+        let _admitted = self.admit(caller, bytes)?;
+        let slot = self.inner.worker.reserve()?;
         let (obs, preprocess_us) = self.preprocess(observation, caller).await?;
         let Acted {
             actions,
@@ -308,9 +333,7 @@ impl Engine {
             comparisons,
             stages,
             kept,
-        } = self
-            .inner
-            .worker
+        } = slot
             .call(
                 |reply| Command::Act {
                     obs,
@@ -322,7 +345,7 @@ impl Engine {
                     rtc,
                     reply,
                 },
-                caller.deadline,
+                whose(caller),
             )
             .await?;
         let context_id = match kept {
@@ -350,40 +373,58 @@ impl Engine {
         })
     }
 
+    /// A place among the requests in flight for one of `bytes`, held for the whole call;
+    /// none left is RESOURCE_EXHAUSTED at once, before anything is decoded or queued
+    /// ([`super::admission`]).
+    fn admit(&self, caller: &Caller, bytes: usize) -> Result<Admitted, EngineError> {
+        self.inner.admission.admit(&caller.tenant(), bytes)
+    }
+
+    /// What drawing `n` chunks holds in flight: noise, normalized and real-unit chunks.
+    fn chunk_bytes(&self, n: usize) -> usize {
+        let p = &self.inner.info.policy;
+        3 * n * p.horizon * p.max_action_dim * 4
+    }
+
     /// Decodes, resizes, normalizes and tokenizes an observation off the model thread (on
-    /// the blocking pool, at most one per core at a time), within the caller's deadline.
+    /// the blocking pool, in its decode lane), within the caller's deadline.
+    /// The decode permit is owned by the blocking task: a deadline that fires mid-decode
+    /// answers the caller but the permit stays taken until the decode ends, so abandoned
+    /// decodes cannot pile up (each holds up to a whole decoded image).
     async fn preprocess(
         &self,
         obs: Observation,
         caller: &Caller,
     ) -> Result<(PreparedObservation, u64), EngineError> {
-        let work = async {
-            let _permit = self
-                .inner
-                .preprocessing
-                .acquire()
-                .await
-                .map_err(|_| EngineError::Unavailable("the engine is stopping".into()))?;
-            let pre = Arc::clone(&self.inner.preprocessor);
-            let raw = obs.into_raw();
-            let (prepared, took) = tokio::task::spawn_blocking(move || {
-                let t = Instant::now();
-                let prepared = pre.preprocess(&raw);
-                (prepared, t.elapsed())
-            })
-            .await
-            .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
-            Ok((
-                prepared?,
-                u64::try_from(took.as_micros()).unwrap_or(u64::MAX),
-            ))
-        };
-        match caller.deadline {
-            None => work.await,
-            Some(d) => tokio::time::timeout_at(d.into(), work)
+        let lane = self.inner.lanes.lane(obs.decoded_pixels());
+        let acquire = Arc::clone(lane).acquire_owned();
+        let permit = match caller.deadline {
+            None => acquire.await,
+            Some(d) => tokio::time::timeout_at(d.into(), acquire)
                 .await
                 .map_err(|_| super::worker::deadline_exceeded())?,
         }
+        .map_err(|_| EngineError::Unavailable("the engine is stopping".into()))?;
+        let pre = Arc::clone(&self.inner.preprocessor);
+        let raw = obs.into_raw();
+        let decode = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let t = Instant::now();
+            let prepared = pre.preprocess(&raw);
+            drop(raw);
+            (prepared, t.elapsed())
+        });
+        let (prepared, took) = match caller.deadline {
+            None => decode.await,
+            Some(d) => tokio::time::timeout_at(d.into(), decode)
+                .await
+                .map_err(|_| super::worker::deadline_exceeded())?,
+        }
+        .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
+        Ok((
+            prepared?,
+            u64::try_from(took.as_micros()).unwrap_or(u64::MAX),
+        ))
     }
 
     /// Critic probabilities `p(a_k > b_k)` for pairs of real-unit chunks on a stored
@@ -403,6 +444,7 @@ impl Engine {
             b,
             symmetric,
         } = req;
+        let _admitted = self.admit(caller, 4 * (a.len() + b.len()))?;
         let ctx = self.context(&context_id, caller)?;
         let Compared { p, stages } = self
             .inner
@@ -416,7 +458,7 @@ impl Engine {
                     symmetric,
                     reply,
                 },
-                caller.deadline,
+                whose(caller),
             )
             .await?;
         let timing = timing(stages, start);
@@ -447,6 +489,9 @@ impl Engine {
         };
         EngineStats {
             worker: self.inner.worker.stats().snapshot(),
+            in_flight: self.inner.admission.requests(),
+            in_flight_bytes: self.inner.admission.bytes(),
+            preprocessing: self.inner.lanes.running(),
             queue_depth: self.inner.worker.queue_depth(),
             contexts,
             context_bytes,
@@ -467,6 +512,8 @@ impl Engine {
             evictions_released: s.evictions.released,
             critic_comparisons: s.worker.critic_comparisons,
             model_panics: s.worker.panicked,
+            model_up: self.inner.worker.ended().is_none(),
+            requests_in_flight: s.in_flight,
         }
     }
 
@@ -493,7 +540,13 @@ impl Engine {
         caller: &Caller,
     ) -> Result<String, EngineError> {
         self.contexts()
-            .insert(Arc::new(ctx), bytes, caller.owner.as_ref(), Instant::now())
+            .insert(
+                Arc::new(ctx),
+                bytes,
+                caller.owner.as_ref(),
+                &caller.tenant(),
+                Instant::now(),
+            )
             .map_err(|e| EngineError::ResourceExhausted(e.to_string()))
     }
 
@@ -506,6 +559,56 @@ impl Engine {
             values,
         };
         (make(actions), make(normalized))
+    }
+}
+
+/// The two decode lanes. Small observations (at most [`SMALL_PIXELS`] decoded pixels, what
+/// robots' cameras send) have their own permits, so they never queue behind the decodes of
+/// large images; large ones decode one at a time per core left to the model thread (at
+/// least one, at most 4). Each permit may hold a whole decoded image of its lane: this is
+/// the decode term of the memory bound in `docs/API.md#memory-per-request`.
+struct Lanes {
+    small: Arc<Semaphore>,
+    large: Arc<Semaphore>,
+    permits: (usize, usize),
+}
+
+/// Decoded pixels of an observation on the small lane: two 640x400 cameras, or one 724x724.
+pub const SMALL_PIXELS: u64 = 1 << 19;
+
+/// Permits of the small lane (each holds at most [`SMALL_PIXELS`] decoded).
+const SMALL_PERMITS: usize = 8;
+
+impl Lanes {
+    fn new() -> Self {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let large = (cores - 1).clamp(1, 4);
+        Lanes {
+            small: Arc::new(Semaphore::new(SMALL_PERMITS)),
+            large: Arc::new(Semaphore::new(large)),
+            permits: (SMALL_PERMITS, large),
+        }
+    }
+
+    fn lane(&self, pixels: u64) -> &Arc<Semaphore> {
+        if pixels <= SMALL_PIXELS {
+            &self.small
+        } else {
+            &self.large
+        }
+    }
+
+    /// Decodes running now, abandoned ones included.
+    fn running(&self) -> usize {
+        self.permits.0 - self.small.available_permits() + self.permits.1
+            - self.large.available_permits()
+    }
+}
+
+fn whose(caller: &Caller) -> Whose {
+    Whose {
+        deadline: caller.deadline,
+        tenant: caller.tenant().into(),
     }
 }
 

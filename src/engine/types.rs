@@ -54,6 +54,9 @@ pub struct Limits {
     pub max_steps: usize,
     pub max_image_side: u32,
     pub max_instruction_bytes: usize,
+    /// `token_ids` an observation may carry (the ids past the model's
+    /// `tokenizer_max_length` are dropped, as before).
+    pub max_token_ids: usize,
     pub max_pairs: usize,
     /// Decoded pixels (width x height, summed over the images) one observation may need;
     /// checked from the headers before anything is decoded.
@@ -68,6 +71,7 @@ impl Default for Limits {
             max_steps: 100,
             max_image_side: 4096,
             max_instruction_bytes: 4096,
+            max_token_ids: 4096,
             max_pairs: 256,
             // Four 1920x1080 cameras fit; a 4096x4096 image (16.8 M) does not.
             max_decoded_pixels: 1 << 23,
@@ -192,9 +196,22 @@ pub struct Caller {
     pub deadline: Option<Instant>,
     /// The front end the request came through (the `frontend` metric label).
     pub frontend: Frontend,
+    /// The client's address, when the front end knows it (the context quota's tenant
+    /// without auth).
+    pub peer: Option<std::net::IpAddr>,
 }
 
 impl Caller {
+    /// Whose share of the context store this caller uses: its token identity, else its
+    /// peer address, else the one anonymous tenant.
+    pub fn tenant(&self) -> String {
+        match (&self.owner, self.peer) {
+            (Some(owner), _) => format!("id:{owner}"),
+            (None, Some(ip)) => format!("ip:{ip}"),
+            (None, None) => "anonymous".into(),
+        }
+    }
+
     /// A caller of `frontend` with no owner and no deadline.
     pub fn of(frontend: Frontend) -> Self {
         Caller {
@@ -236,6 +253,13 @@ pub struct ActOutput {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EngineStats {
     pub worker: WorkerCounters,
+    /// Requests admitted and not yet answered (at most `--max-in-flight`).
+    pub in_flight: usize,
+    /// The bytes admission counts them at (at most `--max-in-flight-bytes`).
+    pub in_flight_bytes: usize,
+    /// Observations being decoded now (at most the decode lanes' permits), abandoned ones
+    /// included.
+    pub preprocessing: usize,
     pub queue_depth: usize,
     pub contexts: usize,
     pub context_bytes: usize,

@@ -27,7 +27,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::{mpsc, oneshot, watch};
 use tracing::Span;
 
 use super::clutch::{ActPlan, Shed};
@@ -35,7 +35,7 @@ use super::config::CriticSource;
 use super::error::EngineError;
 use super::request::Noise;
 use super::rtc::Rtc;
-use super::scheduler::{Scheduler, SchedulerConfig};
+use super::scheduler::{IterationHook, Scheduler, SchedulerConfig};
 use crate::model::critic::{Critic, CriticContext};
 use crate::model::{
     ModelError, Policy, PolicyInfo, PrefixContext, PreparedObservation, Preprocessor,
@@ -184,6 +184,9 @@ pub(crate) struct Envelope {
     pub span: Span,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
+    /// Whose share of the model it uses (`Caller::tenant`): the scheduler serves each
+    /// caller's oldest work before anyone's second.
+    pub tenant: Arc<str>,
 }
 
 /// Counters of the worker, readable from any thread. A job is counted before its answer
@@ -237,6 +240,28 @@ pub(crate) struct Worker {
     tx: mpsc::Sender<Envelope>,
     capacity: usize,
     stats: Arc<WorkerStats>,
+    /// Why the model thread ended, once it has (see [`Ended`]).
+    ended: watch::Receiver<Option<String>>,
+}
+
+/// Says why the model thread ended when it is dropped on that thread: the scheduler's own
+/// reason, or that it panicked outside every guard, or that it stopped (its queue closed).
+struct Ended {
+    tx: watch::Sender<Option<String>>,
+    why: Option<String>,
+}
+
+impl Drop for Ended {
+    fn drop(&mut self) {
+        let why = self.why.take().unwrap_or_else(|| {
+            if std::thread::panicking() {
+                "the model thread panicked outside the scheduler's guards".into()
+            } else {
+                "the model thread stopped".into()
+            }
+        });
+        self.tx.send_replace(Some(why));
+    }
 }
 
 impl Worker {
@@ -246,6 +271,7 @@ impl Worker {
         capacity: usize,
         critic: Option<CriticSource>,
         scheduler: SchedulerConfig,
+        hook: Option<IterationHook>,
         metrics: Arc<Metrics>,
         load: F,
     ) -> Result<(Worker, PolicyInfo, Preprocessor, bool), EngineError>
@@ -257,6 +283,7 @@ impl Worker {
         let (info_tx, info_rx) = oneshot::channel();
         let stats = Arc::new(WorkerStats::default());
         let thread_stats = Arc::clone(&stats);
+        let (ended_tx, ended) = watch::channel(None);
         let span = Span::current();
         std::thread::Builder::new()
             .name("vla-attc-model".into())
@@ -298,14 +325,20 @@ impl Worker {
                         );
                         if info_tx.send(Ok(reply)).is_ok() {
                             drop(_enter);
-                            Scheduler::new(
+                            let mut ended = Ended {
+                                tx: ended_tx,
+                                why: None,
+                            };
+                            let run = Scheduler::new(
                                 &policy,
                                 critic.as_ref(),
                                 &thread_stats,
                                 &metrics,
                                 scheduler,
+                                hook,
                             )
                             .run(rx);
+                            ended.why = run.err();
                         }
                     }
                     Err(e) => {
@@ -322,6 +355,7 @@ impl Worker {
                 tx,
                 capacity,
                 stats,
+                ended,
             },
             info,
             preprocessor,
@@ -329,26 +363,22 @@ impl Worker {
         ))
     }
 
-    /// Queues a job and waits for its answer, at most until `deadline`: then the answer is
+    /// Queues a job and waits for its answer, at most until the caller's deadline: then the answer is
     /// DEADLINE_EXCEEDED and the job is skipped (or abandoned after its prefill). Dropping
     /// the returned future abandons the job too.
     pub(crate) async fn call<T>(
         &self,
         make: impl FnOnce(Reply<T>) -> Command,
-        deadline: Option<Instant>,
+        caller: Whose,
     ) -> Result<T, EngineError> {
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            self.stats.skipped.fetch_add(1, Ordering::Relaxed);
-            return Err(deadline_exceeded());
-        }
-        let (reply, answer) = oneshot::channel();
-        let envelope = Envelope {
-            cmd: make(reply),
-            span: Span::current(),
-            enqueued: Instant::now(),
-            deadline,
-        };
-        self.tx.try_send(envelope).map_err(|e| match e {
+        self.reserve()?.call(make, caller).await
+    }
+
+    /// Takes a place in the queue now (a full queue refuses at once), for a job that is
+    /// sent later: the front ends reserve before they preprocess, so a refused request has
+    /// decoded nothing.
+    pub(crate) fn reserve(&self) -> Result<Slot, EngineError> {
+        let permit = self.tx.clone().try_reserve_owned().map_err(|e| match e {
             mpsc::error::TrySendError::Full(_) => EngineError::ResourceExhausted(format!(
                 "the model queue is full ({} jobs waiting); retry later or add replicas",
                 self.capacity
@@ -357,6 +387,71 @@ impl Worker {
                 EngineError::Unavailable("the model worker has stopped".into())
             }
         })?;
+        Ok(Slot {
+            permit,
+            stats: Arc::clone(&self.stats),
+        })
+    }
+
+    /// Why the model thread has ended; `None` while it runs.
+    pub(crate) fn ended(&self) -> Option<String> {
+        self.ended.borrow().clone()
+    }
+
+    /// Resolves once the model thread has ended, with why.
+    pub(crate) async fn wait_ended(&self) -> String {
+        let mut rx = self.ended.clone();
+        let why = match rx.wait_for(Option::is_some).await {
+            Ok(why) => why.clone().unwrap_or_default(),
+            // The thread dropped its sender without a word: it is gone all the same.
+            Err(_) => "the model thread ended".into(),
+        };
+        why
+    }
+
+    /// Jobs waiting in the queue (not counting the one running).
+    pub(crate) fn queue_depth(&self) -> usize {
+        self.capacity - self.tx.capacity()
+    }
+
+    pub(crate) fn stats(&self) -> &Arc<WorkerStats> {
+        &self.stats
+    }
+}
+
+/// What the scheduler needs of a job's caller: its deadline and whose share it uses.
+pub(crate) struct Whose {
+    pub deadline: Option<Instant>,
+    pub tenant: Arc<str>,
+}
+
+/// A reserved place in the model queue ([`Worker::reserve`]); dropping it frees the place.
+pub(crate) struct Slot {
+    permit: mpsc::OwnedPermit<Envelope>,
+    stats: Arc<WorkerStats>,
+}
+
+impl Slot {
+    /// Sends the job into the reserved place and waits for its answer (see
+    /// [`Worker::call`]).
+    pub(crate) async fn call<T>(
+        self,
+        make: impl FnOnce(Reply<T>) -> Command,
+        caller: Whose,
+    ) -> Result<T, EngineError> {
+        let Whose { deadline, tenant } = caller;
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            self.stats.skipped.fetch_add(1, Ordering::Relaxed);
+            return Err(deadline_exceeded());
+        }
+        let (reply, answer) = oneshot::channel();
+        self.permit.send(Envelope {
+            cmd: make(reply),
+            span: Span::current(),
+            enqueued: Instant::now(),
+            deadline,
+            tenant,
+        });
         let answered = match deadline {
             None => answer.await,
             Some(d) => match tokio::time::timeout_at(d.into(), answer).await {
@@ -368,15 +463,6 @@ impl Worker {
         answered.map_err(|_| {
             EngineError::Unavailable("the model worker stopped before answering".into())
         })?
-    }
-
-    /// Jobs waiting in the queue (not counting the one running).
-    pub(crate) fn queue_depth(&self) -> usize {
-        self.capacity - self.tx.capacity()
-    }
-
-    pub(crate) fn stats(&self) -> &Arc<WorkerStats> {
-        &self.stats
     }
 }
 

@@ -24,9 +24,11 @@ pub const MODEL_PANICS_TOTAL: &str = "vla_attc_model_panics_total";
 pub const DELIBERATIONS_SHED_TOTAL: &str = "vla_attc_deliberations_shed_total";
 pub const BATCH_ROWS: &str = "vla_attc_batch_rows";
 pub const ITERATION_SECONDS: &str = "vla_attc_iteration_seconds";
+pub const MODEL_UP: &str = "vla_attc_model_up";
+pub const REQUESTS_IN_FLIGHT: &str = "vla_attc_requests_in_flight";
 
 /// Every metric family a scrape lists, from the first scrape on (`docs/METRICS.md`).
-pub const NAMES: [&str; 19] = [
+pub const NAMES: [&str; 21] = [
     REQUESTS_TOTAL,
     REQUEST_DURATION_SECONDS,
     STAGE_DURATION_SECONDS,
@@ -46,6 +48,8 @@ pub const NAMES: [&str; 19] = [
     DELIBERATIONS_SHED_TOTAL,
     BATCH_ROWS,
     ITERATION_SECONDS,
+    MODEL_UP,
+    REQUESTS_IN_FLIGHT,
 ];
 
 /// Upper bounds of every `*_seconds` histogram: 0.5 ms (a fast stage of one control
@@ -243,5 +247,15 @@ pub(crate) fn describe() {
         MODEL_PANICS_TOTAL,
         Unit::Count,
         "Model jobs whose model code panicked (a bug; answered INTERNAL) (count)."
+    );
+    describe_gauge!(
+        MODEL_UP,
+        Unit::Count,
+        "1 while the model thread runs; 0 before the model is loaded and once the thread has ended (the server then reports NOT_SERVING and exits non-zero) (count)."
+    );
+    describe_gauge!(
+        REQUESTS_IN_FLIGHT,
+        Unit::Count,
+        "Requests the engine holds now, from admission (before any decoding) to their answer; at most --max-in-flight (count)."
     );
 }

@@ -40,6 +40,9 @@ pub struct Snapshot {
     pub evictions_released: u64,
     pub critic_comparisons: u64,
     pub model_panics: u64,
+    /// Whether the model thread still runs.
+    pub model_up: bool,
+    pub requests_in_flight: usize,
 }
 
 /// Reads a [`Snapshot`]; `None` once the engine behind it is gone.
@@ -79,6 +82,8 @@ struct Handles {
     superseded: Counter,
     control_interval: Histogram,
     model_panics: Counter,
+    model_up: Gauge,
+    requests_in_flight: Gauge,
     /// In [`SHED_REASONS`] order.
     shed: [Counter; SHED_REASONS.len()],
     /// `[stage]` in [`ITERATION_STAGES`] order.
@@ -159,6 +164,8 @@ impl Metrics {
                 superseded: metrics::counter!(SUPERSEDED_TOTAL),
                 control_interval: metrics::histogram!(CONTROL_INTERVAL_SECONDS),
                 model_panics: metrics::counter!(MODEL_PANICS_TOTAL),
+                model_up: metrics::gauge!(MODEL_UP),
+                requests_in_flight: metrics::gauge!(REQUESTS_IN_FLIGHT),
                 shed: SHED_REASONS.map(|r| metrics::counter!(DELIBERATIONS_SHED_TOTAL, "reason" => r)),
                 batch_rows: ITERATION_STAGES.map(|s| metrics::histogram!(BATCH_ROWS, "stage" => s)),
                 iteration: ITERATION_STAGES
@@ -304,6 +311,8 @@ impl Metrics {
             released.absolute(s.evictions_released);
             self.h.critic_comparisons.absolute(s.critic_comparisons);
             self.h.model_panics.absolute(s.model_panics);
+            self.h.model_up.set(if s.model_up { 1.0 } else { 0.0 });
+            self.h.requests_in_flight.set(s.requests_in_flight as f64);
         }
         let mut out = self.handle.render();
         let model_type = self
