@@ -1,7 +1,9 @@
 //! One owner per rule, seen from every front end: the same bad input gets the same rule on
 //! a unary gRPC Act, a Control step, the openpi endpoint and the engine's own request
 //! constructor (the offline jobs' path), each front end naming the field its own way; and
-//! openpi traffic reaches the engine's metrics (`frontend="openpi"`).
+//! openpi traffic reaches the engine's metrics (`frontend="openpi"`); and the front ends
+//! share the model fairly: an openpi client, a unary gRPC caller (with a lax deadline) and
+//! a Control stream in the same mode get the same share.
 
 use std::io::{Read, Write};
 use std::net::SocketAddr;
@@ -13,7 +15,10 @@ use tokio::net::TcpListener;
 use tokio_tungstenite::connect_async;
 use tokio_tungstenite::tungstenite::Message;
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
-use vla_attc::engine::{ActRequest, ClutchMode, ClutchOptions, EngineError, NoiseSpec, PlainNames};
+use vla_attc::engine::{
+    ActRequest, ClutchMode, ClutchOptions, EngineConfig, EngineError, NoiseSpec, PlainNames,
+    SchedulerConfig,
+};
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 use vla_attc::openpi::codec;
 use vla_attc::proto as pb;
@@ -223,12 +228,17 @@ struct Server {
 }
 
 async fn start() -> Server {
+    start_with(EngineConfig::default()).await
+}
+
+async fn start_with(engine: EngineConfig) -> Server {
     let dir = tiny_checkpoint();
     let path = dir.path().to_path_buf();
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let config = ServerConfig {
         openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
         metrics_listen: Some("127.0.0.1:0".parse().unwrap()),
+        engine,
         ..ServerConfig::default()
     };
     let handle = server::start(listener, config, move || {
@@ -398,5 +408,99 @@ async fn openpi_traffic_reaches_the_engine_metrics() {
     assert_eq!(value(&after, count), Some(2.0), "{after}");
     let grpc = "vla_attc_acts_total{mode=\"never\",frontend=\"grpc\"}";
     assert_eq!(value(&after, grpc), Some(0.0), "{after}");
+    s.handle.shutdown().await.expect("shutdown");
+}
+
+/// A closed-loop mixed soak on a server with room for one observation's prefill and one
+/// row per iteration (so every iteration picks who goes): a unary gRPC caller with a 60 s
+/// deadline, a Control stream and an openpi client, all NEVER, for a few seconds. Each
+/// gets within 1.5x the answers of the others (before the due-time rule the caller with a
+/// deadline went first every time it was ready).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn front_ends_in_the_same_mode_get_the_same_share() {
+    let s = start_with(EngineConfig {
+        scheduler: SchedulerConfig {
+            max_batch_prefill_tokens: 1,
+            max_batch_rows: 1,
+            ..SchedulerConfig::default()
+        },
+        ..EngineConfig::default()
+    })
+    .await;
+    let never = ClutchOptions::mode(ClutchMode::Never);
+    let run = Duration::from_secs(6);
+    let start = tokio::time::Instant::now();
+    let until = start + run;
+
+    let unary = {
+        let mut c = PolicyServiceClient::new(channel(s.grpc).await);
+        let req = grpc_request(&good(), &never);
+        tokio::spawn(async move {
+            let mut n = 0u32;
+            while tokio::time::Instant::now() < until {
+                let mut r = tonic::Request::new(req.clone());
+                r.set_timeout(Duration::from_secs(60));
+                c.act(r).await.expect("unary Act");
+                n += 1;
+            }
+            n
+        })
+    };
+    let control = {
+        let mut c = PolicyServiceClient::new(channel(s.grpc).await);
+        let req = grpc_request(&good(), &never);
+        tokio::spawn(async move {
+            let (tx, rx) = tokio::sync::mpsc::channel(1);
+            tx.send(req.clone()).await.expect("send");
+            let mut answers = c
+                .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .expect("Control")
+                .into_inner();
+            let mut n = 0u32;
+            while let Some(a) = answers.message().await.expect("answer") {
+                assert!(a.error.is_none(), "{:?}", a.error);
+                n += 1;
+                if tokio::time::Instant::now() >= until {
+                    break;
+                }
+                tx.send(req.clone()).await.expect("send");
+            }
+            n
+        })
+    };
+    let openpi = {
+        let addr = s.openpi;
+        tokio::spawn(async move {
+            let (mut ws, _) = connect_async(format!("ws://{addr}/?mode=never"))
+                .await
+                .expect("websocket connect");
+            assert!(matches!(next(&mut ws).await, Message::Binary(_)));
+            let mut n = 0u32;
+            while tokio::time::Instant::now() < until {
+                ws.send(Message::Binary(openpi_frame(&good()).into()))
+                    .await
+                    .expect("send");
+                match next(&mut ws).await {
+                    Message::Binary(_) => n += 1,
+                    other => panic!("{other:?}"),
+                }
+            }
+            n
+        })
+    };
+    let counts = [
+        ("unary gRPC", unary.await.expect("join")),
+        ("Control", control.await.expect("join")),
+        ("openpi", openpi.await.expect("join")),
+    ];
+    let min = counts.iter().map(|c| c.1).min().unwrap_or(0);
+    let max = counts.iter().map(|c| c.1).max().unwrap_or(0);
+    println!("answers in {run:?}: {counts:?}");
+    assert!(min > 0, "{counts:?}");
+    assert!(
+        f64::from(max) <= 1.5 * f64::from(min),
+        "shares differ by more than 1.5x: {counts:?}"
+    );
     s.handle.shutdown().await.expect("shutdown");
 }
