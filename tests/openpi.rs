@@ -337,6 +337,44 @@ async fn errors_are_text_frames_and_the_connection_goes_on() {
     }
     ws.send(Message::Text("hello".into())).await.expect("send");
     assert!(matches!(next(&mut ws).await, Message::Text(_)));
+
+    // A frame of the largest size (16 MiB) whose state is an array of 16.7 M small ints:
+    // refused by its element count before any tree is built.
+    let mut huge = vec![0x82];
+    huge.extend(codec::encode(&Value::from("observation/image")));
+    huge.extend(codec::encode(&nd("|u1", &[SIDE, SIDE, 3], pixels(0, 0))));
+    huge.extend(codec::encode(&Value::from("observation/state")));
+    let n = (16 << 20) - huge.len() - 5;
+    huge.push(0xdd);
+    huge.extend(u32::try_from(n).unwrap().to_be_bytes());
+    huge.resize(huge.len() + n, 0x01);
+    assert_eq!(huge.len(), 16 << 20);
+    ws.send(Message::Binary(huge.into())).await.expect("send");
+    match next(&mut ws).await {
+        Message::Text(t) => assert!(
+            t.starts_with("invalid observation: frame: must hold at most ")
+                && t.contains(" msgpack elements"),
+            "{t}"
+        ),
+        other => panic!("expected a text error, got {other:?}"),
+    }
+    // A state nested 64 arrays deep: refused by the depth rule.
+    let deep = (0..64).fold(Value::from(0.5), |v, _| Value::Array(vec![v]));
+    let frame = codec::encode(&codec::map(vec![
+        (
+            "observation/image",
+            nd("|u1", &[SIDE, SIDE, 3], pixels(0, 0)),
+        ),
+        ("observation/state", deep),
+    ]));
+    ws.send(Message::Binary(frame.into())).await.expect("send");
+    match next(&mut ws).await {
+        Message::Text(t) => assert!(
+            t.contains("must nest arrays and maps at most 8 levels"),
+            "{t}"
+        ),
+        other => panic!("expected a text error, got {other:?}"),
+    }
     // Still usable.
     let r = infer(&mut ws, libero(0, Some(1))).await;
     let _ = field(&r, "actions");

@@ -149,6 +149,129 @@ pub fn decode(bytes: &[u8]) -> Result<Value, CodecError> {
     Ok(v)
 }
 
+/// How much structure a frame may hold before it is built into a [`Value`] tree (see
+/// [`check`]): the count of msgpack values (map keys included; a bin or str is one value,
+/// its bytes count against the frame's byte limit) and the nesting of arrays and maps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameLimits {
+    pub max_elements: usize,
+    pub max_depth: usize,
+}
+
+/// Walks the msgpack `bytes` marker by marker, without building anything, and refuses a
+/// frame whose element count or nesting passes `limits` (or that is truncated). Cost:
+/// one pass over the markers, at most `max_elements` of them, no allocation but a stack
+/// of `max_depth` counters; a container whose header alone claims too many elements is
+/// refused from the header. This runs before [`decode`], whose tree costs ~50 bytes per
+/// element (a 16 MiB array of small ints would be ~1 GB).
+///
+/// The walk uses `rmp`'s marker table ([`rmp::Marker::from_u8`], the crate `rmpv` is
+/// built on) and reads lengths from the slice by hand: `rmp::decode`'s readers would
+/// copy each payload, and skipping `len` bytes of a slice is one bounds check.
+pub fn check(bytes: &[u8], limits: FrameLimits) -> Result<(), CodecError> {
+    use rmp::Marker;
+    let truncated = || err("frame", "not valid msgpack: truncated");
+    let mut pos = 0usize;
+    // Values still to read in each open array or map.
+    let mut open: Vec<u64> = Vec::with_capacity(limits.max_depth);
+    let mut elements = 0usize;
+    let too_many = |n: u64| {
+        err(
+            "frame",
+            format!(
+                "must hold at most {} msgpack elements (values and map keys; each number of a \
+                 plain array counts one, so send arrays as msgpack-numpy), got at least {n}",
+                limits.max_elements
+            ),
+        )
+    };
+    loop {
+        let byte = *bytes.get(pos).ok_or_else(truncated)?;
+        pos += 1;
+        elements += 1;
+        if elements > limits.max_elements {
+            return Err(too_many(elements as u64));
+        }
+        let be = |pos: usize, n: usize| -> Result<u64, CodecError> {
+            let b = bytes.get(pos..pos + n).ok_or_else(truncated)?;
+            Ok(b.iter().fold(0u64, |acc, &x| (acc << 8) | u64::from(x)))
+        };
+        // (bytes to skip after the marker, children of a container)
+        let (skip, children): (u64, u64) = match Marker::from_u8(byte) {
+            Marker::FixPos(_) | Marker::FixNeg(_) => (0, 0),
+            Marker::Null | Marker::True | Marker::False => (0, 0),
+            Marker::Reserved => return Err(err("frame", "not valid msgpack: marker 0xc1")),
+            Marker::U8 | Marker::I8 => (1, 0),
+            Marker::U16 | Marker::I16 => (2, 0),
+            Marker::U32 | Marker::I32 | Marker::F32 => (4, 0),
+            Marker::U64 | Marker::I64 | Marker::F64 => (8, 0),
+            Marker::FixStr(n) => (u64::from(n), 0),
+            Marker::Str8 | Marker::Bin8 => (1 + be(pos, 1)?, 0),
+            Marker::Str16 | Marker::Bin16 => (2 + be(pos, 2)?, 0),
+            Marker::Str32 | Marker::Bin32 => (4 + be(pos, 4)?, 0),
+            // An ext: its type byte and payload.
+            Marker::FixExt1 => (2, 0),
+            Marker::FixExt2 => (3, 0),
+            Marker::FixExt4 => (5, 0),
+            Marker::FixExt8 => (9, 0),
+            Marker::FixExt16 => (17, 0),
+            Marker::Ext8 => (2 + be(pos, 1)?, 0),
+            Marker::Ext16 => (3 + be(pos, 2)?, 0),
+            Marker::Ext32 => (5 + be(pos, 4)?, 0),
+            Marker::FixArray(n) => (0, u64::from(n)),
+            Marker::Array16 => (2, be(pos, 2)?),
+            Marker::Array32 => (4, be(pos, 4)?),
+            Marker::FixMap(n) => (0, 2 * u64::from(n)),
+            Marker::Map16 => (2, 2 * be(pos, 2)?),
+            Marker::Map32 => (4, 2 * be(pos, 4)?),
+        };
+        pos = usize::try_from(skip)
+            .ok()
+            .and_then(|s| pos.checked_add(s))
+            .filter(|&p| p <= bytes.len())
+            .ok_or_else(truncated)?;
+        if children > 0 {
+            let claimed = elements as u64 + children;
+            if claimed > limits.max_elements as u64 {
+                return Err(too_many(claimed));
+            }
+            if open.len() >= limits.max_depth {
+                return Err(err(
+                    "frame",
+                    format!(
+                        "must nest arrays and maps at most {} levels deep",
+                        limits.max_depth
+                    ),
+                ));
+            }
+            open.push(children);
+            continue;
+        }
+        // A value is complete: count it off its container, and every container it completes.
+        loop {
+            match open.last_mut() {
+                None => {
+                    return if pos == bytes.len() {
+                        Ok(())
+                    } else {
+                        Err(err(
+                            "frame",
+                            format!("{} bytes after the msgpack value", bytes.len() - pos),
+                        ))
+                    };
+                }
+                Some(left) => {
+                    *left -= 1;
+                    if *left > 0 {
+                        break;
+                    }
+                    open.pop();
+                }
+            }
+        }
+    }
+}
+
 /// Encodes one msgpack value.
 pub fn encode(v: &Value) -> Vec<u8> {
     let mut out = Vec::new();
@@ -440,6 +563,62 @@ mod tests {
         assert!(numbers("x", &Value::from("s")).is_err());
         assert!(string("x", &Value::from(3)).is_err());
         assert!(numbers("x", &Value::Array(vec![Value::Array(vec![])])).is_err());
+    }
+
+    #[test]
+    fn check_counts_elements_and_depth_before_building() {
+        let limits = FrameLimits {
+            max_elements: 20,
+            max_depth: 3,
+        };
+        // A map with an ndarray and plain values passes, and a bin payload counts once.
+        let ok = Value::Map(vec![
+            (Value::from("a"), array("|u1", &[2, 3], vec![7; 6], true)),
+            (
+                Value::from("b"),
+                Value::Array(vec![Value::from(1), Value::F64(2.0)]),
+            ),
+            (Value::from("c"), Value::Binary(vec![0; 70_000])),
+        ]);
+        // 19 elements: the map, 3 keys, the ndarray (map, 4 keys, 4 values, 2 dims),
+        // the list (3), the bin.
+        check(&encode(&ok), limits).unwrap();
+        // Too many elements: refused from the array's header, naming the limit.
+        let many = Value::Array((0..100).map(Value::from).collect());
+        let e = check(&encode(&many), limits).unwrap_err();
+        assert_eq!(e.field, "frame");
+        assert!(e.rule.contains("at most 20 msgpack elements"), "{e}");
+        assert!(e.rule.contains("at least 101"), "{e}");
+        // A header claiming 2^32-1 elements over 5 bytes is refused the same way.
+        let e = check(&[0xdd, 0xff, 0xff, 0xff, 0xff], limits).unwrap_err();
+        assert!(e.rule.contains("at most 20"), "{e}");
+        // Many small containers add up too.
+        let flat = Value::Array((0..8).map(|_| Value::Array(vec![Value::from(1)])).collect());
+        assert!(check(&encode(&flat), limits)
+            .unwrap_err()
+            .rule
+            .contains("at most 20"));
+        // Depth: 3 levels pass, 4 do not.
+        let nest = |d: usize| (0..d).fold(Value::from(1), |inner, _| Value::Array(vec![inner]));
+        check(&encode(&nest(3)), limits).unwrap();
+        let e = check(&encode(&nest(4)), limits).unwrap_err();
+        assert!(e.rule.contains("at most 3 levels deep"), "{e}");
+        // Empty containers, scalars, truncation and trailing bytes.
+        check(&encode(&Value::Array(vec![])), limits).unwrap();
+        check(&encode(&Value::from(3)), limits).unwrap();
+        for bad in [
+            &[][..],
+            &[0x92, 0x01],
+            &[0xc4, 0x05, 0x01],
+            &[0xcb, 0, 0],
+            &[0xc1],
+        ] {
+            assert!(check(bad, limits).is_err(), "{bad:?}");
+        }
+        assert!(check(&[0x01, 0x02], limits)
+            .unwrap_err()
+            .rule
+            .contains("after"));
     }
 
     #[test]

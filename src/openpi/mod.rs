@@ -9,8 +9,10 @@
 //!
 //! Invariants: like `api`, this is a front end over [`crate::engine::Engine`]:
 //! it decodes and validates into [`RawObservation`] + [`ActOptions`] (every rule names the
-//! openpi key) and calls `Engine::act` through the same queue as gRPC. Inference runs in a
-//! spawned task, so the socket keeps answering pings while the model works.
+//! openpi key) and calls `Engine::act` through the same queue as gRPC. A frame's structure
+//! is checked before it is built ([`codec::check`] with [`frame_limits`]); decoding runs on
+//! the blocking pool and inference in a spawned task, so the socket keeps answering pings
+//! while the model works.
 
 pub mod codec;
 pub mod server;
@@ -360,6 +362,30 @@ fn rtc_options(map: &[(Value, Value)]) -> Result<Option<RtcOptions>, CodecError>
     }))
 }
 
+/// Keys an observation may carry beyond the mapped ones, the seed and the `rtc/...` keys
+/// (clients add their own, e.g. openpi's examples send `observation/joint_velocity`).
+pub const EXTRA_KEYS: usize = 16;
+/// msgpack values one key may take: a msgpack-numpy array is a map of 4 keys and 4 values
+/// plus its shape's dims (up to 4), the key itself, a nested map's head.
+pub const ELEMENTS_PER_KEY: usize = 16;
+/// Nesting of arrays and maps a frame may have: an observation map, a nested map
+/// (`images` -> `cam_high`), a msgpack-numpy map, its shape is 4; state as a list of
+/// lists one more.
+pub const MAX_DEPTH: usize = 8;
+
+/// What an observation frame may hold before it is built (see [`codec::check`]), from the
+/// observation contract: [`ELEMENTS_PER_KEY`] for each key the mapping reads (cameras,
+/// state, prompt), the seed, the `rtc/...` keys and [`EXTRA_KEYS`], plus four per state
+/// value (a state sent as a plain msgpack list counts each number; images and `rtc/prev_chunk`
+/// must be msgpack-numpy, whose data is one bin). The tiny PI0 with LIBERO keys: 480.
+pub fn frame_limits(mapping: &Mapping, info: &EngineInfo) -> codec::FrameLimits {
+    let keys = mapping.cameras.len() + mapping.state.len() + 2 + RTC_KEYS.len() + EXTRA_KEYS;
+    codec::FrameLimits {
+        max_elements: ELEMENTS_PER_KEY * keys + 4 * info.policy.state_dim,
+        max_depth: MAX_DEPTH,
+    }
+}
+
 /// Decodes one openpi observation frame into the model's terms: the mapped images, the
 /// concatenated state and the prompt. Only the msgpack-numpy encoding is checked here; the
 /// observation's rules are the engine's ([`crate::engine::Observation::new`] with
@@ -369,6 +395,8 @@ pub fn decode_observation(
     mapping: &Mapping,
     info: &EngineInfo,
 ) -> Result<Decoded, CodecError> {
+    // Refuse a frame by its markers before its tree is built (~50 bytes per element).
+    codec::check(frame, frame_limits(mapping, info))?;
     let v = codec::decode(frame)?;
     let Value::Map(map) = &v else {
         return Err(err("observation", "must be a msgpack map"));
@@ -732,6 +760,49 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn frames_past_the_contracts_limits_are_refused_before_decoding() {
+        let m = Preset::Libero.mapping();
+        let limits = frame_limits(&m, &info());
+        assert_eq!(limits.max_elements, 16 * 28 + 4 * info().policy.state_dim);
+        // The state as a plain list of 10 000 small ints.
+        let big = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            (
+                "observation/state",
+                Value::Array((0..10_000).map(|i| Value::from(i % 100)).collect()),
+            ),
+        ]));
+        let e = decode_observation(&big, &m, &info()).unwrap_err();
+        assert_eq!(e.field, "frame");
+        assert!(
+            e.rule
+                .contains(&format!("at most {} msgpack elements", limits.max_elements)),
+            "{e}"
+        );
+        // A state nested 9 deep.
+        let deep = (0..9).fold(Value::from(0.5), |v, _| Value::Array(vec![v]));
+        let frame = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            ("observation/state", deep),
+        ]));
+        let e = decode_observation(&frame, &m, &info()).unwrap_err();
+        assert!(e.rule.contains("at most 8 levels deep"), "{e}");
+        // A plain-list state of state_dim numbers still decodes.
+        let plain = codec::encode(&codec::map(vec![
+            ("observation/image", u8_image(&[2, 2, 3], |_| 0)),
+            (
+                "observation/state",
+                Value::Array(
+                    (0..info().policy.state_dim)
+                        .map(|_| Value::F64(0.1))
+                        .collect(),
+                ),
+            ),
+        ]));
+        decode_observation(&plain, &m, &info()).unwrap();
     }
 
     #[test]

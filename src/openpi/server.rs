@@ -415,9 +415,18 @@ fn spawn_step(
 ) -> JoinHandle<Step> {
     tokio::spawn(async move {
         let start = Instant::now();
-        let result = match decode_observation(&frame, &shared.mapping, engine.info()) {
-            Err(e) => Err(format!("invalid observation: {e}")),
-            Ok(d) => {
+        // Off the async workers: a big frame's walk and decode never stall other connections.
+        let decoded = {
+            let (engine, shared) = (engine.clone(), Arc::clone(&shared));
+            tokio::task::spawn_blocking(move || {
+                decode_observation(&frame, &shared.mapping, engine.info())
+            })
+            .await
+        };
+        let result = match decoded {
+            Err(e) => Err(format!("internal error: decoding the frame failed: {e}")),
+            Ok(Err(e)) => Err(format!("invalid observation: {e}")),
+            Ok(Ok(d)) => {
                 let (clutch, conn_seed) = *clutch;
                 let noise = NoiseSpec::seed_or_random(d.seed.or(conn_seed));
                 let info = engine.info();
