@@ -412,11 +412,35 @@ async fn pings_while_working_two_clients_and_healthz() {
     ws.send(Message::Ping(b"are you there".to_vec().into()))
         .await
         .expect("ping");
+    // Pipelined behind the slow step: a text frame, four bad observations (they wait), a
+    // fifth (one too many ahead). Each answer comes in the order of its frame.
+    ws.send(Message::Text("hello".into())).await.expect("send");
+    for _ in 0..5 {
+        ws.send(Message::Binary(vec![0x92, 0x01].into()))
+            .await
+            .expect("send");
+    }
     match next(&mut ws).await {
         Message::Pong(p) => assert_eq!(&p[..], b"are you there"),
         other => panic!("the pong must come before the response, got {other:?}"),
     }
-    assert!(matches!(next(&mut ws).await, Message::Binary(_)));
+    let mut answers = Vec::new();
+    for _ in 0..7 {
+        answers.push(match next(&mut ws).await {
+            Message::Binary(_) => "response".to_string(),
+            Message::Text(t) => t.to_string(),
+            other => panic!("unexpected frame {other:?}"),
+        });
+    }
+    assert_eq!(answers[0], "response", "{answers:#?}");
+    assert!(answers[1].contains("got a text frame"), "{answers:#?}");
+    for a in &answers[2..6] {
+        assert!(a.starts_with("invalid observation: frame"), "{answers:#?}");
+    }
+    assert!(
+        answers[6].starts_with("too many observations ahead"),
+        "{answers:#?}"
+    );
 
     // Two clients at once, each with its own seed, get what they get alone.
     let (mut a, _) = connect(s.openpi, "?mode=never&seed=11").await;

@@ -4,18 +4,20 @@
 //! Invariants:
 //! - The first frame of a connection is the metadata (binary msgpack); a connection made
 //!   while the model loads gets a text frame saying so and is closed (1013, try again).
-//! - Lockstep: each binary observation gets exactly one answer, in order: a binary
-//!   msgpack response or a text frame with the error; after an error the connection goes
+//! - Lockstep: every frame gets exactly one answer, in the order the frames came: a binary
+//!   msgpack response or a text frame with the error (also for a frame refused on receipt,
+//!   which waits behind the answers owed before it); after an error the connection goes
 //!   on. Observations sent before their predecessor's answer wait (at most
-//!   [`MAX_PENDING`]; more get a text error each).
+//!   [`MAX_PENDING`]; more get a text error each); with [`MAX_OWED`] answers owed the
+//!   socket is not read until some are sent.
 //! - Inference runs in a spawned task; the socket task keeps reading, so pings are
 //!   answered while the model works. A closed connection abandons its step (the engine
 //!   skips work whose caller is gone).
 //! - With auth on, a websocket upgrade needs `Authorization: Api-Key <token>` (what
 //!   openpi-client sends for `api_key`) or `Bearer <token>`, with the same tokens and
 //!   identities as gRPC; `GET /healthz` stays open. With TLS files it serves wss.
-//! - Shutdown: no new connections; each connection answers the step in flight, then
-//!   closes with 1001 (going away).
+//! - Shutdown: no new connections; each connection answers the step in flight, answers
+//!   each observation still waiting with [`SHUTTING_DOWN`], then closes with 1001.
 
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
@@ -45,8 +47,12 @@ use crate::engine::{
 };
 use crate::telemetry::Frontend;
 
-/// Observations a connection may send ahead of its answers.
+/// Observations a connection may send ahead of its answers (waiting behind the step in
+/// flight); more get a text error each, in order.
 pub const MAX_PENDING: usize = 4;
+/// Answers a connection may be owed (observations and refused frames) before its socket is
+/// no longer read until some are sent: the memory a connection holds is bounded.
+pub const MAX_OWED: usize = 4 * MAX_PENDING;
 
 struct Shared {
     engine: Arc<OnceLock<Engine>>,
@@ -312,35 +318,52 @@ async fn session(
     }
     tracing::debug!("openpi connection opened");
     let mut shutdown = shared.shutdown.clone();
-    let mut pending: VecDeque<(axum::body::Bytes, Instant)> = VecDeque::new();
+    // Every frame received is owed one answer, sent in the order the frames came: an
+    // observation waits for its step; a refused frame's error waits behind what came first.
+    let mut owed: VecDeque<Owed> = VecDeque::new();
+    let mut waiting = 0usize;
     let mut in_flight: Option<JoinHandle<Step>> = None;
     let mut prev_total: Option<Duration> = None;
     // The connection's last answer and step latencies, for `rtc/...` left to the server.
     let rtc = Arc::new(Mutex::new(RtcStream::default()));
     let mut closing = *shutdown.borrow();
-    loop {
-        if in_flight.is_none() {
-            if closing {
-                close(&mut socket, 1001, "server shutting down").await;
-                return;
+    'session: loop {
+        // With no step running, send what is owed up to the next observation and start it.
+        while in_flight.is_none() {
+            let Some(item) = owed.pop_front() else { break };
+            let error = match item {
+                Owed::Error(e) => e,
+                Owed::Frame(_, _) if closing => {
+                    waiting -= 1;
+                    SHUTTING_DOWN.to_string()
+                }
+                Owed::Frame(frame, received) => {
+                    waiting -= 1;
+                    in_flight = Some(spawn_step(
+                        engine.clone(),
+                        Arc::clone(&shared),
+                        Arc::clone(&clutch),
+                        Arc::clone(&rtc),
+                        caller.clone(),
+                        frame,
+                        received,
+                    ));
+                    break;
+                }
+            };
+            if socket.send(text(error)).await.is_err() {
+                break 'session;
             }
-            if let Some((frame, received)) = pending.pop_front() {
-                in_flight = Some(spawn_step(
-                    engine.clone(),
-                    Arc::clone(&shared),
-                    Arc::clone(&clutch),
-                    Arc::clone(&rtc),
-                    caller.clone(),
-                    frame,
-                    received,
-                ));
-            }
+        }
+        if closing && in_flight.is_none() {
+            close(&mut socket, 1001, "server shutting down").await;
+            return;
         }
         tokio::select! {
             changed = shutdown.changed(), if !closing => {
                 if changed.is_err() || *shutdown.borrow() {
+                    // The step in flight is answered; what waits gets SHUTTING_DOWN.
                     closing = true;
-                    pending.clear();
                 }
             }
             step = async { in_flight.as_mut().expect("guarded").await }, if in_flight.is_some() => {
@@ -361,32 +384,26 @@ async fn session(
                     Err(e) => socket.send(text(format!("internal error: the step failed: {e}"))).await,
                 };
                 if msg.is_err() {
-                    return;
+                    break;
                 }
             }
-            msg = socket.recv() => match msg {
+            // At most MAX_OWED answers owed: then the socket is not read until some are
+            // sent (TCP pushes back on a client that sends without reading).
+            msg = socket.recv(), if owed.len() < MAX_OWED => match msg {
                 Some(Ok(Message::Binary(frame))) => {
-                    if closing {
-                        continue;
-                    }
-                    if pending.len() >= MAX_PENDING {
-                        let e = format!(
-                            "too many observations ahead of their answers (at most {MAX_PENDING}): \
-                             the openpi protocol is lockstep, wait for each response"
-                        );
-                        if socket.send(text(e)).await.is_err() {
-                            break;
-                        }
+                    if waiting >= MAX_PENDING {
+                        owed.push_back(Owed::Error(format!(
+                            "too many observations ahead of their answers (at most {MAX_PENDING} \
+                             waiting): the openpi protocol is lockstep, wait for each response"
+                        )));
                     } else {
-                        pending.push_back((frame, Instant::now()));
+                        waiting += 1;
+                        owed.push_back(Owed::Frame(frame, Instant::now()));
                     }
                 }
-                Some(Ok(Message::Text(_))) => {
-                    let e = "expected a binary msgpack frame (an observation), got a text frame";
-                    if socket.send(text(e)).await.is_err() {
-                        break;
-                    }
-                }
+                Some(Ok(Message::Text(_))) => owed.push_back(Owed::Error(
+                    "expected a binary msgpack frame (an observation), got a text frame".into(),
+                )),
                 // Pings are answered by the websocket layer as it reads.
                 Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
                 Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
@@ -399,6 +416,18 @@ async fn session(
     }
     tracing::debug!("openpi connection closed");
 }
+
+/// The answer owed to a frame, in the order frames came.
+enum Owed {
+    /// An observation waiting for its step, with when it was received.
+    Frame(axum::body::Bytes, Instant),
+    /// A frame refused on receipt.
+    Error(String),
+}
+
+/// The answer of an observation that waited when shutdown began.
+pub const SHUTTING_DOWN: &str =
+    "server shutting down: this observation was not run; reconnect to another replica";
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1000.0
