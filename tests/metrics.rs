@@ -19,7 +19,9 @@ use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
+use common::http as hostile;
 use common::serve::{channel, tiny_checkpoint, wait_serving};
+use vla_attc::telemetry::http::{HttpLimits, MetricsListenerOptions};
 
 fn observation(info: &pb::ModelInfo) -> pb::Observation {
     common::serve::observation_with(info, 0, INSTRUCTION)
@@ -191,8 +193,17 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
     let dir = tiny_checkpoint();
     let path = dir.path().to_path_buf();
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    // Short limits, to see them act: 1 s timeouts, 3 connections.
+    let timeout = Duration::from_secs(1);
     let config = ServerConfig {
         metrics_listen: Some("127.0.0.1:0".parse().unwrap()),
+        metrics: MetricsListenerOptions {
+            limits: HttpLimits {
+                header_read_timeout: timeout,
+                idle_timeout: timeout,
+                max_connections: 3,
+            },
+        },
         ..ServerConfig::default()
     };
     let handle = server::start(listener, config, move || {
@@ -208,9 +219,26 @@ async fn scrape_after_traffic_lists_every_documented_metric() {
     assert!(status.contains("200"), "{status}");
     assert_scrape_matches_the_metric_table(&early);
 
-    wait_serving(handle.local_addr()).await;
-    let mut c = PolicyServiceClient::new(channel(handle.local_addr()).await);
-    let context_id = traffic(&mut c).await;
+    // A slowloris on the metrics port is closed within the header read timeout, while
+    // scrapes are served meanwhile.
+    let (closed_after, (mut c, context_id)) =
+        tokio::join!(hostile::slowloris(metrics_addr, timeout), async {
+            let (status, _, _) = scrape(metrics_addr).await;
+            assert!(status.contains("200"), "{status}");
+            wait_serving(handle.local_addr()).await;
+            let mut c = PolicyServiceClient::new(channel(handle.local_addr()).await);
+            let context_id = traffic(&mut c).await;
+            (c, context_id)
+        });
+    assert!(closed_after >= timeout / 2, "closed after {closed_after:?}");
+    // Past the cap a connection is closed at once; freed slots serve again.
+    let held = hostile::silent(metrics_addr, 3).await;
+    assert!(
+        hostile::refused(metrics_addr).await,
+        "a 4th connection was let in"
+    );
+    drop(held);
+    hostile::eventually_ok(metrics_addr, "/metrics").await;
 
     let (status, content_type, text) = scrape(metrics_addr).await;
     assert!(status.contains("200"), "{status}");

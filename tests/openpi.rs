@@ -1,8 +1,10 @@
 //! The openpi websocket endpoint (`serve --openpi-listen`), over a real loopback socket
 //! with the tiny checkpoint: metadata on connect, LIBERO-shaped msgpack-numpy
 //! observations, the same actions as gRPC Act for the same seed, errors as text frames
-//! on a connection that stays usable, pings answered while the model works, concurrent
-//! connections, and `GET /healthz`.
+//! on a connection that stays usable (frames too big or too deep for the observation
+//! contract refused before they are built), pings answered while the model works, answers in
+//! the order of the frames for a pipelining client, concurrent connections, `GET /healthz`,
+//! and the port's HTTP limits (slowloris, idle keep-alive, the connection cap).
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -23,6 +25,10 @@ use vla_attc::model::{LoadOptions, Policy, PolicyKind};
 use vla_attc::openpi::codec;
 use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
+use vla_attc::telemetry::http::HttpLimits;
+
+mod common;
+use common::http as hostile;
 
 type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
@@ -34,6 +40,14 @@ struct Server {
 }
 
 async fn start() -> Server {
+    start_with(ServerConfig {
+        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
+        ..ServerConfig::default()
+    })
+    .await
+}
+
+async fn start_with(config: ServerConfig) -> Server {
     let dir = tempfile::tempdir().expect("tempdir");
     write_checkpoint(&MakeTinyOptions {
         kind: PolicyKind::Pi0,
@@ -44,10 +58,6 @@ async fn start() -> Server {
     .expect("make-tiny");
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let path = dir.path().to_path_buf();
-    let config = ServerConfig {
-        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
-        ..ServerConfig::default()
-    };
     let handle = server::start(listener, config, move || {
         Policy::load(&path, &LoadOptions::default())
     })
@@ -588,5 +598,53 @@ async fn rtc_keys_guide_by_the_connections_last_answer() {
     });
     let want = g.act(req).await.expect("Act").into_inner();
     assert_eq!(want.chunk.expect("chunk").values, guided);
+    s.handle.shutdown().await.expect("shutdown");
+}
+
+/// The openpi port's HTTP limits (1 s header read and idle timeouts, 3 connections): a
+/// slowloris is closed within the timeout while a robot's steps go on; an idle keep-alive
+/// connection is closed too; past the cap a connection is closed at once (the websocket
+/// session counts until it ends); once slots are free again connections are served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_limits_slowloris_idle_keep_alive_and_the_connection_cap() {
+    let timeout = Duration::from_secs(1);
+    let s = start_with(ServerConfig {
+        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
+        openpi_limits: HttpLimits {
+            header_read_timeout: timeout,
+            idle_timeout: timeout,
+            max_connections: 3,
+        },
+        ..ServerConfig::default()
+    })
+    .await;
+    let (mut ws, _) = connect(s.openpi, "?mode=never&seed=1").await;
+    let (closed_after, steps) = tokio::join!(hostile::slowloris(s.openpi, timeout), async {
+        let mut n = 0;
+        for _ in 0..3 {
+            let _ = field(&infer(&mut ws, libero(0, None)).await, "actions");
+            n += 1;
+        }
+        n
+    });
+    assert_eq!(steps, 3);
+    assert!(closed_after >= timeout / 2, "closed after {closed_after:?}");
+
+    let (status, idle) = hostile::get_keep_alive(s.openpi, "/healthz").await;
+    assert!(status.starts_with("HTTP/1.1 200"), "{status}");
+    assert!(
+        hostile::closed_by_server(idle, timeout).await,
+        "an idle keep-alive connection stayed open"
+    );
+
+    // The websocket and two silent connections fill the cap: the next one is refused.
+    let held = hostile::silent(s.openpi, 2).await;
+    assert!(
+        hostile::refused(s.openpi).await,
+        "a 4th connection was let in"
+    );
+    let _ = field(&infer(&mut ws, libero(0, None)).await, "actions");
+    drop(held);
+    hostile::eventually_ok(s.openpi, "/healthz").await;
     s.handle.shutdown().await.expect("shutdown");
 }

@@ -1,19 +1,25 @@
 //! SIGTERM on the real `vla-attc serve` binary: the step in flight on a Control stream is
 //! answered, new calls are refused (UNAVAILABLE), the stream ends, health goes
-//! NOT_SERVING, and the process exits 0 within the grace period.
+//! NOT_SERVING, and the process exits 0 within the grace period. An openpi session drains
+//! in the same grace: its step in flight is answered, each observation waiting behind it
+//! gets a "server shutting down" error, then the socket closes with 1001.
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_tungstenite::tungstenite::Message;
 use tonic::transport::Channel;
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
+use vla_attc::openpi::codec;
 use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
@@ -27,9 +33,9 @@ impl Drop for Server {
     }
 }
 
-/// Starts `serve` on the embedded demo model and returns it with the gRPC address it
-/// logged. The rest of its log keeps being drained on a thread.
-fn spawn_serve() -> (Server, SocketAddr) {
+/// Starts `serve` on the embedded demo model (gRPC and openpi) and returns it with the
+/// gRPC and openpi addresses it logged. The rest of its log keeps being drained on a thread.
+fn spawn_serve() -> (Server, SocketAddr, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_vla-attc"))
         .args([
             "serve",
@@ -37,6 +43,8 @@ fn spawn_serve() -> (Server, SocketAddr) {
             "127.0.0.1:0",
             "--metrics-listen",
             "off",
+            "--openpi-listen",
+            "127.0.0.1:0",
             "--shutdown-grace",
             "60",
         ])
@@ -48,21 +56,54 @@ fn spawn_serve() -> (Server, SocketAddr) {
     let stderr = child.stderr.take().expect("stderr");
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
-        let mut tx = Some(tx);
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if let Some(rest) = line.split("listening on ").nth(1) {
-                if !line.contains("metrics") {
-                    if let (Some(tx), Ok(addr)) = (tx.take(), rest.trim().parse()) {
-                        let _ = tx.send(addr);
-                    }
+                let addr: Option<SocketAddr> =
+                    rest.split_whitespace().next().and_then(|a| a.parse().ok());
+                if let Some(addr) = addr {
+                    let _ = tx.send((line.contains("openpi"), addr));
                 }
             }
         }
     });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(120))
-        .expect("the server logged `listening on ADDR`");
-    (Server(child), addr)
+    let (mut grpc, mut openpi) = (None, None);
+    while grpc.is_none() || openpi.is_none() {
+        let (is_openpi, addr) = rx
+            .recv_timeout(Duration::from_secs(120))
+            .expect("the server logged `listening on ADDR` and `openpi listening on ADDR`");
+        *if is_openpi { &mut openpi } else { &mut grpc } = Some(addr);
+    }
+    (Server(child), grpc.unwrap(), openpi.unwrap())
+}
+
+fn bin_key(s: &str) -> Value {
+    Value::Binary(s.as_bytes().to_vec())
+}
+
+/// A LIBERO observation for the demo model: a grey 32x32 image, a zero state of `state_dim`.
+fn openpi_observation(state_dim: usize) -> Vec<u8> {
+    let nd = |dtype: &str, shape: &[usize], data: Vec<u8>| {
+        Value::Map(vec![
+            (bin_key("__ndarray__"), Value::Boolean(true)),
+            (bin_key("data"), Value::Binary(data)),
+            (bin_key("dtype"), Value::from(dtype)),
+            (
+                bin_key("shape"),
+                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+            ),
+        ])
+    };
+    codec::encode(&codec::map(vec![
+        (
+            "observation/image",
+            nd("|u1", &[32, 32, 3], vec![90; 32 * 32 * 3]),
+        ),
+        (
+            "observation/state",
+            nd("<f4", &[state_dim], vec![0; 4 * state_dim]),
+        ),
+        ("prompt", Value::from("stack the blocks")),
+    ]))
 }
 
 async fn serving(health: &mut HealthClient<Channel>) -> bool {
@@ -74,7 +115,7 @@ async fn serving(health: &mut HealthClient<Channel>) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
-    let (mut server, addr) = spawn_serve();
+    let (mut server, addr, openpi) = spawn_serve();
     let channel = Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()
@@ -134,6 +175,19 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         .expect("Control")
         .into_inner();
     tx.send(long).await.expect("send");
+    // An openpi session with a long step in flight and two observations waiting behind it.
+    let query = "?mode=always&num_candidates=8&num_steps=30&selector=medoid&seed=2";
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{openpi}/{query}"))
+        .await
+        .expect("websocket connect");
+    let meta = tokio::time::timeout(Duration::from_secs(120), ws.next())
+        .await
+        .expect("the metadata in time");
+    assert!(matches!(meta, Some(Ok(Message::Binary(_)))), "{meta:?}");
+    for _ in 0..3 {
+        let frame = openpi_observation(info.state_dim as usize);
+        ws.send(Message::Binary(frame.into())).await.expect("send");
+    }
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     let pid = server.0.id().to_string();
@@ -169,7 +223,30 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
     assert_eq!(answered.chunk.expect("chunk").horizon, info.horizon);
     let end = stream.message().await.unwrap_err();
     assert_eq!(end.code(), Code::Unavailable, "{end:?}");
-    drop((tx, stream, c, health, channel));
+
+    // openpi: the step in flight, an error per waiting observation, then close 1001.
+    let mut frames = Vec::new();
+    loop {
+        let frame = tokio::time::timeout(Duration::from_secs(120), ws.next())
+            .await
+            .expect("an openpi frame in time");
+        match frame {
+            Some(Ok(Message::Close(close))) => {
+                let code = close.map(|c| u16::from(c.code));
+                assert_eq!(code, Some(1001), "{frames:?}");
+                break;
+            }
+            Some(Ok(Message::Binary(_))) => frames.push("response".to_string()),
+            Some(Ok(Message::Text(t))) => frames.push(t.to_string()),
+            other => panic!("the session ended without a close frame: {other:?} after {frames:?}"),
+        }
+    }
+    assert_eq!(frames.len(), 3, "{frames:?}");
+    assert_eq!(frames[0], "response", "{frames:?}");
+    for f in &frames[1..] {
+        assert!(f.starts_with("server shutting down"), "{frames:?}");
+    }
+    drop((tx, stream, c, health, channel, ws));
 
     let deadline = std::time::Instant::now() + Duration::from_secs(90);
     let status = loop {

@@ -23,8 +23,10 @@ use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::error::EngineError;
 use crate::engine::{Engine, EngineConfig};
 use crate::model::{ModelError, Policy};
+use crate::openpi::server::OpenpiServerOptions;
 use crate::openpi::OpenpiOptions;
 use crate::shutdown::{InFlight, Shutdown};
+use crate::telemetry::http::{HttpLimits, MetricsListenerOptions};
 use crate::telemetry::Metrics;
 
 /// How to run the server.
@@ -47,6 +49,10 @@ pub struct ServerConfig {
     pub openpi_listen: Option<SocketAddr>,
     /// How the openpi endpoint maps observation keys to the model.
     pub openpi: OpenpiOptions,
+    /// The openpi port's HTTP limits (header read and idle timeouts, connection cap).
+    pub openpi_limits: HttpLimits,
+    /// The metrics listener's limits.
+    pub metrics: MetricsListenerOptions,
 }
 
 impl Default for ServerConfig {
@@ -60,6 +66,8 @@ impl Default for ServerConfig {
             metrics_listen: None,
             openpi_listen: None,
             openpi: OpenpiOptions::default(),
+            openpi_limits: OpenpiServerOptions::default().limits,
+            metrics: MetricsListenerOptions::default(),
         }
     }
 }
@@ -149,9 +157,12 @@ where
     let shutdown = Shutdown::default();
     let slot = Arc::new(OnceLock::new());
     let metrics = Metrics::new("");
+    // One set of work in flight for every front end: shutdown waits for gRPC requests and
+    // streams and openpi sessions alike, within the one grace.
+    let in_flight = InFlight::default();
     let (metrics_addr, metrics_task) = match config.metrics_listen {
         Some(addr) => {
-            let (addr, task) = serve_metrics(addr, &metrics).await?;
+            let (addr, task) = serve_metrics(addr, &metrics, config.metrics).await?;
             (Some(addr), Some(task))
         }
         None => (None, None),
@@ -164,11 +175,13 @@ where
             let bound = listener.local_addr().map_err(ServeError::Listener)?;
             let task = crate::openpi::server::serve(
                 listener,
-                crate::openpi::server::OpenpiServerOptions {
+                OpenpiServerOptions {
                     options: config.openpi.clone(),
                     max_message_bytes: config.max_message_bytes,
                     tls: config.tls.clone(),
                     auth: config.auth.clone(),
+                    limits: config.openpi_limits,
+                    in_flight: in_flight.clone(),
                 },
                 Arc::clone(&slot),
                 shutdown.subscribe(),
@@ -192,7 +205,7 @@ where
         Arc::clone(&slot),
         Arc::clone(&metrics),
         shutdown.subscribe(),
-        InFlight::default(),
+        in_flight,
     )
     .await?;
     let engine_config = EngineConfig {
@@ -207,19 +220,30 @@ where
         shutdown.clone(),
         config.shutdown_grace,
     );
+    let grace = config.shutdown_grace;
+    let mut down = shutdown.subscribe();
     let task = tokio::spawn(async move {
-        let result = run.await;
+        // The openpi endpoint drains beside gRPC: it stopped accepting at shutdown, and its
+        // sessions answer their step in flight and close (gRPC's drain waits for them too,
+        // in the shared in-flight set); past the grace what is left is let go.
+        let openpi = async {
+            if let Some(mut task) = openpi_task {
+                tokio::select! {
+                    _ = &mut task => return,
+                    () = crate::shutdown::begun(&mut down) => {}
+                }
+                if tokio::time::timeout(grace + Duration::from_secs(2), &mut task)
+                    .await
+                    .is_err()
+                {
+                    tracing::warn!("openpi sessions did not close within {grace:?}");
+                    task.abort();
+                }
+            }
+        };
+        let (result, ()) = tokio::join!(run, openpi);
         if let Some(task) = metrics_task {
             task.stop().await;
-        }
-        if let Some(mut task) = openpi_task {
-            // It stopped accepting at shutdown; give it a moment, then let it go.
-            if tokio::time::timeout(Duration::from_secs(1), &mut task)
-                .await
-                .is_err()
-            {
-                task.abort();
-            }
         }
         result
     });
@@ -255,6 +279,7 @@ impl MetricsTask {
 async fn serve_metrics(
     addr: SocketAddr,
     metrics: &Arc<Metrics>,
+    options: MetricsListenerOptions,
 ) -> Result<(SocketAddr, MetricsTask), ServeError> {
     let listener = TcpListener::bind(addr)
         .await
@@ -264,6 +289,7 @@ async fn serve_metrics(
     let task = tokio::spawn(crate::telemetry::http::serve_http(
         listener,
         Arc::clone(metrics),
+        options,
         async move {
             let _ = stopped.await;
         },

@@ -352,6 +352,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             state: openpi_state,
             prompt: openpi_prompt,
         },
+        ..ServerConfig::default()
     };
     let listener = TcpListener::bind(&listen)
         .await

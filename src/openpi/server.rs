@@ -10,14 +10,18 @@
 //!   on. Observations sent before their predecessor's answer wait (at most
 //!   [`MAX_PENDING`]; more get a text error each); with [`MAX_OWED`] answers owed the
 //!   socket is not read until some are sent.
-//! - Inference runs in a spawned task; the socket task keeps reading, so pings are
-//!   answered while the model works. A closed connection abandons its step (the engine
-//!   skips work whose caller is gone).
+//! - A frame is walked before it is built ([`super::codec::check`], limits from
+//!   [`super::frame_limits`]), on the blocking pool; inference runs in a spawned task; the
+//!   socket task keeps reading, so pings are answered while the model works. A closed
+//!   connection abandons its step (the engine skips work whose caller is gone).
 //! - With auth on, a websocket upgrade needs `Authorization: Api-Key <token>` (what
 //!   openpi-client sends for `api_key`) or `Bearer <token>`, with the same tokens and
 //!   identities as gRPC; `GET /healthz` stays open. With TLS files it serves wss.
-//! - Shutdown: no new connections; each connection answers the step in flight, answers
-//!   each observation still waiting with [`SHUTTING_DOWN`], then closes with 1001.
+//! - The port's HTTP limits are [`crate::telemetry::http::serve_limited`]'s: a session
+//!   keeps its connection's slot under the cap until it ends.
+//! - Shutdown: no new connections; each session (counted in the server's one
+//!   [`InFlight`], so the grace covers it) answers the step in flight, answers each
+//!   observation still waiting with [`SHUTTING_DOWN`], then closes with 1001 (going away).
 
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
@@ -28,11 +32,11 @@ use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use rmpv::Value;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
 
 use super::codec::{self, map};
@@ -45,6 +49,8 @@ use crate::engine::{
     ActOutput, ActRequest, Caller, ChunkInput, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
     Observation, RtcStream, Selector, StreamRtc,
 };
+use crate::shutdown::InFlight;
+use crate::telemetry::http::{serve_limited, ConnSlot, HttpLimits};
 use crate::telemetry::Frontend;
 
 /// Observations a connection may send ahead of its answers (waiting behind the step in
@@ -61,10 +67,15 @@ struct Shared {
     shutdown: watch::Receiver<bool>,
     max_message_bytes: usize,
     auth: Option<Arc<AuthTokens>>,
+    in_flight: InFlight,
 }
 
+/// Default connection cap of the openpi port: a fleet of robots per replica, each with a
+/// connection or two, and probes of `GET /healthz`.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 256;
+
 /// How the openpi endpoint runs.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct OpenpiServerOptions {
     /// Key mapping and preset.
     pub options: OpenpiOptions,
@@ -75,6 +86,25 @@ pub struct OpenpiServerOptions {
     /// Accepted tokens (`Authorization: Api-Key <token>`, as openpi-client sends its
     /// `api_key`, or `Bearer <token>`); `None` turns auth off. `GET /healthz` stays open.
     pub auth: Option<Arc<AuthTokens>>,
+    /// The port's HTTP limits (a websocket session counts under the connection cap until
+    /// it closes); default: [`DEFAULT_MAX_CONNECTIONS`] and the default timeouts.
+    pub limits: HttpLimits,
+    /// Where open sessions are counted, so shutdown waits for them (the server's one set,
+    /// shared with gRPC).
+    pub in_flight: InFlight,
+}
+
+impl Default for OpenpiServerOptions {
+    fn default() -> Self {
+        OpenpiServerOptions {
+            options: OpenpiOptions::default(),
+            max_message_bytes: 16 << 20,
+            tls: None,
+            auth: None,
+            limits: HttpLimits::with_max_connections(DEFAULT_MAX_CONNECTIONS),
+            in_flight: InFlight::default(),
+        }
+    }
 }
 
 /// Why the openpi endpoint could not start.
@@ -84,7 +114,8 @@ pub enum OpenpiServeError {
     Tls(#[from] TlsError),
 }
 
-/// Serves the openpi protocol on `listener` until `shutdown` turns true.
+/// Serves the openpi protocol on `listener` until `shutdown` turns true; the task ends
+/// once every connection and session has closed (sessions answer their step in flight).
 pub fn serve(
     listener: TcpListener,
     opts: OpenpiServerOptions,
@@ -96,6 +127,8 @@ pub fn serve(
         max_message_bytes,
         tls,
         auth,
+        limits,
+        in_flight,
     } = opts;
     let tls = tls.map(|files| files.server_config()).transpose()?;
     let mapping = options.mapping();
@@ -106,6 +139,7 @@ pub fn serve(
         shutdown: shutdown.clone(),
         max_message_bytes,
         auth,
+        in_flight,
     });
     let app = axum::Router::new()
         .route("/healthz", axum::routing::get(healthz))
@@ -118,93 +152,42 @@ pub fn serve(
     Ok(tokio::spawn(async move {
         match tls {
             None => {
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stopped)
-                    .await
+                serve_limited(
+                    listener,
+                    app,
+                    limits,
+                    |tcp, _| async move { Some(tcp) },
+                    stopped,
+                )
+                .await
             }
             Some(config) => {
-                let listener = TlsListener::new(listener, config)?;
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stopped)
-                    .await
-            }
-        }
-    }))
-}
-
-/// A listener that hands out connections once their TLS handshake is done. Handshakes run
-/// in their own tasks (at most [`TLS_HANDSHAKE_TIMEOUT`] each), so a slow or silent client
-/// never holds up the others.
-struct TlsListener {
-    ready: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
-    addr: SocketAddr,
-    accepting: AbortOnDrop,
-}
-
-/// Aborts the task when dropped.
-struct AbortOnDrop(JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
-impl TlsListener {
-    fn new(listener: TcpListener, config: rustls::ServerConfig) -> std::io::Result<Self> {
-        let addr = listener.local_addr()?;
-        let acceptor = TlsAcceptor::from(Arc::new(config));
-        let (tx, ready) = mpsc::channel(16);
-        let accepting = tokio::spawn(async move {
-            loop {
-                let (tcp, peer) = match listener.accept().await {
-                    Ok(c) => c,
-                    Err(e) => {
-                        tracing::debug!("openpi accept failed: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
+                // Handshakes run in each connection's task, bounded in time, so a slow or
+                // silent client never holds up the others.
+                let acceptor = TlsAcceptor::from(Arc::new(config));
+                let handshake = move |tcp: TcpStream, peer: SocketAddr| {
+                    let acceptor = acceptor.clone();
+                    async move {
+                        match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp))
+                            .await
+                        {
+                            Ok(Ok(tls)) => Some(tls),
+                            Ok(Err(e)) => {
+                                tracing::debug!(%peer, "openpi TLS handshake failed: {e}");
+                                None
+                            }
+                            Err(_) => {
+                                tracing::debug!(%peer, "openpi TLS handshake timed out");
+                                None
+                            }
+                        }
                     }
                 };
-                let _ = tcp.set_nodelay(true);
-                let acceptor = acceptor.clone();
-                let tx = tx.clone();
-                tokio::spawn(async move {
-                    match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
-                        Ok(Ok(tls)) => {
-                            let _ = tx.send((tls, peer)).await;
-                        }
-                        Ok(Err(e)) => tracing::debug!(%peer, "openpi TLS handshake failed: {e}"),
-                        Err(_) => tracing::debug!(%peer, "openpi TLS handshake timed out"),
-                    }
-                });
-            }
-        });
-        Ok(TlsListener {
-            ready,
-            addr,
-            accepting: AbortOnDrop(accepting),
-        })
-    }
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        match self.ready.recv().await {
-            Some(conn) => conn,
-            // The accepting task ended (it only does when aborted): no more connections.
-            None => {
-                let _ = &self.accepting;
-                std::future::pending().await
+                serve_limited(listener, app, limits, handshake, stopped).await
             }
         }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        Ok(self.addr)
-    }
+        Ok(())
+    }))
 }
 
 /// The identity of a websocket upgrade's token; the HTTP refusal without a valid one.
@@ -241,6 +224,7 @@ async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
 async fn upgrade(
     State(shared): State<Arc<Shared>>,
     Query(query): Query<HashMap<String, String>>,
+    slot: Option<Extension<ConnSlot>>,
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
@@ -255,7 +239,13 @@ async fn upgrade(
     let max = shared.max_message_bytes;
     ws.max_message_size(max)
         .max_frame_size(max)
-        .on_upgrade(move |socket| session(socket, shared, query, caller))
+        .on_upgrade(move |socket| async move {
+            // The session counts under the port's connection cap and in the server's
+            // in-flight set (shutdown waits for it) until it ends.
+            let _slot = slot;
+            let _busy = shared.in_flight.enter();
+            session(socket, shared, query, caller).await
+        })
 }
 
 fn text(s: impl Into<String>) -> Message {

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Tensor;
 
+pub mod http;
 pub mod serve;
 use vla_attc::model::RawObservation;
 
