@@ -246,6 +246,9 @@ mod tests {
         };
         assert_eq!(s.listen, "0.0.0.0:50051");
         assert_eq!(s.metrics_listen, "0.0.0.0:9090");
+        assert_eq!(s.openpi_max_connections, 256);
+        assert_eq!(s.metrics_max_connections, 16);
+        assert_eq!((s.http_header_timeout, s.http_idle_timeout), (10.0, 30.0));
         assert_eq!(s.queue_capacity, 64);
         assert_eq!(s.context_ttl_ms, 30_000);
         assert_eq!(s.max_message_bytes, 16 << 20);

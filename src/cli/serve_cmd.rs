@@ -14,6 +14,7 @@ use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::calibration::Calibration;
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig};
 use crate::model::{LoadOptions, Policy};
+use crate::telemetry::http::{HttpLimits, MetricsListenerOptions};
 
 /// Flags of `serve`.
 #[derive(Debug, Args)]
@@ -96,6 +97,29 @@ pub struct ServeArgs {
         env = "VLA_ATTC_OPENPI_PROMPT"
     )]
     pub openpi_prompt: Option<String>,
+    /// Connections the openpi port holds at once (websocket sessions included); the next
+    /// one is closed at once.
+    #[arg(help_heading = "Limits", long, value_name = "N",
+          default_value_t = crate::openpi::server::DEFAULT_MAX_CONNECTIONS as u32,
+          value_parser = clap::value_parser!(u32).range(1..), env = "VLA_ATTC_OPENPI_MAX_CONNECTIONS")]
+    pub openpi_max_connections: u32,
+    /// Connections the metrics port holds at once; the next one is closed at once.
+    #[arg(help_heading = "Limits", long, value_name = "N",
+          default_value_t = crate::telemetry::http::DEFAULT_METRICS_MAX_CONNECTIONS as u32,
+          value_parser = clap::value_parser!(u32).range(1..), env = "VLA_ATTC_METRICS_MAX_CONNECTIONS")]
+    pub metrics_max_connections: u32,
+    /// Seconds an HTTP request head may take to arrive on the openpi and metrics ports,
+    /// from when the server waits for it (slowloris and idle keep-alive connections close).
+    #[arg(help_heading = "Limits", long, value_name = "SECONDS",
+          default_value_t = crate::telemetry::http::DEFAULT_HEADER_READ_TIMEOUT.as_secs_f64(),
+          env = "VLA_ATTC_HTTP_HEADER_TIMEOUT")]
+    pub http_header_timeout: f64,
+    /// Seconds an HTTP connection (not yet a websocket) on the openpi and metrics ports may
+    /// move no byte before it is closed.
+    #[arg(help_heading = "Limits", long, value_name = "SECONDS",
+          default_value_t = crate::telemetry::http::DEFAULT_IDLE_TIMEOUT.as_secs_f64(),
+          env = "VLA_ATTC_HTTP_IDLE_TIMEOUT")]
+    pub http_idle_timeout: f64,
     /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
     #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_QUEUE_CAPACITY")]
@@ -244,6 +268,10 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         openpi_camera,
         openpi_state,
         openpi_prompt,
+        openpi_max_connections,
+        metrics_max_connections,
+        http_header_timeout,
+        http_idle_timeout,
         queue_capacity,
         context_ttl_ms,
         context_budget_bytes,
@@ -266,6 +294,22 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
         anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
     }
+    let http_timeout = |flag: &str, s: f64| {
+        if s.is_finite() && s > 0.0 && s <= 86_400.0 {
+            Ok(Duration::from_secs_f64(s))
+        } else {
+            Err(anyhow::anyhow!(
+                "--{flag} must be in (0, 86400] seconds, got {s}"
+            ))
+        }
+    };
+    let http_limits = |max_connections: u32| -> anyhow::Result<HttpLimits> {
+        Ok(HttpLimits {
+            header_read_timeout: http_timeout("http-header-timeout", http_header_timeout)?,
+            idle_timeout: http_timeout("http-idle-timeout", http_idle_timeout)?,
+            max_connections: max_connections as usize,
+        })
+    };
     if !(0.0..=100.0).contains(&default_percentile) {
         anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
     }
@@ -352,7 +396,10 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             state: openpi_state,
             prompt: openpi_prompt,
         },
-        ..ServerConfig::default()
+        openpi_limits: http_limits(openpi_max_connections)?,
+        metrics: MetricsListenerOptions {
+            limits: http_limits(metrics_max_connections)?,
+        },
     };
     let listener = TcpListener::bind(&listen)
         .await
