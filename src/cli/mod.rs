@@ -245,7 +245,7 @@ mod tests {
             panic!()
         };
         assert_eq!(s.listen, "0.0.0.0:50051");
-        assert_eq!(s.metrics_listen, "0.0.0.0:9090");
+        assert_eq!(s.metrics_listen, "127.0.0.1:9090");
         assert_eq!(s.openpi_max_connections, 256);
         assert_eq!(s.metrics_max_connections, 16);
         assert_eq!((s.http_header_timeout, s.http_idle_timeout), (10.0, 30.0));

@@ -48,12 +48,13 @@ pub struct ServeArgs {
     )]
     pub listen: String,
     /// Prometheus `GET /metrics` listen address; port 0 picks a free port (the bound address
-    /// is logged); `off` serves no metrics.
+    /// is logged); `off` serves no metrics. Loopback by default (no auth on this port):
+    /// `0.0.0.0:9090` exposes it to a scraper on the network.
     #[arg(
         help_heading = "Network",
         long,
         value_name = "ADDR",
-        default_value = "0.0.0.0:9090",
+        default_value = "127.0.0.1:9090",
         env = "VLA_ATTC_METRICS_LISTEN"
     )]
     pub metrics_listen: String,
