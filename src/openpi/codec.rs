@@ -592,8 +592,12 @@ mod tests {
         // A header claiming 2^32-1 elements over 5 bytes is refused the same way.
         let e = check(&[0xdd, 0xff, 0xff, 0xff, 0xff], limits).unwrap_err();
         assert!(e.rule.contains("at most 20"), "{e}");
-        // Many small containers add up too.
-        let flat = Value::Array((0..8).map(|_| Value::Array(vec![Value::from(1)])).collect());
+        // Many small containers add up too (1 + 12 * 2 = 25).
+        let flat = Value::Array(
+            (0..12)
+                .map(|_| Value::Array(vec![Value::from(1)]))
+                .collect(),
+        );
         assert!(check(&encode(&flat), limits)
             .unwrap_err()
             .rule
