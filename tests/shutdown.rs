@@ -176,7 +176,8 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         .into_inner();
     tx.send(long).await.expect("send");
     // An openpi session with a long step in flight and two observations waiting behind it.
-    let query = "?mode=always&num_candidates=8&num_steps=30&selector=medoid&seed=2";
+    // Longer than the gRPC step: still in flight when the signal comes.
+    let query = "?mode=always&num_candidates=8&num_steps=50&selector=medoid&seed=2";
     let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{openpi}/{query}"))
         .await
         .expect("websocket connect");
