@@ -1,6 +1,6 @@
 //! The server's plain HTTP listeners: `GET /metrics`, the Prometheus scrape listener
 //! (`serve --metrics-listen`), and [`serve_limited`], the HTTP/1.1 accept loop with limits
-//! that it and the openpi endpoint (`crate::openpi::server`) serve on.
+//! that it and the openpi endpoint (`openpi::server`) serve on.
 //!
 //! Invariants of [`serve_limited`] (hostile clients cost bounded resources):
 //! - at most [`HttpLimits::max_connections`] connections at once, counted from accept until
