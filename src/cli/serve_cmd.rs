@@ -17,6 +17,7 @@ use crate::engine::{
     AdmissionLimits, CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig,
 };
 use crate::model::{LoadOptions, Policy};
+use crate::telemetry::http::{HttpLimits, MetricsListenerOptions};
 
 /// Flags of `serve`.
 #[derive(Debug, Args)]
@@ -50,12 +51,13 @@ pub struct ServeArgs {
     )]
     pub listen: String,
     /// Prometheus `GET /metrics` listen address; port 0 picks a free port (the bound address
-    /// is logged); `off` serves no metrics.
+    /// is logged); `off` serves no metrics. Loopback by default (no auth on this port):
+    /// `0.0.0.0:9090` exposes it to a scraper on the network.
     #[arg(
         help_heading = "Network",
         long,
         value_name = "ADDR",
-        default_value = "0.0.0.0:9090",
+        default_value = "127.0.0.1:9090",
         env = "VLA_ATTC_METRICS_LISTEN"
     )]
     pub metrics_listen: String,
@@ -99,6 +101,29 @@ pub struct ServeArgs {
         env = "VLA_ATTC_OPENPI_PROMPT"
     )]
     pub openpi_prompt: Option<String>,
+    /// Connections the openpi port holds at once (websocket sessions included); the next
+    /// one is closed at once.
+    #[arg(help_heading = "Limits", long, value_name = "N",
+          default_value_t = crate::openpi::server::DEFAULT_MAX_CONNECTIONS as u32,
+          value_parser = clap::value_parser!(u32).range(1..), env = "VLA_ATTC_OPENPI_MAX_CONNECTIONS")]
+    pub openpi_max_connections: u32,
+    /// Connections the metrics port holds at once; the next one is closed at once.
+    #[arg(help_heading = "Limits", long, value_name = "N",
+          default_value_t = crate::telemetry::http::DEFAULT_METRICS_MAX_CONNECTIONS as u32,
+          value_parser = clap::value_parser!(u32).range(1..), env = "VLA_ATTC_METRICS_MAX_CONNECTIONS")]
+    pub metrics_max_connections: u32,
+    /// Seconds an HTTP request head may take to arrive on the openpi and metrics ports,
+    /// from when the server waits for it (slowloris and idle keep-alive connections close).
+    #[arg(help_heading = "Limits", long, value_name = "SECONDS",
+          default_value_t = crate::telemetry::http::DEFAULT_HEADER_READ_TIMEOUT.as_secs_f64(),
+          env = "VLA_ATTC_HTTP_HEADER_TIMEOUT")]
+    pub http_header_timeout: f64,
+    /// Seconds an HTTP connection (not yet a websocket) on the openpi and metrics ports may
+    /// move no byte before it is closed.
+    #[arg(help_heading = "Limits", long, value_name = "SECONDS",
+          default_value_t = crate::telemetry::http::DEFAULT_IDLE_TIMEOUT.as_secs_f64(),
+          env = "VLA_ATTC_HTTP_IDLE_TIMEOUT")]
+    pub http_idle_timeout: f64,
     /// Model jobs that may wait in the queue; more are refused with RESOURCE_EXHAUSTED.
     #[arg(help_heading = "Limits", long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_QUEUE_CAPACITY")]
@@ -304,6 +329,10 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         openpi_camera,
         openpi_state,
         openpi_prompt,
+        openpi_max_connections,
+        metrics_max_connections,
+        http_header_timeout,
+        http_idle_timeout,
         queue_capacity,
         max_in_flight,
         max_in_flight_bytes,
@@ -335,14 +364,29 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
         anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
     }
-    for (flag, v) in [
-        ("--keepalive-interval", keepalive_interval),
-        ("--keepalive-timeout", keepalive_timeout),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            anyhow::bail!("{flag} must be finite and >= 0 seconds, got {v}");
+    let http_timeout = |flag: &str, s: f64| {
+        if s.is_finite() && s > 0.0 && s <= 86_400.0 {
+            Ok(Duration::from_secs_f64(s))
+        } else {
+            Err(anyhow::anyhow!(
+                "--{flag} must be in (0, 86400] seconds, got {s}"
+            ))
         }
-    }
+    };
+    let http_limits = |max_connections: u32| -> anyhow::Result<HttpLimits> {
+        Ok(HttpLimits {
+            header_read_timeout: http_timeout("http-header-timeout", http_header_timeout)?,
+            idle_timeout: http_timeout("http-idle-timeout", http_idle_timeout)?,
+            max_connections: max_connections as usize,
+        })
+    };
+    // 0 turns the PINGs off; otherwise as the HTTP timeouts.
+    let keepalive_interval = if keepalive_interval == 0.0 {
+        None
+    } else {
+        Some(http_timeout("keepalive-interval", keepalive_interval)?)
+    };
+    let keepalive_timeout = http_timeout("keepalive-timeout", keepalive_timeout)?;
     if !(0.0..=100.0).contains(&default_percentile) {
         anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
     }
@@ -405,9 +449,8 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         grpc_limits: GrpcLimits {
             max_connections: grpc_max_connections as usize,
             max_concurrent_streams: grpc_max_streams,
-            keepalive_interval: (keepalive_interval > 0.0)
-                .then(|| Duration::from_secs_f64(keepalive_interval)),
-            keepalive_timeout: Duration::from_secs_f64(keepalive_timeout),
+            keepalive_interval,
+            keepalive_timeout,
             ..GrpcLimits::default()
         },
         shutdown_grace: Duration::from_secs_f64(shutdown_grace),
@@ -443,6 +486,10 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             cameras: openpi_camera,
             state: openpi_state,
             prompt: openpi_prompt,
+        },
+        openpi_limits: http_limits(openpi_max_connections)?,
+        metrics: MetricsListenerOptions {
+            limits: http_limits(metrics_max_connections)?,
         },
     };
     let listener = TcpListener::bind(&listen)

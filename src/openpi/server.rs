@@ -4,18 +4,24 @@
 //! Invariants:
 //! - The first frame of a connection is the metadata (binary msgpack); a connection made
 //!   while the model loads gets a text frame saying so and is closed (1013, try again).
-//! - Lockstep: each binary observation gets exactly one answer, in order: a binary
-//!   msgpack response or a text frame with the error; after an error the connection goes
+//! - Lockstep: every frame gets exactly one answer, in the order the frames came: a binary
+//!   msgpack response or a text frame with the error (also for a frame refused on receipt,
+//!   which waits behind the answers owed before it); after an error the connection goes
 //!   on. Observations sent before their predecessor's answer wait (at most
-//!   [`MAX_PENDING`]; more get a text error each).
-//! - Inference runs in a spawned task; the socket task keeps reading, so pings are
-//!   answered while the model works. A closed connection abandons its step (the engine
-//!   skips work whose caller is gone).
+//!   [`MAX_PENDING`]; more get a text error each); with [`MAX_OWED`] answers owed the
+//!   socket is not read until some are sent.
+//! - A frame is walked before it is built ([`super::codec::check`], limits from
+//!   [`super::frame_limits`]), on the blocking pool; inference runs in a spawned task; the
+//!   socket task keeps reading, so pings are answered while the model works. A closed
+//!   connection abandons its step (the engine skips work whose caller is gone).
 //! - With auth on, a websocket upgrade needs `Authorization: Api-Key <token>` (what
 //!   openpi-client sends for `api_key`) or `Bearer <token>`, with the same tokens and
 //!   identities as gRPC; `GET /healthz` stays open. With TLS files it serves wss.
-//! - Shutdown: no new connections; each connection answers the step in flight, then
-//!   closes with 1001 (going away).
+//! - The port's HTTP limits are [`crate::telemetry::http::serve_limited`]'s: a session
+//!   keeps its connection's slot under the cap until it ends.
+//! - Shutdown: no new connections; each session (counted in the server's one
+//!   [`InFlight`], so the grace covers it) answers the step in flight, answers each
+//!   observation still waiting with [`SHUTTING_DOWN`], then closes with 1001 (going away).
 
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
@@ -23,14 +29,14 @@ use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{Query, State};
+use axum::extract::{ConnectInfo, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use rmpv::Value;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
 
 use super::codec::{self, map};
@@ -43,10 +49,16 @@ use crate::engine::{
     ActOutput, ActRequest, Caller, ChunkInput, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
     Observation, RtcStream, Selector, StreamRtc,
 };
+use crate::shutdown::InFlight;
+use crate::telemetry::http::{serve_limited, ConnSlot, HttpLimits};
 use crate::telemetry::Frontend;
 
-/// Observations a connection may send ahead of its answers.
+/// Observations a connection may send ahead of its answers (waiting behind the step in
+/// flight); more get a text error each, in order.
 pub const MAX_PENDING: usize = 4;
+/// Answers a connection may be owed (observations and refused frames) before its socket is
+/// no longer read until some are sent: the memory a connection holds is bounded.
+pub const MAX_OWED: usize = 4 * MAX_PENDING;
 
 struct Shared {
     engine: Arc<OnceLock<Engine>>,
@@ -55,10 +67,15 @@ struct Shared {
     shutdown: watch::Receiver<bool>,
     max_message_bytes: usize,
     auth: Option<Arc<AuthTokens>>,
+    in_flight: InFlight,
 }
 
+/// Default connection cap of the openpi port: a fleet of robots per replica, each with a
+/// connection or two, and probes of `GET /healthz`.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 256;
+
 /// How the openpi endpoint runs.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct OpenpiServerOptions {
     /// Key mapping and preset.
     pub options: OpenpiOptions,
@@ -69,6 +86,25 @@ pub struct OpenpiServerOptions {
     /// Accepted tokens (`Authorization: Api-Key <token>`, as openpi-client sends its
     /// `api_key`, or `Bearer <token>`); `None` turns auth off. `GET /healthz` stays open.
     pub auth: Option<Arc<AuthTokens>>,
+    /// The port's HTTP limits (a websocket session counts under the connection cap until
+    /// it closes); default: [`DEFAULT_MAX_CONNECTIONS`] and the default timeouts.
+    pub limits: HttpLimits,
+    /// Where open sessions are counted, so shutdown waits for them (the server's one set,
+    /// shared with gRPC).
+    pub in_flight: InFlight,
+}
+
+impl Default for OpenpiServerOptions {
+    fn default() -> Self {
+        OpenpiServerOptions {
+            options: OpenpiOptions::default(),
+            max_message_bytes: 16 << 20,
+            tls: None,
+            auth: None,
+            limits: HttpLimits::with_max_connections(DEFAULT_MAX_CONNECTIONS),
+            in_flight: InFlight::default(),
+        }
+    }
 }
 
 /// Why the openpi endpoint could not start.
@@ -78,7 +114,8 @@ pub enum OpenpiServeError {
     Tls(#[from] TlsError),
 }
 
-/// Serves the openpi protocol on `listener` until `shutdown` turns true.
+/// Serves the openpi protocol on `listener` until `shutdown` turns true; the task ends
+/// once every connection and session has closed (sessions answer their step in flight).
 pub fn serve(
     listener: TcpListener,
     opts: OpenpiServerOptions,
@@ -90,6 +127,8 @@ pub fn serve(
         max_message_bytes,
         tls,
         auth,
+        limits,
+        in_flight,
     } = opts;
     let tls = tls.map(|files| files.server_config()).transpose()?;
     let mapping = options.mapping();
@@ -100,6 +139,7 @@ pub fn serve(
         shutdown: shutdown.clone(),
         max_message_bytes,
         auth,
+        in_flight,
     });
     let app = axum::Router::new()
         .route("/healthz", axum::routing::get(healthz))
@@ -112,93 +152,42 @@ pub fn serve(
     Ok(tokio::spawn(async move {
         match tls {
             None => {
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stopped)
-                    .await
+                serve_limited(
+                    listener,
+                    app,
+                    limits,
+                    |tcp, _| async move { Some(tcp) },
+                    stopped,
+                )
+                .await
             }
             Some(config) => {
-                let listener = TlsListener::new(listener, config)?;
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stopped)
-                    .await
-            }
-        }
-    }))
-}
-
-/// A listener that hands out connections once their TLS handshake is done. Handshakes run
-/// in their own tasks (at most [`TLS_HANDSHAKE_TIMEOUT`] each), so a slow or silent client
-/// never holds up the others.
-struct TlsListener {
-    ready: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
-    addr: SocketAddr,
-    accepting: AbortOnDrop,
-}
-
-/// Aborts the task when dropped.
-struct AbortOnDrop(JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
-impl TlsListener {
-    fn new(listener: TcpListener, config: rustls::ServerConfig) -> std::io::Result<Self> {
-        let addr = listener.local_addr()?;
-        let acceptor = TlsAcceptor::from(Arc::new(config));
-        let (tx, ready) = mpsc::channel(16);
-        let accepting = tokio::spawn(async move {
-            loop {
-                let (tcp, peer) = match listener.accept().await {
-                    Ok(c) => c,
-                    Err(e) => {
-                        tracing::debug!("openpi accept failed: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
+                // Handshakes run in each connection's task, bounded in time, so a slow or
+                // silent client never holds up the others.
+                let acceptor = TlsAcceptor::from(Arc::new(config));
+                let handshake = move |tcp: TcpStream, peer: SocketAddr| {
+                    let acceptor = acceptor.clone();
+                    async move {
+                        match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp))
+                            .await
+                        {
+                            Ok(Ok(tls)) => Some(tls),
+                            Ok(Err(e)) => {
+                                tracing::debug!(%peer, "openpi TLS handshake failed: {e}");
+                                None
+                            }
+                            Err(_) => {
+                                tracing::debug!(%peer, "openpi TLS handshake timed out");
+                                None
+                            }
+                        }
                     }
                 };
-                let _ = tcp.set_nodelay(true);
-                let acceptor = acceptor.clone();
-                let tx = tx.clone();
-                tokio::spawn(async move {
-                    match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
-                        Ok(Ok(tls)) => {
-                            let _ = tx.send((tls, peer)).await;
-                        }
-                        Ok(Err(e)) => tracing::debug!(%peer, "openpi TLS handshake failed: {e}"),
-                        Err(_) => tracing::debug!(%peer, "openpi TLS handshake timed out"),
-                    }
-                });
-            }
-        });
-        Ok(TlsListener {
-            ready,
-            addr,
-            accepting: AbortOnDrop(accepting),
-        })
-    }
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        match self.ready.recv().await {
-            Some(conn) => conn,
-            // The accepting task ended (it only does when aborted): no more connections.
-            None => {
-                let _ = &self.accepting;
-                std::future::pending().await
+                serve_limited(listener, app, limits, handshake, stopped).await
             }
         }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        Ok(self.addr)
-    }
+        Ok(())
+    }))
 }
 
 /// The identity of a websocket upgrade's token; the HTTP refusal without a valid one.
@@ -225,6 +214,9 @@ fn authenticate(shared: &Shared, headers: &HeaderMap) -> Result<Option<Identity>
 async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
     if *shared.shutdown.borrow() {
         (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response()
+    } else if let Some(why) = shared.engine.get().and_then(Engine::model_thread_ended) {
+        // The model is broken; the server is on its way down (`cli::serve`).
+        (StatusCode::SERVICE_UNAVAILABLE, format!("model stopped: {why}\n")).into_response()
     } else if shared.engine.get().is_some() {
         (StatusCode::OK, "OK\n").into_response()
     } else {
@@ -235,6 +227,8 @@ async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
 async fn upgrade(
     State(shared): State<Arc<Shared>>,
     Query(query): Query<HashMap<String, String>>,
+    slot: Option<Extension<ConnSlot>>,
+    peer: Option<Extension<ConnectInfo<SocketAddr>>>,
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
@@ -244,12 +238,19 @@ async fn upgrade(
     };
     let caller = Caller {
         owner: identity.map(|i| i.0),
+        peer: peer.map(|Extension(ConnectInfo(a))| a.ip()),
         ..Caller::of(Frontend::Openpi)
     };
     let max = shared.max_message_bytes;
     ws.max_message_size(max)
         .max_frame_size(max)
-        .on_upgrade(move |socket| session(socket, shared, query, caller))
+        .on_upgrade(move |socket| async move {
+            // The session counts under the port's connection cap and in the server's
+            // in-flight set (shutdown waits for it) until it ends.
+            let _slot = slot;
+            let _busy = shared.in_flight.enter();
+            session(socket, shared, query, caller).await
+        })
 }
 
 fn text(s: impl Into<String>) -> Message {
@@ -312,35 +313,52 @@ async fn session(
     }
     tracing::debug!("openpi connection opened");
     let mut shutdown = shared.shutdown.clone();
-    let mut pending: VecDeque<(axum::body::Bytes, Instant)> = VecDeque::new();
+    // Every frame received is owed one answer, sent in the order the frames came: an
+    // observation waits for its step; a refused frame's error waits behind what came first.
+    let mut owed: VecDeque<Owed> = VecDeque::new();
+    let mut waiting = 0usize;
     let mut in_flight: Option<JoinHandle<Step>> = None;
     let mut prev_total: Option<Duration> = None;
     // The connection's last answer and step latencies, for `rtc/...` left to the server.
     let rtc = Arc::new(Mutex::new(RtcStream::default()));
     let mut closing = *shutdown.borrow();
-    loop {
-        if in_flight.is_none() {
-            if closing {
-                close(&mut socket, 1001, "server shutting down").await;
-                return;
+    'session: loop {
+        // With no step running, send what is owed up to the next observation and start it.
+        while in_flight.is_none() {
+            let Some(item) = owed.pop_front() else { break };
+            let error = match item {
+                Owed::Error(e) => e,
+                Owed::Frame(_, _) if closing => {
+                    waiting -= 1;
+                    SHUTTING_DOWN.to_string()
+                }
+                Owed::Frame(frame, received) => {
+                    waiting -= 1;
+                    in_flight = Some(spawn_step(
+                        engine.clone(),
+                        Arc::clone(&shared),
+                        Arc::clone(&clutch),
+                        Arc::clone(&rtc),
+                        caller.clone(),
+                        frame,
+                        received,
+                    ));
+                    break;
+                }
+            };
+            if socket.send(text(error)).await.is_err() {
+                break 'session;
             }
-            if let Some((frame, received)) = pending.pop_front() {
-                in_flight = Some(spawn_step(
-                    engine.clone(),
-                    Arc::clone(&shared),
-                    Arc::clone(&clutch),
-                    Arc::clone(&rtc),
-                    caller.clone(),
-                    frame,
-                    received,
-                ));
-            }
+        }
+        if closing && in_flight.is_none() {
+            close(&mut socket, 1001, "server shutting down").await;
+            return;
         }
         tokio::select! {
             changed = shutdown.changed(), if !closing => {
                 if changed.is_err() || *shutdown.borrow() {
+                    // The step in flight is answered; what waits gets SHUTTING_DOWN.
                     closing = true;
-                    pending.clear();
                 }
             }
             step = async { in_flight.as_mut().expect("guarded").await }, if in_flight.is_some() => {
@@ -361,32 +379,26 @@ async fn session(
                     Err(e) => socket.send(text(format!("internal error: the step failed: {e}"))).await,
                 };
                 if msg.is_err() {
-                    return;
+                    break;
                 }
             }
-            msg = socket.recv() => match msg {
+            // At most MAX_OWED answers owed: then the socket is not read until some are
+            // sent (TCP pushes back on a client that sends without reading).
+            msg = socket.recv(), if owed.len() < MAX_OWED => match msg {
                 Some(Ok(Message::Binary(frame))) => {
-                    if closing {
-                        continue;
-                    }
-                    if pending.len() >= MAX_PENDING {
-                        let e = format!(
-                            "too many observations ahead of their answers (at most {MAX_PENDING}): \
-                             the openpi protocol is lockstep, wait for each response"
-                        );
-                        if socket.send(text(e)).await.is_err() {
-                            break;
-                        }
+                    if waiting >= MAX_PENDING {
+                        owed.push_back(Owed::Error(format!(
+                            "too many observations ahead of their answers (at most {MAX_PENDING} \
+                             waiting): the openpi protocol is lockstep, wait for each response"
+                        )));
                     } else {
-                        pending.push_back((frame, Instant::now()));
+                        waiting += 1;
+                        owed.push_back(Owed::Frame(frame, Instant::now()));
                     }
                 }
-                Some(Ok(Message::Text(_))) => {
-                    let e = "expected a binary msgpack frame (an observation), got a text frame";
-                    if socket.send(text(e)).await.is_err() {
-                        break;
-                    }
-                }
+                Some(Ok(Message::Text(_))) => owed.push_back(Owed::Error(
+                    "expected a binary msgpack frame (an observation), got a text frame".into(),
+                )),
                 // Pings are answered by the websocket layer as it reads.
                 Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
                 Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
@@ -399,6 +411,18 @@ async fn session(
     }
     tracing::debug!("openpi connection closed");
 }
+
+/// The answer owed to a frame, in the order frames came.
+enum Owed {
+    /// An observation waiting for its step, with when it was received.
+    Frame(axum::body::Bytes, Instant),
+    /// A frame refused on receipt.
+    Error(String),
+}
+
+/// The answer of an observation that waited when shutdown began.
+pub const SHUTTING_DOWN: &str =
+    "server shutting down: this observation was not run; reconnect to another replica";
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1000.0
@@ -415,9 +439,18 @@ fn spawn_step(
 ) -> JoinHandle<Step> {
     tokio::spawn(async move {
         let start = Instant::now();
-        let result = match decode_observation(&frame, &shared.mapping, engine.info()) {
-            Err(e) => Err(format!("invalid observation: {e}")),
-            Ok(d) => {
+        // Off the async workers: a big frame's walk and decode never stall other connections.
+        let decoded = {
+            let (engine, shared) = (engine.clone(), Arc::clone(&shared));
+            tokio::task::spawn_blocking(move || {
+                decode_observation(&frame, &shared.mapping, engine.info())
+            })
+            .await
+        };
+        let result = match decoded {
+            Err(e) => Err(format!("internal error: decoding the frame failed: {e}")),
+            Ok(Err(e)) => Err(format!("invalid observation: {e}")),
+            Ok(Ok(d)) => {
                 let (clutch, conn_seed) = *clutch;
                 let noise = NoiseSpec::seed_or_random(d.seed.or(conn_seed));
                 let info = engine.info();
