@@ -526,6 +526,7 @@ impl<'a> Scheduler<'a> {
     }
 
     fn admit(&mut self, e: Envelope) {
+        self.stats.queued.fetch_sub(1, Ordering::Relaxed);
         let Envelope {
             cmd,
             span,

@@ -199,6 +199,9 @@ pub struct WorkerStats {
     pub(crate) panicked: AtomicU64,
     pub(crate) critic_context_builds: AtomicU64,
     pub(crate) critic_comparisons: AtomicU64,
+    /// Jobs sent into the queue and not yet taken by the scheduler (places reserved for
+    /// jobs still preprocessing are not counted).
+    pub(crate) queued: AtomicU64,
 }
 
 /// A snapshot of [`WorkerStats`].
@@ -411,7 +414,7 @@ impl Worker {
 
     /// Jobs waiting in the queue (not counting the one running).
     pub(crate) fn queue_depth(&self) -> usize {
-        self.capacity - self.tx.capacity()
+        self.stats.queued.load(Ordering::Relaxed) as usize
     }
 
     pub(crate) fn stats(&self) -> &Arc<WorkerStats> {
@@ -445,6 +448,7 @@ impl Slot {
             return Err(deadline_exceeded());
         }
         let (reply, answer) = oneshot::channel();
+        self.stats.queued.fetch_add(1, Ordering::Relaxed);
         self.permit.send(Envelope {
             cmd: make(reply),
             span: Span::current(),

@@ -216,7 +216,11 @@ async fn healthz(State(shared): State<Arc<Shared>>) -> Response {
         (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response()
     } else if let Some(why) = shared.engine.get().and_then(Engine::model_thread_ended) {
         // The model is broken; the server is on its way down (`cli::serve`).
-        (StatusCode::SERVICE_UNAVAILABLE, format!("model stopped: {why}\n")).into_response()
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("model stopped: {why}\n"),
+        )
+            .into_response()
     } else if shared.engine.get().is_some() {
         (StatusCode::OK, "OK\n").into_response()
     } else {
