@@ -228,6 +228,14 @@ where
     );
     let grace = config.shutdown_grace;
     let mut down = shutdown.subscribe();
+    let stop_rest = shutdown.clone();
+    // However gRPC's part ends (a shutdown, a dead model thread, the transport failing),
+    // the other front ends follow it down.
+    let run = async move {
+        let result = run.await;
+        stop_rest.trigger();
+        result
+    };
     let task = tokio::spawn(async move {
         // The openpi endpoint drains beside gRPC: it stopped accepting at shutdown, and its
         // sessions answer their step in flight and close (gRPC's drain waits for them too,

@@ -471,13 +471,13 @@ impl<'a> Scheduler<'a> {
                     break;
                 }
                 match rx.blocking_recv() {
-                    Some(e) => self.admit(e),
+                    Some(e) => self.admit_guarded(e),
                     None => break,
                 }
             }
             while open {
                 match rx.try_recv() {
-                    Ok(e) => self.admit(e),
+                    Ok(e) => self.admit_guarded(e),
                     Err(mpsc::error::TryRecvError::Empty) => break,
                     Err(mpsc::error::TryRecvError::Disconnected) => open = false,
                 }
@@ -501,6 +501,16 @@ impl<'a> Scheduler<'a> {
         }
         tracing::debug!("model scheduler stopped");
         Ok(())
+    }
+
+    /// Admits a job; a panic while admitting it (a bug) drops that job alone, whose caller
+    /// then hears UNAVAILABLE, and is counted and logged.
+    fn admit_guarded(&mut self, e: Envelope) {
+        if let Err(panic) = catch_unwind(AssertUnwindSafe(|| self.admit(e))) {
+            self.stats.panicked.fetch_add(1, Ordering::Relaxed);
+            let msg = panic_message(&*panic);
+            tracing::error!("admitting a job panicked: {msg}; the job was dropped");
+        }
     }
 
     /// After a panic anywhere in an iteration (a bug): every job of it is answered

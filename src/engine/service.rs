@@ -207,9 +207,9 @@ impl Engine {
         caller: &Caller,
     ) -> Result<PrefillOutput, EngineError> {
         let start = Instant::now();
-        let _admitted = self.admit(caller, req.observation.in_flight_bytes())?;
+        let admitted = Arc::new(self.admit(caller, req.observation.in_flight_bytes())?);
         let slot = self.inner.worker.reserve()?;
-        let (obs, preprocess_us) = self.preprocess(req.observation, caller).await?;
+        let (obs, preprocess_us) = self.preprocess(req.observation, caller, &admitted).await?;
         let p = slot
             .call(
                 |reply| Command::Prefill {
@@ -319,9 +319,9 @@ impl Engine {
             },
         };
         let bytes = observation.in_flight_bytes() + self.chunk_bytes(clutch.candidates);
-        let _admitted = self.admit(caller, bytes)?;
+        let admitted = Arc::new(self.admit(caller, bytes)?);
         let slot = self.inner.worker.reserve()?;
-        let (obs, preprocess_us) = self.preprocess(observation, caller).await?;
+        let (obs, preprocess_us) = self.preprocess(observation, caller, &admitted).await?;
         let Acted {
             actions,
             uncertainty,
@@ -388,13 +388,15 @@ impl Engine {
 
     /// Decodes, resizes, normalizes and tokenizes an observation off the model thread (on
     /// the blocking pool, in its decode lane), within the caller's deadline.
-    /// The decode permit is owned by the blocking task: a deadline that fires mid-decode
-    /// answers the caller but the permit stays taken until the decode ends, so abandoned
-    /// decodes cannot pile up (each holds up to a whole decoded image).
+    /// The decode permit and the admission place are owned by the blocking task too: a
+    /// deadline that fires mid-decode answers the caller but both stay taken until the
+    /// decode ends, so abandoned decodes cannot pile up (each holds its observation and up
+    /// to a whole decoded image).
     async fn preprocess(
         &self,
         obs: Observation,
         caller: &Caller,
+        admitted: &Arc<Admitted>,
     ) -> Result<(PreparedObservation, u64), EngineError> {
         let lane = self.inner.lanes.lane(obs.decoded_pixels());
         let acquire = Arc::clone(lane).acquire_owned();
@@ -407,8 +409,12 @@ impl Engine {
         .map_err(|_| EngineError::Unavailable("the engine is stopping".into()))?;
         let pre = Arc::clone(&self.inner.preprocessor);
         let raw = obs.into_raw();
+        // The admission place stays taken while the decode runs, though its caller may
+        // have gone: the observation is held until then.
+        let held = Arc::clone(admitted);
         let decode = tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            let _held = held;
             let t = Instant::now();
             let prepared = pre.preprocess(&raw);
             drop(raw);

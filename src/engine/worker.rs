@@ -393,6 +393,7 @@ impl Worker {
         Ok(Slot {
             permit,
             stats: Arc::clone(&self.stats),
+            ended: self.ended.clone(),
         })
     }
 
@@ -432,6 +433,10 @@ pub(crate) struct Whose {
 pub(crate) struct Slot {
     permit: mpsc::OwnedPermit<Envelope>,
     stats: Arc<WorkerStats>,
+    /// A job sent into a place reserved before the thread ended stays in the channel
+    /// unread (the channel lives while the engine does): waiting for its answer ends when
+    /// the thread does.
+    ended: watch::Receiver<Option<String>>,
 }
 
 impl Slot {
@@ -456,15 +461,23 @@ impl Slot {
             deadline,
             tenant,
         });
+        let mut ended = self.ended;
+        let answered = async move {
+            tokio::select! {
+                biased;
+                answered = answer => answered.ok(),
+                _ = ended.wait_for(Option::is_some) => None,
+            }
+        };
         let answered = match deadline {
-            None => answer.await,
-            Some(d) => match tokio::time::timeout_at(d.into(), answer).await {
+            None => answered.await,
+            Some(d) => match tokio::time::timeout_at(d.into(), answered).await {
                 Ok(answered) => answered,
                 // Dropping `answer` here tells the worker nobody waits for the job.
                 Err(_) => return Err(deadline_exceeded()),
             },
         };
-        answered.map_err(|_| {
+        answered.ok_or_else(|| {
             EngineError::Unavailable("the model worker stopped before answering".into())
         })?
     }
