@@ -12,9 +12,7 @@
 //! prints the table for the notes (`VLA_ATTC_ABUSE_SECONDS`, `VLA_ATTC_ABUSE_BIN`,
 //! `VLA_ATTC_ABUSE_ONLY`).
 
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -33,77 +31,29 @@ use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
-use common::serve::observation;
+use common::serve::{observation, ServeProcess};
 
 /// The documented bound on what hostile requests may add to the server's resident memory
 /// with the defaults, on the tiny demo model.
 const RSS_BOUND_MB: f64 = 300.0;
 
-/// `vla-attc serve` with its three ports; killed when dropped.
-struct Serve {
-    child: Child,
-    grpc: SocketAddr,
-    openpi: SocketAddr,
-    metrics: SocketAddr,
-}
-
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn spawn_serve() -> Serve {
+/// `vla-attc serve` with its three ports (`VLA_ATTC_ABUSE_BIN`, else the test build's).
+fn spawn_serve() -> ServeProcess {
     let bin = std::env::var("VLA_ATTC_ABUSE_BIN")
         .unwrap_or_else(|_| env!("CARGO_BIN_EXE_vla-attc").to_owned());
-    let mut child = Command::new(bin)
-        .args([
-            "serve",
+    let any = "127.0.0.1:0";
+    ServeProcess::spawn(
+        &bin,
+        &[
             "--listen",
-            "127.0.0.1:0",
+            any,
             "--openpi-listen",
-            "127.0.0.1:0",
+            any,
             "--metrics-listen",
-            "127.0.0.1:0",
-        ])
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn vla-attc serve");
-    let stderr = child.stderr.take().expect("stderr");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(rest) = line.split("listening on ").nth(1) {
-                let kind = if line.contains("openpi") {
-                    "openpi"
-                } else if line.contains("metrics") {
-                    "metrics"
-                } else {
-                    "grpc"
-                };
-                let first = rest.split_whitespace().next().unwrap_or_default();
-                if let Ok(addr) = first.parse::<SocketAddr>() {
-                    let _ = tx.send((kind, addr));
-                }
-            }
-        }
-    });
-    let mut addrs = std::collections::HashMap::new();
-    while addrs.len() < 3 {
-        let (kind, addr) = rx
-            .recv_timeout(Duration::from_secs(120))
-            .expect("the server logged its three `listening on ADDR` lines");
-        addrs.insert(kind, addr);
-    }
-    Serve {
-        child,
-        grpc: addrs["grpc"],
-        openpi: addrs["openpi"],
-        metrics: addrs["metrics"],
-    }
+            any,
+        ],
+        &["grpc", "openpi", "metrics"],
+    )
 }
 
 /// A field of `/proc/PID/status` in kB.
@@ -137,6 +87,14 @@ async fn channel(addr: SocketAddr) -> Channel {
         .connect()
         .await
         .expect("connect")
+}
+
+async fn model_info(ch: &Channel) -> pb::ModelInfo {
+    PolicyServiceClient::new(ch.clone())
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner()
 }
 
 async fn grpc_serving(addr: SocketAddr) -> bool {
@@ -185,12 +143,8 @@ impl Robot {
             .connect()
             .await
             .expect("connect from 127.0.0.2");
+        let info = model_info(&ch).await;
         let mut c = PolicyServiceClient::new(ch);
-        let info = c
-            .get_info(pb::GetInfoRequest {})
-            .await
-            .expect("GetInfo")
-            .into_inner();
         let latencies = Arc::new(Mutex::new(Vec::new()));
         let errors = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
@@ -281,11 +235,7 @@ fn encoded_act(info: &pb::ModelInfo, file: &[u8]) -> pb::ActRequest {
 /// the server (transport errors: the attacker's problem, the next round reconnects).
 async fn deadline_flood(addr: SocketAddr, file: Vec<u8>, calls: usize, until: Instant) -> String {
     let ch = channel(addr).await;
-    let info = PolicyServiceClient::new(ch.clone())
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
+    let info = model_info(&ch).await;
     let req = encoded_act(&info, &file);
     let mut ended = std::collections::BTreeMap::<String, usize>::new();
     while Instant::now() < until {
@@ -370,11 +320,7 @@ fn nested_frame(depth: usize) -> Vec<u8> {
 /// limit), 2 s deadline each.
 async fn stream_flood(addr: SocketAddr, calls: usize, until: Instant) {
     let ch = channel(addr).await;
-    let info = PolicyServiceClient::new(ch.clone())
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
+    let info = model_info(&ch).await;
     let mut obs = observation(&info);
     obs.instruction = "x".repeat(4000);
     let req = pb::ActRequest {
@@ -448,12 +394,9 @@ async fn slowloris(addr: SocketAddr, n: usize, until: Instant) -> usize {
 /// Acts whose token list is far past the limit, one after another until `until`; each is
 /// INVALID_ARGUMENT naming `observation.token_ids`.
 async fn token_flood(addr: SocketAddr, ids: usize, until: Instant) {
-    let mut c = PolicyServiceClient::new(channel(addr).await);
-    let info = c
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
+    let ch = channel(addr).await;
+    let info = model_info(&ch).await;
+    let mut c = PolicyServiceClient::new(ch);
     let mut obs = observation(&info);
     obs.token_ids = vec![1; ids];
     let req = pb::ActRequest {
@@ -479,13 +422,18 @@ struct Row {
 async fn the_server_survives_hostile_clients_within_its_memory_bound() {
     let serve = spawn_serve();
     let pid = serve.child.id();
+    let (grpc, openpi, metrics) = (
+        serve.addr("grpc"),
+        serve.addr("openpi"),
+        serve.addr("metrics"),
+    );
     let deadline = Instant::now() + Duration::from_secs(300);
-    while !grpc_serving(serve.grpc).await {
+    while !grpc_serving(grpc).await {
         assert!(Instant::now() < deadline, "never SERVING");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     let secs = Duration::from_secs_f64(seconds());
-    let robot = Robot::start(serve.grpc).await;
+    let robot = Robot::start(grpc).await;
     // Baseline: the robot alone.
     let _ = robot.take_p99();
     tokio::time::sleep(secs.max(Duration::from_secs(2))).await;
@@ -516,41 +464,41 @@ async fn the_server_survives_hostile_clients_within_its_memory_bound() {
         let _ = robot.take_p99();
         let until = Instant::now() + secs;
         let note = match k {
-            0 => deadline_flood(serve.grpc, jpeg.clone(), 86, until).await,
-            1 => deadline_flood(serve.grpc, png.clone(), 86, until).await,
+            0 => deadline_flood(grpc, jpeg.clone(), 86, until).await,
+            1 => deadline_flood(grpc, png.clone(), 86, until).await,
             2 => {
-                openpi_flood(serve.openpi, int_array_frame(16_000_000), "at most", until).await;
+                openpi_flood(openpi, int_array_frame(16_000_000), "at most", until).await;
                 String::new()
             }
             3 => {
-                openpi_flood(serve.openpi, nested_frame(100_000), "deep", until).await;
+                openpi_flood(openpi, nested_frame(100_000), "deep", until).await;
                 String::new()
             }
             4 => {
-                stream_flood(serve.grpc, 2000, until).await;
+                stream_flood(grpc, 2000, until).await;
                 String::new()
             }
             5 => {
-                let closed = connection_flood(serve.grpc, 400, until).await;
+                let closed = connection_flood(grpc, 400, until).await;
                 format!("{closed} of 400 closed by the server")
             }
             6 => {
-                let closed = slowloris(serve.openpi, 200, until).await;
+                let closed = slowloris(openpi, 200, until).await;
                 format!("{closed} of 200 closed by the server")
             }
             7 => {
-                let closed = slowloris(serve.metrics, 200, until).await;
+                let closed = slowloris(metrics, 200, until).await;
                 format!("{closed} of 200 closed by the server")
             }
             _ => {
-                token_flood(serve.grpc, 1 << 20, until).await;
+                token_flood(grpc, 1 << 20, until).await;
                 String::new()
             }
         };
         let peak_kb = status_kb(pid, "VmHWM:");
         // What the attack left in flight finishes before the next one starts (the robot's
         // own step counts one).
-        drain(serve.metrics).await;
+        drain(metrics).await;
         let (p99, steps) = robot.take_p99();
         rows.push(Row {
             attack,
@@ -561,11 +509,11 @@ async fn the_server_survives_hostile_clients_within_its_memory_bound() {
         });
         assert!(serve_alive(&serve), "the server died during `{attack}`");
         assert!(
-            grpc_serving(serve.grpc).await,
+            grpc_serving(grpc).await,
             "gRPC health is not SERVING after `{attack}`"
         );
         assert_eq!(
-            http_status(serve.openpi, "/healthz").await,
+            http_status(openpi, "/healthz").await,
             Some(200),
             "openpi /healthz after `{attack}`"
         );
@@ -633,7 +581,7 @@ async fn scrape(addr: SocketAddr) -> String {
     String::from_utf8_lossy(&buf).into_owned()
 }
 
-fn serve_alive(serve: &Serve) -> bool {
+fn serve_alive(serve: &ServeProcess) -> bool {
     std::path::Path::new(&format!("/proc/{}", serve.child.id())).exists()
         && !std::fs::read_to_string(format!("/proc/{}/status", serve.child.id()))
             .unwrap_or_default()

@@ -25,6 +25,7 @@ use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 mod common;
+use common::msgpack::nd;
 use common::serve::{channel, tiny_checkpoint, wait_serving};
 
 const SIDE: usize = 8;
@@ -176,23 +177,6 @@ fn grpc_request(o: &Obs, c: &ClutchOptions) -> pb::ActRequest {
         keep_context: false,
         rtc: None,
     }
-}
-
-fn bin_key(s: &str) -> Value {
-    Value::Binary(s.as_bytes().to_vec())
-}
-
-/// A msgpack-numpy array as openpi's packer writes it.
-fn nd(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
-    Value::Map(vec![
-        (bin_key("__ndarray__"), Value::Boolean(true)),
-        (bin_key("data"), Value::Binary(data)),
-        (bin_key("dtype"), Value::from(dtype)),
-        (
-            bin_key("shape"),
-            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-        ),
-    ])
 }
 
 fn openpi_frame(o: &Obs) -> Vec<u8> {

@@ -29,6 +29,7 @@ use vla_attc::telemetry::http::HttpLimits;
 
 mod common;
 use common::http as hostile;
+use common::msgpack::nd;
 
 type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
@@ -100,23 +101,6 @@ fn pixels(k: usize, cam: usize) -> Vec<u8> {
     (0..SIDE * SIDE * 3)
         .map(|i| ((i * 7 + cam * 31 + k * 13) % 256) as u8)
         .collect()
-}
-
-fn bin_key(s: &str) -> Value {
-    Value::Binary(s.as_bytes().to_vec())
-}
-
-/// A msgpack-numpy array as openpi's packer writes it (bin marker keys).
-fn nd(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
-    Value::Map(vec![
-        (bin_key("__ndarray__"), Value::Boolean(true)),
-        (bin_key("data"), Value::Binary(data)),
-        (bin_key("dtype"), Value::from(dtype)),
-        (
-            bin_key("shape"),
-            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-        ),
-    ])
 }
 
 /// A LIBERO observation (openpi's examples/libero keys).

@@ -4,9 +4,7 @@
 //! in the same grace: its step in flight is answered, each observation waiting behind it
 //! gets a "server shutting down" error, then the socket closes with 1001.
 
-use std::io::{BufRead, BufReader};
-use std::net::SocketAddr;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
@@ -23,22 +21,15 @@ use vla_attc::openpi::codec;
 use vla_attc::proto as pb;
 use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
-/// Kills the child if the test fails half-way.
-struct Server(Child);
+mod common;
+use common::msgpack::nd;
+use common::serve::ServeProcess;
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts `serve` on the embedded demo model (gRPC and openpi) and returns it with the
-/// gRPC and openpi addresses it logged. The rest of its log keeps being drained on a thread.
-fn spawn_serve() -> (Server, SocketAddr, SocketAddr) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_vla-attc"))
-        .args([
-            "serve",
+/// Starts `serve` on the embedded demo model (gRPC and openpi, a 60 s grace).
+fn spawn_serve() -> ServeProcess {
+    ServeProcess::spawn(
+        env!("CARGO_BIN_EXE_vla-attc"),
+        &[
             "--listen",
             "127.0.0.1:0",
             "--metrics-listen",
@@ -47,52 +38,13 @@ fn spawn_serve() -> (Server, SocketAddr, SocketAddr) {
             "127.0.0.1:0",
             "--shutdown-grace",
             "60",
-        ])
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn vla-attc serve");
-    let stderr = child.stderr.take().expect("stderr");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(rest) = line.split("listening on ").nth(1) {
-                let addr: Option<SocketAddr> =
-                    rest.split_whitespace().next().and_then(|a| a.parse().ok());
-                if let Some(addr) = addr {
-                    let _ = tx.send((line.contains("openpi"), addr));
-                }
-            }
-        }
-    });
-    let (mut grpc, mut openpi) = (None, None);
-    while grpc.is_none() || openpi.is_none() {
-        let (is_openpi, addr) = rx
-            .recv_timeout(Duration::from_secs(120))
-            .expect("the server logged `listening on ADDR` and `openpi listening on ADDR`");
-        *if is_openpi { &mut openpi } else { &mut grpc } = Some(addr);
-    }
-    (Server(child), grpc.unwrap(), openpi.unwrap())
-}
-
-fn bin_key(s: &str) -> Value {
-    Value::Binary(s.as_bytes().to_vec())
+        ],
+        &["grpc", "openpi"],
+    )
 }
 
 /// A LIBERO observation for the demo model: a grey 32x32 image, a zero state of `state_dim`.
 fn openpi_observation(state_dim: usize) -> Vec<u8> {
-    let nd = |dtype: &str, shape: &[usize], data: Vec<u8>| {
-        Value::Map(vec![
-            (bin_key("__ndarray__"), Value::Boolean(true)),
-            (bin_key("data"), Value::Binary(data)),
-            (bin_key("dtype"), Value::from(dtype)),
-            (
-                bin_key("shape"),
-                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-            ),
-        ])
-    };
     codec::encode(&codec::map(vec![
         (
             "observation/image",
@@ -115,7 +67,8 @@ async fn serving(health: &mut HealthClient<Channel>) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
-    let (mut server, addr, openpi) = spawn_serve();
+    let mut server = spawn_serve();
+    let (addr, openpi) = (server.addr("grpc"), server.addr("openpi"));
     let channel = Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()
@@ -191,7 +144,7 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
 
-    let pid = server.0.id().to_string();
+    let pid = server.child.id().to_string();
     let killed = Command::new("kill")
         .args(["-TERM", &pid])
         .status()
@@ -251,7 +204,7 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
 
     let deadline = std::time::Instant::now() + Duration::from_secs(90);
     let status = loop {
-        if let Some(status) = server.0.try_wait().expect("wait") {
+        if let Some(status) = server.child.try_wait().expect("wait") {
             break status;
         }
         assert!(

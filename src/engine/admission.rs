@@ -152,7 +152,8 @@ impl Admission {
     }
 
     /// Bytes they hold now.
-    pub(crate) fn bytes(&self) -> usize {
+    #[cfg(test)]
+    fn bytes(&self) -> usize {
         self.state().total.bytes
     }
 }

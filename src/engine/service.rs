@@ -496,8 +496,6 @@ impl Engine {
         EngineStats {
             worker: self.inner.worker.stats().snapshot(),
             in_flight: self.inner.admission.requests(),
-            in_flight_bytes: self.inner.admission.bytes(),
-            preprocessing: self.inner.lanes.running(),
             queue_depth: self.inner.worker.queue_depth(),
             contexts,
             context_bytes,
@@ -576,7 +574,6 @@ impl Engine {
 struct Lanes {
     small: Arc<Semaphore>,
     large: Arc<Semaphore>,
-    permits: (usize, usize),
 }
 
 /// Decoded pixels of an observation on the small lane: two 640x400 cameras, or one 724x724.
@@ -588,11 +585,9 @@ const SMALL_PERMITS: usize = 8;
 impl Lanes {
     fn new() -> Self {
         let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-        let large = (cores - 1).clamp(1, 4);
         Lanes {
             small: Arc::new(Semaphore::new(SMALL_PERMITS)),
-            large: Arc::new(Semaphore::new(large)),
-            permits: (SMALL_PERMITS, large),
+            large: Arc::new(Semaphore::new((cores - 1).clamp(1, 4))),
         }
     }
 
@@ -602,12 +597,6 @@ impl Lanes {
         } else {
             &self.large
         }
-    }
-
-    /// Decodes running now, abandoned ones included.
-    fn running(&self) -> usize {
-        self.permits.0 - self.small.available_permits() + self.permits.1
-            - self.large.available_permits()
     }
 }
 

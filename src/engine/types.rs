@@ -255,11 +255,6 @@ pub struct EngineStats {
     pub worker: WorkerCounters,
     /// Requests admitted and not yet answered (at most `--max-in-flight`).
     pub in_flight: usize,
-    /// The bytes admission counts them at (at most `--max-in-flight-bytes`).
-    pub in_flight_bytes: usize,
-    /// Observations being decoded now (at most the decode lanes' permits), abandoned ones
-    /// included.
-    pub preprocessing: usize,
     pub queue_depth: usize,
     pub contexts: usize,
     pub context_bytes: usize,

@@ -56,51 +56,6 @@ fn unit_u8(k: u8) -> f32 {
     k as f32 / 255.0
 }
 
-/// An HWC RGB image [`resize_with_pad`] can read: its samples as `[0, 1]` floats.
-pub trait Samples {
-    type Sample: Copy;
-    fn height(&self) -> usize;
-    fn width(&self) -> usize;
-    /// `height * width * 3` samples.
-    fn samples(&self) -> &[Self::Sample];
-    /// One sample in `[0, 1]`.
-    fn unit(s: Self::Sample) -> f32;
-}
-
-impl Samples for Rgb8Image<'_> {
-    type Sample = u8;
-    fn height(&self) -> usize {
-        self.height
-    }
-    fn width(&self) -> usize {
-        self.width
-    }
-    fn samples(&self) -> &[u8] {
-        &self.data
-    }
-    #[inline]
-    fn unit(s: u8) -> f32 {
-        unit_u8(s)
-    }
-}
-
-impl Samples for ImageF32 {
-    type Sample = f32;
-    fn height(&self) -> usize {
-        self.height
-    }
-    fn width(&self) -> usize {
-        self.width
-    }
-    fn samples(&self) -> &[f32] {
-        &self.data
-    }
-    #[inline]
-    fn unit(s: f32) -> f32 {
-        s
-    }
-}
-
 /// Decodes one client image into RGB8 (no copy of raw `rgb8`).
 ///
 /// `Pixels::Rgb8` must have both sides `>= 1` and exactly `height * width * 3` bytes;
@@ -254,15 +209,11 @@ fn lerp(a: f32, b: f32, w0: f32, w1: f32) -> f32 {
 /// `(out_h - rh) / 2` rows on top (the rest at the bottom) and likewise left / right.
 /// An image already `out_h x out_w` is returned as floats unchanged, as LeRobot skips the
 /// resize then.
-pub fn resize_with_pad<I: Samples>(img: &I, out_h: usize, out_w: usize) -> ImageF32 {
-    let (h, w) = (img.height(), img.width());
-    let src = img.samples();
+pub fn resize_with_pad(img: &Rgb8Image<'_>, out_h: usize, out_w: usize) -> ImageF32 {
+    let (h, w) = (img.height, img.width);
+    let src: &[u8] = &img.data;
     if h == out_h && w == out_w {
-        return ImageF32 {
-            height: h,
-            width: w,
-            data: src.iter().map(|&s| I::unit(s)).collect(),
-        };
+        return img.to_f32();
     }
     if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
         // Nothing to sample from (or into): an all-padding image.
@@ -296,8 +247,8 @@ pub fn resize_with_pad<I: Samples>(img: &I, out_h: usize, out_w: usize) -> Image
                 // torch's generic kernel: interpolate along W within each of the two rows,
                 // then combine the rows along H. Samples become floats as they are read,
                 // the same `k / 255` torch computes for the whole image first.
-                let (p00, p01) = (I::unit(row0[a0 + c]), I::unit(row0[a1 + c]));
-                let (p10, p11) = (I::unit(row1[a0 + c]), I::unit(row1[a1 + c]));
+                let (p00, p01) = (unit_u8(row0[a0 + c]), unit_u8(row0[a1 + c]));
+                let (p10, p11) = (unit_u8(row1[a0 + c]), unit_u8(row1[a1 + c]));
                 let top = lerp(p00, p01, s.w0, s.w1);
                 let bottom = lerp(p10, p11, s.w0, s.w1);
                 *out = lerp(top, bottom, t.w0, t.w1).clamp(0.0, 1.0);

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Tensor;
 
 pub mod http;
+pub mod msgpack;
 pub mod serve;
 use vla_attc::model::RawObservation;
 

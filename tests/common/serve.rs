@@ -98,3 +98,66 @@ pub fn observation_with(info: &pb::ModelInfo, k: usize, instruction: &str) -> pb
 pub fn observation(info: &pb::ModelInfo) -> pb::Observation {
     observation_with(info, 0, "pick up the red cube")
 }
+
+/// `vla-attc serve` as a child process, killed when dropped, with the addresses it logged.
+pub struct ServeProcess {
+    pub child: std::process::Child,
+    addrs: std::collections::HashMap<&'static str, SocketAddr>,
+}
+
+impl ServeProcess {
+    /// Starts `bin serve ARGS` and waits (at most 120 s) until it has logged `listening on
+    /// ADDR` for each of `ports` (`"grpc"`, `"openpi"`, `"metrics"`); the rest of its log
+    /// keeps being drained on a thread, so the server never blocks on a full pipe.
+    pub fn spawn(bin: &str, args: &[&str], ports: &[&'static str]) -> ServeProcess {
+        use std::io::{BufRead, BufReader};
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(bin)
+            .arg("serve")
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn vla-attc serve");
+        let stderr = child.stderr.take().expect("stderr");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let Some(rest) = line.split("listening on ").nth(1) else {
+                    continue;
+                };
+                let port = if line.contains("openpi") {
+                    "openpi"
+                } else if line.contains("metrics") {
+                    "metrics"
+                } else {
+                    "grpc"
+                };
+                if let Some(addr) = rest.split_whitespace().next().and_then(|a| a.parse().ok()) {
+                    let _ = tx.send((port, addr));
+                }
+            }
+        });
+        let mut addrs = std::collections::HashMap::new();
+        while !ports.iter().all(|p| addrs.contains_key(p)) {
+            let (port, addr) = rx
+                .recv_timeout(Duration::from_secs(120))
+                .unwrap_or_else(|_| panic!("serve logged `listening on ADDR` for {ports:?}"));
+            addrs.insert(port, addr);
+        }
+        ServeProcess { child, addrs }
+    }
+
+    /// The address `port` listens on.
+    pub fn addr(&self, port: &str) -> SocketAddr {
+        self.addrs[port]
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
