@@ -1,6 +1,6 @@
-//! Golden parity with LeRobot 0.6.1 on the tiny PI0 / PI0.5 fixtures (made by the real
-//! library): preprocessing, prefix embeddings, the velocity at t=1, the full sampler, the
-//! unnormalized actions and the shared-prefix N-sample case.
+//! Golden parity with LeRobot 0.6.1 on the tiny PI0 / PI0.5 / SmolVLA fixtures (made by the
+//! real library): preprocessing, prefix embeddings, the velocity at t=1, the full sampler,
+//! the unnormalized actions and the shared-prefix N-sample case.
 
 mod common;
 
@@ -10,7 +10,8 @@ use vla_attc::model::{LoadOptions, Placement, Policy, Precision};
 
 const TOL: f32 = 1e-4;
 
-fn check(kind: &str) {
+/// `emb_tol`: the prefix embeddings' budget (SmolVLA's are scaled by sqrt(width), up to ~30).
+fn check(kind: &str, emb_tol: f32) {
     let policy = Policy::load(&fixture_dir(kind), &LoadOptions::default()).unwrap();
     let g = Golden::load(kind);
     let info = policy.info().clone();
@@ -47,7 +48,7 @@ fn check(kind: &str) {
             .flat_map(|(i, _)| gold[i * w..(i + 1) * w].to_vec())
             .collect();
         let e = max_abs_diff(&emb, &valid);
-        assert!(e < 1e-5, "{kind} row {b}: prefix embeddings off by {e}");
+        assert!(e < emb_tol, "{kind} row {b}: prefix embeddings off by {e}");
 
         let ctx = policy.prefill(&obs).unwrap();
         let noise = g.row_f32("in.noise", b);
@@ -96,12 +97,17 @@ fn check(kind: &str) {
 
 #[test]
 fn pi0_matches_lerobot() {
-    check("tiny_pi0");
+    check("tiny_pi0", 1e-5);
 }
 
 #[test]
 fn pi05_matches_lerobot() {
-    check("tiny_pi05");
+    check("tiny_pi05", 1e-5);
+}
+
+#[test]
+fn smolvla_matches_lerobot() {
+    check("tiny_smolvla", 1e-4);
 }
 
 // A camera declared in config.json but absent from the observation: LeRobot feeds an all -1
@@ -110,12 +116,12 @@ fn pi05_matches_lerobot() {
 // masked camera's tokens are computed.
 #[test]
 fn pi0_with_a_missing_camera_matches_lerobot() {
-    check("tiny_pi0_missing_cam");
+    check("tiny_pi0_missing_cam", 1e-5);
 }
 
 #[test]
 fn pi05_with_a_missing_camera_matches_lerobot() {
-    check("tiny_pi05_missing_cam");
+    check("tiny_pi05_missing_cam", 1e-5);
 }
 
 // `parity` (the command gpu-check.sh runs on a GPU) on the CPU in f32: every row and the

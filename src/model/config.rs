@@ -18,7 +18,7 @@ pub struct Feature {
     pub shape: Vec<usize>,
 }
 
-/// LeRobot's `config.json` for `pi0` / `pi05` (unknown fields are ignored).
+/// LeRobot's `config.json` for `pi0` / `pi05` / `smolvla` (unknown fields are ignored).
 #[derive(Debug, Clone, Deserialize)]
 pub struct LeRobotConfig {
     #[serde(rename = "type")]
@@ -52,6 +52,42 @@ pub struct LeRobotConfig {
     pub normalization_mapping: BTreeMap<String, String>,
     #[serde(default)]
     pub dtype: Option<String>,
+    /// SmolVLA's fields (LeRobot's `SmolVLAConfig`; absent for PI).
+    #[serde(flatten)]
+    pub smolvla: SmolVlaFields,
+}
+
+/// The fields of LeRobot's `SmolVLAConfig` that shape the network or the prefix.
+#[derive(Debug, Clone, Deserialize)]
+pub struct SmolVlaFields {
+    /// SmolVLA's name for the Euler step count.
+    #[serde(default)]
+    pub num_steps: Option<usize>,
+    /// `[width, height]` the images are resized and padded to (`null`: not resized).
+    #[serde(default)]
+    pub resize_imgs_with_padding: Option<Vec<usize>>,
+    #[serde(default)]
+    pub empty_cameras: usize,
+    #[serde(default)]
+    pub vlm_model_name: Option<String>,
+    #[serde(default)]
+    pub load_vlm_weights: bool,
+    #[serde(default)]
+    pub add_image_special_tokens: bool,
+    #[serde(default)]
+    pub attention_mode: Option<String>,
+    #[serde(default = "minus_one")]
+    pub num_expert_layers: i64,
+    #[serde(default = "minus_one")]
+    pub num_vlm_layers: i64,
+    #[serde(default = "minus_one")]
+    pub self_attn_every_n_layers: i64,
+    #[serde(default)]
+    pub expert_width_multiplier: Option<f64>,
+}
+
+fn minus_one() -> i64 {
+    -1
 }
 
 fn default_variant() -> String {
@@ -116,6 +152,12 @@ pub struct Sidecar {
 #[serde(deny_unknown_fields)]
 pub struct SidecarVision {
     pub num_attention_heads: Option<usize>,
+    /// SmolVLA: these follow from tensor shapes and are only checked against them.
+    pub image_size: Option<usize>,
+    pub patch_size: Option<usize>,
+    pub scale_factor: Option<usize>,
+    /// SmolVLA's vision LayerNorm eps (PI: 1e-6).
+    pub layer_norm_eps: Option<f32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -123,6 +165,13 @@ pub struct SidecarVision {
 pub struct SidecarHeads {
     pub num_heads: Option<usize>,
     pub num_kv_heads: Option<usize>,
+    /// SmolVLA: the head dim where it is not `q_proj` rows / heads.
+    pub head_dim: Option<usize>,
+    /// SmolVLA: the text model's RMSNorm eps.
+    pub rms_norm_eps: Option<f32>,
+    /// Accepted for completeness and not used: LeRobot's SmolVLA hard-codes RoPE base 10000
+    /// whatever the VLM config says.
+    pub rope_theta: Option<f64>,
 }
 
 /// SigLIP tower dims.
@@ -135,11 +184,12 @@ pub struct VisionDims {
     pub patch: usize,
     pub image_size: usize,
     pub num_patches: usize,
+    pub layer_norm_eps: f32,
 }
 
-/// One Gemma stack's dims.
+/// One decoder stack's dims.
 #[derive(Debug, Clone, PartialEq)]
-pub struct GemmaDims {
+pub struct DecoderDims {
     pub width: usize,
     pub depth: usize,
     pub mlp: usize,
@@ -153,8 +203,8 @@ pub struct GemmaDims {
 pub struct ArchConfig {
     pub kind: PolicyKind,
     pub vision: VisionDims,
-    pub vlm: GemmaDims,
-    pub expert: GemmaDims,
+    pub vlm: DecoderDims,
+    pub expert: DecoderDims,
     pub vocab_size: usize,
     pub horizon: usize,
     pub max_state_dim: usize,
@@ -188,14 +238,20 @@ impl LeRobotConfig {
     }
 
     pub fn policy_kind(&self, dir: &Path) -> Result<PolicyKind> {
-        match self.kind.as_str() {
-            "pi0" => Ok(PolicyKind::Pi0),
-            "pi05" => Ok(PolicyKind::Pi05),
-            other => Err(ModelError::Checkpoint {
+        PolicyKind::from_name(&self.kind).ok_or_else(|| {
+            let served: Vec<String> = PolicyKind::ALL
+                .iter()
+                .map(|k| format!("\"{}\"", k.as_str()))
+                .collect();
+            ModelError::Checkpoint {
                 path: dir.join("config.json"),
-                msg: format!("`type` is \"{other}\"; this server serves \"pi0\" and \"pi05\""),
-            }),
-        }
+                msg: format!(
+                    "`type` is \"{}\"; this server serves {}",
+                    self.kind,
+                    served.join(", ")
+                ),
+            }
+        })
     }
 
     /// Camera feature keys (`observation.images.*`) in config order.
@@ -277,7 +333,12 @@ pub mod keys {
         "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
 }
 
-fn gemma_dims(w: &Weights, prefix: &str, heads: (usize, usize), path: &Path) -> Result<GemmaDims> {
+fn decoder_dims(
+    w: &Weights,
+    prefix: &str,
+    heads: (usize, usize),
+    path: &Path,
+) -> Result<DecoderDims> {
     let depth = w.count_layers(&format!("{prefix}.layers"));
     if depth == 0 {
         return Err(ModelError::MissingTensor {
@@ -306,7 +367,7 @@ fn gemma_dims(w: &Weights, prefix: &str, heads: (usize, usize), path: &Path) -> 
             ),
         });
     }
-    Ok(GemmaDims {
+    Ok(DecoderDims {
         width: q[1],
         depth,
         mlp: gate[0],
@@ -339,8 +400,8 @@ impl ArchConfig {
             sidecar.and_then(|s| s.expert.as_ref()),
             &cfg.action_expert_variant,
         );
-        let vlm = gemma_dims(w, VLM, vlm_heads, &path)?;
-        let expert = gemma_dims(w, EXPERT, exp_heads, &path)?;
+        let vlm = decoder_dims(w, VLM, vlm_heads, &path)?;
+        let expert = decoder_dims(w, EXPERT, exp_heads, &path)?;
         if vlm.head_dim != expert.head_dim
             || vlm.kv_heads != expert.kv_heads
             || vlm.depth != expert.depth
@@ -395,6 +456,7 @@ impl ArchConfig {
             patch: patch[2],
             image_size: side * patch[2],
             num_patches,
+            layer_norm_eps: 1e-6,
         };
         let embed = w.shape(&format!("{VLM}.embed_tokens.weight"))?;
         Ok(ArchConfig {

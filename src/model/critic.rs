@@ -105,19 +105,19 @@ impl CriticConfig {
     /// A critic sized for `policy` with the given width (the documented default N_q = 8, `docs/MODEL.md#relative-action-critic`).
     pub fn for_policy(policy: &Policy, d_model: usize) -> Self {
         let info = policy.info();
-        let arch = policy.arch();
+        let vlm = policy.vlm_dims();
         CriticConfig {
             kind: "rac".into(),
             d_model,
             num_heads: 8,
             ffn_dim: 4 * d_model,
-            depth: arch.vlm.depth,
+            depth: vlm.depth,
             num_queries: 8,
             horizon: info.horizon,
             max_action_dim: info.max_action_dim,
             max_state_dim: info.max_state_dim,
             action_dim: info.action_dim,
-            vlm_width: arch.vlm.width,
+            vlm_width: vlm.width,
             base_model: BaseModel {
                 model_type: info.kind.as_str().into(),
                 fingerprint: policy.fingerprint().to_string(),
@@ -151,15 +151,15 @@ impl CriticConfig {
 
     fn check_against(&self, policy: &Policy, path: &Path) -> Result<()> {
         let info = policy.info();
-        let arch = policy.arch();
+        let vlm = policy.vlm_dims();
         let mut bad = Vec::new();
         let mut want = |name: &str, got: usize, expected: usize| {
             if got != expected {
                 bad.push(format!("{name} is {got}, the base model has {expected}"));
             }
         };
-        want("depth", self.depth, arch.vlm.depth);
-        want("vlm_width", self.vlm_width, arch.vlm.width);
+        want("depth", self.depth, vlm.depth);
+        want("vlm_width", self.vlm_width, vlm.width);
         want("horizon", self.horizon, info.horizon);
         want("max_action_dim", self.max_action_dim, info.max_action_dim);
         want("max_state_dim", self.max_state_dim, info.max_state_dim);

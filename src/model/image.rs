@@ -210,6 +210,22 @@ fn lerp(a: f32, b: f32, w0: f32, w1: f32) -> f32 {
 /// An image already `out_h x out_w` is returned as floats unchanged, as LeRobot skips the
 /// resize then.
 pub fn resize_with_pad(img: &Rgb8Image<'_>, out_h: usize, out_w: usize) -> ImageF32 {
+    resize_with_pad_at(img, out_h, out_w, Pad::Centre)
+}
+
+/// Where [`resize_with_pad_at`] puts the padding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pad {
+    /// PI0 / PI0.5 (`resize_with_pad_torch`): half on each side, the odd row / column at
+    /// the bottom / right.
+    Centre,
+    /// SmolVLA (`modeling_smolvla.resize_with_pad`): all of it on the left and the top.
+    LeftTop,
+}
+
+/// [`resize_with_pad`] with the padding placed as `pad` says; the resize itself is the same
+/// rule for both (SmolVLA's `int()` truncation and bilinear interpolation are PI0's).
+pub fn resize_with_pad_at(img: &Rgb8Image<'_>, out_h: usize, out_w: usize, pad: Pad) -> ImageF32 {
     let (h, w) = (img.height, img.width);
     let src: &[u8] = &img.data;
     if h == out_h && w == out_w {
@@ -229,8 +245,10 @@ pub fn resize_with_pad(img: &Rgb8Image<'_>, out_h: usize, out_w: usize) -> Image
     // (torch would reject an empty output; we keep one row / column instead of panicking).
     let rh = ((h as f64 / ratio) as usize).clamp(1, out_h);
     let rw = ((w as f64 / ratio) as usize).clamp(1, out_w);
-    let pad_top = (out_h - rh) / 2;
-    let pad_left = (out_w - rw) / 2;
+    let (pad_top, pad_left) = match pad {
+        Pad::Centre => ((out_h - rh) / 2, (out_w - rw) / 2),
+        Pad::LeftTop => (out_h - rh, out_w - rw),
+    };
 
     let ty = taps(h, rh);
     let tx = taps(w, rw);

@@ -1,5 +1,5 @@
-//! Shared building blocks: linear layers with pre-transposed weights, Gemma RMSNorm
-//! (`x * rsqrt(mean(x^2) + eps) * (1 + w)`, computed in f32 whatever the hidden dtype),
+//! Shared building blocks: linear layers with pre-transposed weights, RMSNorm (Gemma's
+//! `x * rsqrt(mean(x^2) + eps) * (1 + w)` and Llama's `* w`, computed in f32 whatever the hidden dtype),
 //! adaptive RMSNorm, LayerNorm, RoPE tables and the sin-cos time embedding (computed in f64
 //! like LeRobot). A linear layer multiplies in its weight's dtype and casts its input to
 //! it, which is how the mixed bf16 rule of [`super::placement`] flows through the model.
@@ -63,21 +63,31 @@ impl Linear {
     }
 }
 
-/// Gemma's RMSNorm with the `(1 + w)` offset folded into the stored scale.
+/// RMSNorm `x * rsqrt(mean(x^2) + eps) * scale`: Gemma's with the `(1 + w)` offset folded
+/// into the stored scale, Llama's (SmolVLM) with `w` itself.
 #[derive(Clone)]
-pub struct GemmaRmsNorm {
+pub struct RmsNorm {
     scale: Tensor,
     eps: f32,
 }
 
 pub const GEMMA_EPS: f32 = 1e-6;
 
-impl GemmaRmsNorm {
-    pub fn load(w: &Weights, key: &str, dim: usize) -> Result<Self> {
+impl RmsNorm {
+    /// Gemma's: scale `1 + w`, eps 1e-6.
+    pub fn load_gemma(w: &Weights, key: &str, dim: usize) -> Result<Self> {
         let weight = w.get(&format!("{key}.weight"), &[dim])?;
-        Ok(GemmaRmsNorm {
+        Ok(RmsNorm {
             scale: (weight + 1.0)?,
             eps: GEMMA_EPS,
+        })
+    }
+
+    /// Llama's: scale `w`.
+    pub fn load_plain(w: &Weights, key: &str, dim: usize, eps: f32) -> Result<Self> {
+        Ok(RmsNorm {
+            scale: w.get(&format!("{key}.weight"), &[dim])?,
+            eps,
         })
     }
 
@@ -211,6 +221,46 @@ pub fn rope_tables(
 
 pub const ROPE_THETA: f32 = 10_000.0;
 
+/// How a family computes its RoPE angles, to the last bit: HF Gemma's `pos * (1 / theta^e)`
+/// or LeRobot's SmolVLA `apply_rope`, `pos / theta^e` (both in f32, `e = 2i / head_dim`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RopeRule {
+    TimesInverse,
+    DivideByTimescale,
+}
+
+/// [`rope_tables`] under `rule`.
+pub fn rope_tables_with(
+    rule: RopeRule,
+    start: usize,
+    len: usize,
+    head_dim: usize,
+    theta: f32,
+    dev: &Device,
+    dtype: DType,
+) -> Result<(Tensor, Tensor)> {
+    if rule == RopeRule::TimesInverse {
+        return rope_tables(start, len, head_dim, theta, dev, dtype);
+    }
+    let half = head_dim / 2;
+    let timescale: Vec<f32> = (0..half)
+        .map(|i| theta.powf((2.0 / head_dim as f32) * i as f32))
+        .collect();
+    let mut cos = Vec::with_capacity(len * half);
+    let mut sin = Vec::with_capacity(len * half);
+    for p in start..start + len {
+        for &ts in &timescale {
+            let a = p as f32 / ts;
+            cos.push(a.cos());
+            sin.push(a.sin());
+        }
+    }
+    Ok((
+        Tensor::from_vec(cos, (len, half), dev)?.to_dtype(dtype)?,
+        Tensor::from_vec(sin, (len, half), dev)?.to_dtype(dtype)?,
+    ))
+}
+
 /// torch.linspace(0, 1, n) in f64, reproducing its two-sided evaluation.
 fn linspace01(n: usize) -> Vec<f64> {
     if n == 1 {
@@ -280,6 +330,15 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 /// gate/up projections).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
     Ok(super::kernels::geglu(x)?)
+}
+
+/// `silu(x[.., :m]) * x[.., m:]` for `x` `[.., 2m]` (Llama's SwiGLU on stacked gate/up
+/// projections).
+pub fn swiglu(x: &Tensor) -> Result<Tensor> {
+    let m = x.dim(candle_core::D::Minus1)? / 2;
+    let gate = x.narrow(candle_core::D::Minus1, 0, m)?;
+    let up = x.narrow(candle_core::D::Minus1, m, m)?;
+    Ok((candle_nn::ops::silu(&gate)? * up)?)
 }
 
 /// `gelu_pytorch_tanh`.

@@ -66,7 +66,7 @@ struct Dims {
 fn dims(preset: Preset, kind: PolicyKind) -> Dims {
     let max_len = match (preset, kind) {
         (_, PolicyKind::Pi05) => 200,
-        (_, PolicyKind::Pi0) => 48,
+        (_, PolicyKind::Pi0 | PolicyKind::SmolVla) => 48,
     };
     match preset {
         Preset::Tiny => Dims {
@@ -257,6 +257,12 @@ pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
 /// Writes a random checkpoint directory whose image features are `cameras` (state 8,
 /// actions 7, as [`CAMERAS`]; [`LIBERO_CAMERAS`] gives LIBERO-shaped features).
 pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -> Result<()> {
+    if opts.kind == PolicyKind::SmolVla {
+        return Err(ModelError::invalid(
+            "kind",
+            "make-tiny writes PI0 / PI0.5 checkpoints; for SmolVLA use LeRobot's generator (shared/tools/make_tiny_smolvla.py)",
+        ));
+    }
     let out = &opts.out;
     std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
         path: out.clone(),

@@ -1,9 +1,15 @@
 //! The policy network in pure candle: no tokio, tonic or proto types here.
 //!
-//! A [`Policy`] is a loaded LeRobot PI0 / PI0.5 checkpoint. The request path through it is
-//! `preprocess` (decode, resize-with-pad, normalize, tokenize) -> `prefill` (SigLIP + Gemma
-//! VLM once, into an immutable [`PrefixContext`]) -> `sample` (N Euler integrations of the
-//! action expert that all read the same prefix K/V) -> `postprocess` (slice + unnormalize).
+//! A [`Policy`] is a loaded LeRobot checkpoint of one of the flow-matching families
+//! ([`PolicyKind`]: PI0, PI0.5, SmolVLA). The request path through it is `preprocess`
+//! (decode, resize-with-pad, normalize, tokenize) -> `prefill` (vision tower + VLM once, into
+//! an immutable [`PrefixContext`]) -> `sample` (N Euler integrations of the action expert
+//! that all read the same prefix K/V) -> `postprocess` (slice + unnormalize).
+//!
+//! [`Policy`] is the one type the engine and the jobs use; what differs between families
+//! lives behind the [`family::Network`] trait (`pi.rs`, `smolvla.rs`), chosen by
+//! [`family::load`] from `config.json`'s `type`. docs/ARCHITECTURE.md lists the places a new
+//! family touches.
 
 mod error;
 pub use error::ModelError;
@@ -15,16 +21,40 @@ pub type Result<T> = std::result::Result<T, ModelError>;
 pub enum PolicyKind {
     Pi0,
     Pi05,
+    SmolVla,
 }
 
 impl PolicyKind {
+    /// Every family this server serves.
+    pub const ALL: [PolicyKind; 3] = [PolicyKind::Pi0, PolicyKind::Pi05, PolicyKind::SmolVla];
+
     /// The name used in `config.json` (`"type"`) and in `ModelInfo.model_type`.
     pub fn as_str(&self) -> &'static str {
         match self {
             PolicyKind::Pi0 => "pi0",
             PolicyKind::Pi05 => "pi05",
+            PolicyKind::SmolVla => "smolvla",
         }
     }
+
+    /// The family named `name` (`config.json`'s `type`).
+    pub fn from_name(name: &str) -> Option<PolicyKind> {
+        PolicyKind::ALL.into_iter().find(|k| k.as_str() == name)
+    }
+}
+
+/// How many prefix tokens an observation becomes (the scheduler's budget unit), beside its
+/// prompt tokens.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PrefixLayout {
+    /// Tokens per present camera (its image tokens and any special tokens around them).
+    pub per_camera: usize,
+    /// Tokens an absent camera still takes (SmolVLA's special tokens around an empty
+    /// camera), for at most `empty_cameras` absent cameras.
+    pub per_empty_camera: usize,
+    pub empty_cameras: usize,
+    /// Tokens after the prompt (SmolVLA's state token).
+    pub trailing: usize,
 }
 
 /// What a client needs to know about a loaded policy.
@@ -41,8 +71,11 @@ pub struct PolicyInfo {
     pub max_action_dim: usize,
     pub default_steps: usize,
     pub image_size: usize,
+    /// Where resize-with-pad puts the padding (PI: centred; SmolVLA: left and top).
+    pub image_pad: image::Pad,
     pub vocab_size: usize,
     pub tokenizer_max_length: usize,
+    pub prefix: PrefixLayout,
 }
 
 pub use crate::domain::{Pixels, RawImage, RawObservation};
@@ -53,7 +86,8 @@ pub mod rtc;
 pub use rtc::{Guidance, RtcConfig, RtcSchedule};
 pub mod config;
 pub mod critic;
-pub mod gemma;
+pub mod decoder;
+pub mod family;
 pub mod image;
 mod kernels;
 pub mod layers;
@@ -62,6 +96,8 @@ pub mod placement;
 pub mod preprocess;
 pub use placement::{Placement, Precision};
 pub use preprocess::Preprocessor;
+mod pi;
 pub mod processor;
 pub mod siglip;
+mod smolvla;
 pub mod weights;

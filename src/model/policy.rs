@@ -1,6 +1,6 @@
 //! [`Policy`]: a loaded checkpoint and the four steps of its request path.
 //!
-//! Invariant: the prefix holds only valid tokens. LeRobot pads the prompt and masks the
+//! Invariant (every family): the prefix holds only valid tokens. LeRobot pads the prompt and masks the
 //! padding (and absent cameras) out of every attention with a large finite negative, so
 //! those tokens change nothing that is read; we drop them instead of computing them, which
 //! gives the same actions with less work. Positions are then simply `0..P` for the prefix
@@ -10,15 +10,14 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
-use super::config::{keys, ArchConfig, LeRobotConfig, Sidecar};
-use super::gemma::{Gemma, KvCache, StepModulation, SuffixGroup};
-use super::layers::{sincos_time, Linear};
+use super::config::{DecoderDims, LeRobotConfig, Sidecar};
+use super::decoder::KvCache;
+use super::family::{self, Network};
 use super::placement::Placement;
 use super::processor::{Normalizers, PromptTokenizer};
 use super::rtc::{Guidance, RtcConfig};
-use super::siglip::Siglip;
 use super::weights::Weights;
-use super::{ModelError, PolicyInfo, PolicyKind, RawObservation, Result};
+use super::{ModelError, PolicyInfo, RawObservation, Result};
 
 /// big_vision's mask value: finite, never -inf.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
@@ -46,11 +45,15 @@ pub struct PreparedObservation {
 /// The immutable result of one prefill: the prefix K/V cache of every VLM layer and what
 /// the sampler needs from the observation. Any number of `sample` calls may share one.
 pub struct PrefixContext {
-    cache: KvCache,
+    pub(super) cache: KvCache,
     /// Normalized state padded to `max_state_dim`, `[max_state_dim]`.
-    state: Tensor,
+    pub(super) state: Tensor,
     /// Each VLM layer's output hidden states `[P, width]` (only when asked for).
-    hidden: Vec<Tensor>,
+    pub(super) hidden: Vec<Tensor>,
+    /// Per VLM layer, the expert's own projection of that layer's prefix K/V where the
+    /// family reads the prefix through one (SmolVLA's cross-attention layers), each
+    /// `[kv_heads, P, head_dim]`; empty for PI.
+    pub(super) expert_kv: Vec<Option<(Tensor, Tensor)>>,
 }
 
 impl PrefixContext {
@@ -61,7 +64,11 @@ impl PrefixContext {
 
     /// Bytes held by this context (K/V cache and features).
     pub fn byte_size(&self) -> usize {
+        let pair = |(k, v): &(Tensor, Tensor)| {
+            (k.elem_count() + v.elem_count()) * k.dtype().size_in_bytes()
+        };
         self.cache.byte_size()
+            + self.expert_kv.iter().flatten().map(pair).sum::<usize>()
             + self
                 .hidden
                 .iter()
@@ -139,40 +146,20 @@ impl StepGroup<'_> {
     }
 }
 
-enum Head {
-    Pi0 {
-        state_proj: Linear,
-        mlp_in: Linear,
-        mlp_out: Linear,
-        /// The suffix mask: the state token (its own block) cannot see the actions.
-        suffix_bias: Tensor,
-    },
-    Pi05 {
-        time_in: Linear,
-        time_out: Linear,
-    },
-}
-
-/// A loaded PI0 / PI0.5 policy.
+/// A loaded policy of any family: the family's network behind [`Network`], and what every
+/// family shares (the normalizers, the tokenizer, the description clients get).
 pub struct Policy {
     info: PolicyInfo,
-    arch: ArchConfig,
-    siglip: Siglip,
-    vlm: Gemma,
-    expert: Gemma,
-    embed: Tensor,
-    embed_scale: f64,
-    action_in: Linear,
-    action_out: Linear,
-    head: Head,
+    net: Box<dyn Network>,
     norms: Normalizers,
     tokenizer: Option<PromptTokenizer>,
     fingerprint: String,
     placement: Placement,
 }
 
-fn block_mask(ar: &[bool], dev: &Device) -> Result<Tensor> {
-    // big_vision: token i may attend j iff cumsum(ar)[j] <= cumsum(ar)[i].
+/// The mask `[n, n]` of a token sequence with big_vision / LeRobot block flags `ar`: token
+/// i may attend j iff `cumsum(ar)[j] <= cumsum(ar)[i]` (0, else [`MASK_VALUE`]).
+pub(super) fn block_mask(ar: &[bool], dev: &Device) -> Result<Tensor> {
     let cum: Vec<u32> = ar
         .iter()
         .scan(0u32, |c, &a| {
@@ -210,80 +197,10 @@ impl Policy {
         w: &Weights,
         opts: &LoadOptions,
     ) -> Result<Self> {
-        let arch = ArchConfig::infer(cfg, sidecar, w, dir)?;
-        let kind = arch.kind;
-        let state_dim = cfg.state_dim(dir)?;
-        let action_dim = cfg.action_dim(dir)?;
-        if state_dim > arch.max_state_dim || action_dim > arch.max_action_dim {
-            return Err(ModelError::Checkpoint {
-                path: dir.join("config.json"),
-                msg: format!(
-                    "state dim {state_dim} / action dim {action_dim} exceed max_state_dim {} / max_action_dim {}",
-                    arch.max_state_dim, arch.max_action_dim
-                ),
-            });
-        }
-        let cameras: Vec<String> = cfg
-            .camera_keys()
-            .iter()
-            .map(|k| {
-                k.strip_prefix("observation.images.")
-                    .unwrap_or(k)
-                    .to_string()
-            })
-            .collect();
-        if cameras.is_empty() {
-            return Err(ModelError::Checkpoint {
-                path: dir.join("config.json"),
-                msg: "no VISUAL input features (observation.images.*)".into(),
-            });
-        }
-        let image_size = cfg
-            .image_resolution
-            .as_ref()
-            .and_then(|r| r.first().copied())
-            .unwrap_or(arch.vision.image_size);
-        if image_size != arch.vision.image_size {
-            return Err(ModelError::Checkpoint {
-                path: dir.join("config.json"),
-                msg: format!(
-                    "image_resolution {image_size} does not match the SigLIP position grid ({} px)",
-                    arch.vision.image_size
-                ),
-            });
-        }
-        let (vw, ew) = (arch.vlm.width, arch.expert.width);
-        let siglip = Siglip::load(w, &arch.vision, vw)?;
-        let vlm = Gemma::load(w, keys::VLM, &arch.vlm, false)?;
-        let expert = Gemma::load(w, keys::EXPERT, &arch.expert, kind == PolicyKind::Pi05)?;
-        let embed = w.get(
-            &format!("{}.embed_tokens.weight", keys::VLM),
-            &[arch.vocab_size, vw],
-        )?;
-        let (pa, ps) = (arch.max_action_dim, arch.max_state_dim);
-        let action_in = Linear::load(w, "action_in_proj", pa, ew, true)?;
-        let action_out = Linear::load(w, "action_out_proj", ew, pa, true)?;
-        let head = match kind {
-            PolicyKind::Pi0 => Head::Pi0 {
-                state_proj: Linear::load(w, "state_proj", ps, ew, true)?,
-                mlp_in: Linear::load(w, "action_time_mlp_in", 2 * ew, ew, true)?,
-                mlp_out: Linear::load(w, "action_time_mlp_out", ew, ew, true)?,
-                // ar = [1, 1, 0, ...]: the state token, then the action block.
-                suffix_bias: block_mask(
-                    &(0..=arch.horizon).map(|i| i < 2).collect::<Vec<_>>(),
-                    &w.placement().device,
-                )?,
-            },
-            PolicyKind::Pi05 => Head::Pi05 {
-                time_in: Linear::load(w, "time_mlp_in", ew, ew, true)?,
-                time_out: Linear::load(w, "time_mlp_out", ew, ew, true)?,
-            },
-        };
-        let norms = Normalizers::load(dir, state_dim, action_dim)?;
-        let max_len = cfg.tokenizer_max_length.unwrap_or(match kind {
-            PolicyKind::Pi0 => 48,
-            PolicyKind::Pi05 => 200,
-        });
+        let kind = cfg.policy_kind(dir)?;
+        let max_len = cfg
+            .tokenizer_max_length
+            .unwrap_or(family::default_tokenizer_max_length(kind));
         let tok_path = opts
             .tokenizer
             .clone()
@@ -298,30 +215,21 @@ impl Policy {
         } else {
             None
         };
-        let info = PolicyInfo {
+        let family::Loaded { net, info } = family::load(
             kind,
-            cameras,
-            state_dim,
-            action_dim,
-            horizon: arch.horizon,
-            max_state_dim: ps,
-            max_action_dim: pa,
-            default_steps: cfg.num_inference_steps,
-            image_size,
-            vocab_size: arch.vocab_size,
-            tokenizer_max_length: max_len,
-        };
+            &family::Source {
+                dir,
+                cfg,
+                sidecar,
+                weights: w,
+                tokenizer: tokenizer.as_ref(),
+                tokenizer_max_length: max_len,
+            },
+        )?;
+        let norms = Normalizers::load(dir, info.state_dim, info.action_dim)?;
         Ok(Policy {
             info,
-            embed_scale: (vw as f64).sqrt(),
-            arch,
-            siglip,
-            vlm,
-            expert,
-            embed,
-            action_in,
-            action_out,
-            head,
+            net,
             norms,
             tokenizer,
             fingerprint: w.fingerprint(),
@@ -343,9 +251,9 @@ impl Policy {
         &self.info
     }
 
-    /// The inferred architecture.
-    pub fn arch(&self) -> &ArchConfig {
-        &self.arch
+    /// The VLM's dims (the critic reads its per-layer features).
+    pub fn vlm_dims(&self) -> &DecoderDims {
+        self.net.vlm_dims()
     }
 
     /// A fingerprint of the checkpoint's tensor names and shapes.
@@ -381,62 +289,13 @@ impl Policy {
         Ok(all.pop().expect("one observation, one prefix"))
     }
 
-    /// [`Policy::embed_prefix`] of several observations: SigLIP runs once over all their
-    /// images, the token embedding once over all their tokens.
+    /// [`Policy::embed_prefix`] of several observations: the vision tower runs once over all
+    /// their images, the token embedding once over all their tokens.
     pub fn embed_prefix_batch(&self, obs: &[&PreparedObservation]) -> Result<Vec<Tensor>> {
-        let present: Vec<&[f32]> = obs
-            .iter()
-            .flat_map(|o| o.images.iter().flatten().map(|v| v.as_slice()))
-            .collect();
-        let w = self.arch.vlm.width;
-        let np = self.arch.vision.num_patches;
-        let img = if present.is_empty() {
-            None
-        } else {
-            let img = self.siglip.forward(&present)?;
-            Some(img.reshape((present.len() * np, w))?)
-        };
-        let ids: Vec<u32> = obs.iter().flat_map(|o| o.tokens.iter().copied()).collect();
-        let lang = if ids.is_empty() {
-            None
-        } else {
-            let ids = Tensor::new(ids.as_slice(), self.device())?;
-            Some((self.embed.index_select(&ids, 0)? * self.embed_scale)?)
-        };
-        let (mut first_img, mut first_tok) = (0, 0);
-        let mut out = Vec::with_capacity(obs.len());
-        for o in obs {
-            let cams = o.images.iter().flatten().count();
-            let part = |t: &Option<Tensor>, first: usize, len: usize| -> Result<Option<Tensor>> {
-                Ok(match t {
-                    Some(t) if len > 0 => Some(if len == t.dim(0)? {
-                        t.clone()
-                    } else {
-                        t.narrow(0, first, len)?
-                    }),
-                    _ => None,
-                })
-            };
-            let img_o = part(&img, first_img * np, cams * np)?;
-            let lang_o = part(&lang, first_tok, o.tokens.len())?;
-            first_img += cams;
-            first_tok += o.tokens.len();
-            out.push(match (img_o, lang_o) {
-                (Some(img), Some(lang)) => Tensor::cat(&[&img.to_dtype(lang.dtype())?, &lang], 0)?,
-                (Some(img), None) => img,
-                (None, Some(lang)) => lang,
-                (None, None) => {
-                    return Err(ModelError::invalid(
-                        "observation",
-                        "nothing to prefill: no image and no token",
-                    ))
-                }
-            });
-        }
-        Ok(out)
+        self.net.embed_prefix_batch(obs)
     }
 
-    /// Runs SigLIP and the VLM once over the prefix.
+    /// Runs the vision tower and the VLM once over the prefix.
     pub fn prefill(&self, obs: &PreparedObservation) -> Result<PrefixContext> {
         self.prefill_with(obs, false)
     }
@@ -466,21 +325,7 @@ impl Policy {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
-        let xs = self.embed_prefix_batch(obs)?;
-        let refs: Vec<&Tensor> = xs.iter().collect();
-        let done = self.vlm.prefill_batch(&refs, keep_hidden)?;
-        obs.iter()
-            .zip(done)
-            .map(|(o, (cache, hidden))| {
-                let mut state = o.state_norm.clone();
-                state.resize(self.info.max_state_dim, 0.0);
-                Ok(PrefixContext {
-                    cache,
-                    state: Tensor::from_vec(state, self.info.max_state_dim, self.device())?,
-                    hidden,
-                })
-            })
-            .collect()
+        self.net.prefill_batch(obs, keep_hidden)
     }
 
     /// Runs `tokens` `[T, vlm_width]` through the VLM as an extra block after the prefix
@@ -488,10 +333,7 @@ impl Policy {
     /// expert never attend to them) and returns each layer's output `[T, vlm_width]`.
     /// This is how the critic's learnable queries read the context.
     pub fn vlm_block_hidden(&self, ctx: &PrefixContext, tokens: &Tensor) -> Result<Vec<Tensor>> {
-        let hidden = self
-            .vlm
-            .block_hidden(&tokens.unsqueeze(0)?, &ctx.cache, ctx.cache.len)?;
-        hidden.into_iter().map(|h| Ok(h.squeeze(0)?)).collect()
+        self.net.vlm_block_hidden(ctx, tokens)
     }
 
     /// The velocity `v(x, t)` `[n, H, max_action_dim]` for `x` of the same shape.
@@ -503,8 +345,7 @@ impl Policy {
     /// [`Policy::velocity`] of several groups `(context, x [n_g, H, max_action_dim], t)` in
     /// one pass: the suffix tokens of all groups go through the action projections, the
     /// time MLPs and every linear layer of the expert as one matrix; each group attends to
-    /// its own prefix K/V at its own positions, with its own time (PI0: the time embedding
-    /// concatenated to its rows; PI0.5: its adaRMS modulation) and, for PI0, its own state
+    /// its own prefix K/V at its own positions, with its own time and (PI0) its own state
     /// token. Returns one velocity per group.
     pub fn velocity_groups(
         &self,
@@ -514,7 +355,6 @@ impl Policy {
             return Ok(Vec::new());
         };
         let (_, h, d) = x0.dims3()?;
-        let mut rows = Vec::with_capacity(groups.len());
         for (_, x, _) in groups {
             let (n, hx, dx) = x.dims3()?;
             if (hx, dx) != (h, d) || n == 0 {
@@ -526,92 +366,8 @@ impl Policy {
                     ),
                 ));
             }
-            rows.push(n);
         }
-        let r: usize = rows.iter().sum();
-        let x = if groups.len() == 1 {
-            x0.clone()
-        } else {
-            Tensor::cat(&groups.iter().map(|g| g.1).collect::<Vec<_>>(), 0)?
-        };
-        let ew = self.arch.expert.width;
-        let temb = groups
-            .iter()
-            .map(|g| {
-                sincos_time(
-                    g.2,
-                    ew,
-                    self.arch.min_period,
-                    self.arch.max_period,
-                    self.device(),
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let temb = Tensor::stack(&temb, 0)?; // [G, ew]
-        let actions = self.action_in.forward(&x)?;
-        let suffix_groups: Vec<SuffixGroup<'_>> = groups
-            .iter()
-            .zip(&rows)
-            .map(|((ctx, _, _), &n)| SuffixGroup {
-                cache: &ctx.cache,
-                start: ctx.cache.len,
-                rows: n,
-            })
-            .collect();
-        let out = match &self.head {
-            Head::Pi0 {
-                state_proj,
-                mlp_in,
-                mlp_out,
-                suffix_bias,
-            } => {
-                // Each row's group, to give it its group's time embedding and state token.
-                let of_row: Vec<u32> = rows
-                    .iter()
-                    .enumerate()
-                    .flat_map(|(g, &n)| std::iter::repeat_n(g as u32, n))
-                    .collect();
-                let of_row = Tensor::new(of_row.as_slice(), self.device())?;
-                let temb = temb
-                    .index_select(&of_row, 0)?
-                    .unsqueeze(1)?
-                    .broadcast_as((r, h, ew))?;
-                let at = Tensor::cat(&[&actions, &temb], 2)?;
-                let at = mlp_out.forward(&candle_nn::ops::silu(&mlp_in.forward(&at)?)?)?;
-                let states: Vec<&Tensor> = groups.iter().map(|g| &g.0.state).collect();
-                let state = state_proj.forward(&Tensor::stack(&states, 0)?)?; // [G, ew]
-                let state = state.index_select(&of_row, 0)?.unsqueeze(1)?;
-                let suffix = Tensor::cat(&[&state, &at], 1)?;
-                let y = self.expert.forward_suffix_groups(
-                    &suffix,
-                    &suffix_groups,
-                    Some(suffix_bias),
-                    None,
-                )?;
-                y.narrow(1, 1, h)?
-            }
-            Head::Pi05 { time_in, time_out } => {
-                let cond = candle_nn::ops::silu(&time_in.forward(&temb)?)?;
-                let cond = candle_nn::ops::silu(&time_out.forward(&cond)?)?;
-                let mods = self.expert.modulation_groups(&cond)?;
-                let mods: Vec<&StepModulation> = mods.iter().collect();
-                // ar = [1, 0, 0, ...]: the 50 action tokens attend to each other freely.
-                self.expert
-                    .forward_suffix_groups(&actions, &suffix_groups, None, Some(&mods))?
-            }
-        };
-        let v = self.action_out.forward(&out.contiguous()?)?;
-        if groups.len() == 1 {
-            return Ok(vec![v]);
-        }
-        let mut first = 0;
-        rows.iter()
-            .map(|&n| {
-                let part = v.narrow(0, first, n)?;
-                first += n;
-                Ok(part)
-            })
-            .collect()
+        self.net.velocity_groups(groups)
     }
 
     /// A group of `n` sampling rows on `ctx` at the start of its integration (step 0 of

@@ -34,11 +34,13 @@ impl Preprocessor {
     }
 }
 
-/// Prefix tokens a prepared observation holds (the image patches of the present cameras
-/// and the prompt's tokens): the valid length of its prefix.
+/// Prefix tokens a prepared observation holds (the image tokens of the present cameras, the
+/// prompt's tokens and what the family adds around them): the valid length of its prefix.
 pub fn prefix_tokens(info: &PolicyInfo, obs: &PreparedObservation) -> usize {
-    let side = info.image_size / 14;
-    obs.images.iter().flatten().count() * side * side + obs.tokens.len()
+    let l = &info.prefix;
+    let present = obs.images.iter().flatten().count();
+    let empty = (obs.images.len() - present).min(l.empty_cameras);
+    present * l.per_camera + empty * l.per_empty_camera + obs.tokens.len() + l.trailing
 }
 
 /// Decodes and resizes images, normalizes the state and tokenizes the prompt.
@@ -91,7 +93,8 @@ pub(crate) fn prepare(
             Pixels::Encoded(_) => format!("{field}.encoded"),
         };
         let decoded = image::decode(&img.pixels, &pixels_field)?;
-        let resized = image::resize_with_pad(&decoded, info.image_size, info.image_size);
+        let resized =
+            image::resize_with_pad_at(&decoded, info.image_size, info.image_size, info.image_pad);
         drop(decoded);
         images[slot] = Some(image::to_chw_signed(&resized));
     }

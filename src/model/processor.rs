@@ -1,7 +1,7 @@
 //! LeRobot's processors, as the checkpoint's `policy_preprocessor.json` /
 //! `policy_postprocessor.json` describe them: state/action (un)normalization with the
 //! stats from the safetensors files they name, and prompt building + tokenization
-//! (PI0: `task + "\n"`; PI0.5: `Task: <task>, State: <256 bins>;\nAction: `).
+//! (PI0 and SmolVLA: `task + "\n"`; PI0.5: `Task: <task>, State: <256 bins>;\nAction: `).
 
 use std::path::{Path, PathBuf};
 
@@ -248,7 +248,8 @@ impl Normalizers {
 /// The prompt LeRobot tokenizes for a task.
 pub fn build_prompt(kind: PolicyKind, task: &str, state_norm: &[f32]) -> String {
     match kind {
-        PolicyKind::Pi0 => {
+        // SmolVLA's `smolvla_new_line_processor` is PI0's rule.
+        PolicyKind::Pi0 | PolicyKind::SmolVla => {
             if task.ends_with('\n') {
                 task.to_string()
             } else {
@@ -304,6 +305,11 @@ impl PromptTokenizer {
             ModelError::Tokenizer(format!("cannot configure {}: {e}", path.display()))
         })?;
         Ok(PromptTokenizer { inner, max_len })
+    }
+
+    /// The id of a token of the vocabulary (SmolVLA's image special tokens).
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.inner.token_to_id(token)
     }
 
     /// Token ids of the prompt (special tokens as the tokenizer defines them), truncated to

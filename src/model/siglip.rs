@@ -1,14 +1,14 @@
-//! SigLIP vision tower + PaliGemma's multi-modal projector: images `[C, 3, S, S]` in
-//! `[-1, 1]` -> `[C, num_patches, vlm_width]` image tokens (not scaled).
+//! The SigLIP vision tower (PaliGemma's, and SmolVLM's, which is the same network under
+//! other keys), optionally followed by PaliGemma's multi-modal projector: images
+//! `[C, 3, S, S]` in `[-1, 1]` -> `[C, num_patches, width]` (the projector's width, else
+//! the tower's after its post-LayerNorm).
 
 use candle_core::Tensor;
 
-use super::config::{keys, VisionDims};
+use super::config::VisionDims;
 use super::layers::{gelu_tanh, merge_heads, softmax, split_heads, LayerNorm, Linear};
 use super::weights::Weights;
 use super::Result;
-
-const LN_EPS: f32 = 1e-6;
 
 struct Block {
     ln1: LayerNorm,
@@ -27,13 +27,19 @@ pub struct Siglip {
     pos: Tensor,
     blocks: Vec<Block>,
     post_ln: LayerNorm,
-    projector: Linear,
+    projector: Option<Linear>,
 }
 
 impl Siglip {
-    pub fn load(w: &Weights, dims: &VisionDims, vlm_width: usize) -> Result<Self> {
-        let p = keys::VISION;
+    /// The tower under `p` (`…vision_model`) and, if given, a projector `(key, width)`.
+    pub fn load(
+        w: &Weights,
+        p: &str,
+        dims: &VisionDims,
+        projector: Option<(&str, usize)>,
+    ) -> Result<Self> {
         let d = dims.width;
+        let eps = dims.layer_norm_eps;
         let pk = format!("{p}.embeddings.patch_embedding");
         let conv = w.get(&format!("{pk}.weight"), &[d, 3, dims.patch, dims.patch])?;
         let bias = w.get(&format!("{pk}.bias"), &[d])?;
@@ -46,7 +52,7 @@ impl Siglip {
         for i in 0..dims.depth {
             let b = format!("{p}.encoder.layers.{i}");
             blocks.push(Block {
-                ln1: LayerNorm::load(w, &format!("{b}.layer_norm1"), d, LN_EPS)?,
+                ln1: LayerNorm::load(w, &format!("{b}.layer_norm1"), d, eps)?,
                 qkv: {
                     let part = |n: &str| -> Result<(Tensor, Tensor)> {
                         Ok((
@@ -61,7 +67,7 @@ impl Siglip {
                     )?
                 },
                 o: Linear::load(w, &format!("{b}.self_attn.out_proj"), d, d, true)?,
-                ln2: LayerNorm::load(w, &format!("{b}.layer_norm2"), d, LN_EPS)?,
+                ln2: LayerNorm::load(w, &format!("{b}.layer_norm2"), d, eps)?,
                 fc1: Linear::load(w, &format!("{b}.mlp.fc1"), d, dims.mlp, true)?,
                 fc2: Linear::load(w, &format!("{b}.mlp.fc2"), dims.mlp, d, true)?,
             });
@@ -71,8 +77,10 @@ impl Siglip {
             patch,
             pos,
             blocks,
-            post_ln: LayerNorm::load(w, &format!("{p}.post_layernorm"), d, LN_EPS)?,
-            projector: Linear::load(w, keys::PROJECTOR, d, vlm_width, true)?,
+            post_ln: LayerNorm::load(w, &format!("{p}.post_layernorm"), d, eps)?,
+            projector: projector
+                .map(|(key, width)| Linear::load(w, key, d, width, true))
+                .transpose()?,
         })
     }
 
@@ -104,7 +112,7 @@ impl Siglip {
         )?)
     }
 
-    /// Image tokens `[C, num_patches, vlm_width]` for `C` images (each `3*S*S`, CHW, [-1,1]).
+    /// `[C, num_patches, width]` for `C` images (each `3*S*S`, CHW, [-1,1]).
     pub fn forward(&self, images: &[&[f32]]) -> Result<Tensor> {
         let c = images.len();
         let (t, d, h) = (self.dims.num_patches, self.dims.width, self.dims.heads);
@@ -130,6 +138,9 @@ impl Siglip {
             x = (x + y)?;
         }
         let x = self.post_ln.forward(&x)?;
-        self.projector.forward(&x)
+        match &self.projector {
+            Some(p) => p.forward(&x),
+            None => Ok(x),
+        }
     }
 }

@@ -1,12 +1,15 @@
-//! Gemma decoder stacks: the VLM (prefill over the prefix) and the action expert (joint
-//! attention over the shared prefix cache plus its own suffix tokens).
+//! Decoder stacks (PaliGemma's Gemma, SmolVLM's Llama; [`Flavor`] says which): the VLM
+//! (prefill over the prefix) and PI's action expert (joint attention over the shared prefix
+//! cache plus its own suffix tokens). SmolVLA's expert, which interleaves cross-attention
+//! layers, is built in `smolvla.rs` from the pieces exported here ([`attend`],
+//! [`apply_rope`], [`Flavor::rope_for_groups`]).
 //!
 //! The prefix K/V cache is an explicit immutable value ([`KvCache`]): the expert reads it
 //! for all N samples through stride-0 broadcasts, never copying it N times.
 //!
-//! Both passes also run batched over several independent sequences: [`Gemma::prefill_batch`]
+//! Both passes also run batched over several independent sequences: [`Decoder::prefill_batch`]
 //! (several prefixes, their valid tokens concatenated into one matrix for every linear
-//! layer, attention per prefix) and [`Gemma::forward_suffix_groups`] (suffix rows of several
+//! layer, attention per prefix) and [`Decoder::forward_suffix_groups`] (suffix rows of several
 //! groups, each group reading its own prefix cache at its own positions and, for PI0.5, with
 //! its own adaptive-norm modulation). Everything but the linear layers is computed per row
 //! or per group with the same shapes as alone, so a group's result differs from its result
@@ -15,10 +18,10 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use super::config::GemmaDims;
+use super::config::DecoderDims;
 use super::layers::{
-    geglu, rope_tables, softmax, split_heads, AdaRmsNorm, GemmaRmsNorm, Linear, Modulation,
-    ROPE_THETA,
+    geglu, rope_tables_with, softmax, split_heads, swiglu, AdaRmsNorm, Linear, Modulation, RmsNorm,
+    RopeRule, ROPE_THETA,
 };
 use super::weights::Weights;
 use super::Result;
@@ -39,17 +42,87 @@ impl KvCache {
     }
 }
 
+/// The numerics that differ between the decoder families the policies use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Flavor {
+    /// PaliGemma's Gemma (PI0 / PI0.5): RMSNorm with `(1 + w)` and eps 1e-6, GeGLU
+    /// (gelu_tanh), HF's RoPE tables.
+    Gemma,
+    /// SmolVLM's Llama as LeRobot's SmolVLA runs it: RMSNorm with `w` and `rms_eps`, SwiGLU
+    /// (silu), LeRobot's own `apply_rope` (base 10000 whatever the text config says).
+    Llama { rms_eps: f32 },
+}
+
+impl Flavor {
+    /// The RMSNorm `key` of width `dim`.
+    pub fn norm(&self, w: &Weights, key: &str, dim: usize) -> Result<RmsNorm> {
+        match self {
+            Flavor::Gemma => RmsNorm::load_gemma(w, key, dim),
+            Flavor::Llama { rms_eps } => RmsNorm::load_plain(w, key, dim, *rms_eps),
+        }
+    }
+
+    /// The gated MLP activation of stacked gate/up projections `[.., 2m]`.
+    pub fn gated(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Flavor::Gemma => geglu(x),
+            Flavor::Llama { .. } => swiglu(x),
+        }
+    }
+
+    /// RoPE cos/sin tables `[len, hd/2]` for positions `start..start+len`.
+    pub fn rope_tables(
+        &self,
+        start: usize,
+        len: usize,
+        hd: usize,
+        dev: &Device,
+        dtype: DType,
+    ) -> Result<(Tensor, Tensor)> {
+        let rule = match self {
+            Flavor::Gemma => RopeRule::TimesInverse,
+            Flavor::Llama { .. } => RopeRule::DivideByTimescale,
+        };
+        rope_tables_with(rule, start, len, hd, ROPE_THETA, dev, dtype)
+    }
+
+    /// Tables for `t` tokens of several groups of batch rows, `(start, rows)` each at its own
+    /// positions `start..start+t`: `[t, hd/2]` when all start alike, else `[B, t, hd/2]`.
+    pub fn rope_for_groups(
+        &self,
+        groups: &[(usize, usize)],
+        t: usize,
+        hd: usize,
+        dev: &Device,
+        dtype: DType,
+    ) -> Result<(Tensor, Tensor)> {
+        if groups.iter().all(|g| g.0 == groups[0].0) {
+            return self.rope_tables(groups[0].0, t, hd, dev, dtype);
+        }
+        let (mut cs, mut ss) = (Vec::new(), Vec::new());
+        for &(start, rows) in groups {
+            let (c, s) = self.rope_tables(start, t, hd, dev, dtype)?;
+            cs.push(c.unsqueeze(0)?.broadcast_as((rows, c.dim(0)?, c.dim(1)?))?);
+            ss.push(s.unsqueeze(0)?.broadcast_as((rows, s.dim(0)?, s.dim(1)?))?);
+        }
+        Ok((
+            Tensor::cat(&cs, 0)?.contiguous()?,
+            Tensor::cat(&ss, 0)?.contiguous()?,
+        ))
+    }
+}
+
 enum Norm {
-    Plain(GemmaRmsNorm),
+    Plain(RmsNorm),
     Ada(AdaRmsNorm),
 }
 
 impl Norm {
-    fn load(w: &Weights, key: &str, dim: usize, ada: bool) -> Result<Self> {
+    fn load(w: &Weights, key: &str, dim: usize, ada: bool, flavor: Flavor) -> Result<Self> {
         Ok(if ada {
             Norm::Ada(AdaRmsNorm::load(w, key, dim, dim)?)
         } else {
-            Norm::Plain(GemmaRmsNorm::load(w, key, dim)?)
+            Norm::Plain(flavor.norm(w, key, dim)?)
         })
     }
 
@@ -123,8 +196,8 @@ fn per_rows(
 
 /// Rotary embedding of `x` `[B, H, T, hd]` with tables `[T, hd/2]` (shared by the batch) or
 /// `[B, T, hd/2]` (per batch row). candle's fused rope has no backward pass: tensors that
-/// carry gradients take composed ops (see `GemmaRmsNorm::forward`).
-fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> candle_core::Result<Tensor> {
+/// carry gradients take composed ops (see `RmsNorm::forward`).
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> candle_core::Result<Tensor> {
     if !x.track_op() {
         return candle_nn::rotary_emb::rope(x, cos, sin);
     }
@@ -158,7 +231,7 @@ pub struct StepModulation {
     final_norm: Option<Modulation>,
 }
 
-/// One group of suffix rows for [`Gemma::forward_suffix_groups`]: `rows` consecutive batch
+/// One group of suffix rows for [`Decoder::forward_suffix_groups`]: `rows` consecutive batch
 /// rows that attend to `cache` and sit at positions `start..start+T`.
 #[derive(Clone, Copy)]
 pub struct SuffixGroup<'a> {
@@ -167,10 +240,11 @@ pub struct SuffixGroup<'a> {
     pub rows: usize,
 }
 
-/// One Gemma stack. Its hidden states, matrices and K/V cache are in `dtype` (f32, or bf16
-/// under the mixed rule); norms and softmax compute in f32.
-pub struct Gemma {
-    pub dims: GemmaDims,
+/// One decoder stack. Its hidden states, matrices and K/V cache are in `dtype` (f32, or
+/// bf16 under the mixed rule); norms and softmax compute in f32.
+pub struct Decoder {
+    pub dims: DecoderDims,
+    flavor: Flavor,
     layers: Vec<Layer>,
     final_norm: Norm,
     device: Device,
@@ -180,17 +254,17 @@ pub struct Gemma {
 /// The prefix one group of suffix rows attends to: keys and values `[Hkv, P, hd]` and how
 /// many consecutive batch rows (samples) read it.
 #[derive(Clone, Copy)]
-struct GroupPrefix<'a> {
-    k: &'a Tensor,
-    v: &'a Tensor,
-    rows: usize,
+pub struct GroupPrefix<'a> {
+    pub k: &'a Tensor,
+    pub v: &'a Tensor,
+    pub rows: usize,
 }
 
 /// Attention of `q` `[B, Hq, T, hd]` (RoPE applied, already scaled) over the tokens' own keys
 /// `ks`, `vs` `[B, Hkv, T, hd]`, preceded, when `prefixes` is not empty, by the prefix of each
 /// sample's group: the groups cover the `B` samples in order, `rows` each. `bias` `[T, T]`
 /// masks own keys (0 or a large finite negative). Returns `[B, Hq, T, hd]`.
-fn attend(
+pub fn attend(
     q: &Tensor,
     ks: &Tensor,
     vs: &Tensor,
@@ -302,9 +376,15 @@ fn own_scores(qj: &Tensor, ksj: &Tensor, bias: Option<&Tensor>, g: usize) -> Res
     })
 }
 
-impl Gemma {
+impl Decoder {
     /// Loads `depth` layers under `prefix` (`...layers.{i}`) and `prefix.norm`.
-    pub fn load(w: &Weights, prefix: &str, dims: &GemmaDims, adaptive: bool) -> Result<Self> {
+    pub fn load(
+        w: &Weights,
+        prefix: &str,
+        dims: &DecoderDims,
+        adaptive: bool,
+        flavor: Flavor,
+    ) -> Result<Self> {
         let (d, hd) = (dims.width, dims.head_dim);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
@@ -322,7 +402,7 @@ impl Gemma {
                 get("mlp.up_proj", dims.mlp, d)?,
             );
             layers.push(Layer {
-                in_norm: Norm::load(w, &format!("{l}.input_layernorm"), d, adaptive)?,
+                in_norm: Norm::load(w, &format!("{l}.input_layernorm"), d, adaptive, flavor)?,
                 qkv: Linear::new(&Tensor::cat(&[&q, &kk, &vv], 0)?, None)?,
                 o: Linear::load(
                     w,
@@ -331,30 +411,31 @@ impl Gemma {
                     d,
                     false,
                 )?,
-                post_norm: Norm::load(w, &format!("{l}.post_attention_layernorm"), d, adaptive)?,
+                post_norm: Norm::load(
+                    w,
+                    &format!("{l}.post_attention_layernorm"),
+                    d,
+                    adaptive,
+                    flavor,
+                )?,
                 gate_up: Linear::new(&Tensor::cat(&[&g, &u], 0)?, None)?,
                 down: Linear::load(w, &format!("{l}.mlp.down_proj"), dims.mlp, d, false)?,
             });
         }
         let dtype = layers.first().map(|l| l.qkv.dtype()).unwrap_or(DType::F32);
-        Ok(Gemma {
+        Ok(Decoder {
             dims: dims.clone(),
+            flavor,
             layers,
-            final_norm: Norm::load(w, &format!("{prefix}.norm"), d, adaptive)?,
+            final_norm: Norm::load(w, &format!("{prefix}.norm"), d, adaptive, flavor)?,
             device: w.placement().device.clone(),
             dtype,
         })
     }
 
     fn rope(&self, start: usize, len: usize) -> Result<(Tensor, Tensor)> {
-        rope_tables(
-            start,
-            len,
-            self.dims.head_dim,
-            ROPE_THETA,
-            &self.device,
-            self.dtype,
-        )
+        self.flavor
+            .rope_tables(start, len, self.dims.head_dim, &self.device, self.dtype)
     }
 
     /// The dtype of the hidden states and the K/V cache.
@@ -412,9 +493,9 @@ impl Gemma {
         let q = split_heads(&qkv.narrow(2, 0, h * hd)?, b, t, h, hd)?;
         let k = split_heads(&qkv.narrow(2, h * hd, kv * hd)?, b, t, kv, hd)?;
         let v = split_heads(&qkv.narrow(2, (h + kv) * hd, kv * hd)?, b, t, kv, hd)?;
-        let q = rope(&q, cos, sin)?;
-        let k = rope(&k, cos, sin)?;
-        // For the Gemma head dims (16, 64, 256) hd^-1/2 is a power of two, so scaling q
+        let q = apply_rope(&q, cos, sin)?;
+        let k = apply_rope(&k, cos, sin)?;
+        // For the Gemma and SmolVLM head dims (16, 64, 256) hd^-1/2 is a power of two, so scaling q
         // instead of the scores (as HF does) is exact; for other dims it differs by rounding
         // only.
         let q = (q * (1.0 / (hd as f64).sqrt()))?;
@@ -436,7 +517,7 @@ impl Gemma {
         let o = l.o.forward(&att)?;
         let x = gated_residual(x, &o, gates.0, rows)?;
         let (y, gate2) = l.post_norm.forward_rows(&x, gates.1, rows)?;
-        let m = geglu(&l.gate_up.forward(&y)?)?;
+        let m = self.flavor.gated(&l.gate_up.forward(&y)?)?;
         let m = l.down.forward(&m)?;
         let out = gated_residual(&x, &m, &gate2, rows)?;
         debug_assert_eq!(out.dims3()?, (b, t, d));
@@ -448,24 +529,36 @@ impl Gemma {
     /// hidden states `[P, width]` (layer 1..=L), for the critic; without it the last
     /// layer's attention output and MLP, which nothing reads, are skipped.
     pub fn prefill(&self, x: &Tensor, keep_hidden: bool) -> Result<(KvCache, Vec<Tensor>)> {
-        let mut out = self.prefill_batch(&[x], keep_hidden)?;
+        let mut out = self.prefill_batch(&[x], &[], keep_hidden)?;
         Ok(out.pop().expect("one prefix, one cache"))
     }
 
-    /// [`Gemma::prefill`] of several independent prefixes `xs[i]` `[P_i, width]` in one pass:
+    /// [`Decoder::prefill`] of several independent prefixes `xs[i]` `[P_i, width]` in one pass:
     /// their tokens are concatenated into one `[sum P_i, width]` matrix for the norms and
     /// every linear layer (QKV, out, MLP), while RoPE (positions `0..P_i` each) and attention
     /// are per prefix, with the same shapes as alone. Each result owns its tensors (nothing
     /// is shared between prefixes, so each context can be dropped on its own).
+    ///
+    /// `biases` is empty (every prefix bidirectional) or one `[P_i, P_i]` mask per prefix
+    /// (0 or a large finite negative; SmolVLA's state token is a block of its own).
     pub fn prefill_batch(
         &self,
         xs: &[&Tensor],
+        biases: &[Tensor],
         keep_hidden: bool,
     ) -> Result<Vec<(KvCache, Vec<Tensor>)>> {
         let n = xs.len();
         if n == 0 {
             return Ok(Vec::new());
         }
+        if !biases.is_empty() && biases.len() != n {
+            return Err(candle_core::Error::Msg(format!(
+                "{} prefix masks for {n} prefixes",
+                biases.len()
+            ))
+            .into());
+        }
+        let bias = |i: usize| biases.get(i);
         let lens: Vec<usize> = xs
             .iter()
             .map(|x| x.dim(0))
@@ -520,12 +613,12 @@ impl Gemma {
                 break;
             }
             let att = if n == 1 {
-                attend(&q, &k, &v, &[], None)?
+                attend(&q, &k, &v, &[], bias(0))?
             } else {
                 let parts: Vec<Tensor> = (0..n)
                     .map(|i| {
                         let part = |t: &Tensor| t.narrow(2, offs[i], lens[i]);
-                        attend(&part(&q)?, &part(&k)?, &part(&v)?, &[], None)
+                        attend(&part(&q)?, &part(&k)?, &part(&v)?, &[], bias(i))
                     })
                     .collect::<Result<_>>()?;
                 Tensor::cat(&parts, 2)?
@@ -572,27 +665,14 @@ impl Gemma {
             )
             .into());
         }
-        let (cos, sin) = if groups.iter().all(|g| g.start == groups[0].start) {
-            self.rope(groups[0].start, t)?
-        } else {
-            // Per batch row tables `[B, T, hd/2]`: each group's rows at its own positions.
-            let (mut cs, mut ss) = (Vec::new(), Vec::new());
-            for g in groups {
-                let (c, s) = self.rope(g.start, t)?;
-                cs.push(
-                    c.unsqueeze(0)?
-                        .broadcast_as((g.rows, c.dim(0)?, c.dim(1)?))?,
-                );
-                ss.push(
-                    s.unsqueeze(0)?
-                        .broadcast_as((g.rows, s.dim(0)?, s.dim(1)?))?,
-                );
-            }
-            (
-                Tensor::cat(&cs, 0)?.contiguous()?,
-                Tensor::cat(&ss, 0)?.contiguous()?,
-            )
-        };
+        let starts: Vec<(usize, usize)> = groups.iter().map(|g| (g.start, g.rows)).collect();
+        let (cos, sin) = self.flavor.rope_for_groups(
+            &starts,
+            t,
+            self.dims.head_dim,
+            &self.device,
+            self.dtype,
+        )?;
         let mut x = x.to_dtype(self.dtype)?;
         let pick = |i: usize, second: bool| -> Vec<Option<&Modulation>> {
             match mods {
@@ -648,7 +728,7 @@ impl Gemma {
         self.forward_suffix_groups(x, &[group], bias, mods.as_ref().map(|m| &m[..]))
     }
 
-    /// [`Gemma::forward_suffix`] for several groups of batch rows in one pass: the rows of
+    /// [`Decoder::forward_suffix`] for several groups of batch rows in one pass: the rows of
     /// all groups go through the norms and every linear layer as one matrix; each group
     /// attends to its own prefix cache at its own positions, with its own modulation
     /// (`mods[g]`, PI0.5) when given. `groups` cover `x`'s batch in order. Returns the

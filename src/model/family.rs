@@ -1,0 +1,185 @@
+//! Where a policy family plugs in. [`Policy`](super::Policy) is the one type the engine
+//! and the jobs use; it holds what every family shares (normalizers, tokenizer, the
+//! description clients get) and a family's network behind [`Network`]. [`load`] is the
+//! registry: `config.json`'s `type` picks the family's loader.
+//!
+//! A new family touches: [`PolicyKind`] (its name), [`load`] and
+//! [`default_tokenizer_max_length`] here, a module of its own beside `pi.rs` /
+//! `smolvla.rs` implementing [`Network`], its prompt rule in
+//! [`super::processor::build_prompt`], and `make_tiny` if it gets a generator. The engine,
+//! the scheduler, the clutch, RTC, the critic and the front ends do not change.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+
+use super::config::{DecoderDims, LeRobotConfig, Sidecar};
+use super::layers::sincos_time;
+use super::policy::PrefixContext;
+use super::processor::PromptTokenizer;
+use super::weights::Weights;
+use super::{ModelError, PolicyInfo, PolicyKind, PreparedObservation, Result};
+
+/// What differs between families: how an observation becomes a prefix and its K/V cache,
+/// and how the expert turns `(x_t, t)` into a velocity over that cache. Everything else
+/// (preprocessing rules, normalization, Euler steps, RTC guidance, slicing) is shared and
+/// lives in [`super::Policy`], configured by the family's [`PolicyInfo`].
+pub trait Network: Send + Sync {
+    /// The VLM's dims (the critic reads its per-layer features).
+    fn vlm_dims(&self) -> &DecoderDims;
+
+    /// Each observation's prefix embeddings `[P_i, vlm_width]`, valid tokens only.
+    fn embed_prefix_batch(&self, obs: &[&PreparedObservation]) -> Result<Vec<Tensor>>;
+
+    /// One context per observation (`obs` not empty), batched as the family can; with
+    /// `keep_hidden` each context keeps every VLM layer's output over its prefix.
+    fn prefill_batch(
+        &self,
+        obs: &[&PreparedObservation],
+        keep_hidden: bool,
+    ) -> Result<Vec<PrefixContext>>;
+
+    /// Every VLM layer's output `[T, vlm_width]` for `tokens` `[T, vlm_width]` run as an
+    /// extra block after `ctx`'s prefix (the critic's learnable queries).
+    fn vlm_block_hidden(&self, ctx: &PrefixContext, tokens: &Tensor) -> Result<Vec<Tensor>>;
+
+    /// The velocity of every group `(context, x [n_g, H, max_action_dim], t)` (not empty,
+    /// shapes checked by the caller), one tensor per group.
+    fn velocity_groups(&self, groups: &[(&PrefixContext, &Tensor, f32)]) -> Result<Vec<Tensor>>;
+}
+
+/// What a family's loader reads.
+pub struct Source<'a> {
+    pub dir: &'a Path,
+    pub cfg: &'a LeRobotConfig,
+    pub sidecar: Option<&'a Sidecar>,
+    pub weights: &'a Weights,
+    pub tokenizer: Option<&'a PromptTokenizer>,
+    pub tokenizer_max_length: usize,
+}
+
+/// A loaded network and the description of the policy it is.
+pub struct Loaded {
+    pub net: Box<dyn Network>,
+    pub info: PolicyInfo,
+}
+
+/// The registry of families: loads `kind`'s network from `src`, then checks what every
+/// family must satisfy.
+pub fn load(kind: PolicyKind, src: &Source<'_>) -> Result<Loaded> {
+    let loaded = match kind {
+        PolicyKind::Pi0 | PolicyKind::Pi05 => super::pi::load(src)?,
+        PolicyKind::SmolVla => super::smolvla::load(src)?,
+    };
+    let info = &loaded.info;
+    if info.state_dim > info.max_state_dim || info.action_dim > info.max_action_dim {
+        return Err(ModelError::Checkpoint {
+            path: src.dir.join("config.json"),
+            msg: format!(
+                "state dim {} / action dim {} exceed max_state_dim {} / max_action_dim {}",
+                info.state_dim, info.action_dim, info.max_state_dim, info.max_action_dim
+            ),
+        });
+    }
+    Ok(loaded)
+}
+
+/// `tokenizer_max_length` when `config.json` does not say (LeRobot's class defaults).
+pub fn default_tokenizer_max_length(kind: PolicyKind) -> usize {
+    match kind {
+        PolicyKind::Pi0 | PolicyKind::SmolVla => 48,
+        PolicyKind::Pi05 => 200,
+    }
+}
+
+/// The short camera names (`observation.images.<name>`) in config order; at least one.
+pub fn camera_names(cfg: &LeRobotConfig, dir: &Path) -> Result<Vec<String>> {
+    let cameras: Vec<String> = cfg
+        .camera_keys()
+        .iter()
+        .map(|k| {
+            k.strip_prefix("observation.images.")
+                .unwrap_or(k)
+                .to_string()
+        })
+        .collect();
+    if cameras.is_empty() {
+        return Err(ModelError::Checkpoint {
+            path: dir.join("config.json"),
+            msg: "no VISUAL input features (observation.images.*)".into(),
+        });
+    }
+    Ok(cameras)
+}
+
+/// `t`'s part `first..first+len` of an optional tensor (along dim 0), `None` when empty.
+pub(super) fn part(t: &Option<Tensor>, first: usize, len: usize) -> Result<Option<Tensor>> {
+    Ok(match t {
+        Some(t) if len > 0 => Some(if len == t.dim(0)? {
+            t.clone()
+        } else {
+            t.narrow(0, first, len)?
+        }),
+        _ => None,
+    })
+}
+
+/// The normalized state padded to `max_state_dim`, `[max_state_dim]`.
+pub(super) fn padded_state(
+    o: &PreparedObservation,
+    max_state_dim: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let mut state = o.state_norm.clone();
+    state.resize(max_state_dim, 0.0);
+    Ok(Tensor::from_vec(state, max_state_dim, dev)?)
+}
+
+/// The groups' rows `x` concatenated along the batch (one group: itself).
+pub(super) fn cat_rows(groups: &[(&PrefixContext, &Tensor, f32)]) -> Result<Tensor> {
+    Ok(if groups.len() == 1 {
+        groups[0].1.clone()
+    } else {
+        Tensor::cat(&groups.iter().map(|g| g.1).collect::<Vec<_>>(), 0)?
+    })
+}
+
+/// Each group's sin-cos time embedding, `[G, dim]`.
+pub(super) fn time_embeddings(
+    groups: &[(&PrefixContext, &Tensor, f32)],
+    dim: usize,
+    min_period: f64,
+    max_period: f64,
+    dev: &Device,
+) -> Result<Tensor> {
+    let temb = groups
+        .iter()
+        .map(|g| sincos_time(g.2, dim, min_period, max_period, dev))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&temb, 0)?)
+}
+
+/// The group index of every row, `[R]` u32.
+pub(super) fn row_groups(rows: &[usize], dev: &Device) -> Result<Tensor> {
+    let of_row: Vec<u32> = rows
+        .iter()
+        .enumerate()
+        .flat_map(|(g, &n)| std::iter::repeat_n(g as u32, n))
+        .collect();
+    Ok(Tensor::new(of_row.as_slice(), dev)?)
+}
+
+/// `v` `[R, ..]` cut back into the groups' rows.
+pub(super) fn split_rows(v: Tensor, rows: &[usize]) -> Result<Vec<Tensor>> {
+    if rows.len() == 1 {
+        return Ok(vec![v]);
+    }
+    let mut first = 0;
+    rows.iter()
+        .map(|&n| {
+            let part = v.narrow(0, first, n)?;
+            first += n;
+            Ok(part)
+        })
+        .collect()
+}
