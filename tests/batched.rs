@@ -53,11 +53,18 @@ fn assert_same_context(a: &PrefixContext, b: &PrefixContext, what: &str) {
             .max(max_abs_diff(&flat(va), &flat(vb)));
     }
     assert_eq!(a.hidden().len(), b.hidden().len(), "{what}: hidden layers");
+    // Hidden states grow with depth (SmolVLA's prefix is scaled by sqrt(width), values ~30):
+    // their budget is relative to their magnitude.
     for (ha, hb) in a.hidden().iter().zip(b.hidden()) {
-        worst = worst.max(max_abs_diff(&flat(ha), &flat(hb)));
+        let (fa, fb) = (flat(ha), flat(hb));
+        let scale = fb.iter().fold(1f32, |m, v| m.max(v.abs()));
+        worst = worst.max(max_abs_diff(&fa, &fb) / scale);
     }
     assert_eq!(flat(a.state()), flat(b.state()), "{what}: state");
-    assert!(worst < ALONE, "{what}: K/V or hidden off by {worst}");
+    assert!(
+        worst < ALONE,
+        "{what}: K/V or (relative) hidden off by {worst}"
+    );
     eprintln!("{what}: K/V and hidden max abs diff vs alone {worst:.2e}");
 }
 
@@ -102,6 +109,11 @@ fn pi0_prefill_batch_equals_prefill_alone() {
 #[test]
 fn pi05_prefill_batch_equals_prefill_alone() {
     prefill_batch_equals_alone("tiny_pi05");
+}
+
+#[test]
+fn smolvla_prefill_batch_equals_prefill_alone() {
+    prefill_batch_equals_alone("tiny_smolvla");
 }
 
 /// A request of the scheduler: its context, noise, row count, step count, and the
@@ -230,6 +242,11 @@ fn pi0_euler_step_groups_equal_alone_and_lerobot() {
 #[test]
 fn pi05_euler_step_groups_equal_alone_and_lerobot() {
     euler_step_golden("tiny_pi05");
+}
+
+#[test]
+fn smolvla_euler_step_groups_equal_alone_and_lerobot() {
+    euler_step_golden("tiny_smolvla");
 }
 
 /// A make-tiny checkpoint, f32 and bf16 (bf16 takes the composed attention, one group at a

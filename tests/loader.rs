@@ -361,3 +361,87 @@ fn load_for_peak_rss() {
         std::fs::metadata(&file).unwrap().len()
     );
 }
+
+/// The SmolVLA fixture built with its config and sidecar rewritten by `edit`, and its
+/// expert cut to the first `expert_layers` layers.
+fn smolvla_with(
+    expert_layers: usize,
+    edit: impl FnOnce(&mut LeRobotConfig, &mut Option<Sidecar>),
+) -> Result<Policy, ModelError> {
+    let dir = fixture_dir("tiny_smolvla");
+    let mut cfg = LeRobotConfig::load(&dir).unwrap();
+    let mut side = Sidecar::load(&dir).unwrap();
+    edit(&mut cfg, &mut side);
+    let mut raw =
+        candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    raw.retain(|k, _| {
+        let Some(rest) = k.strip_prefix("model.vlm_with_expert.lm_expert.layers.") else {
+            return true;
+        };
+        let i: usize = rest.split('.').next().unwrap().parse().unwrap();
+        i < expert_layers
+    });
+    let w = Weights::from_tensors(raw, Path::new("rewritten.safetensors"))?;
+    Policy::from_parts(&dir, &cfg, side.as_ref(), &w, &LoadOptions::default())
+}
+
+fn checkpoint_error(r: Result<Policy, ModelError>) -> String {
+    match r {
+        Err(e @ ModelError::Checkpoint { .. }) => e.to_string(),
+        Err(e) => panic!("expected a checkpoint error, got {e}"),
+        Ok(_) => panic!("expected a checkpoint error, it loaded"),
+    }
+}
+
+// Real SmolVLA checkpoints name their VLM instead of holding its config: an unknown one
+// with no sidecar is refused with the value that is missing and where to give it.
+#[test]
+fn a_smolvla_checkpoint_with_an_unknown_backbone_and_no_sidecar_says_what_to_write() {
+    let msg = checkpoint_error(smolvla_with(4, |cfg, side| {
+        cfg.smolvla.vlm_model_name = Some("someone/unknown-vlm".into());
+        *side = None;
+    }));
+    assert!(msg.contains("vision.num_attention_heads"), "{msg}");
+    assert!(
+        msg.contains("someone/unknown-vlm") && msg.contains("vla_attc.json"),
+        "{msg}"
+    );
+}
+
+// Settings LeRobot itself crashes on are refused (fixture README, "Gotchas"): fewer expert
+// layers than VLM layers under self-attention, and weights whose k/v shapes do not fit the
+// attention path the config picks.
+#[test]
+fn smolvla_settings_lerobot_cannot_run_are_refused() {
+    let msg = checkpoint_error(smolvla_with(2, |cfg, _| {
+        cfg.smolvla.attention_mode = Some("self_attn".into());
+        cfg.smolvla.num_expert_layers = 2;
+    }));
+    assert!(msg.contains("crashes"), "{msg}");
+    let msg = checkpoint_error(smolvla_with(4, |cfg, _| {
+        cfg.smolvla.attention_mode = Some("self_attn".into());
+    }));
+    assert!(msg.contains("k_proj") && msg.contains("layer 1"), "{msg}");
+    // 4 VLM layers over 2 expert layers with cross attention every 4 layers runs in
+    // LeRobot: VLM layer 0 self (expert 0), 1 and 3 pass through, 2 cross (expert 1).
+    let p = smolvla_with(2, |cfg, _| {
+        cfg.smolvla.num_expert_layers = 2;
+        cfg.smolvla.self_attn_every_n_layers = 4;
+    })
+    .unwrap();
+    let g = Golden::load("tiny_smolvla");
+    let ctx = p
+        .prefill(&p.preprocess(&g.observation(0)).unwrap())
+        .unwrap();
+    let out = p.sample(&ctx, &g.row_f32("in.noise", 0), 1, 10).unwrap();
+    assert!(out.iter().all(|v| v.is_finite()));
+    let full = golden_of("tiny_smolvla");
+    assert!(
+        max_abs_diff(&out, &full) > 1e-3,
+        "the skipped layers changed nothing"
+    );
+}
+
+fn golden_of(kind: &str) -> Vec<f32> {
+    Golden::load(kind).row_f32("out.actions_padded_norm", 0)
+}

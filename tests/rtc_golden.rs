@@ -146,12 +146,17 @@ fn pi05_rtc_matches_lerobot() {
     check("tiny_pi05");
 }
 
+#[test]
+fn smolvla_rtc_matches_lerobot() {
+    check("tiny_smolvla");
+}
+
 /// All cases' rows as groups of one `euler_step` loop: each group has its own context,
 /// guidance and step count (case 4 has 5 steps, the others 10), and there is an unguided
 /// group beside them.
 #[test]
 fn guided_groups_stepped_together_match_lerobot() {
-    for kind in ["tiny_pi0", "tiny_pi05"] {
+    for kind in ["tiny_pi0", "tiny_pi05", "tiny_smolvla"] {
         let f = fixture(kind);
         let p = &f.policy;
         let mut guides = Vec::new();
