@@ -21,10 +21,6 @@ use vla_attc::proto::policy_service_client::PolicyServiceClient;
 
 const TOL: f32 = 1e-4;
 
-fn fixture() -> PathBuf {
-    fixture_of("tiny_pi0")
-}
-
 fn fixture_of(kind: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/lerobot")
@@ -205,7 +201,18 @@ async fn serving_client(addr: std::net::SocketAddr) -> PolicyServiceClient<Chann
 
 #[tokio::test]
 async fn lerobot_fixture_actions_over_grpc() {
-    let dir = fixture();
+    fixture_actions_over_grpc("tiny_pi0", "pi0", &["base_0_rgb", "left_wrist_0_rgb"]).await;
+}
+
+// SmolVLA through the same front end and contract: cameras of other sizes than the model's
+// (120x160 and 160x120, resized and padded left/top by the server), the state in the prefix.
+#[tokio::test]
+async fn smolvla_fixture_actions_over_grpc() {
+    fixture_actions_over_grpc("tiny_smolvla", "smolvla", &["camera1", "camera2"]).await;
+}
+
+async fn fixture_actions_over_grpc(kind: &str, model_type: &str, cameras: &[&str]) {
+    let dir = fixture_of(kind);
     let golden = Golden::load(&dir);
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let load_dir = dir.clone();
@@ -220,8 +227,8 @@ async fn lerobot_fixture_actions_over_grpc() {
         .await
         .expect("GetInfo")
         .into_inner();
-    assert_eq!(info.model_type, "pi0");
-    assert_eq!(info.cameras, vec!["base_0_rgb", "left_wrist_0_rgb"]);
+    assert_eq!(info.model_type, model_type);
+    assert_eq!(info.cameras, cameras);
     let (h, ad, pd) = (info.horizon, info.action_dim, info.max_action_dim);
 
     let obs = observation(&dir, &golden);
@@ -256,6 +263,40 @@ async fn lerobot_fixture_actions_over_grpc() {
     assert_eq!(s.chunks.len(), 1);
     assert_eq!((s.chunks[0].horizon, s.chunks[0].action_dim), (h, ad));
     assert_close("Sample out.actions[0]", &s.chunks[0].values, &want);
+
+    // Bad input is named by the request field and the family's own terms (its cameras,
+    // its state size).
+    let mut bad = obs.clone();
+    bad.images[0].camera = "no_such_camera".into();
+    let e = c
+        .act(pb::ActRequest {
+            observation: Some(bad),
+            ..Default::default()
+        })
+        .await
+        .expect_err("unknown camera");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(
+        e.message().contains("observation.images[0].camera") && e.message().contains(cameras[0]),
+        "{}",
+        e.message()
+    );
+    let mut bad = obs.clone();
+    bad.state.push(0.0);
+    let e = c
+        .act(pb::ActRequest {
+            observation: Some(bad),
+            ..Default::default()
+        })
+        .await
+        .expect_err("state too long");
+    assert!(
+        e.message().contains("observation.state")
+            && e.message()
+                .contains(&format!("state_dim = {} values", obs.state.len())),
+        "{}",
+        e.message()
+    );
 
     // The same through Act (mode NEVER).
     let a = c
@@ -321,7 +362,7 @@ async fn lerobot_fixture_actions_over_grpc() {
 /// left-over sent in robot units); the chunks equal LeRobot's, unnormalized, within 1e-4.
 #[tokio::test]
 async fn rtc_goldens_over_grpc() {
-    for kind in ["tiny_pi0", "tiny_pi05"] {
+    for kind in ["tiny_pi0", "tiny_pi05", "tiny_smolvla"] {
         let dir = fixture_of(kind);
         let golden = Golden::load(&dir);
         let rtc = Golden::load_file(&dir, "rtc_golden.safetensors");

@@ -30,6 +30,7 @@ use vla_attc::telemetry::http::HttpLimits;
 mod common;
 use common::http as hostile;
 use common::msgpack::nd;
+use vla_attc::model::Pixels;
 
 type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
@@ -57,8 +58,17 @@ async fn start_with(config: ServerConfig) -> Server {
         out: dir.path().to_path_buf(),
     })
     .expect("make-tiny");
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let path = dir.path().to_path_buf();
+    start_model(config, path, dir).await
+}
+
+/// Serves the checkpoint at `path` (`dir` kept alive with the server).
+async fn start_model(
+    config: ServerConfig,
+    path: std::path::PathBuf,
+    dir: tempfile::TempDir,
+) -> Server {
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let handle = server::start(listener, config, move || {
         Policy::load(&path, &LoadOptions::default())
     })
@@ -630,5 +640,105 @@ async fn http_limits_slowloris_idle_keep_alive_and_the_connection_cap() {
     let _ = field(&infer(&mut ws, libero(0, None)).await, "actions");
     drop(held);
     hostile::eventually_ok(s.openpi, "/healthz").await;
+    s.handle.shutdown().await.expect("shutdown");
+}
+
+/// A SmolVLA checkpoint behind the `lerobot` preset: LeRobot's own keys
+/// (`observation.images.<camera>` at the cameras' own sizes, `observation.state`, `task`)
+/// give the same actions as gRPC Act for the same seed, and a missing state is named by its
+/// LeRobot key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lerobot_preset_serves_smolvla_like_grpc() {
+    let config = ServerConfig {
+        openpi_listen: Some("127.0.0.1:0".parse().unwrap()),
+        openpi: vla_attc::openpi::OpenpiOptions {
+            preset: vla_attc::openpi::Preset::Lerobot,
+            ..Default::default()
+        },
+        ..ServerConfig::default()
+    };
+    let s = start_model(
+        config,
+        common::fixture_dir("tiny_smolvla"),
+        tempfile::tempdir().unwrap(),
+    )
+    .await;
+    let obs = common::Golden::load("tiny_smolvla").observation(0);
+    let mut entries: Vec<(String, Value)> = Vec::new();
+    let mut images = Vec::new();
+    for img in &obs.images {
+        let Pixels::Rgb8 {
+            height,
+            width,
+            data,
+        } = &img.pixels
+        else {
+            unreachable!("golden images are rgb8")
+        };
+        let (h, w) = (*height as usize, *width as usize);
+        entries.push((
+            format!("observation.images.{}", img.camera),
+            nd("|u1", &[h, w, 3], data.clone()),
+        ));
+        images.push(pb::Image {
+            camera: img.camera.clone(),
+            height: *height,
+            width: *width,
+            pixels: Some(pb::image::Pixels::Rgb8(data.clone())),
+        });
+    }
+    let state = nd(
+        "<f4",
+        &[obs.state.len()],
+        obs.state.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    );
+    let (mut ws, meta) = connect(s.openpi, "?mode=never&seed=11").await;
+    assert_eq!(field(&meta, "model_type").as_str(), Some("smolvla"));
+    let frame = |with_state: bool| {
+        let mut e: Vec<(&str, Value)> = entries
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.clone()))
+            .collect();
+        if with_state {
+            e.push(("observation.state", state.clone()));
+        }
+        e.push(("task", Value::from(obs.instruction.as_str())));
+        codec::encode(&codec::map(e))
+    };
+    let resp = infer(&mut ws, frame(true)).await;
+    let mut g = grpc(s.grpc).await;
+    let a = g
+        .act(pb::ActRequest {
+            observation: Some(pb::Observation {
+                images,
+                state: obs.state.clone(),
+                instruction: obs.instruction.clone(),
+                token_ids: vec![],
+            }),
+            clutch: Some(pb::Clutch {
+                mode: pb::ClutchMode::Never as i32,
+                ..Default::default()
+            }),
+            seed: Some(11),
+            noise: None,
+            sequence: 0,
+            keep_context: false,
+            rtc: None,
+        })
+        .await
+        .expect("Act")
+        .into_inner();
+    let chunk = a.chunk.expect("chunk");
+    let (h, d) = (chunk.horizon as usize, chunk.action_dim as usize);
+    assert_eq!((h, d), (50, 6));
+    assert_eq!(actions(&resp, h, d), chunk.values);
+
+    ws.send(Message::Binary(frame(false).into()))
+        .await
+        .expect("send");
+    match next(&mut ws).await {
+        Message::Text(t) => assert!(t.contains("observation.state"), "{t}"),
+        other => panic!("expected a text error, got {other:?}"),
+    }
     s.handle.shutdown().await.expect("shutdown");
 }

@@ -41,6 +41,10 @@ pub enum Preset {
     Droid,
     /// `images/{cam_high,cam_left_wrist,cam_right_wrist}` (CHW), `state`, `prompt`.
     Aloha,
+    /// LeRobot's own keys, as its async-inference client and SO-100 / SO-101 robots send
+    /// them: `observation.images.<camera>` for each of the checkpoint's cameras by name,
+    /// `observation.state`, `task`.
+    Lerobot,
 }
 
 impl std::str::FromStr for Preset {
@@ -50,8 +54,9 @@ impl std::str::FromStr for Preset {
             "libero" => Ok(Preset::Libero),
             "droid" => Ok(Preset::Droid),
             "aloha" => Ok(Preset::Aloha),
+            "lerobot" => Ok(Preset::Lerobot),
             other => Err(format!(
-                "unknown openpi preset `{other}` (expected libero, droid or aloha)"
+                "unknown openpi preset `{other}` (expected libero, droid, aloha or lerobot)"
             )),
         }
     }
@@ -63,6 +68,7 @@ impl Preset {
             Preset::Libero => "libero",
             Preset::Droid => "droid",
             Preset::Aloha => "aloha",
+            Preset::Lerobot => "lerobot",
         }
     }
 
@@ -89,9 +95,18 @@ impl Preset {
                 ]),
                 s(&["state"]),
             ),
+            Preset::Lerobot => {
+                return Mapping {
+                    cameras: Vec::new(),
+                    camera_prefix: Some("observation.images.".into()),
+                    state: s(&["observation.state"]),
+                    prompt: "task".into(),
+                }
+            }
         };
         Mapping {
             cameras: cameras.into_iter().map(|k| (k, None)).collect(),
+            camera_prefix: None,
             state,
             prompt: "prompt".into(),
         }
@@ -106,9 +121,31 @@ pub struct Mapping {
     /// `(openpi key, checkpoint camera)`; `None` = the checkpoint's camera at the same
     /// position (keys past the checkpoint's camera count are ignored).
     pub cameras: Vec<(String, Option<String>)>,
+    /// With a prefix, every checkpoint camera `c` is read from the key `{prefix}{c}` too
+    /// (after `cameras`).
+    pub camera_prefix: Option<String>,
     /// Keys whose values are concatenated, in order, into the state.
     pub state: Vec<String>,
     pub prompt: String,
+}
+
+impl Mapping {
+    /// `(openpi key, checkpoint camera)` for a checkpoint with `cameras` (config order).
+    pub fn camera_keys(&self, cameras: &[String]) -> Vec<(String, String)> {
+        let mut out: Vec<(String, String)> = self
+            .cameras
+            .iter()
+            .enumerate()
+            .filter_map(|(i, (key, camera))| {
+                let camera = camera.clone().or_else(|| cameras.get(i).cloned())?;
+                Some((key.clone(), camera))
+            })
+            .collect();
+        if let Some(prefix) = &self.camera_prefix {
+            out.extend(cameras.iter().map(|c| (format!("{prefix}{c}"), c.clone())));
+        }
+        out
+    }
 }
 
 /// How the openpi endpoint maps observations and what clutch a connection gets.
@@ -379,7 +416,11 @@ pub const MAX_DEPTH: usize = 8;
 /// value (a state sent as a plain msgpack list counts each number; images and `rtc/prev_chunk`
 /// must be msgpack-numpy, whose data is one bin). The tiny PI0 with LIBERO keys: 480.
 pub fn frame_limits(mapping: &Mapping, info: &EngineInfo) -> codec::FrameLimits {
-    let keys = mapping.cameras.len() + mapping.state.len() + 2 + RTC_KEYS.len() + EXTRA_KEYS;
+    let keys = mapping.camera_keys(&info.policy.cameras).len()
+        + mapping.state.len()
+        + 2
+        + RTC_KEYS.len()
+        + EXTRA_KEYS;
     codec::FrameLimits {
         max_elements: ELEMENTS_PER_KEY * keys + 4 * info.policy.state_dim,
         max_depth: MAX_DEPTH,
@@ -404,19 +445,12 @@ pub fn decode_observation(
     let p = &info.policy;
     let mut images = Vec::new();
     let mut image_keys = Vec::new();
-    for (i, (key, camera)) in mapping.cameras.iter().enumerate() {
-        let camera = match camera {
-            Some(c) => c.clone(),
-            None => match p.cameras.get(i) {
-                Some(c) => c.clone(),
-                None => continue,
-            },
-        };
-        let Some(value) = lookup(map, key) else {
+    for (key, camera) in mapping.camera_keys(&p.cameras) {
+        let Some(value) = lookup(map, &key) else {
             continue;
         };
-        images.push(image(key, camera, value)?);
-        image_keys.push(key.clone());
+        images.push(image(&key, camera, value)?);
+        image_keys.push(key);
     }
     let mut state = Vec::new();
     for key in &mapping.state {
