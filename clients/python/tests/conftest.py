@@ -26,6 +26,7 @@ from vla_attc_client import PolicyClient
 REPO = Path(__file__).resolve().parents[3]
 BIN = Path(os.environ.get("VLA_ATTC_BIN", REPO / "target" / "debug" / "vla-attc"))
 TINY_PI0 = REPO / "tests" / "fixtures" / "lerobot" / "tiny_pi0"
+TINY_SMOLVLA = REPO / "tests" / "fixtures" / "lerobot" / "tiny_smolvla"
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _LISTEN = re.compile(r"(?<![a-z] )listening on (\S+)")
@@ -146,6 +147,19 @@ def demo_server() -> Iterator[Server]:
 def tiny_server() -> Iterator[Server]:
     """The LeRobot fixture checkpoint tests/fixtures/lerobot/tiny_pi0 (no critic, no calibration)."""
     yield from _serve("--model", str(TINY_PI0), name="tiny")
+
+
+@pytest.fixture(scope="session")
+def smolvla_server() -> Iterator[Server]:
+    """The LeRobot fixture checkpoint tests/fixtures/lerobot/tiny_smolvla."""
+    yield from _serve("--model", str(TINY_SMOLVLA), name="smolvla")
+
+
+@pytest.fixture(scope="session")
+def smolvla(smolvla_server: Server) -> Iterator[PolicyClient]:
+    c = smolvla_server.client(timeout=60.0)
+    yield c
+    c.close()
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,5 @@
-"""LeRobot parity through the Python client: the fixture checkpoint tiny_pi0 served by the
-binary must give lerobot's own actions (golden_io.safetensors) within 1e-4, as
+"""LeRobot parity through the Python client: the fixture checkpoints tiny_pi0 and tiny_smolvla
+served by the binary must give lerobot's own actions (golden_io.safetensors) within 1e-4, as
 tests/golden_grpc.rs checks over gRPC from Rust.
 
 The inputs go in as LeRobot hands them over: float CHW images in [0, 1] (the client turns
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import TINY_PI0
+from conftest import TINY_PI0, TINY_SMOLVLA
 
 from vla_attc_client import PolicyClient
 
@@ -80,3 +80,15 @@ def test_golden_inputs_as_uint8_hwc(tiny: PolicyClient, golden, meta) -> None:
         obs[key] = np.rint(obs[key].transpose(1, 2, 0) * 255).astype(np.uint8)
     r = tiny.act(obs, mode="never", noise=golden["in.noise"][:1])
     assert_close("Act out.actions[0] (uint8 HWC)", r.actions, golden["out.actions"][0])
+
+
+@pytest.mark.parametrize("row", [0, 1])
+def test_smolvla_so100_style_observation_reproduces_lerobot(smolvla: PolicyClient, row: int) -> None:
+    """SmolVLA with an SO-100 style observation dict (``observation.images.camera1`` /
+    ``camera2`` at their own sizes, 120x160 and 160x120, float CHW; ``observation.state``;
+    ``task``): lerobot's ``out.actions``."""
+    g = safetensors_numpy.load_file(str(TINY_SMOLVLA / "golden_io.safetensors"))
+    m = json.loads((TINY_SMOLVLA / "golden_meta.json").read_text())
+    assert smolvla.info().model_type == "smolvla"
+    r = smolvla.act(observation(g, m, row), mode="never", noise=g["in.noise"][row : row + 1])
+    assert_close(f"SmolVLA Act out.actions[{row}]", r.actions, g["out.actions"][row])
