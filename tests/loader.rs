@@ -445,3 +445,62 @@ fn smolvla_settings_lerobot_cannot_run_are_refused() {
 fn golden_of(kind: &str) -> Vec<f32> {
     Golden::load(kind).row_f32("out.actions_padded_norm", 0)
 }
+
+// `inspect`: the contract of a checkpoint that loads, and of one that does not (beside the
+// reason, exit 1).
+#[test]
+fn inspect_reports_the_contract_and_the_reason_a_checkpoint_does_not_load() {
+    let run = |dir: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
+            .args(["inspect", "--json", "--model"])
+            .arg(dir)
+            .env_remove("VLA_ATTC_TOKENIZER")
+            .output()
+            .unwrap()
+    };
+    let out = run(&fixture_dir("tiny_smolvla"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["checkpoint"]["type"], "smolvla");
+    assert_eq!(
+        r["checkpoint"]["parameters"], 452_352,
+        "without the unused lm_head"
+    );
+    assert_eq!(r["send"]["state_dim"], 6);
+    assert_eq!(r["send"]["cameras"][1]["key"], "observation.images.camera2");
+    assert_eq!(
+        r["send"]["cameras"][1]["shape_chw"],
+        serde_json::json!([3, 160, 120])
+    );
+    assert_eq!(r["returns"]["horizon"], 50);
+    assert_eq!(r["returns"]["action_dim"], 6);
+
+    // The same checkpoint naming an unknown VLM and without its sidecar.
+    let dir = tempfile::tempdir().unwrap();
+    for f in std::fs::read_dir(fixture_dir("tiny_smolvla")).unwrap() {
+        let f = f.unwrap().path();
+        let name = f.file_name().unwrap().to_owned();
+        if f.is_file() && name != "vla_attc.json" {
+            std::fs::copy(&f, dir.path().join(name)).unwrap();
+        }
+    }
+    let cfg = dir.path().join("config.json");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "HuggingFaceTB/SmolVLM2-500M-Video-Instruct",
+        "someone/unknown-vlm",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let out = run(dir.path());
+    assert!(!out.status.success());
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["send"]["cameras"].as_array().unwrap().len(), 2);
+    let e = r["load_error"].as_str().unwrap();
+    assert!(
+        e.contains("vla_attc.json") && e.contains("num_attention_heads"),
+        "{e}"
+    );
+}

@@ -11,6 +11,7 @@ use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, ModelError, Placement, Policy, PolicyKind, Precision};
 
 mod config_file;
+mod inspect;
 mod jobs;
 mod load;
 mod logging;
@@ -63,6 +64,9 @@ pub enum Command {
     /// Run a checkpoint's LeRobot golden cases (golden_io.safetensors beside the weights) on
     /// --device / --dtype and report max and mean |ours - LeRobot|; exits 1 over budget.
     Parity(ParityArgs),
+    /// What a checkpoint is, what a robot must send, what comes back, what is missing, and
+    /// a ten-line Python client for it.
+    Inspect(inspect::InspectArgs),
     /// The embedded demo server and simulated robots in one process, for a fixed time:
     /// prints the live and the final control-frequency / deliberation table.
     Demo(load::DemoArgs),
@@ -81,6 +85,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::EvalClutch(args) => runtime()?.block_on(jobs::eval_clutch(args)),
         Command::Demo(args) => runtime()?.block_on(load::demo(args)),
         Command::Parity(args) => tools::parity(args),
+        Command::Inspect(args) => inspect::inspect(args),
         Command::MakeTiny(args) => tools::make_tiny(args),
     }
 }

@@ -261,6 +261,11 @@ impl Policy {
         &self.fingerprint
     }
 
+    /// The state's and the actions' normalization modes (the processor files').
+    pub fn normalization(&self) -> (super::processor::NormMode, super::processor::NormMode) {
+        (self.norms.state.mode(), self.norms.action.mode())
+    }
+
     /// Whether a tokenizer is loaded (otherwise clients must send token ids).
     pub fn has_tokenizer(&self) -> bool {
         self.tokenizer.is_some()

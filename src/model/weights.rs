@@ -246,6 +246,22 @@ impl Weights {
         }
     }
 
+    /// The number of values per stored dtype (`"F32"`, `"BF16"`, ...), over every tensor.
+    pub fn stored(&self) -> std::collections::BTreeMap<String, usize> {
+        let mut out = std::collections::BTreeMap::new();
+        for key in self.keys() {
+            let (dtype, n) = match &self.source {
+                Source::Memory(m) => (m[key].dtype(), m[key].elem_count()),
+                Source::File { index, .. } => {
+                    let e = &index[key];
+                    (e.dtype, e.shape.iter().product())
+                }
+            };
+            *out.entry(format!("{dtype:?}").to_uppercase()).or_insert(0) += n;
+        }
+        out
+    }
+
     /// Whether a key exists.
     pub fn contains(&self, key: &str) -> bool {
         self.dims(key).is_some()
