@@ -1,0 +1,86 @@
+//! Any checkpoint's request path, for side-by-side runs with LeRobot on the same directory
+//! (`benches/peer/run.sh`): `checkpoint/prefill` (vision tower + VLM over the prefix),
+//! `checkpoint/never` (prefill + one chunk: the NEVER step) and `checkpoint/sample_16`
+//! (16 chunks on one prefix in one batch: the clutch's deliberation), with the 1024^3
+//! matmul as the machine's yardstick in the same run.
+//!
+//! `VLA_ATTC_BENCH_MODEL=DIR cargo bench --bench checkpoint` (default: the tiny SmolVLA
+//! fixture). The observation has every declared camera at its declared size (config.json),
+//! a zero state and a 48-token prompt; the steps are the checkpoint's default.
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use criterion::{Criterion, Throughput};
+use vla_attc::model::config::LeRobotConfig;
+use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
+
+fn main() {
+    let dir = std::env::var_os("VLA_ATTC_BENCH_MODEL")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/tiny_smolvla")
+        });
+    let cfg = LeRobotConfig::load(&dir).unwrap();
+    let t0 = std::time::Instant::now();
+    let policy = Policy::load(&dir, &LoadOptions::default()).unwrap();
+    eprintln!(
+        "checkpoint {} ({}) loaded in {:.1} s",
+        dir.display(),
+        policy.info().kind.as_str(),
+        t0.elapsed().as_secs_f64()
+    );
+    let info = policy.info().clone();
+    let images = cfg
+        .input_features
+        .iter()
+        .filter(|(_, f)| f.kind == "VISUAL")
+        .map(|(k, f)| {
+            let (h, w) = (f.shape[1], f.shape[2]);
+            RawImage {
+                camera: k.trim_start_matches("observation.images.").to_string(),
+                pixels: Pixels::Rgb8 {
+                    height: h as u32,
+                    width: w as u32,
+                    data: (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect(),
+                },
+            }
+        })
+        .collect();
+    let raw = RawObservation {
+        images,
+        state: vec![0.0; info.state_dim],
+        instruction: String::new(),
+        token_ids: (0..48).map(|i| 4 + i % 200).collect(),
+    };
+    let obs = policy.preprocess(&raw).unwrap();
+    let steps = info.default_steps;
+    let noise = |n: usize| -> Vec<f32> {
+        (0..n * info.horizon * info.max_action_dim)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect()
+    };
+    let (n1, n16) = (noise(1), noise(16));
+
+    let mut c = Criterion::default().configure_from_args();
+    let mut g = c.benchmark_group("checkpoint");
+    g.sample_size(10);
+    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
+    g.throughput(Throughput::Elements(2 * 1024 * 1024 * 1024));
+    g.bench_function("matmul_1024", |bch| bch.iter(|| a.matmul(&b).unwrap()));
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("prefill", |bch| bch.iter(|| policy.prefill(&obs).unwrap()));
+    g.bench_function("never", |bch| {
+        bch.iter(|| {
+            let ctx = policy.prefill(&obs).unwrap();
+            policy.sample(&ctx, &n1, 1, steps).unwrap()
+        })
+    });
+    let ctx = policy.prefill(&obs).unwrap();
+    g.bench_function("sample_16", |bch| {
+        bch.iter(|| policy.sample(&ctx, &n16, 16, steps).unwrap())
+    });
+    g.finish();
+    c.final_summary();
+}
