@@ -16,7 +16,7 @@ fn check(kind: &str, emb_tol: f32) {
     let g = Golden::load(kind);
     let info = policy.info().clone();
     let (h, pd) = (info.horizon, info.max_action_dim);
-    for b in 0..2 {
+    for b in 0..g.get("in.noise").dim(0).unwrap() {
         let obs = policy.preprocess(&g.observation(b)).unwrap();
         let e = max_abs_diff(&obs.state_norm, &g.row_f32("pre.state_norm", b));
         assert!(e < 1e-6, "{kind} row {b}: state_norm off by {e}");
@@ -110,6 +110,83 @@ fn smolvla_matches_lerobot() {
     check("tiny_smolvla", 1e-4);
 }
 
+// Other SmolVLA settings, each made by lerobot 0.6.1 with shared/tools/make_tiny_smolvla.py
+// (tests/fixtures/lerobot/REGENERATE.md): self-attention in every layer with the image
+// special tokens, three cameras of which one is absent and one `empty_cameras` place (its
+// special tokens stay in the prefix), state 8 / actions 7; and 2 expert layers under 4 VLM
+// layers (VLM layers 1 and 3 pass the suffix through, layer 2 is cross), 5 steps, a prompt
+// past the 48-token limit (truncated) and `pad_language_to: longest`.
+#[test]
+fn smolvla_self_attention_special_tokens_and_an_empty_camera_match_lerobot() {
+    check("tiny_smolvla_selfattn", 1e-4);
+}
+
+#[test]
+fn smolvla_with_fewer_expert_layers_and_a_truncated_prompt_matches_lerobot() {
+    check("tiny_smolvla_fewer_experts", 1e-4);
+}
+
+// A checkpoint stored as real SmolVLA checkpoints are (`load_vlm_weights: true`: the VLM and
+// the expert in bf16): in f32 compute we match lerobot's own f32 compute of the same weights
+// within 1e-4; lerobot's default path runs it in mixed bf16, which our bf16 placement matches
+// within the bf16 budget (docs/MODEL.md, SmolVLA precision).
+#[test]
+fn smolvla_bf16_stored_weights_match_lerobot_f32_and_bf16_compute() {
+    let kind = "tiny_smolvla_bf16";
+    let g = Golden::load(kind);
+    for (placement, key, max, mean) in [
+        (
+            Placement::default(),
+            "alt.actions_norm_f32_compute",
+            TOL,
+            TOL,
+        ),
+        (
+            Placement {
+                device: Device::Cpu,
+                precision: Precision::Bf16,
+            },
+            "out.actions_norm",
+            5e-2,
+            1e-2,
+        ),
+    ] {
+        let policy = Policy::load(
+            &fixture_dir(kind),
+            &LoadOptions {
+                placement,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for b in 0..2 {
+            let obs = policy.preprocess(&g.observation(b)).unwrap();
+            let ctx = policy.prefill(&obs).unwrap();
+            let noise = g.row_f32("in.noise", b);
+            let out = policy
+                .sample(&ctx, &noise, 1, policy.info().default_steps)
+                .unwrap();
+            let got = policy.slice_actions(&out, 1);
+            let want = g.row_f32(key, b);
+            let e = max_abs_diff(&got, &want);
+            let m = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f32>()
+                / want.len() as f32;
+            eprintln!(
+                "{kind} {:?} row {b} vs {key}: max {e:.2e} mean {m:.2e}",
+                policy.placement().precision
+            );
+            assert!(
+                e < max && m < mean,
+                "{kind} row {b} vs {key}: max {e}, mean {m}"
+            );
+        }
+    }
+}
+
 // A camera declared in config.json but absent from the observation: LeRobot feeds an all -1
 // image whose tokens are masked; we skip computing it. The goldens were made by LeRobot with
 // the masked camera, so matching them shows the result does not depend on whether a fully
@@ -128,7 +205,7 @@ fn pi05_with_a_missing_camera_matches_lerobot() {
 // shared-prefix case inside 1e-4 of LeRobot, and a wrong golden fails the report.
 #[test]
 fn the_parity_report_holds_f32_to_1e_4() {
-    for kind in ["tiny_pi0", "tiny_pi05"] {
+    for kind in ["tiny_pi0", "tiny_pi05", "tiny_smolvla"] {
         let r = vla_attc::jobs::parity::run(&fixture_dir(kind), Placement::default()).unwrap();
         eprintln!("{}", r.table());
         assert!(r.passed, "{kind}: {}", r.table());
@@ -143,7 +220,7 @@ fn the_parity_report_holds_f32_to_1e_4() {
 // from f32 (else the dtype was never applied).
 #[test]
 fn bf16_stays_inside_the_bf16_budget() {
-    for kind in ["tiny_pi0", "tiny_pi05"] {
+    for kind in ["tiny_pi0", "tiny_pi05", "tiny_smolvla"] {
         let placement = Placement {
             device: Device::Cpu,
             precision: Precision::Bf16,

@@ -179,13 +179,16 @@ impl LayerNorm {
         })
     }
 
+    /// Normalizes in f32 and returns `x`'s dtype (SmolVLA's vision tower runs in bf16 under
+    /// the mixed rule; its norms stay f32).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if x.track_op() || self.w.track_op() || self.b.track_op() {
-            return Ok(candle_nn::ops::layer_norm_slow(
-                x, &self.w, &self.b, self.eps,
-            )?);
-        }
-        Ok(candle_nn::ops::layer_norm(x, &self.w, &self.b, self.eps)?)
+        let xf = x.to_dtype(DType::F32)?;
+        let y = if xf.track_op() || self.w.track_op() || self.b.track_op() {
+            candle_nn::ops::layer_norm_slow(&xf, &self.w, &self.b, self.eps)?
+        } else {
+            candle_nn::ops::layer_norm(&xf, &self.w, &self.b, self.eps)?
+        };
+        Ok(y.to_dtype(x.dtype())?)
     }
 }
 

@@ -88,10 +88,14 @@ impl Placement {
             .map_err(|e| ModelError::invalid("--device", format!("cannot open `{s}`: {e}")))
     }
 
-    /// Whether a checkpoint tensor is held in the compute dtype (else f32): the VLM's and
-    /// the expert's linear weights and the token embedding; never a norm.
+    /// Whether a checkpoint tensor is held in the compute dtype (else f32): PI's VLM and
+    /// expert linear weights and the token embedding; SmolVLA's whole VLM (vision tower and
+    /// connector too) and expert, as LeRobot loads them in bf16; never a norm.
     pub fn keeps_compute_dtype(key: &str) -> bool {
-        (key.starts_with(keys::VLM) || key.starts_with(keys::EXPERT)) && !key.contains("norm")
+        (key.starts_with(keys::VLM)
+            || key.starts_with(keys::EXPERT)
+            || key.starts_with("vlm_with_expert."))
+            && !key.contains("norm")
     }
 
     /// The dtype a checkpoint tensor is held in.
