@@ -221,3 +221,105 @@ async fn make_tiny_calibrate_curate_train_serve_act() {
     );
     handle.shutdown().await.unwrap();
 }
+
+// The critic over SmolVLA's VLM features: curate and train on a SmolVLA checkpoint (the
+// LeRobot-made fixture with state 8 / actions 7, three cameras of which the dataset feeds
+// two), then serve it and deliberate with the trained critic's tournament.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn smolvla_curate_train_serve_deliberates_with_the_critic() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::fixture_dir("tiny_smolvla_selfattn");
+    let renames = vec![
+        "observation.images.base_0_rgb=camera1".to_string(),
+        "observation.images.left_wrist_0_rgb=camera3".to_string(),
+        "-=camera2".to_string(),
+    ];
+    let pairs = dir.path().join("pairs");
+    curate::run(
+        &CurateOptions {
+            model: model.clone(),
+            tokenizer: None,
+            placement: Default::default(),
+            dataset: dataset(),
+            renames: renames.clone(),
+            out: pairs.clone(),
+            frames: Some(8),
+            mixture: curate::DEFAULT_MIXTURE.to_vec(),
+            seed: 0,
+            shard_frames: 8,
+            cross_noises: curate::DEFAULT_CROSS_NOISES,
+        },
+        &Interrupt::default(),
+    )
+    .await
+    .unwrap();
+    let critic = dir.path().join("critic");
+    let o = TrainOptions {
+        d_model: 32,
+        steps: 10,
+        batch_size: 8,
+        checkpoint_every: 0,
+        eval_every: 0,
+        holdout: 0.25,
+        ..TrainOptions::new(model.clone(), pairs.clone(), critic.clone())
+    };
+    let trained =
+        tokio::task::spawn_blocking(move || train::run(&o, &Interrupt::default()).unwrap())
+            .await
+            .unwrap();
+    assert_eq!(trained.steps, 10);
+    assert!(
+        trained.loss_last.is_finite() && trained.query_change > 0.0,
+        "{trained:?}"
+    );
+
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let config = ServerConfig {
+        engine: EngineConfig {
+            critic: Some(CriticSource::Dir(critic.clone())),
+            ..EngineConfig::default()
+        },
+        shutdown_grace: Duration::from_secs(5),
+        ..ServerConfig::default()
+    };
+    let path = model.clone();
+    let handle = server::start(listener, config, move || {
+        Policy::load(&path, &LoadOptions::default())
+    })
+    .await
+    .unwrap();
+    wait_serving(handle.local_addr()).await;
+    let mut client = PolicyServiceClient::new(channel(handle.local_addr()).await);
+    let info = client
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.model_type, "smolvla");
+    assert!(info.critic_loaded);
+    let ds = Dataset::open_with(dataset(), FeatureMap::parse(&renames).unwrap()).unwrap();
+    let cameras = ds
+        .feature_map()
+        .resolve_cameras(&info.cameras, &ds.image_features())
+        .unwrap();
+    let r = client
+        .act(pb::ActRequest {
+            observation: Some(to_proto(ds.observation(3, &cameras).unwrap())),
+            clutch: Some(pb::Clutch {
+                mode: pb::ClutchMode::Always as i32,
+                num_candidates: 4,
+                ..Default::default()
+            }),
+            seed: Some(9),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let dl = r.deliberation.unwrap();
+    assert!(dl.triggered);
+    assert_eq!(dl.selector, pb::Selector::Critic as i32);
+    assert_eq!((dl.candidates, dl.comparisons), (4, 3));
+    assert_eq!(r.chunk.unwrap().action_dim, 7);
+    handle.shutdown().await.unwrap();
+}

@@ -233,7 +233,8 @@ pub struct LoadtestArgs {
         env = "VLA_ATTC_DATASET"
     )]
     pub dataset: Option<PathBuf>,
-    /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`.
+    /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`;
+    /// `-=CAMERA`: the dataset has no feature for that checkpoint camera (absent in every frame).
     #[arg(
         help_heading = "Observations",
         long,

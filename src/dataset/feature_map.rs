@@ -6,11 +6,16 @@ const IMAGE_PREFIX: &str = "observation.images.";
 
 /// Dataset feature names for a checkpoint. By default `observation.images.<cam>` feeds camera
 /// `<cam>`, `observation.state` the state and `action` the action; renames
-/// (`dataset_key=checkpoint_name`) change that.
+/// (`dataset_key=checkpoint_name`) change that, and `-=camera` says the dataset has no
+/// feature for a checkpoint camera (it is absent from every frame, as a robot may leave a
+/// camera out). LeRobot's `empty_camera_<i>` features (SmolVLA's `empty_cameras`) are absent
+/// by construction.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FeatureMap {
     /// (dataset feature, checkpoint camera) renames.
     pub cameras: Vec<(String, String)>,
+    /// Checkpoint cameras no dataset feature feeds (`-=camera`).
+    pub absent: Vec<String>,
     pub state: String,
     pub action: String,
 }
@@ -19,6 +24,7 @@ impl Default for FeatureMap {
     fn default() -> Self {
         FeatureMap {
             cameras: Vec::new(),
+            absent: Vec::new(),
             state: "observation.state".into(),
             action: "action".into(),
         }
@@ -53,10 +59,14 @@ impl FeatureMap {
                 "action" => map.action = from.to_string(),
                 cam => {
                     let cam = short_camera(cam).to_string();
-                    if map.cameras.iter().any(|(_, c)| *c == cam) {
+                    if map.cameras.iter().any(|(_, c)| *c == cam) || map.absent.contains(&cam) {
                         return Err(bad("this camera is already mapped"));
                     }
-                    map.cameras.push((from.to_string(), cam));
+                    if from == "-" {
+                        map.absent.push(cam);
+                    } else {
+                        map.cameras.push((from.to_string(), cam));
+                    }
                 }
             }
         }
@@ -73,9 +83,10 @@ impl FeatureMap {
             .unwrap_or_else(|| format!("{IMAGE_PREFIX}{cam}"))
     }
 
-    /// Resolves every checkpoint camera to a dataset image feature, in the checkpoint's
-    /// order: `(dataset feature, short camera name)`. `image_features` are the dataset's
-    /// image/video feature names. Errors name the first camera without a feature.
+    /// Resolves every checkpoint camera that is not absent to a dataset image feature, in
+    /// the checkpoint's order: `(dataset feature, short camera name)`. `image_features` are
+    /// the dataset's image/video feature names. Errors name the first camera without a
+    /// feature.
     pub fn resolve_cameras<S: AsRef<str>>(
         &self,
         checkpoint_cameras: &[S],
@@ -83,8 +94,9 @@ impl FeatureMap {
     ) -> Result<Vec<(String, String)>> {
         checkpoint_cameras
             .iter()
-            .map(|c| {
-                let cam = short_camera(c.as_ref()).to_string();
+            .map(|c| short_camera(c.as_ref()).to_string())
+            .filter(|cam| !self.absent.contains(cam) && !cam.starts_with("empty_camera_"))
+            .map(|cam| {
                 let key = self.dataset_key_for(&cam);
                 if image_features.contains(&key) {
                     Ok((key, cam))
