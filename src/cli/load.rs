@@ -9,10 +9,12 @@ use clap::{Args, ValueEnum};
 use tokio::net::TcpListener;
 
 use crate::cli::serve::{self as server, ServerConfig};
+use crate::cli::tools::KindArg;
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
 use crate::loadtest::{self, ControlPlan, LiveSink, Plan, SourceSpec};
+use crate::model::PolicyKind;
 use crate::proto as pb;
 
 /// A clutch mode on the command line.
@@ -315,6 +317,9 @@ pub struct LoadtestArgs {
 /// Flags of `demo`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
+    /// Policy family of the embedded demo model (a tiny checkpoint with random weights).
+    #[arg(long, value_enum, default_value_t = KindArg::Pi0, env = "VLA_ATTC_KIND")]
+    pub kind: KindArg,
     /// Simulated robots.
     #[arg(
         long,
@@ -495,9 +500,20 @@ pub async fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
     finish(&report, &args.traffic)
 }
 
-/// `vla-attc demo`: the embedded demo server (random tiny PI0, random critic, start-up
-/// calibration, metrics listener) and simulated robots in one process.
+/// How the demo names a family.
+fn kind_label(kind: PolicyKind) -> &'static str {
+    match kind {
+        PolicyKind::Pi0 => "PI0",
+        PolicyKind::Pi05 => "PI0.5",
+        PolicyKind::SmolVla => "SmolVLA",
+    }
+}
+
+/// `vla-attc demo`: the embedded demo server (a random tiny policy of `--kind`, PI0 by
+/// default; random critic, start-up calibration, metrics listener) and simulated robots in
+/// one process.
 pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let kind = PolicyKind::from(args.kind);
     let plan = plan(
         &args.robots,
         &args.mode,
@@ -530,13 +546,14 @@ pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let handle = server::start(
         listener,
         config,
-        super::demo_model(crate::model::Placement::default())?,
+        super::demo_model(kind, crate::model::Placement::default())?,
     )
     .await?;
     let addr = handle.local_addr();
     println!(
-        "vla-attc demo: a tiny PI0 with RANDOM weights (actions are meaningless), a random \
-         critic and a start-up calibration, served on {addr}"
+        "vla-attc demo: a tiny {} with RANDOM weights (actions are meaningless), a random \
+         critic and a start-up calibration, served on {addr}",
+        kind_label(kind)
     );
     if let Some(m) = handle.metrics_addr() {
         println!("metrics while it runs: http://{m}/metrics");

@@ -137,9 +137,11 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
-/// The loader of the embedded demo model: a tiny PI0 checkpoint with random weights (seed
-/// 0) written to a temporary directory, loaded, and the directory deleted.
+/// The loader of the embedded demo model: a tiny checkpoint of the family `kind` (`serve`
+/// with no --model: PI0) with random weights (seed 0) written to a temporary directory,
+/// loaded, and the directory deleted.
 pub fn demo_model(
+    kind: PolicyKind,
     placement: Placement,
 ) -> anyhow::Result<impl FnOnce() -> Result<Policy, ModelError> + Send + 'static> {
     let dir = tempfile::Builder::new()
@@ -148,7 +150,7 @@ pub fn demo_model(
         .context("cannot make a temporary directory for the demo model")?;
     Ok(move || {
         make_tiny::write_checkpoint(&MakeTinyOptions {
-            kind: PolicyKind::Pi0,
+            kind,
             preset: Preset::Tiny,
             seed: 0,
             out: dir.path().to_path_buf(),
@@ -482,5 +484,24 @@ mod tests {
         assert_eq!(m.preset, PresetArg::Bench);
         assert_eq!(m.seed, 3);
         assert_eq!(m.out, PathBuf::from("/tmp/x"));
+    }
+
+    #[test]
+    fn smolvla_is_a_kind_of_make_tiny_and_demo() {
+        let cli = Cli::try_parse_from(["vla-attc", "make-tiny", "--kind", "smolvla", "--out", "x"])
+            .unwrap();
+        let Command::MakeTiny(m) = cli.command else {
+            panic!()
+        };
+        assert_eq!(PolicyKind::from(m.kind), PolicyKind::SmolVla);
+        let Command::Demo(d) = Cli::try_parse_from(["vla-attc", "demo"]).unwrap().command else {
+            panic!()
+        };
+        assert_eq!(d.kind, KindArg::Pi0);
+        let cli = Cli::try_parse_from(["vla-attc", "demo", "--kind", "smolvla"]).unwrap();
+        let Command::Demo(d) = cli.command else {
+            panic!()
+        };
+        assert_eq!(d.kind, KindArg::SmolVla);
     }
 }

@@ -16,7 +16,7 @@ use crate::engine::calibration::Calibration;
 use crate::engine::{
     AdmissionLimits, CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig,
 };
-use crate::model::{LoadOptions, Policy};
+use crate::model::{LoadOptions, Policy, PolicyKind};
 use crate::telemetry::http::{HttpLimits, MetricsListenerOptions};
 
 /// Flags of `serve`.
@@ -511,7 +511,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                  checkpoint with RANDOM weights. Its actions are meaningless; pass --model \
                  DIR to serve a real policy."
             );
-            server::start(listener, config, demo_model(placement)?).await?
+            server::start(listener, config, demo_model(PolicyKind::Pi0, placement)?).await?
         }
     };
     let trigger = handle.shutdown_trigger();

@@ -8,24 +8,30 @@ use clap::{Args, ValueEnum};
 
 use super::PlacementArgs;
 use crate::model::critic::Critic;
-use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
+use crate::model::make_tiny::{self, Features, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, Policy, PolicyKind};
 
-/// Policy family for `make-tiny`.
+/// Policy family for `make-tiny` and `demo`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum KindArg {
     Pi0,
     Pi05,
+    /// SmolVLA (cameras camera1..3, state 6, actions 6, as lerobot/smolvla_base).
+    #[value(name = "smolvla")]
+    SmolVla,
 }
 
 /// Size preset for `make-tiny`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetArg {
-    /// Fixture-sized (64-wide Gemma, 32-wide SigLIP): for tests.
+    /// Fixture-sized (PI: 64-wide Gemma, 32-wide SigLIP; SmolVLA: the tiny_smolvla
+    /// fixture's dims): for tests.
     Tiny,
-    /// PI0 proportions at 1/4 width and 1/3 depth: the performance yardstick.
+    /// PI0 proportions at 1/4 width and 1/3 depth, SmolVLA's at 1/2 width and depth: the
+    /// performance yardstick.
     Bench,
-    /// The real PI0 shapes (~3.5B parameters, a 7 GB bf16 file): for GPU timing.
+    /// The real shapes with random weights, stored bf16: PI0 (~3.5B parameters, 7 GB),
+    /// SmolVLA (lerobot/smolvla_base, ~450M parameters, 0.9 GB). For GPU timing.
     Full,
 }
 
@@ -45,7 +51,7 @@ pub struct MakeTinyArgs {
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_OUT")]
     pub out: PathBuf,
     /// LIBERO-shaped features: cameras `image` and `image2` (LeRobot's LIBERO wrapper),
-    /// state 8, actions 7, for `python -m vla_attc_client.eval_libero`.
+    /// state 8, actions 7, for `python -m vla_attc_client.eval_libero` (any --kind).
     #[arg(long, env = "VLA_ATTC_LIBERO")]
     pub libero: bool,
     /// Write a random critic matched to the base checkpoint in --model instead (`--critic`
@@ -70,6 +76,7 @@ impl From<KindArg> for PolicyKind {
         match k {
             KindArg::Pi0 => PolicyKind::Pi0,
             KindArg::Pi05 => PolicyKind::Pi05,
+            KindArg::SmolVla => PolicyKind::SmolVla,
         }
     }
 }
@@ -117,12 +124,12 @@ pub(crate) fn make_tiny(args: MakeTinyArgs) -> anyhow::Result<()> {
         seed: args.seed,
         out: args.out.clone(),
     };
-    let cameras: &[&str] = if args.libero {
-        &make_tiny::LIBERO_CAMERAS
+    let features = if args.libero {
+        Features::libero(opts.kind)
     } else {
-        &make_tiny::CAMERAS
+        Features::default_for(opts.kind)
     };
-    make_tiny::write_checkpoint_with_cameras(&opts, cameras)
+    make_tiny::write_checkpoint_with(&opts, &features)
         .with_context(|| format!("cannot write a checkpoint to {}", args.out.display()))?;
     println!("{}", args.out.display());
     Ok(())

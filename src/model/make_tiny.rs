@@ -1,10 +1,13 @@
 //! `make-tiny`: writes a random checkpoint in the full LeRobot layout (config.json,
 //! model.safetensors, pre/post processor JSON + normalizer safetensors, tokenizer.json and
-//! the `vla_attc.json` sidecar) that [`crate::model::Policy::load`] reads back.
+//! the `vla_attc.json` sidecar) that [`crate::model::Policy::load`] reads back: PI0 / PI0.5
+//! here, SmolVLA in [`smolvla`].
 //!
 //! Weights are drawn like the shared fixtures: matrices N(0, 1/fan_in), vectors
 //! 0.1·N(0, 1), from a ChaCha8 stream seeded by `--seed`, so a seed always gives the same
 //! checkpoint.
+
+mod smolvla;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -20,13 +23,16 @@ use super::{ModelError, PolicyKind, Result};
 /// Size presets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preset {
-    /// The fixture-sized `dummy` Gemma (64 wide, 4 deep) with a 32-wide SigLIP.
+    /// PI: the fixture-sized `dummy` Gemma (64 wide, 4 deep) with a 32-wide SigLIP.
+    /// SmolVLA: the dims of the `tiny_smolvla` fixture.
     Tiny,
-    /// PI0 proportions at 1/4 width and 1/3 depth (`docs/MODEL.md#bench-preset`): the performance yardstick.
+    /// PI0 proportions at 1/4 width and 1/3 depth (`docs/MODEL.md#bench-preset`): the
+    /// performance yardstick. SmolVLA: smolvla_base's proportions at half width and depth.
     Bench,
     /// The real PI0 shapes (SigLIP So400m, Gemma 2B VLM, Gemma 300M expert, the full
     /// 257152-token vocabulary; about 3.5B parameters) with random weights, stored as
-    /// bf16 (7 GB): for GPU timing, not for this repository's tests.
+    /// bf16 (7 GB): for GPU timing, not for this repository's tests. SmolVLA: the shapes
+    /// of lerobot/smolvla_base (about 450M parameters, 0.9 GB in bf16).
     Full,
 }
 
@@ -99,15 +105,63 @@ fn dims(preset: Preset, kind: PolicyKind) -> Dims {
     }
 }
 
+/// PI's state and action dims.
 pub const STATE_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
+/// PI's cameras.
 pub const CAMERAS: [&str; 2] = ["base_0_rgb", "left_wrist_0_rgb"];
 /// The cameras of LeRobot's LIBERO environment (`agentview_image` -> `image`,
 /// `robot0_eye_in_hand_image` -> `image2`), as a `pi0_libero`-style checkpoint declares them.
 pub const LIBERO_CAMERAS: [&str; 2] = ["image", "image2"];
+/// SmolVLA's cameras, state and action dims: lerobot/smolvla_base's (SO-100 data).
+pub const SMOLVLA_CAMERAS: [&str; 3] = ["camera1", "camera2", "camera3"];
+pub const SMOLVLA_STATE_DIM: usize = 6;
+pub const SMOLVLA_ACTION_DIM: usize = 6;
 const MAX_DIM: usize = 32;
 const PATCH: usize = 14;
 const IMAGE: usize = 224;
+
+/// The features a checkpoint declares (`config.json`'s input and output features).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Features {
+    /// Camera names (`observation.images.<name>`), in order.
+    pub cameras: Vec<String>,
+    /// The declared resolution of every camera (`[3, image, image]`).
+    pub image: usize,
+    pub state_dim: usize,
+    pub action_dim: usize,
+}
+
+impl Features {
+    /// A family's default features: PI [`CAMERAS`] at 224, state 8, actions 7; SmolVLA
+    /// [`SMOLVLA_CAMERAS`] at 256, state 6, actions 6 (lerobot/smolvla_base's).
+    pub fn default_for(kind: PolicyKind) -> Self {
+        match kind {
+            PolicyKind::Pi0 | PolicyKind::Pi05 => Features {
+                cameras: CAMERAS.iter().map(|c| c.to_string()).collect(),
+                image: IMAGE,
+                state_dim: STATE_DIM,
+                action_dim: ACTION_DIM,
+            },
+            PolicyKind::SmolVla => Features {
+                cameras: SMOLVLA_CAMERAS.iter().map(|c| c.to_string()).collect(),
+                image: 256,
+                state_dim: SMOLVLA_STATE_DIM,
+                action_dim: SMOLVLA_ACTION_DIM,
+            },
+        }
+    }
+
+    /// LIBERO's features for a family: [`LIBERO_CAMERAS`], state 8, actions 7.
+    pub fn libero(kind: PolicyKind) -> Self {
+        Features {
+            cameras: LIBERO_CAMERAS.iter().map(|c| c.to_string()).collect(),
+            state_dim: 8,
+            action_dim: 7,
+            ..Features::default_for(kind)
+        }
+    }
+}
 
 struct Gen {
     rng: ChaCha8Rng,
@@ -144,6 +198,27 @@ impl Gen {
     fn linear(&mut self, key: &str, out: usize, input: usize) -> Result<()> {
         self.matrix(key, out, input)?;
         self.vector(&format!("{key}.bias"), out)
+    }
+
+    /// A norm scale `1 + 0.1·N(0, 1)` (LayerNorm, Llama's RMSNorm).
+    fn scale(&mut self, key: &str, n: usize) -> Result<()> {
+        let w: Vec<f32> = self.normal(n, 0.1).iter().map(|x| 1.0 + x).collect();
+        self.put(key, &[n], w)
+    }
+
+    /// A LayerNorm: scale `1 + 0.1·N`, bias `0.1·N`.
+    fn layer_norm(&mut self, key: &str, n: usize) -> Result<()> {
+        self.scale(&format!("{key}.weight"), n)?;
+        self.vector(&format!("{key}.bias"), n)
+    }
+
+    /// Every tensor to bf16 (the full presets: halves the file; the loader converts per
+    /// --dtype).
+    fn to_bf16(&mut self) -> Result<()> {
+        for t in self.map.values_mut() {
+            *t = t.to_dtype(candle_core::DType::BF16)?;
+        }
+        Ok(())
     }
 
     fn gemma(
@@ -234,40 +309,147 @@ pub fn tokenizer_json() -> serde_json::Value {
     })
 }
 
-fn features_json(cameras: &[&str]) -> serde_json::Value {
-    let mut f = serde_json::Map::new();
-    f.insert(
+/// `input_features` (the state, then the cameras in order).
+fn features_json(f: &Features) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    m.insert(
         "observation.state".into(),
-        json!({"type": "STATE", "shape": [STATE_DIM]}),
+        json!({"type": "STATE", "shape": [f.state_dim]}),
     );
-    for c in cameras {
-        f.insert(
+    for c in &f.cameras {
+        m.insert(
             format!("observation.images.{c}"),
-            json!({"type": "VISUAL", "shape": [3, IMAGE, IMAGE]}),
+            json!({"type": "VISUAL", "shape": [3, f.image, f.image]}),
         );
     }
-    serde_json::Value::Object(f)
+    serde_json::Value::Object(m)
 }
 
-/// Writes a random checkpoint directory with the cameras [`CAMERAS`].
+/// `output_features`.
+fn action_json(f: &Features) -> serde_json::Value {
+    json!({"action": {"type": "ACTION", "shape": [f.action_dim]}})
+}
+
+/// The postprocessor's state file (LeRobot's name for step 0's stats).
+const POST_FILE: &str = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
+
+/// Draws the state and action stats (MEAN_STD: mean 0.5·N, std 0.5 + min(|mean|, 1);
+/// QUANTILES: q01 0.5·N, q99 above it), writes them to `pre_file` and [`POST_FILE`], and
+/// returns the `norm_map` (images IDENTITY).
+fn write_stats(
+    g: &mut Gen,
+    out: &Path,
+    f: &Features,
+    quantiles: bool,
+    pre_file: &str,
+) -> Result<serde_json::Value> {
+    let (mode, lo, hi) = if quantiles {
+        ("QUANTILES", "q01", "q99")
+    } else {
+        ("MEAN_STD", "mean", "std")
+    };
+    let mut stats = HashMap::new();
+    for (feat, dim) in [("observation.state", f.state_dim), ("action", f.action_dim)] {
+        let a: Vec<f32> = g.normal(dim, 0.5);
+        let b: Vec<f32> = if quantiles {
+            a.iter().map(|x| x + 2.0 + (x.abs() % 1.0)).collect()
+        } else {
+            a.iter().map(|x| 0.5 + x.abs().min(1.0)).collect()
+        };
+        stats.insert(
+            format!("{feat}.{lo}"),
+            Tensor::from_vec(a, dim, &Device::Cpu)?,
+        );
+        stats.insert(
+            format!("{feat}.{hi}"),
+            Tensor::from_vec(b, dim, &Device::Cpu)?,
+        );
+    }
+    save(&stats, &out.join(pre_file))?;
+    save(&stats, &out.join(POST_FILE))?;
+    Ok(json!({"VISUAL": "IDENTITY", "STATE": mode, "ACTION": mode}))
+}
+
+/// The preprocessor's `normalizer_processor` step (every feature, the stats in `pre_file`).
+fn normalizer_step(
+    f: &Features,
+    norm_map: &serde_json::Value,
+    pre_file: &str,
+) -> serde_json::Value {
+    let mut all_features = features_json(f);
+    all_features["action"] = action_json(f)["action"].clone();
+    json!({"registry_name": "normalizer_processor",
+        "config": {"eps": 1e-8, "features": all_features, "norm_map": norm_map},
+        "state_file": pre_file})
+}
+
+/// The preprocessor's `tokenizer_processor` step.
+fn tokenizer_step(max_len: usize, tokenizer_name: &str) -> serde_json::Value {
+    json!({"registry_name": "tokenizer_processor", "config": {
+        "max_length": max_len, "task_key": "task", "padding_side": "right",
+        "padding": "max_length", "truncation": true, "tokenizer_name": tokenizer_name}})
+}
+
+fn device_step() -> serde_json::Value {
+    json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}})
+}
+
+/// `policy_postprocessor.json`: unnormalize the actions, then the device step.
+fn write_postprocessor(out: &Path, f: &Features, norm_map: &serde_json::Value) -> Result<()> {
+    write_json(
+        &out.join("policy_postprocessor.json"),
+        &json!({"name": "policy_postprocessor", "steps": [
+            {"registry_name": "unnormalizer_processor", "config": {"eps": 1e-8,
+                "features": action_json(f), "norm_map": norm_map},
+             "state_file": POST_FILE},
+            device_step()]}),
+    )
+}
+
+fn create_dir(out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
+        path: out.to_path_buf(),
+        source,
+    })
+}
+
+/// Writes a random checkpoint directory with the family's default features
+/// ([`Features::default_for`]).
 pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
-    write_checkpoint_with_cameras(opts, &CAMERAS)
+    write_checkpoint_with(opts, &Features::default_for(opts.kind))
 }
 
-/// Writes a random checkpoint directory whose image features are `cameras` (state 8,
-/// actions 7, as [`CAMERAS`]; [`LIBERO_CAMERAS`] gives LIBERO-shaped features).
+/// Writes a random checkpoint directory whose image features are `cameras` (the other
+/// features the family's defaults: PI state 8, actions 7; [`LIBERO_CAMERAS`] gives
+/// LIBERO-shaped features for PI, [`Features::libero`] for any family).
 pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -> Result<()> {
-    if opts.kind == PolicyKind::SmolVla {
+    write_checkpoint_with(
+        opts,
+        &Features {
+            cameras: cameras.iter().map(|c| c.to_string()).collect(),
+            ..Features::default_for(opts.kind)
+        },
+    )
+}
+
+/// Writes a random checkpoint directory declaring `features`.
+pub fn write_checkpoint_with(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
+    if features.cameras.is_empty() {
         return Err(ModelError::invalid(
-            "kind",
-            "make-tiny writes PI0 / PI0.5 checkpoints; for SmolVLA use LeRobot's generator (shared/tools/make_tiny_smolvla.py)",
+            "cameras",
+            "a checkpoint needs at least one camera",
         ));
     }
+    create_dir(&opts.out)?;
+    match opts.kind {
+        PolicyKind::Pi0 | PolicyKind::Pi05 => write_pi(opts, features),
+        PolicyKind::SmolVla => smolvla::write(opts, features),
+    }
+}
+
+/// PI0 / PI0.5.
+fn write_pi(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
     let out = &opts.out;
-    std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
-        path: out.clone(),
-        source,
-    })?;
     let d = dims(opts.preset, opts.kind);
     let pi05 = opts.kind == PolicyKind::Pi05;
     let mut g = Gen {
@@ -296,9 +478,7 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
     for i in 0..vdepth {
         let l = format!("{vis}.encoder.layers.{i}");
         for n in ["layer_norm1", "layer_norm2"] {
-            let w: Vec<f32> = g.normal(vw, 0.1).iter().map(|x| 1.0 + x).collect();
-            g.put(&format!("{l}.{n}.weight"), &[vw], w)?;
-            g.vector(&format!("{l}.{n}.bias"), vw)?;
+            g.layer_norm(&format!("{l}.{n}"), vw)?;
         }
         for p in ["q_proj", "k_proj", "v_proj", "out_proj"] {
             g.linear(&format!("{l}.self_attn.{p}"), vw, vw)?;
@@ -306,9 +486,7 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
         g.linear(&format!("{l}.mlp.fc1"), vmlp, vw)?;
         g.linear(&format!("{l}.mlp.fc2"), vw, vmlp)?;
     }
-    let w: Vec<f32> = g.normal(vw, 0.1).iter().map(|x| 1.0 + x).collect();
-    g.put(&format!("{vis}.post_layernorm.weight"), &[vw], w)?;
-    g.vector(&format!("{vis}.post_layernorm.bias"), vw)?;
+    g.layer_norm(&format!("{vis}.post_layernorm"), vw)?;
     let (lw, ew) = (d.vlm.0, d.exp.0);
     g.linear(
         "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
@@ -347,52 +525,19 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
     }
     if opts.preset == Preset::Full {
         // Halves the file (7 GB); the loader converts per --dtype.
-        for t in g.map.values_mut() {
-            *t = t.to_dtype(candle_core::DType::BF16)?;
-        }
+        g.to_bf16()?;
     }
     save(&g.map, &out.join("model.safetensors"))?;
 
     // Normalization stats, as LeRobot's processors store them.
-    let (mode, lo, hi) = if pi05 {
-        ("QUANTILES", "q01", "q99")
-    } else {
-        ("MEAN_STD", "mean", "std")
-    };
-    let mut stats = HashMap::new();
-    for (feat, dim) in [("observation.state", STATE_DIM), ("action", ACTION_DIM)] {
-        let a: Vec<f32> = g.normal(dim, 0.5);
-        let b: Vec<f32> = if pi05 {
-            a.iter().map(|x| x + 2.0 + (x.abs() % 1.0)).collect()
-        } else {
-            a.iter().map(|x| 0.5 + x.abs().min(1.0)).collect()
-        };
-        stats.insert(
-            format!("{feat}.{lo}"),
-            Tensor::from_vec(a, dim, &Device::Cpu)?,
-        );
-        stats.insert(
-            format!("{feat}.{hi}"),
-            Tensor::from_vec(b, dim, &Device::Cpu)?,
-        );
-    }
     let pre_file = if pi05 {
         "policy_preprocessor_step_3_normalizer_processor.safetensors"
     } else {
         "policy_preprocessor_step_6_normalizer_processor.safetensors"
     };
-    let post_file = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
-    save(&stats, &out.join(pre_file))?;
-    save(&stats, &out.join(post_file))?;
-    let norm_map = json!({"VISUAL": "IDENTITY", "STATE": mode, "ACTION": mode});
-    let mut all_features = features_json(cameras);
-    all_features["action"] = json!({"type": "ACTION", "shape": [ACTION_DIM]});
-    let normalizer = json!({"registry_name": "normalizer_processor",
-        "config": {"eps": 1e-8, "features": all_features, "norm_map": norm_map},
-        "state_file": pre_file});
-    let tokenizer_step = json!({"registry_name": "tokenizer_processor", "config": {
-        "max_length": d.max_len, "task_key": "task", "padding_side": "right",
-        "padding": "max_length", "truncation": true, "tokenizer_name": "google/paligemma-3b-pt-224"}});
+    let norm_map = write_stats(&mut g, out, features, pi05, pre_file)?;
+    let normalizer = normalizer_step(features, &norm_map, pre_file);
+    let tokenizer_step = tokenizer_step(d.max_len, "google/paligemma-3b-pt-224");
     let steps = if pi05 {
         vec![
             json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
@@ -400,7 +545,7 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
             normalizer,
             json!({"registry_name": "pi05_prepare_state_tokenizer_processor_step", "config": {}}),
             tokenizer_step,
-            json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}}),
+            device_step(),
         ]
     } else {
         vec![
@@ -408,7 +553,7 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
             json!({"registry_name": "to_batch_processor", "config": {}}),
             json!({"registry_name": "pi0_new_line_processor", "config": {}}),
             tokenizer_step,
-            json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}}),
+            device_step(),
             normalizer,
         ]
     };
@@ -416,21 +561,14 @@ pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -
         &out.join("policy_preprocessor.json"),
         &json!({"name": "policy_preprocessor", "steps": steps}),
     )?;
-    write_json(
-        &out.join("policy_postprocessor.json"),
-        &json!({"name": "policy_postprocessor", "steps": [
-            {"registry_name": "unnormalizer_processor", "config": {"eps": 1e-8,
-                "features": {"action": {"type": "ACTION", "shape": [ACTION_DIM]}}, "norm_map": norm_map},
-             "state_file": post_file},
-            {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}}]}),
-    )?;
+    write_postprocessor(out, features, &norm_map)?;
     write_json(
         &out.join("config.json"),
         &json!({
             "type": opts.kind.as_str(),
             "n_obs_steps": 1,
-            "input_features": features_json(cameras),
-            "output_features": {"action": {"type": "ACTION", "shape": [ACTION_DIM]}},
+            "input_features": features_json(features),
+            "output_features": action_json(features),
             "device": "cpu",
             "paligemma_variant": d.variant,
             "action_expert_variant": if d.variant == "gemma_2b" { "gemma_300m" } else { d.variant },
