@@ -214,7 +214,7 @@ impl Gen {
 
     /// Every tensor to bf16 (the full presets: halves the file; the loader converts per
     /// --dtype).
-    fn to_bf16(&mut self) -> Result<()> {
+    fn store_bf16(&mut self) -> Result<()> {
         for t in self.map.values_mut() {
             *t = t.to_dtype(candle_core::DType::BF16)?;
         }
@@ -525,7 +525,7 @@ fn write_pi(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
     }
     if opts.preset == Preset::Full {
         // Halves the file (7 GB); the loader converts per --dtype.
-        g.to_bf16()?;
+        g.store_bf16()?;
     }
     save(&g.map, &out.join("model.safetensors"))?;
 

@@ -75,10 +75,10 @@ fn dims(preset: Preset) -> Dims {
         },
         // smolvla_base's proportions at half width and half depth, head counts kept (text
         // head dim 32 instead of 64, as 480 = 15 x 32), at 256 px (16 image tokens per
-        // camera instead of 64): with its 3 cameras about 12 GFLOP of prefill (SigLIP 768
-        // tokens ~10, text ~70 tokens ~2.5), about a tenth of a second on 2 cores at the
-        // rates of docs/MODEL.md's performance arithmetic, and 1 s a chunk at most, so
-        // that `bench` stays a CPU yardstick. Vocabulary 1024, as PI's bench.
+        // camera instead of 64): with its 3 cameras about 20 GFLOP of prefill (SigLIP's 768
+        // tokens 18, the text model's ~55 tokens 2), which on 2 cores is about 0.2 s (PI0's
+        // bench: 0.38 s in the same run) and 10 Euler steps about 0.25 s, so `bench` stays a
+        // CPU yardstick (full: ~10 s a prefill). Vocabulary 1024, as PI's bench.
         Preset::Bench => Dims {
             vision_width: 384,
             vision_depth: 6,
@@ -243,7 +243,7 @@ pub(super) fn write(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
     g.linear("action_time_mlp_out", ew, ew)?;
     if opts.preset == Preset::Full {
         // As smolvla_base stores it (0.9 GB); the loader converts per --dtype.
-        g.to_bf16()?;
+        g.store_bf16()?;
     }
     save(&g.map, &out.join("model.safetensors"))?;
 
