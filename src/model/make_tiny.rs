@@ -124,7 +124,8 @@ const IMAGE: usize = 224;
 /// The features a checkpoint declares (`config.json`'s input and output features).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Features {
-    /// Camera names (`observation.images.<name>`), in order.
+    /// Camera names (`observation.images.<name>`). `config.json` lists them sorted by
+    /// name (serde_json's maps are sorted), and the loader takes cameras in config order.
     pub cameras: Vec<String>,
     /// The declared resolution of every camera (`[3, image, image]`).
     pub image: usize,
@@ -309,7 +310,7 @@ pub fn tokenizer_json() -> serde_json::Value {
     })
 }
 
-/// `input_features` (the state, then the cameras in order).
+/// `input_features`: the state and the cameras (written sorted by key).
 fn features_json(f: &Features) -> serde_json::Value {
     let mut m = serde_json::Map::new();
     m.insert(
