@@ -6,7 +6,10 @@
 //!
 //! `VLA_ATTC_BENCH_MODEL=DIR cargo bench --bench checkpoint` (default: the tiny SmolVLA
 //! fixture). The observation has every declared camera at its declared size (config.json),
-//! a zero state and a 48-token prompt; the steps are the checkpoint's default.
+//! a zero state and a 48-token prompt; the steps are the checkpoint's default. With
+//! `VLA_ATTC_BENCH_RUNS=N` each case runs N times after one warm-up instead of criterion's
+//! (at least 10) samples, and one JSON line of milliseconds per run is printed in the peer
+//! script's format: for checkpoints where one run takes seconds (`--preset full`).
 
 use std::path::PathBuf;
 
@@ -61,22 +64,47 @@ fn main() {
             .collect()
     };
     let (n1, n16) = (noise(1), noise(16));
+    let never = || {
+        let ctx = policy.prefill(&obs).unwrap();
+        policy.sample(&ctx, &n1, 1, steps).unwrap()
+    };
+    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
+
+    if let Some(runs) = std::env::var("VLA_ATTC_BENCH_RUNS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+    {
+        let timed = |f: &dyn Fn()| -> Vec<f64> {
+            f();
+            (0..runs)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect()
+        };
+        let ctx = policy.prefill(&obs).unwrap();
+        let out = serde_json::json!({
+            "model": dir.display().to_string(),
+            "matmul_1024_ms": timed(&|| { a.matmul(&b).unwrap(); }),
+            "prefill_ms": timed(&|| { policy.prefill(&obs).unwrap(); }),
+            "never_ms": timed(&|| { never(); }),
+            "sample_16_ms": timed(&|| { policy.sample(&ctx, &n16, 16, steps).unwrap(); }),
+        });
+        println!("{out}");
+        return;
+    }
 
     let mut c = Criterion::default().configure_from_args();
     let mut g = c.benchmark_group("checkpoint");
     g.sample_size(10);
-    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
-    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
     g.throughput(Throughput::Elements(2 * 1024 * 1024 * 1024));
     g.bench_function("matmul_1024", |bch| bch.iter(|| a.matmul(&b).unwrap()));
     g.throughput(Throughput::Elements(1));
     g.bench_function("prefill", |bch| bch.iter(|| policy.prefill(&obs).unwrap()));
-    g.bench_function("never", |bch| {
-        bch.iter(|| {
-            let ctx = policy.prefill(&obs).unwrap();
-            policy.sample(&ctx, &n1, 1, steps).unwrap()
-        })
-    });
+    g.bench_function("never", |bch| bch.iter(never));
     let ctx = policy.prefill(&obs).unwrap();
     g.bench_function("sample_16", |bch| {
         bch.iter(|| policy.sample(&ctx, &n16, 16, steps).unwrap())

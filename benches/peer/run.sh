@@ -5,8 +5,8 @@
 #   benches/peer/run.sh DIR [ROUNDS]        e.g. DIR from make-tiny --kind smolvla --preset full
 #   PY=/path/to/lerobot-venv/bin/python THREADS=2 benches/peer/run.sh DIR
 #
-# Ours: benches/checkpoint.rs (criterion, mean of 10 samples); LeRobot: benches/peer/
-# lerobot_smolvla.py (median of RUNS). Both on THREADS threads (RAYON_NUM_THREADS /
+# Ours: benches/checkpoint.rs; LeRobot: benches/peer/lerobot_smolvla.py; each case RUNS
+# times after a warm-up, the median per round. Both on THREADS threads (RAYON_NUM_THREADS /
 # torch.set_num_threads). Prints one table; the rounds' spread is each row's min..max.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -16,12 +16,8 @@ out="$(mktemp -d)"; trap 'rm -rf "$out"' EXIT
 cargo bench --bench checkpoint --no-run >/dev/null 2>&1
 for r in $(seq "$rounds"); do
   echo "== round $r: ours" >&2
-  RAYON_NUM_THREADS="$threads" VLA_ATTC_BENCH_MODEL="$dir" cargo bench --bench checkpoint -- \
-    --warm-up-time 1 --measurement-time 5 >&2
-  for b in matmul_1024 prefill never sample_16; do
-    python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['mean']['point_estimate']/1e6)" \
-      "target/criterion/checkpoint/$b/new/estimates.json" >>"$out/ours_$b"
-  done
+  RAYON_NUM_THREADS="$threads" VLA_ATTC_BENCH_MODEL="$dir" VLA_ATTC_BENCH_RUNS="$runs" \
+    cargo bench --bench checkpoint 2>/dev/null | tail -1 >>"$out/ours.jsonl"
   echo "== round $r: lerobot" >&2
   HF_HUB_OFFLINE=1 "$py" benches/peer/lerobot_smolvla.py --model "$dir" --threads "$threads" --runs "$runs" \
     | tail -1 >>"$out/lerobot.jsonl"
@@ -30,9 +26,11 @@ python3 - "$out" <<'PY'
 import json, statistics, sys
 from pathlib import Path
 out = Path(sys.argv[1])
-ours = {b: [float(x) for x in (out / f"ours_{b}").read_text().split()] for b in ["matmul_1024", "prefill", "never", "sample_16"]}
-ler = [json.loads(l) for l in (out / "lerobot.jsonl").read_text().splitlines()]
-lr = lambda k: [statistics.median(r[k]) for r in ler if k in r]
+rounds = lambda f: [json.loads(l) for l in (out / f).read_text().splitlines()]
+med = lambda rs, k: [statistics.median(r[k]) for r in rs if k in r]
+ours = {b: med(rounds("ours.jsonl"), f"{b}_ms") for b in ["matmul_1024", "prefill", "never", "sample_16"]}
+ler = rounds("lerobot.jsonl")
+lr = lambda k: med(ler, k)
 span = lambda v: f"{statistics.mean(v):9.1f} ({min(v):.1f}..{max(v):.1f})" if v else "        -"
 rows = [("matmul 1024^3", ours["matmul_1024"], lr("matmul_1024_ms")),
         ("prefill", ours["prefill"], lr("prefill_ms")),
