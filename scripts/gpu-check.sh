@@ -9,8 +9,8 @@
 #   there:  run(command="bash scripts/gpu-check.sh", carry=["gpu"], timeout_s=600)
 #
 # 0. nvidia-smi, and the binary unpacked from gpu/vla-attc.xz;
-# 1. parity: the golden LeRobot cases of the tiny PI0 / PI0.5 fixtures on cuda:0, f32 within
-#    1e-4 and bf16 within 5e-2 max / 1e-2 mean (`vla-attc parity`);
+# 1. parity: the golden LeRobot cases of the tiny PI0 / PI0.5 / SmolVLA fixtures on cuda:0,
+#    f32 within 1e-4 and bf16 within 5e-2 max / 1e-2 mean (`vla-attc parity`);
 # 2. the `bench` preset (f32) and a full-size-shaped PI0 (2 cameras, random weights written
 #    there by `make-tiny --preset full`, bf16): a random critic, a calibration on the tiny
 #    dataset, `serve --device cuda:0`, and one closed-loop robot for NEVER / AUTO (p80) /
@@ -142,7 +142,7 @@ if ldd "$bin" | grep -q 'not found'; then
 fi
 
 stamp "== parity on $dev"
-for m in tiny_pi0 tiny_pi05; do
+for m in tiny_pi0 tiny_pi05 tiny_smolvla; do
   for dt in f32 bf16; do
     if [ "$dev" = cpu ] && [ "$dt" = bf16 ]; then
       skip "parity $m $dt" "bf16 runs on CUDA only (on CPU the model computes in f32)"

@@ -359,32 +359,30 @@ pub(super) fn load(src: &Source<'_>) -> Result<Loaded> {
         .contains("cross");
     let every = f.self_attn_every_n_layers;
     let m = vlm_depth / e_depth;
-    let plan: Vec<Option<(usize, Path)>> = (0..vlm_depth)
-        .map(|i| {
-            let path = if !cross_mode || (every > 0 && i as i64 % every == 0) {
-                Path::SelfAttn
-            } else {
-                Path::Cross
-            };
-            (i % m == 0).then_some((i / m, path)).ok_or(path)
-        })
-        .map(|r| match r {
-            Ok(p) => Ok(Some(p)),
+    // LeRobot's `get_model_layers` and the path `forward` picks per VLM layer.
+    let mut plan: Vec<Option<(usize, Path)>> = Vec::with_capacity(vlm_depth);
+    for i in 0..vlm_depth {
+        let path = if !cross_mode || (every > 0 && i as i64 % every == 0) {
+            Path::SelfAttn
+        } else {
+            Path::Cross
+        };
+        if i % m == 0 {
+            plan.push(Some((i / m, path)));
+        } else if path == Path::Cross {
+            plan.push(None);
+        } else {
             // LeRobot's self-attention layer concatenates the queries of the stacks that
             // run there: with no expert layer it concatenates nothing and crashes.
-            Err(Path::SelfAttn) => Err(()),
-            Err(Path::Cross) => Ok(None),
-        })
-        .collect::<std::result::Result<_, ()>>()
-        .map_err(|()| {
-            bad(
+            return Err(bad(
                 dir,
                 format!(
-                    "{e_depth} expert layers under {vlm_depth} VLM layers leave a self-attention layer without an expert layer (attention_mode {:?}, self_attn_every_n_layers {every}): LeRobot itself crashes on this setting",
+                    "{e_depth} expert layers under {vlm_depth} VLM layers leave self-attention layer {i} without an expert layer (attention_mode {:?}, self_attn_every_n_layers {every}): LeRobot itself crashes on this setting",
                     f.attention_mode
                 ),
-            )
-        })?;
+            ));
+        }
+    }
     let vkv = kv_heads * head_dim;
     let mut expert = Vec::with_capacity(e_depth);
     for j in 0..e_depth {
