@@ -1,7 +1,8 @@
 //! Any checkpoint's request path, for side-by-side runs with LeRobot on the same directory
 //! (`benches/peer/run.sh`): `checkpoint/prefill` (vision tower + VLM over the prefix),
 //! `checkpoint/never` (prefill + one chunk: the NEVER step) and `checkpoint/sample_16`
-//! (16 chunks on one prefix in one batch: the clutch's deliberation), with the 1024^3
+//! (16 chunks on one prefix in one batch: the clutch's deliberation; and, in the JSON
+//! mode below, `vision`: the prefix embedding alone), with the 1024^3
 //! matmul as the machine's yardstick in the same run.
 //!
 //! `VLA_ATTC_BENCH_MODEL=DIR cargo bench --bench checkpoint` (default: the tiny SmolVLA
@@ -85,14 +86,34 @@ fn main() {
                 })
                 .collect()
         };
-        let ctx = policy.prefill(&obs).unwrap();
-        let out = serde_json::json!({
-            "model": dir.display().to_string(),
-            "matmul_1024_ms": timed(&|| { a.matmul(&b).unwrap(); }),
-            "prefill_ms": timed(&|| { policy.prefill(&obs).unwrap(); }),
-            "never_ms": timed(&|| { never(); }),
-            "sample_16_ms": timed(&|| { policy.sample(&ctx, &n16, 16, steps).unwrap(); }),
-        });
+        // `VLA_ATTC_BENCH_ONLY=vision,prefill` runs only those cases.
+        let only = std::env::var("VLA_ATTC_BENCH_ONLY").unwrap_or_default();
+        let want = |k: &str| only.is_empty() || only.split(',').any(|o| o == k);
+        let mut out = serde_json::json!({"model": dir.display().to_string()});
+        let ctx = want("sample_16").then(|| policy.prefill(&obs).unwrap());
+        let cases: [(&str, &dyn Fn()); 5] = [
+            ("matmul_1024", &|| {
+                a.matmul(&b).unwrap();
+            }),
+            ("vision", &|| {
+                policy.embed_prefix(&obs).unwrap();
+            }),
+            ("prefill", &|| {
+                policy.prefill(&obs).unwrap();
+            }),
+            ("never", &|| {
+                never();
+            }),
+            ("sample_16", &|| {
+                let ctx = ctx.as_ref().expect("prefilled for sample_16");
+                policy.sample(ctx, &n16, 16, steps).unwrap();
+            }),
+        ];
+        for (name, f) in cases {
+            if want(name) {
+                out[format!("{name}_ms")] = serde_json::json!(timed(f));
+            }
+        }
         println!("{out}");
         return;
     }
