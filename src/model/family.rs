@@ -14,6 +14,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 
 use super::config::{DecoderDims, LeRobotConfig, Sidecar};
+use super::decoder::Decoder;
 use super::layers::sincos_time;
 use super::policy::PrefixContext;
 use super::processor::PromptTokenizer;
@@ -135,13 +136,32 @@ pub(super) fn padded_state(
     Ok(Tensor::from_vec(state, max_state_dim, dev)?)
 }
 
-/// The groups' rows `x` concatenated along the batch (one group: itself).
-pub(super) fn cat_rows(groups: &[(&PrefixContext, &Tensor, f32)]) -> Result<Tensor> {
-    Ok(if groups.len() == 1 {
+/// The groups' row counts, their sum, and their rows `x` concatenated along the batch (one
+/// group: itself).
+pub(super) fn group_rows(
+    groups: &[(&PrefixContext, &Tensor, f32)],
+) -> Result<(Vec<usize>, usize, Tensor)> {
+    let rows: Vec<usize> = groups
+        .iter()
+        .map(|g| g.1.dim(0))
+        .collect::<candle_core::Result<_>>()?;
+    let x = if groups.len() == 1 {
         groups[0].1.clone()
     } else {
         Tensor::cat(&groups.iter().map(|g| g.1).collect::<Vec<_>>(), 0)?
-    })
+    };
+    let r = rows.iter().sum();
+    Ok((rows, r, x))
+}
+
+/// [`Network::vlm_block_hidden`] of a family whose VLM is a [`Decoder`].
+pub(super) fn decoder_block_hidden(
+    vlm: &Decoder,
+    ctx: &PrefixContext,
+    tokens: &Tensor,
+) -> Result<Vec<Tensor>> {
+    let hidden = vlm.block_hidden(&tokens.unsqueeze(0)?, &ctx.cache, ctx.cache.len)?;
+    hidden.into_iter().map(|h| Ok(h.squeeze(0)?)).collect()
 }
 
 /// Each group's sin-cos time embedding, `[G, dim]`.

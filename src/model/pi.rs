@@ -7,7 +7,8 @@ use candle_core::{Device, Tensor};
 use super::config::{keys, ArchConfig, DecoderDims};
 use super::decoder::{Decoder, Flavor, StepModulation, SuffixGroup};
 use super::family::{
-    cat_rows, padded_state, part, row_groups, split_rows, time_embeddings, Loaded, Network, Source,
+    decoder_block_hidden, group_rows, padded_state, part, row_groups, split_rows, time_embeddings,
+    Loaded, Network, Source,
 };
 use super::image::Pad;
 use super::layers::Linear;
@@ -207,20 +208,12 @@ impl Network for PiNet {
     }
 
     fn vlm_block_hidden(&self, ctx: &PrefixContext, tokens: &Tensor) -> Result<Vec<Tensor>> {
-        let hidden = self
-            .vlm
-            .block_hidden(&tokens.unsqueeze(0)?, &ctx.cache, ctx.cache.len)?;
-        hidden.into_iter().map(|h| Ok(h.squeeze(0)?)).collect()
+        decoder_block_hidden(&self.vlm, ctx, tokens)
     }
 
     fn velocity_groups(&self, groups: &[(&PrefixContext, &Tensor, f32)]) -> Result<Vec<Tensor>> {
         let (_, h, _) = groups[0].1.dims3()?;
-        let rows: Vec<usize> = groups
-            .iter()
-            .map(|g| g.1.dim(0))
-            .collect::<candle_core::Result<_>>()?;
-        let r: usize = rows.iter().sum();
-        let x = cat_rows(groups)?;
+        let (rows, r, x) = group_rows(groups)?;
         let ew = self.arch.expert.width;
         let (lo, hi) = (self.arch.min_period, self.arch.max_period);
         let temb = time_embeddings(groups, ew, lo, hi, &self.device)?; // [G, ew]

@@ -20,8 +20,8 @@ use candle_core::{DType, Device, Tensor};
 use super::config::{DecoderDims, VisionDims};
 use super::decoder::{apply_rope, attend, Decoder, Flavor, GroupPrefix};
 use super::family::{
-    camera_names, cat_rows, padded_state, part, row_groups, split_rows, time_embeddings, Loaded,
-    Network, Source,
+    camera_names, decoder_block_hidden, group_rows, padded_state, part, row_groups, split_rows,
+    time_embeddings, Loaded, Network, Source,
 };
 use super::image::Pad;
 use super::layers::{softmax, split_heads, Linear, RmsNorm};
@@ -138,7 +138,7 @@ fn shape2(w: &Weights, key: &str) -> Result<[usize; 2]> {
 
 /// Reads a head count from the sidecar, else the known backbone, else fails naming how to
 /// give it.
-fn needed<T: Copy>(
+fn sidecar_or_table<T: Copy>(
     value: Option<T>,
     from_table: Option<T>,
     key: &str,
@@ -189,7 +189,7 @@ pub(super) fn load(src: &Source<'_>) -> Result<Loaded> {
             format!("{num_patches} vision position embeddings do not form a square grid"),
         ));
     }
-    let vis_heads = needed(
+    let vis_heads = sidecar_or_table(
         sv.num_attention_heads,
         table.map(|t| t.vision_heads),
         "vision.num_attention_heads",
@@ -256,21 +256,21 @@ pub(super) fn load(src: &Source<'_>) -> Result<Loaded> {
     }
 
     // The VLM's text model, truncated as LeRobot did (its layer count is the keys').
-    let heads = needed(
+    let heads = sidecar_or_table(
         sl.num_heads,
         table.map(|t| t.text_heads),
         "vlm.num_heads",
         &backbone,
         dir,
     )?;
-    let kv_heads = needed(
+    let kv_heads = sidecar_or_table(
         sl.num_kv_heads,
         table.map(|t| t.text_kv_heads),
         "vlm.num_kv_heads",
         &backbone,
         dir,
     )?;
-    let rms_eps = needed(
+    let rms_eps = sidecar_or_table(
         sl.rms_norm_eps,
         table.map(|t| t.rms_norm_eps),
         "vlm.rms_norm_eps",
@@ -736,20 +736,12 @@ impl Network for SmolVlaNet {
     }
 
     fn vlm_block_hidden(&self, ctx: &PrefixContext, tokens: &Tensor) -> Result<Vec<Tensor>> {
-        let hidden = self
-            .vlm
-            .block_hidden(&tokens.unsqueeze(0)?, &ctx.cache, ctx.cache.len)?;
-        hidden.into_iter().map(|h| Ok(h.squeeze(0)?)).collect()
+        decoder_block_hidden(&self.vlm, ctx, tokens)
     }
 
     fn velocity_groups(&self, groups: &[(&PrefixContext, &Tensor, f32)]) -> Result<Vec<Tensor>> {
         let (_, h, _) = groups[0].1.dims3()?;
-        let rows: Vec<usize> = groups
-            .iter()
-            .map(|g| g.1.dim(0))
-            .collect::<candle_core::Result<_>>()?;
-        let r: usize = rows.iter().sum();
-        let x = cat_rows(groups)?;
+        let (rows, r, x) = group_rows(groups)?;
         let ew = self.expert_dims.width;
         let temb = time_embeddings(groups, ew, self.min_period, self.max_period, &self.device)?;
         let temb = temb
