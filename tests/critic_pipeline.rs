@@ -232,7 +232,7 @@ async fn smolvla_curate_train_serve_deliberates_with_the_critic() {
     let renames = vec![
         "observation.images.base_0_rgb=camera1".to_string(),
         "observation.images.left_wrist_0_rgb=camera3".to_string(),
-        "-=camera2".to_string(),
+        "none=camera2".to_string(),
     ];
     let pairs = dir.path().join("pairs");
     curate::run(

@@ -24,7 +24,7 @@ pub struct ModelDatasetArgs {
     #[arg(long, value_name = "DIR", env = "VLA_ATTC_DATASET")]
     pub dataset: PathBuf,
     /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`;
-    /// `-=CAMERA`: the dataset has no feature for that checkpoint camera (absent in every frame).
+    /// `none=CAMERA`: the dataset has no feature for that checkpoint camera (absent in every frame).
     #[arg(long, value_name = "FEATURE=NAME", env = "VLA_ATTC_RENAME")]
     pub rename: Vec<String>,
     #[command(flatten)]

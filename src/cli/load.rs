@@ -236,7 +236,7 @@ pub struct LoadtestArgs {
     )]
     pub dataset: Option<PathBuf>,
     /// Dataset feature renames, `observation.images.top=base_0_rgb` or `observation.joints=state`;
-    /// `-=CAMERA`: the dataset has no feature for that checkpoint camera (absent in every frame).
+    /// `none=CAMERA`: the dataset has no feature for that checkpoint camera (absent in every frame).
     #[arg(
         help_heading = "Observations",
         long,

@@ -6,7 +6,7 @@ const IMAGE_PREFIX: &str = "observation.images.";
 
 /// Dataset feature names for a checkpoint. By default `observation.images.<cam>` feeds camera
 /// `<cam>`, `observation.state` the state and `action` the action; renames
-/// (`dataset_key=checkpoint_name`) change that, and `-=camera` says the dataset has no
+/// (`dataset_key=checkpoint_name`) change that, and `none=camera` says the dataset has no
 /// feature for a checkpoint camera (it is absent from every frame, as a robot may leave a
 /// camera out). LeRobot's `empty_camera_<i>` features (SmolVLA's `empty_cameras`) are absent
 /// by construction.
@@ -14,7 +14,7 @@ const IMAGE_PREFIX: &str = "observation.images.";
 pub struct FeatureMap {
     /// (dataset feature, checkpoint camera) renames.
     pub cameras: Vec<(String, String)>,
-    /// Checkpoint cameras no dataset feature feeds (`-=camera`).
+    /// Checkpoint cameras no dataset feature feeds (`none=camera`).
     pub absent: Vec<String>,
     pub state: String,
     pub action: String,
@@ -62,7 +62,7 @@ impl FeatureMap {
                     if map.cameras.iter().any(|(_, c)| *c == cam) || map.absent.contains(&cam) {
                         return Err(bad("this camera is already mapped"));
                     }
-                    if from == "-" {
+                    if from == "none" {
                         map.absent.push(cam);
                     } else {
                         map.cameras.push((from.to_string(), cam));
