@@ -131,6 +131,21 @@ mod tests {
         assert_eq!(m.action, "action");
     }
 
+    // A camera the dataset lacks (`none=`) and LeRobot's empty cameras are left out of the
+    // resolved list; any other unmapped camera is still an error naming it.
+    #[test]
+    fn absent_cameras_are_skipped_and_others_still_required() {
+        let m = FeatureMap::parse(&["none=wrist"]).unwrap();
+        let features = vec!["observation.images.top".to_string()];
+        let got = m
+            .resolve_cameras(&["top", "wrist", "empty_camera_0"], &features)
+            .unwrap();
+        assert_eq!(got, vec![("observation.images.top".into(), "top".into())]);
+        let e = m.resolve_cameras(&["top", "side"], &features).unwrap_err();
+        assert!(e.to_string().contains("side"), "{e}");
+        assert!(FeatureMap::parse(&["none=wrist", "observation.images.x=wrist"]).is_err());
+    }
+
     #[test]
     fn renames_parse_and_resolve() {
         let m = FeatureMap::parse(&[
