@@ -675,7 +675,8 @@ impl<'a> Scheduler<'a> {
             (hook.0)(self.iterations);
         }
         self.iterations += 1;
-        for job in &mut self.jobs {
+        // A job that already failed (in `admit`) was answered: it is not skipped too.
+        for job in self.jobs.iter_mut().filter(|j| !j.done) {
             if let Some(deadline) = job.gone_or_late() {
                 job.skip(self.stats, deadline);
             }
@@ -957,7 +958,10 @@ impl<'a> Scheduler<'a> {
             self.jobs[i].sample_start.get_or_insert(start);
         }
         if let Err(e) = result {
+            // `chosen` is in urgency order: a job with two groups may appear apart, and it
+            // fails once.
             let mut failed: Vec<usize> = chosen.iter().map(|&(i, _)| i).collect();
+            failed.sort_unstable();
             failed.dedup();
             for i in failed {
                 self.jobs[i].fail(self.stats, e.clone());
