@@ -20,6 +20,8 @@ use vla_attc::model::config::LeRobotConfig;
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 
 fn main() {
+    // The allocator as `serve` sets it (src/cli/alloc.rs).
+    vla_attc::cli::alloc::one_arena();
     let dir = std::env::var_os("VLA_ATTC_BENCH_MODEL")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
@@ -34,6 +36,7 @@ fn main() {
         policy.info().kind.as_str(),
         t0.elapsed().as_secs_f64()
     );
+    vla_attc::cli::alloc::keep_freed_memory();
     let info = policy.info().clone();
     let images = cfg
         .input_features

@@ -11,7 +11,8 @@
 /// adjacent runs, its page faults cut 28-fold; the debug test binaries about twice as
 /// fast). It also keeps what loading the model freed: resident memory after load 411 MB
 /// instead of 312 MB on the bench preset, past the server's memory bound, so it is not the
-/// default (docs/MODEL.md).
+/// default (docs/MODEL.md). `serve` gets the reuse from glibc itself instead, once the model
+/// is loaded (`cli::alloc`).
 #[cfg(feature = "mimalloc")]
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

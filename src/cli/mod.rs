@@ -10,6 +10,7 @@ use clap::{Args, Parser, Subcommand};
 use crate::model::make_tiny::{self, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, ModelError, Placement, Policy, PolicyKind, Precision};
 
+pub mod alloc;
 mod config_file;
 mod inspect;
 mod jobs;
@@ -76,7 +77,10 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     logging::init_logging(cli.log_format);
     match cli.command {
-        Command::Serve(args) => runtime()?.block_on(serve_cmd::serve(args)),
+        Command::Serve(args) => {
+            alloc::one_arena();
+            runtime()?.block_on(serve_cmd::serve(args))
+        }
         Command::Loadtest(args) => runtime()?.block_on(load::loadtest(args)),
         Command::Calibrate(args) => runtime()?.block_on(jobs::calibrate(args)),
         Command::Curate(args) => runtime()?.block_on(jobs::curate(args)),

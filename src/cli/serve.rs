@@ -409,6 +409,7 @@ where
         "model loaded in {:?}",
         start.elapsed()
     );
+    super::alloc::keep_freed_memory();
     let warm = engine.warm_up().await?;
     tracing::info!("warm-up act took {warm:?}");
     if slot.set(engine).is_err() {
