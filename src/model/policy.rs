@@ -1,10 +1,12 @@
-//! [`Policy`]: a loaded checkpoint and the four steps of its request path.
+//! [`Policy`]: a loaded checkpoint of any family and the four steps of its request path; the
+//! family's network is behind [`Network`] (`family.rs`).
 //!
-//! Invariant (every family): the prefix holds only valid tokens. LeRobot pads the prompt and masks the
-//! padding (and absent cameras) out of every attention with a large finite negative, so
-//! those tokens change nothing that is read; we drop them instead of computing them, which
-//! gives the same actions with less work. Positions are then simply `0..P` for the prefix
-//! and `P..` for the suffix, as LeRobot's `cumsum(pad) - 1`.
+//! Invariant (every family): the prefix holds only valid tokens. LeRobot pads the prompt
+//! and masks the padding (and absent cameras) out of every attention with a large finite
+//! negative, so those tokens change nothing that is read; we drop them instead of computing
+//! them, which gives the same actions with less work. Positions are then simply `0..P` for
+//! the prefix and `P..` for the suffix, as LeRobot's `cumsum(pad) - 1` (SmolVLA's
+//! cross-attention layers put their queries at `0..H`, as LeRobot does).
 
 use std::path::{Path, PathBuf};
 
