@@ -102,6 +102,7 @@ fn main() {
             noise: None,
             sequence: 1,
             keep_context: false,
+            rtc: None,
         }
         .encode_to_vec(),
     );
@@ -129,6 +130,7 @@ fn main() {
             noise: None,
             sequence: 2,
             keep_context: false,
+            rtc: None,
         }
         .encode_to_vec(),
     );
@@ -153,6 +155,7 @@ fn main() {
             noise: None,
             sequence: 3,
             keep_context: false,
+            rtc: None,
         }
         .encode_to_vec(),
     );
@@ -166,6 +169,7 @@ fn main() {
             noise: Some(noise(1)),
             sequence: 4,
             keep_context: false,
+            rtc: None,
         }
         .encode_to_vec(),
     );
@@ -194,6 +198,7 @@ fn main() {
                 num_steps: 10,
                 seed: Some(1),
                 noise: None,
+                rtc: None,
             }
             .encode_to_vec()
         }),
@@ -208,6 +213,7 @@ fn main() {
                 num_steps: 0,
                 seed: None,
                 noise: Some(noise(1)),
+                rtc: None,
             }
             .encode_to_vec()
         }),
