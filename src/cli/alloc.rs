@@ -15,7 +15,8 @@
 //! Measured on the full SmolVLA preset, 2-core AMD EPYC, f32: prefill 9.1 / 9.1 s without,
 //! 5.1 / 5.4 s with (`benches/checkpoint.rs`, interleaved); `serve` answering one NEVER
 //! robot: 12.3 s per step without, 7.4 s with (prefill 10.3 -> 6.1 s), peak RSS 2.13 vs
-//! 2.17 GB; `tests/abuse.rs`'s worst peak over the baseline +89 MB (it was +193 MB).
+//! 2.17 GB; `tests/abuse.rs` (5 s per attack) passes with its worst peak at the baseline
+//! +89 MB (the last run before, with 10 s per attack, had +193 MB).
 //! `serve` and `benches/checkpoint.rs` use it; the jobs and `demo` keep glibc's defaults.
 
 /// At process start, before the runtime's threads: every thread allocates from the main

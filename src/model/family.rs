@@ -125,6 +125,29 @@ pub(super) fn part(t: &Option<Tensor>, first: usize, len: usize) -> Result<Optio
     })
 }
 
+/// The images of every present camera of every observation, in order (what one batched
+/// vision-tower pass takes).
+pub(super) fn present_images<'a>(obs: &[&'a PreparedObservation]) -> Vec<&'a [f32]> {
+    obs.iter()
+        .flat_map(|o| o.images.iter().flatten().map(|v| v.as_slice()))
+        .collect()
+}
+
+/// The token embeddings `[sum T_i, width]` of every observation's prompt, scaled by
+/// `scale` (sqrt(width) for every family so far); `None` when no observation has a token.
+pub(super) fn prompt_embeddings(
+    embed: &Tensor,
+    scale: f64,
+    obs: &[&PreparedObservation],
+) -> Result<Option<Tensor>> {
+    let ids: Vec<u32> = obs.iter().flat_map(|o| o.tokens.iter().copied()).collect();
+    if ids.is_empty() {
+        return Ok(None);
+    }
+    let ids = Tensor::new(ids.as_slice(), embed.device())?;
+    Ok(Some((embed.index_select(&ids, 0)? * scale)?))
+}
+
 /// The normalized state padded to `max_state_dim`, `[max_state_dim]`.
 pub(super) fn padded_state(
     o: &PreparedObservation,

@@ -192,36 +192,6 @@ impl LayerNorm {
     }
 }
 
-/// RoPE cos/sin tables `[len, head_dim/2]` for positions `start..start+len`, computed in
-/// f32 as HF Gemma does (`inv_freq = 1 / theta^(2i/d)`, `freq = pos * inv_freq`), then cast
-/// to `dtype` (HF casts them to the hidden states' dtype) on `dev`.
-pub fn rope_tables(
-    start: usize,
-    len: usize,
-    head_dim: usize,
-    theta: f32,
-    dev: &Device,
-    dtype: DType,
-) -> Result<(Tensor, Tensor)> {
-    let half = head_dim / 2;
-    let inv: Vec<f32> = (0..half)
-        .map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32))
-        .collect();
-    let mut cos = Vec::with_capacity(len * half);
-    let mut sin = Vec::with_capacity(len * half);
-    for p in start..start + len {
-        for &f in &inv {
-            let a = p as f32 * f;
-            cos.push(a.cos());
-            sin.push(a.sin());
-        }
-    }
-    Ok((
-        Tensor::from_vec(cos, (len, half), dev)?.to_dtype(dtype)?,
-        Tensor::from_vec(sin, (len, half), dev)?.to_dtype(dtype)?,
-    ))
-}
-
 pub const ROPE_THETA: f32 = 10_000.0;
 
 /// How a family computes its RoPE angles, to the last bit: HF Gemma's `pos * (1 / theta^e)`
@@ -232,7 +202,9 @@ pub enum RopeRule {
     DivideByTimescale,
 }
 
-/// [`rope_tables`] under `rule`.
+/// RoPE cos/sin tables `[len, head_dim/2]` for positions `start..start+len` under `rule`,
+/// computed in f32 (`e = 2i / head_dim`), then cast to `dtype` (HF casts them to the hidden
+/// states' dtype) on `dev`.
 pub fn rope_tables_with(
     rule: RopeRule,
     start: usize,
@@ -242,18 +214,23 @@ pub fn rope_tables_with(
     dev: &Device,
     dtype: DType,
 ) -> Result<(Tensor, Tensor)> {
-    if rule == RopeRule::TimesInverse {
-        return rope_tables(start, len, head_dim, theta, dev, dtype);
-    }
     let half = head_dim / 2;
-    let timescale: Vec<f32> = (0..half)
-        .map(|i| theta.powf((2.0 / head_dim as f32) * i as f32))
+    // HF Gemma: inv_freq = 1 / theta^(2i/d), angle = pos * inv_freq. LeRobot's SmolVLA:
+    // timescale = theta^((2/d) * i), angle = pos / timescale.
+    let per_dim: Vec<f32> = (0..half)
+        .map(|i| match rule {
+            RopeRule::TimesInverse => 1.0 / theta.powf((2 * i) as f32 / head_dim as f32),
+            RopeRule::DivideByTimescale => theta.powf((2.0 / head_dim as f32) * i as f32),
+        })
         .collect();
     let mut cos = Vec::with_capacity(len * half);
     let mut sin = Vec::with_capacity(len * half);
     for p in start..start + len {
-        for &ts in &timescale {
-            let a = p as f32 / ts;
+        for &f in &per_dim {
+            let a = match rule {
+                RopeRule::TimesInverse => p as f32 * f,
+                RopeRule::DivideByTimescale => p as f32 / f,
+            };
             cos.push(a.cos());
             sin.push(a.sin());
         }

@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use super::config::{keys, ArchConfig, DecoderDims};
 use super::decoder::{Decoder, Flavor, StepModulation, SuffixGroup};
 use super::family::{
-    decoder_block_hidden, group_rows, padded_state, part, row_groups, split_rows, time_embeddings,
-    Loaded, Network, Source,
+    decoder_block_hidden, group_rows, padded_state, part, present_images, prompt_embeddings,
+    row_groups, split_rows, time_embeddings, Loaded, Network, Source,
 };
 use super::image::Pad;
 use super::layers::Linear;
@@ -144,10 +144,7 @@ impl Network for PiNet {
     /// Image tokens of each present camera in config order (not scaled), then the
     /// language embeddings scaled by sqrt(width).
     fn embed_prefix_batch(&self, obs: &[&PreparedObservation]) -> Result<Vec<Tensor>> {
-        let present: Vec<&[f32]> = obs
-            .iter()
-            .flat_map(|o| o.images.iter().flatten().map(|v| v.as_slice()))
-            .collect();
+        let present = present_images(obs);
         let w = self.arch.vlm.width;
         let np = self.arch.vision.num_patches;
         let img = if present.is_empty() {
@@ -156,13 +153,7 @@ impl Network for PiNet {
             let img = self.siglip.forward(&present)?;
             Some(img.reshape((present.len() * np, w))?)
         };
-        let ids: Vec<u32> = obs.iter().flat_map(|o| o.tokens.iter().copied()).collect();
-        let lang = if ids.is_empty() {
-            None
-        } else {
-            let ids = Tensor::new(ids.as_slice(), &self.device)?;
-            Some((self.embed.index_select(&ids, 0)? * self.embed_scale)?)
-        };
+        let lang = prompt_embeddings(&self.embed, self.embed_scale, obs)?;
         let (mut first_img, mut first_tok) = (0, 0);
         let mut out = Vec::with_capacity(obs.len());
         for o in obs {

@@ -94,7 +94,7 @@ impl Placement {
     pub fn keeps_compute_dtype(key: &str) -> bool {
         (key.starts_with(keys::VLM)
             || key.starts_with(keys::EXPERT)
-            || key.starts_with("vlm_with_expert."))
+            || key.starts_with(super::smolvla::ROOT))
             && !key.contains("norm")
     }
 

@@ -20,8 +20,8 @@ use candle_core::{DType, Device, Tensor};
 use super::config::{DecoderDims, VisionDims};
 use super::decoder::{apply_rope, attend, Decoder, Flavor, GroupPrefix};
 use super::family::{
-    camera_names, decoder_block_hidden, group_rows, padded_state, part, row_groups, split_rows,
-    time_embeddings, Loaded, Network, Source,
+    camera_names, decoder_block_hidden, group_rows, padded_state, part, present_images,
+    prompt_embeddings, row_groups, split_rows, time_embeddings, Loaded, Network, Source,
 };
 use super::image::Pad;
 use super::layers::{softmax, split_heads, Linear, RmsNorm};
@@ -30,6 +30,9 @@ use super::siglip::Siglip;
 use super::weights::Weights;
 use super::{ModelError, PolicyInfo, PolicyKind, PrefixLayout, PreparedObservation, Result};
 
+/// Every SmolVLA tensor but the policy's own projections lives under this prefix (the
+/// placement's bf16 rule reads it).
+pub(super) const ROOT: &str = "vlm_with_expert.";
 const VISION: &str = "vlm_with_expert.vlm.model.vision_model";
 const CONNECTOR: &str = "vlm_with_expert.vlm.model.connector.modality_projection.proj";
 const TEXT: &str = "vlm_with_expert.vlm.model.text_model";
@@ -621,10 +624,7 @@ impl Network for SmolVlaNet {
     /// then the special tokens of up to `empty_cameras` absent ones, the prompt's
     /// embeddings * sqrt(width), and the state token `state_proj(state)` (unscaled).
     fn embed_prefix_batch(&self, obs: &[&PreparedObservation]) -> Result<Vec<Tensor>> {
-        let present: Vec<&[f32]> = obs
-            .iter()
-            .flat_map(|o| o.images.iter().flatten().map(|v| v.as_slice()))
-            .collect();
+        let present = present_images(obs);
         let per = self.vision_dims.num_patches / (self.scale_factor * self.scale_factor);
         let img = if present.is_empty() {
             None
@@ -633,13 +633,7 @@ impl Network for SmolVlaNet {
             let (c, n, w) = t.dims3()?;
             Some((t.reshape((c * n, w))? * self.embed_scale)?)
         };
-        let ids: Vec<u32> = obs.iter().flat_map(|o| o.tokens.iter().copied()).collect();
-        let lang = if ids.is_empty() {
-            None
-        } else {
-            let ids = Tensor::new(ids.as_slice(), &self.device)?;
-            Some((self.embed.index_select(&ids, 0)? * self.embed_scale)?)
-        };
+        let lang = prompt_embeddings(&self.embed, self.embed_scale, obs)?;
         let states: Vec<Tensor> = obs
             .iter()
             .map(|o| padded_state(o, self.max_state_dim, &self.device))
