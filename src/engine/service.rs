@@ -398,7 +398,8 @@ impl Engine {
         caller: &Caller,
         admitted: &Arc<Admitted>,
     ) -> Result<(PreparedObservation, u64), EngineError> {
-        let lane = self.inner.lanes.lane(obs.decoded_pixels());
+        let large = obs.decoded_pixels() > SMALL_PIXELS;
+        let lane = self.inner.lanes.lane(large);
         let acquire = Arc::clone(lane).acquire_owned();
         let permit = match caller.deadline {
             None => acquire.await,
@@ -412,14 +413,20 @@ impl Engine {
         // The admission place stays taken while the decode runs, though its caller may
         // have gone: the observation is held until then.
         let held = Arc::clone(admitted);
-        let decode = tokio::task::spawn_blocking(move || {
+        let work = move || {
             let _permit = permit;
             let _held = held;
             let t = Instant::now();
             let prepared = pre.preprocess(&raw);
             drop(raw);
             (prepared, t.elapsed())
-        });
+        };
+        let decode = if large {
+            Lanes::background(work)
+        } else {
+            let task = tokio::task::spawn_blocking(work);
+            Box::pin(async move { task.await.map_err(|e| e.to_string()) })
+        };
         let (prepared, took) = match caller.deadline {
             None => decode.await,
             Some(d) => tokio::time::timeout_at(d.into(), decode)
@@ -569,8 +576,11 @@ impl Engine {
 /// The two decode lanes. Small observations (at most [`SMALL_PIXELS`] decoded pixels, what
 /// robots' cameras send) have their own permits, so they never queue behind the decodes of
 /// large images; large ones decode one at a time per core left to the model thread (at
-/// least one, at most 4). Each permit may hold a whole decoded image of its lane: this is
-/// the decode term of the memory bound in `docs/API.md#memory-per-request`.
+/// least one, at most 4), each on a thread of its own at the lowest CPU priority
+/// ([`Lanes::background`]), so a flood of large images takes what the model leaves of the
+/// cores instead of slowing every robot's step. Each permit may hold a whole decoded image
+/// of its lane: this is the decode term of the memory bound in
+/// `docs/API.md#memory-per-request`.
 struct Lanes {
     small: Arc<Semaphore>,
     large: Arc<Semaphore>,
@@ -591,12 +601,46 @@ impl Lanes {
         }
     }
 
-    fn lane(&self, pixels: u64) -> &Arc<Semaphore> {
-        if pixels <= SMALL_PIXELS {
-            &self.small
-        } else {
+    fn lane(&self, large: bool) -> &Arc<Semaphore> {
+        if large {
             &self.large
+        } else {
+            &self.small
         }
+    }
+
+    /// Runs `work` on a new thread at nice 19 and resolves to its result. A thread of its
+    /// own because an unprivileged thread cannot take its priority back (tokio's pool
+    /// reuses threads); the large lane's permits bound how many run. Measured with
+    /// `tests/abuse.rs` (10 s per attack, 2 cores): the robot's p99 under the 4096x2047
+    /// JPEG flood went from 4.2-5.0x its baseline (decodes at the model's priority) to
+    /// the figure in docs/API.md#memory-per-request.
+    fn background<T: Send + 'static>(
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<T, String>> + Send>> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let spawned = std::thread::Builder::new()
+            .name("vla-attc-decode".into())
+            .spawn(move || {
+                lowest_priority();
+                let _ = tx.send(work());
+            });
+        Box::pin(async move {
+            spawned.map_err(|e| format!("cannot start a decode thread: {e}"))?;
+            rx.await.map_err(|_| "the decode thread panicked".to_owned())
+        })
+    }
+}
+
+/// Lowers the calling thread's CPU priority to nice 19 (Linux: per thread; elsewhere
+/// nothing). Failure leaves the priority as it was.
+fn lowest_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take no pointers; PRIO_PROCESS with a thread id sets
+    // that thread's nice value only (Linux).
+    unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
     }
 }
 
