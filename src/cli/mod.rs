@@ -18,6 +18,7 @@ mod load;
 mod logging;
 pub mod serve;
 mod serve_cmd;
+mod threads;
 mod tools;
 pub use load::{DemoArgs, LoadtestArgs, ModeArg, SelectorArg, TrafficArgs};
 pub use logging::LogFormat;
@@ -31,6 +32,10 @@ pub struct Cli {
     /// Log format: human-readable text or one JSON object per line.
     #[arg(long, value_enum, default_value_t = LogFormat::Text, env = "VLA_ATTC_LOG_FORMAT", global = true)]
     pub log_format: LogFormat,
+    /// CPU threads of the model's matmuls and kernels (default: RAYON_NUM_THREADS if set,
+    /// else the physical cores). Logged at start.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u16).range(1..), env = "VLA_ATTC_THREADS", global = true)]
+    pub threads: Option<u16>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -75,7 +80,12 @@ pub enum Command {
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    // Before any thread: it sets the environment rayon and candle read.
+    let threads = threads::configure(cli.threads.map(usize::from));
     logging::init_logging(cli.log_format);
+    if !matches!(cli.command, Command::Inspect(_) | Command::MakeTiny(_)) {
+        threads.log();
+    }
     match cli.command {
         Command::Serve(args) => {
             alloc::one_arena();
