@@ -129,7 +129,8 @@ async fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
 /// address (127.0.0.2: the server shares admission per caller, and the attackers come
 /// from 127.0.0.1).
 struct Robot {
-    latencies: Arc<Mutex<Vec<Duration>>>,
+    /// Each answered step: (as the robot saw it, the server's own `timing.total_us`).
+    latencies: Arc<Mutex<Vec<(Duration, Duration)>>>,
     errors: Arc<Mutex<Vec<String>>>,
     stop: Arc<AtomicBool>,
     task: tokio::task::JoinHandle<()>,
@@ -162,7 +163,12 @@ impl Robot {
                 };
                 let t = Instant::now();
                 match c.act(req).await {
-                    Ok(_) => l.lock().unwrap().push(t.elapsed()),
+                    Ok(r) => {
+                        let server = r.into_inner().timing.map_or(0, |t| t.total_us);
+                        l.lock()
+                            .unwrap()
+                            .push((t.elapsed(), Duration::from_micros(server)));
+                    }
                     Err(err) => {
                         e.lock().unwrap().push(format!("{err:?}"));
                         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -179,16 +185,24 @@ impl Robot {
     }
 
     /// The p99 of the steps answered since the last call, and how many there were.
-    fn take_p99(&self) -> (Duration, usize) {
-        let mut l = std::mem::take(&mut *self.latencies.lock().unwrap());
-        l.sort();
+    /// The p99 of the robot's latency and of the server's own time for its steps (the
+    /// difference is transport and the client), and the count of steps.
+    fn take_p99(&self) -> (Duration, Duration, usize) {
+        let l = std::mem::take(&mut *self.latencies.lock().unwrap());
         let n = l.len();
-        let p99 = if n == 0 {
-            Duration::ZERO
-        } else {
-            l[((n as f64 * 0.99).ceil() as usize).clamp(1, n) - 1]
+        let p99 = |mut v: Vec<Duration>| {
+            v.sort();
+            if n == 0 {
+                Duration::ZERO
+            } else {
+                v[((n as f64 * 0.99).ceil() as usize).clamp(1, n) - 1]
+            }
         };
-        (p99, n)
+        (
+            p99(l.iter().map(|x| x.0).collect()),
+            p99(l.iter().map(|x| x.1).collect()),
+            n,
+        )
     }
 
     async fn stop(self) -> Vec<String> {
@@ -413,6 +427,7 @@ async fn token_flood(addr: SocketAddr, ids: usize, until: Instant) {
 struct Row {
     attack: &'static str,
     p99: Duration,
+    server_p99: Duration,
     steps: usize,
     peak_mb: f64,
     note: String,
@@ -437,7 +452,7 @@ async fn the_server_survives_hostile_clients_within_its_memory_bound() {
     // Baseline: the robot alone.
     let _ = robot.take_p99();
     tokio::time::sleep(secs.max(Duration::from_secs(2))).await;
-    let (base_p99, base_steps) = robot.take_p99();
+    let (base_p99, base_server, base_steps) = robot.take_p99();
     let base_kb = status_kb(pid, "VmRSS:");
     let jpeg = flat_image(4096, 2047, image::ImageFormat::Jpeg);
     let png = flat_image(4096, 2047, image::ImageFormat::Png);
@@ -499,10 +514,11 @@ async fn the_server_survives_hostile_clients_within_its_memory_bound() {
         // What the attack left in flight finishes before the next one starts (the robot's
         // own step counts one).
         drain(metrics).await;
-        let (p99, steps) = robot.take_p99();
+        let (p99, server_p99, steps) = robot.take_p99();
         rows.push(Row {
             attack,
             p99,
+            server_p99,
             steps,
             peak_mb: mb(peak_kb),
             note,
@@ -526,19 +542,21 @@ async fn the_server_survives_hostile_clients_within_its_memory_bound() {
     }
     let errors = robot.stop().await;
     println!(
-        "\nbaseline: robot p99 {:.1} ms over {base_steps} NEVER steps, RSS {:.0} MB; {:.1} s per attack",
+        "\nbaseline: robot p99 {:.1} ms (server's own time p99 {:.1} ms) over {base_steps} NEVER steps, RSS {:.0} MB; {:.1} s per attack",
         ms(base_p99),
+        ms(base_server),
         mb(base_kb),
         secs.as_secs_f64()
     );
-    println!("| attack | robot p99 (ms) | x baseline | robot steps | peak RSS (MB) | + baseline (MB) | alive, healthy | note |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| attack | robot p99 (ms) | x baseline | server's p99 (ms) | robot steps | peak RSS (MB) | + baseline (MB) | alive, healthy | note |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {:.1} | {:.2} | {} | {:.0} | {:+.0} | yes | {} |",
+            "| {} | {:.1} | {:.2} | {:.1} | {} | {:.0} | {:+.0} | yes | {} |",
             r.attack,
             ms(r.p99),
             ms(r.p99) / ms(base_p99).max(1e-9),
+            ms(r.server_p99),
             r.steps,
             r.peak_mb,
             r.peak_mb - mb(base_kb),
