@@ -438,3 +438,60 @@ async fn a_model_thread_that_keeps_panicking_ends_and_says_why() {
     assert!(matches!(err, EngineError::Unavailable(_)), "{err:?}");
     assert!(metrics.render().contains("vla_attc_model_up 0"));
 }
+
+/// Fair shares between callers (`engine::share`): a caller keeping 24 NEVER steps in flight
+/// gets the model in turns with a robot sending one at a time, instead of riding along in
+/// every one of the robot's iterations. Counted in requests, not time: while the robot
+/// takes 6 steps the flood (the same work per step) is answered about as often, not its
+/// batch budget's worth more (24 a robot step on the old scheduler).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flooding_caller_shares_the_model_in_turns_with_a_robot() {
+    let e = engine("tiny_pi0", EngineConfig::default()).await;
+    let g = Golden::load("tiny_pi0");
+    let caller = |ip: [u8; 4]| Caller {
+        peer: Some(ip.into()),
+        ..Caller::default()
+    };
+    let never = |e: &Engine, seed: u64| {
+        act_request(
+            e,
+            g.observation(0),
+            ClutchOptions::mode(ClutchMode::Never),
+            NoiseSpec::Seed(seed),
+        )
+    };
+    let flood_answered = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut flood = Vec::new();
+    for k in 0..24u64 {
+        let (e, stop, answered) = (e.clone(), Arc::clone(&stop), Arc::clone(&flood_answered));
+        let req = never(&e, k);
+        flood.push(tokio::spawn(async move {
+            while !stop.load(Ordering::Relaxed) {
+                act(&e, req.clone(), &caller([10, 0, 0, 1])).await.unwrap();
+                answered.fetch_add(1, Ordering::Relaxed);
+            }
+        }));
+    }
+    // Until the flood runs at full width.
+    while flood_answered.load(Ordering::Relaxed) < 24 {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let before = flood_answered.load(Ordering::Relaxed);
+    for k in 0..6 {
+        act(&e, never(&e, 100 + k), &caller([10, 0, 0, 2]))
+            .await
+            .expect("the robot is answered beside the flood");
+    }
+    let during = flood_answered.load(Ordering::Relaxed) - before;
+    stop.store(true, Ordering::Relaxed);
+    for t in flood {
+        t.await.unwrap();
+    }
+    println!("the flood was answered {during} times while the robot took 6 steps");
+    assert!(
+        during <= 3 * 6,
+        "the flood was answered {during} times while the robot took 6 steps: it rode along \
+         in the robot's iterations instead of taking turns"
+    );
+}

@@ -16,6 +16,7 @@ pub mod request;
 pub mod rtc;
 pub mod scheduler;
 pub mod service;
+mod share;
 pub mod tournament;
 pub mod types;
 pub mod worker;

@@ -10,12 +10,17 @@
 //! the next step instead of waiting for the others to finish.
 //!
 //! Policy (`docs/ARCHITECTURE.md#the-scheduler`):
+//! - Between callers, fair shares of the model's time ([`super::share`]): the work of a
+//!   caller more than two iterations' cost ahead of the least-served caller present waits,
+//!   and each caller's work in an iteration stays within what keeps it inside that (its
+//!   most urgent item at least). Everything below orders the work within the shares.
 //! - Order is earliest due first (FIFO among equals): a request is due at its deadline,
 //!   but at most `due_within` after it arrived, which is also when a request without a
 //!   deadline is due. So a tight deadline goes ahead, while a lax one (a client's 60 s
 //!   timeout) and none (openpi, Control streams) share the model first come, first
 //!   served: every front end gets the same share in the same mode. Prefill takes up to
-//!   `max_batch_prefill_tokens` prefix tokens (at least one observation).
+//!   `max_batch_prefill_tokens` prefix tokens (at least one observation; `serve`'s default
+//!   is one observation on CPU: [`SchedulerConfig::prefill_tokens_for`]).
 //! - Rows: base rows (a request's first one or two: every step needs them) go ahead of
 //!   deliberation rows. Deliberation rows join an iteration that has base rows only while
 //!   it stays within `max_batch_rows`; an iteration without base rows takes every
@@ -48,6 +53,7 @@ use super::clutch::{ActMachine, Next, NoiseSource, RowKind, Shed};
 use super::dtw::dtw_distance;
 use super::error::EngineError;
 use super::request::Noise;
+use super::share::Shares;
 use super::tournament::rounds_for;
 use super::worker::{
     deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
@@ -80,6 +86,22 @@ impl Default for SchedulerConfig {
             max_batch_rows: 16,
             max_wait_iterations: 4,
             due_within: Duration::from_secs(1),
+        }
+    }
+}
+
+impl SchedulerConfig {
+    /// `serve`'s default prefill budget on `device`: one observation on CPU, 4096 tokens
+    /// elsewhere. On CPU a batched prefill of B observations costs what B single ones cost
+    /// (the SmolVLA bench preset: 1.57 / 1.66 / 1.51 Hz for 1 / 4 / 16 NEVER robots), so
+    /// batching buys no throughput there, while every observation of a batch waits for the
+    /// whole of it and its activations are alive at once (a batch of three took SmolVLA's
+    /// full preset 4 % past its memory bound); on a GPU a batch costs little more than one.
+    pub fn prefill_tokens_for(device: &candle_core::Device) -> usize {
+        if device.is_cpu() {
+            1
+        } else {
+            Self::default().max_batch_prefill_tokens
         }
     }
 }
@@ -379,6 +401,8 @@ struct Costs {
     /// Seconds of the sample stage per row it stepped (its fixed part included, so an
     /// estimate from it errs long).
     per_row: f64,
+    /// Seconds of the prefill stage per prefix token it ran.
+    per_token: f64,
     /// Iterations from one step of a deliberation group to its next.
     deliberation_every: f64,
     /// Seconds of one critic stage.
@@ -390,6 +414,7 @@ impl Default for Costs {
         Costs {
             iteration: 0.0,
             per_row: 0.0,
+            per_token: 0.0,
             deliberation_every: 1.0,
             critic: 0.0,
         }
@@ -429,6 +454,10 @@ pub(crate) struct Scheduler<'a> {
     /// Iterations started.
     iterations: u64,
     costs: Costs,
+    /// Model time each tenant present has used ([`Shares`]).
+    shares: Shares,
+    /// Tenants whose work waits this iteration (ahead of their share), set at its start.
+    waiting: Vec<Arc<str>>,
 }
 
 /// Iterations in a row that may panic before the scheduler gives up and the model thread
@@ -455,6 +484,8 @@ impl<'a> Scheduler<'a> {
             next_seq: 0,
             iterations: 0,
             costs: Costs::default(),
+            shares: Shares::default(),
+            waiting: Vec::new(),
         }
     }
 
@@ -639,6 +670,7 @@ impl<'a> Scheduler<'a> {
             Some(Err(e)) => (None, Some(e)),
         };
         let latest = enqueued + self.config.due_within;
+        self.shares.join(&tenant);
         self.jobs.push(Job {
             seq: self.next_seq,
             span,
@@ -682,10 +714,14 @@ impl<'a> Scheduler<'a> {
             }
         }
         self.start_samples();
+        self.waiting = self.tenants_ahead();
         let prefill = self.prefill_stage();
         let sample = self.sample_stage();
         let critic = self.critic_stage();
         self.jobs.retain(|j| !j.done);
+        let jobs = &self.jobs;
+        self.shares
+            .update(|t| jobs.iter().any(|j| &*j.tenant == t), Instant::now());
         for (stage, ran) in [("prefill", prefill), ("sample", sample), ("critic", critic)] {
             if let Some((rows, took)) = ran {
                 self.metrics.record_iteration(stage, rows, took);
@@ -694,12 +730,59 @@ impl<'a> Scheduler<'a> {
         if let Some((_, took)) = critic {
             ewma(&mut self.costs.critic, took.as_secs_f64());
         }
+
         if let Some((rows, took)) = sample.filter(|(rows, _)| *rows > 0) {
             ewma(&mut self.costs.per_row, took.as_secs_f64() / rows as f64);
         }
         if prefill.is_some() || sample.is_some() || critic.is_some() {
             ewma(&mut self.costs.iteration, start.elapsed().as_secs_f64());
         }
+    }
+
+    /// The tenants more than the slack (two iterations at their measured cost) ahead of
+    /// the least-served one present: their work waits this iteration ([`Shares`]).
+    fn tenants_ahead(&self) -> Vec<Arc<str>> {
+        let slack = 2.0 * self.costs.iteration;
+        let mut ahead: Vec<Arc<str>> = Vec::new();
+        for job in self.jobs.iter().filter(|j| !j.done) {
+            if !ahead.contains(&job.tenant) && self.shares.ahead(&job.tenant, slack) {
+                ahead.push(Arc::clone(&job.tenant));
+            }
+        }
+        ahead
+    }
+
+    /// Whether job `i`'s tenant waits this iteration.
+    fn waits(&self, i: usize) -> bool {
+        self.waiting.contains(&self.jobs[i].tenant)
+    }
+
+    /// Of each tenant's ready items (`(job, estimated seconds)`), most urgent first
+    /// (earliest due, then admission), those within its headroom: what it may use beyond
+    /// its count before it is more than the slack ahead of the least-served
+    /// ([`Shares::headroom`]); each tenant's first always. Returns the kept positions in
+    /// `items`, in their order.
+    fn within_shares(&self, items: &[(usize, f64)]) -> Vec<usize> {
+        let slack = 2.0 * self.costs.iteration;
+        let mut order: Vec<usize> = (0..items.len()).collect();
+        order.sort_by_key(|&k| {
+            let job = &self.jobs[items[k].0];
+            (Arc::clone(&job.tenant), job.due, job.seq)
+        });
+        let mut keep = vec![false; items.len()];
+        let mut spent: Option<(&str, f64)> = None;
+        for k in order {
+            let tenant = &*self.jobs[items[k].0].tenant;
+            let before = match spent {
+                Some((t, s)) if t == tenant => s,
+                _ => 0.0,
+            };
+            if before == 0.0 || before + items[k].1 <= self.shares.headroom(tenant, slack) {
+                keep[k] = true;
+            }
+            spent = Some((tenant, before + items[k].1.max(f64::MIN_POSITIVE)));
+        }
+        (0..items.len()).filter(|&k| keep[k]).collect()
     }
 
     /// Sample jobs draw their rows from their noise.
@@ -738,8 +821,8 @@ impl<'a> Scheduler<'a> {
     fn prefill_stage(&mut self) -> Option<(usize, Duration)> {
         let bound = self.config.max_wait_iterations;
         let mut waiting: Vec<usize> = Vec::new();
-        for (i, job) in self.jobs.iter_mut().enumerate() {
-            if !job.done && job.input().is_some() {
+        for i in 0..self.jobs.len() {
+            if !self.jobs[i].done && self.jobs[i].input().is_some() && !self.waits(i) {
                 waiting.push(i);
             }
         }
@@ -747,16 +830,28 @@ impl<'a> Scheduler<'a> {
             return None;
         }
         let info = self.policy.info();
+        let size_of = |job: &Job| match &job.work {
+            Work::Prefill { input: Some(p), .. } | Work::Act { input: Some(p), .. } => {
+                prefix_tokens(info, p)
+            }
+            _ => 0,
+        };
+        // Each tenant's observations within its share of the model.
+        let per_token = self.costs.per_token;
+        let items: Vec<(usize, f64)> = waiting
+            .iter()
+            .map(|&i| (i, per_token * size_of(&self.jobs[i]) as f64))
+            .collect();
+        let waiting: Vec<usize> = self
+            .within_shares(&items)
+            .into_iter()
+            .map(|k| waiting[k])
+            .collect();
         let ready: Vec<Ready> = waiting
             .iter()
             .map(|&i| {
                 let job = &self.jobs[i];
-                let size = match &job.work {
-                    Work::Prefill { input: Some(p), .. } | Work::Act { input: Some(p), .. } => {
-                        prefix_tokens(info, p)
-                    }
-                    _ => 0,
-                };
+                let size = size_of(job);
                 Ready {
                     size,
                     base: true,
@@ -769,11 +864,12 @@ impl<'a> Scheduler<'a> {
             .collect();
         let tenants: Vec<&str> = waiting.iter().map(|&i| &*self.jobs[i].tenant).collect();
         let ready = with_caller_ranks(ready, &tenants);
-        let chosen: Vec<usize> =
-            choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound)
-                .into_iter()
-                .map(|k| waiting[k])
-                .collect();
+        let chosen_k = choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound);
+        let tokens: Vec<(usize, usize)> = chosen_k
+            .iter()
+            .map(|&k| (waiting[k], ready[k].size))
+            .collect();
+        let chosen: Vec<usize> = chosen_k.into_iter().map(|k| waiting[k]).collect();
         for &i in &waiting {
             let job = &mut self.jobs[i];
             if chosen.contains(&i) {
@@ -807,6 +903,17 @@ impl<'a> Scheduler<'a> {
             Err(e) => vec![Err(e)],
         };
         let took = start.elapsed();
+        let jobs = &self.jobs;
+        self.shares.charge(
+            took.as_secs_f64(),
+            tokens
+                .iter()
+                .map(|&(i, size)| (&*jobs[i].tenant, size.max(1))),
+        );
+        let total: usize = tokens.iter().map(|t| t.1).sum();
+        if total > 0 {
+            ewma(&mut self.costs.per_token, took.as_secs_f64() / total as f64);
+        }
         for (&i, result) in chosen.iter().zip(results) {
             let queue_us = micros(start.saturating_duration_since(self.jobs[i].enqueued));
             let job = &mut self.jobs[i];
@@ -892,13 +999,26 @@ impl<'a> Scheduler<'a> {
         // (job, group) of every group ready to step, most urgent first.
         let mut ready: Vec<(usize, usize)> = Vec::new();
         for (i, job) in self.jobs.iter().enumerate() {
-            if !job.done {
+            if !job.done && !self.waits(i) {
                 ready.extend((0..job.groups.len()).map(|g| (i, g)));
             }
         }
         if ready.is_empty() {
             return None;
         }
+        // Each tenant's groups within its share of the model; the others are held back
+        // (not counted as left out).
+        let per_row = self.costs.per_row;
+        let items: Vec<(usize, f64)> = ready
+            .iter()
+            .map(|&(i, g)| (i, per_row * self.jobs[i].groups[g].rows as f64))
+            .collect();
+        let kept = self.within_shares(&items);
+        let held: Vec<(usize, usize)> = (0..ready.len())
+            .filter(|k| !kept.contains(k))
+            .map(|k| ready[k])
+            .collect();
+        let ready: Vec<(usize, usize)> = kept.into_iter().map(|k| ready[k]).collect();
         let candidates: Vec<Ready> = ready
             .iter()
             .map(|&(i, g)| {
@@ -954,6 +1074,13 @@ impl<'a> Scheduler<'a> {
             guarded(self.stats, || Ok(batch::euler_step(policy, &mut step)?))
         };
         let took = start.elapsed();
+        let jobs = &self.jobs;
+        self.shares.charge(
+            took.as_secs_f64(),
+            chosen
+                .iter()
+                .map(|&(i, g)| (&*jobs[i].tenant, jobs[i].groups[g].rows)),
+        );
         for &(i, _) in &chosen {
             self.jobs[i].sample_start.get_or_insert(start);
         }
@@ -968,9 +1095,14 @@ impl<'a> Scheduler<'a> {
             }
             return Some((rows, took));
         }
-        // Advance the chosen groups, count the others' wait.
+        // Advance the chosen groups, count the others' wait (not of tenants waiting for
+        // their share: that is not the starvation bound's).
         let mut finished: Vec<(usize, usize)> = Vec::new();
+        let waiting = &self.waiting;
         for (i, job) in self.jobs.iter_mut().enumerate() {
+            if waiting.contains(&job.tenant) {
+                continue;
+            }
             for (g, group) in job.groups.iter_mut().enumerate() {
                 if chosen.contains(&(i, g)) {
                     if group.kind == RowKind::Deliberation {
@@ -984,7 +1116,7 @@ impl<'a> Scheduler<'a> {
                     if group.k >= job.steps {
                         finished.push((i, g));
                     }
-                } else {
+                } else if !held.contains(&(i, g)) {
                     group.waited += 1;
                 }
             }
@@ -1184,7 +1316,7 @@ impl<'a> Scheduler<'a> {
             .jobs
             .iter()
             .enumerate()
-            .filter(|(_, j)| !j.done)
+            .filter(|(_, j)| !j.done && !self.waiting.contains(&j.tenant))
             .filter_map(|(i, j)| j.critic_round().map(|r| (i, r)))
             .collect();
         if rounds.is_empty() {
@@ -1232,6 +1364,11 @@ impl<'a> Scheduler<'a> {
             }
         };
         let took = start.elapsed();
+        let jobs = &self.jobs;
+        self.shares.charge(
+            took.as_secs_f64(),
+            ok.iter().map(|(i, r)| (&*jobs[*i].tenant, r.2)),
+        );
         match result {
             Err(e) => {
                 for (i, _) in ok {

@@ -613,8 +613,8 @@ impl Lanes {
     /// own because an unprivileged thread cannot take its priority back (tokio's pool
     /// reuses threads); the large lane's permits bound how many run. Measured with
     /// `tests/abuse.rs` (10 s per attack, 2 cores): the robot's p99 under the 4096x2047
-    /// JPEG flood went from 4.2-5.0x its baseline (decodes at the model's priority) to
-    /// the figure in docs/API.md#memory-per-request.
+    /// JPEG / PNG floods went from 4.2-5.0x / 10.4x its baseline (decodes at the model's
+    /// priority) to 2.3x / 2.6x.
     fn background<T: Send + 'static>(
         work: impl FnOnce() -> T + Send + 'static,
     ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<T, String>> + Send>> {
@@ -627,7 +627,8 @@ impl Lanes {
             });
         Box::pin(async move {
             spawned.map_err(|e| format!("cannot start a decode thread: {e}"))?;
-            rx.await.map_err(|_| "the decode thread panicked".to_owned())
+            rx.await
+                .map_err(|_| "the decode thread panicked".to_owned())
         })
     }
 }
