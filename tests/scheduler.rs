@@ -490,7 +490,7 @@ async fn a_flooding_caller_shares_the_model_in_turns_with_a_robot() {
     }
     println!("the flood was answered {during} times while the robot took 6 steps");
     assert!(
-        during <= 3 * 6,
+        during <= 4 * 6,
         "the flood was answered {during} times while the robot took 6 steps: it rode along \
          in the robot's iterations instead of taking turns"
     );

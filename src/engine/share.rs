@@ -101,9 +101,15 @@ impl Shares {
     }
 
     /// Seconds `tenant` may use in this iteration before it is more than `slack` ahead of
-    /// the least-served tenant present (0 when it is already).
+    /// the least-served other tenant present (0 when it is already; unbounded alone).
     pub fn headroom(&self, tenant: &str, slack: f64) -> f64 {
-        match (self.tenants.get(tenant), self.least()) {
+        let others = self
+            .tenants
+            .iter()
+            .filter(|(name, t)| &***name != tenant && t.away_since.is_none())
+            .map(|(_, t)| t.used)
+            .reduce(f64::min);
+        match (self.tenants.get(tenant), others) {
             (Some(t), Some(least)) => (least + slack - t.used).max(0.0),
             _ => f64::INFINITY,
         }
@@ -137,6 +143,11 @@ mod tests {
         assert!(s.ahead("flood", 0.2), "0.4 s used against 0.1 s");
         assert!(!s.ahead("flood", 0.3));
         assert!(!s.ahead("robot", 0.0), "the least-served never waits");
+        assert_eq!(s.headroom("flood", 0.2), 0.0);
+        assert!(
+            (s.headroom("robot", 0.2) - 0.5).abs() < 1e-9,
+            "up to 0.2 s past the flood"
+        );
         // The robot catches up, and the flood runs again.
         s.charge(0.25, [("robot", 1)]);
         assert!(!s.ahead("flood", 0.2));
@@ -152,6 +163,7 @@ mod tests {
         // Between two steps the robot has no request in the scheduler; the flood goes on.
         s.update(|x| x == "flood", now);
         assert!(!s.ahead("flood", 0.5), "alone, the flood is not held back");
+        assert_eq!(s.headroom("flood", 0.5), f64::INFINITY);
         s.charge(1.0, [("flood", 1)]);
         s.join(&t("robot"));
         assert!(s.ahead("flood", 0.5), "the robot is back, 2 s behind");
