@@ -190,11 +190,10 @@ pub struct ServeArgs {
     )]
     pub keepalive_timeout: f64,
     /// Prefix tokens one scheduler iteration may prefill together (at least one
-    /// observation runs). Default: one observation on CPU (where a batch of prefills costs
-    /// what its parts cost), 4096 on CUDA.
-    #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", value_parser = clap::value_parser!(u32).range(1..),
+    /// observation runs).
+    #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_MAX_BATCH_PREFILL_TOKENS")]
-    pub max_batch_prefill_tokens: Option<u32>,
+    pub max_batch_prefill_tokens: u32,
     /// Rows one Euler step holds when base rows and deliberation rows compete (base rows
     /// go first; an iteration without base rows takes every deliberation).
     #[arg(help_heading = "Scheduler", long, value_name = "ROWS", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..),
@@ -440,10 +439,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                 ..Limits::default()
             },
             scheduler: SchedulerConfig {
-                max_batch_prefill_tokens: max_batch_prefill_tokens.map_or_else(
-                    || SchedulerConfig::prefill_tokens_for(&placement.device),
-                    |t| t as usize,
-                ),
+                max_batch_prefill_tokens: max_batch_prefill_tokens as usize,
                 max_batch_rows: max_batch_rows as usize,
                 max_wait_iterations: max_wait_iterations as usize,
                 due_within: Duration::from_millis(due_within_ms),

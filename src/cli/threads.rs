@@ -31,7 +31,12 @@ pub struct Threads {
 pub fn configure(requested: Option<usize>) -> Threads {
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let from_env = std::env::var("RAYON_NUM_THREADS").ok();
-    let t = decide(requested, from_env.as_deref(), num_cpus::get_physical(), cpus);
+    let t = decide(
+        requested,
+        from_env.as_deref(),
+        num_cpus::get_physical(),
+        cpus,
+    );
     let value = t.model.to_string();
     std::env::set_var("RAYON_NUM_THREADS", &value);
     std::env::set_var("CANDLE_NUM_THREADS", &value);
@@ -39,7 +44,9 @@ pub fn configure(requested: Option<usize>) -> Threads {
 }
 
 fn decide(requested: Option<usize>, env: Option<&str>, physical: usize, cpus: usize) -> Threads {
-    let from_env = env.and_then(|s| s.trim().parse::<usize>().ok()).filter(|&n| n > 0);
+    let from_env = env
+        .and_then(|s| s.trim().parse::<usize>().ok())
+        .filter(|&n| n > 0);
     let (model, source) = match (requested, from_env) {
         (Some(n), _) => (n, "--threads"),
         (None, Some(n)) => (n, "RAYON_NUM_THREADS"),

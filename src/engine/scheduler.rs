@@ -19,8 +19,7 @@
 //!   deadline is due. So a tight deadline goes ahead, while a lax one (a client's 60 s
 //!   timeout) and none (openpi, Control streams) share the model first come, first
 //!   served: every front end gets the same share in the same mode. Prefill takes up to
-//!   `max_batch_prefill_tokens` prefix tokens (at least one observation; `serve`'s default
-//!   is one observation on CPU: [`SchedulerConfig::prefill_tokens_for`]).
+//!   `max_batch_prefill_tokens` prefix tokens (at least one observation).
 //! - Rows: base rows (a request's first one or two: every step needs them) go ahead of
 //!   deliberation rows. Deliberation rows join an iteration that has base rows only while
 //!   it stays within `max_batch_rows`; an iteration without base rows takes every
@@ -86,22 +85,6 @@ impl Default for SchedulerConfig {
             max_batch_rows: 16,
             max_wait_iterations: 4,
             due_within: Duration::from_secs(1),
-        }
-    }
-}
-
-impl SchedulerConfig {
-    /// `serve`'s default prefill budget on `device`: one observation on CPU, 4096 tokens
-    /// elsewhere. On CPU a batched prefill of B observations costs what B single ones cost
-    /// (the SmolVLA bench preset: 1.57 / 1.66 / 1.51 Hz for 1 / 4 / 16 NEVER robots), so
-    /// batching buys no throughput there, while every observation of a batch waits for the
-    /// whole of it and its activations are alive at once (a batch of three took SmolVLA's
-    /// full preset 4 % past its memory bound); on a GPU a batch costs little more than one.
-    pub fn prefill_tokens_for(device: &candle_core::Device) -> usize {
-        if device.is_cpu() {
-            1
-        } else {
-            Self::default().max_batch_prefill_tokens
         }
     }
 }
@@ -319,6 +302,9 @@ pub(crate) struct Ready {
     /// How many of its caller's ready items of the same kind come before it (earliest due
     /// first): [`with_caller_ranks`] sets it.
     pub rank: usize,
+    /// How many callers present used less of the model than its caller
+    /// ([`Shares::order`]): among items of the same rank the least-served caller's go first.
+    pub served: usize,
 }
 
 /// Sets each item's [`Ready::rank`] among the items of the same caller (`tenants[k]` is
@@ -341,10 +327,10 @@ pub(crate) fn with_caller_ranks(mut ready: Vec<Ready>, tenants: &[&str]) -> Vec<
 }
 
 /// Most urgent first: starving (left out `bound` times), then base before deliberation,
-/// then each caller's first before anyone's second ([`with_caller_ranks`]), then earliest
-/// due, then admission order.
-fn urgency(r: &Ready, bound: usize) -> (bool, bool, usize, Instant, u64) {
-    (r.waited < bound, !r.base, r.rank, r.due, r.seq)
+/// then each caller's first before anyone's second ([`with_caller_ranks`]), the
+/// least-served caller's first among those, then earliest due, then admission order.
+fn urgency(r: &Ready, bound: usize) -> (bool, bool, usize, usize, Instant, u64) {
+    (r.waited < bound, !r.base, r.rank, r.served, r.due, r.seq)
 }
 
 /// The observations of one prefill (indices into `ready`): the most urgent within
@@ -859,6 +845,7 @@ impl<'a> Scheduler<'a> {
                     due: job.due,
                     seq: job.seq,
                     rank: 0,
+                    served: self.shares.order(&job.tenant),
                 }
             })
             .collect();
@@ -1031,6 +1018,7 @@ impl<'a> Scheduler<'a> {
                     due: job.due,
                     seq: job.seq,
                     rank: 0,
+                    served: self.shares.order(&job.tenant),
                 }
             })
             .collect();
@@ -1440,6 +1428,7 @@ mod tests {
             due: deadline.map_or(latest, |ms| latest.min(t0 + Duration::from_millis(ms))),
             seq,
             rank: 0,
+            served: 0,
         }
     }
 

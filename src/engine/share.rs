@@ -115,6 +115,18 @@ impl Shares {
         }
     }
 
+    /// How many tenants present used less than `tenant`: its place in the order of
+    /// service, least-served first (ties share a place).
+    pub fn order(&self, tenant: &str) -> usize {
+        let Some(own) = self.tenants.get(tenant).map(|t| t.used) else {
+            return 0;
+        };
+        self.tenants
+            .values()
+            .filter(|t| t.away_since.is_none() && t.used < own)
+            .count()
+    }
+
     /// The least count among the tenants present.
     fn least(&self) -> Option<f64> {
         self.tenants
@@ -144,6 +156,7 @@ mod tests {
         assert!(!s.ahead("flood", 0.3));
         assert!(!s.ahead("robot", 0.0), "the least-served never waits");
         assert_eq!(s.headroom("flood", 0.2), 0.0);
+        assert_eq!((s.order("robot"), s.order("flood")), (0, 1));
         assert!(
             (s.headroom("robot", 0.2) - 0.5).abs() < 1e-9,
             "up to 0.2 s past the flood"
