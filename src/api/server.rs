@@ -191,6 +191,16 @@ pub async fn start(
         while in_flight.count() > 0 && start.elapsed() < grace {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
+        match in_flight.count() {
+            0 => tracing::info!(
+                took_s = start.elapsed().as_secs_f64(),
+                "drained: every request and stream in flight at shutdown was answered"
+            ),
+            left => tracing::warn!(
+                left,
+                "the shutdown grace ran out with {left} requests or streams in flight; they                  end unanswered (--shutdown-grace)"
+            ),
+        }
     }));
     tracing::info!("listening on {local_addr}");
     crate::auth::log_security(options.tls.as_ref(), options.auth.as_deref());

@@ -16,6 +16,7 @@ mod inspect;
 mod jobs;
 mod load;
 mod logging;
+mod memory;
 pub mod serve;
 mod serve_cmd;
 mod threads;

@@ -502,6 +502,9 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let handle = match model {
         Some(dir) => {
+            if placement.device.is_cpu() {
+                super::memory::preflight(&dir)?;
+            }
             tracing::info!("loading the model from {}", dir.display());
             server::start(listener, config, move || Policy::load(&dir, &opts)).await?
         }
