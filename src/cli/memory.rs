@@ -27,10 +27,10 @@ pub fn preflight(dir: &Path) -> anyhow::Result<()> {
     tracing::info!(
         weights_bytes = need,
         available_bytes = available,
-        "the model's weights will take {:.2} GB in memory (f32 on CPU, {:.0} M values){}",
-        gb(need),
+        "the model's weights will take {} in memory (f32 on CPU, {:.1} M values){}",
+        size(need),
         values as f64 / 1e6,
-        available.map_or(String::new(), |a| format!("; {:.2} GB available", gb(a)))
+        available.map_or(String::new(), |a| format!("; {} available", size(a)))
     );
     check(need, available, &path)
 }
@@ -43,12 +43,12 @@ fn stored_values(path: &Path) -> Option<usize> {
 fn check(need: u64, available: Option<u64>, path: &Path) -> anyhow::Result<()> {
     match available {
         Some(a) if need > a => anyhow::bail!(
-            "--model: the weights of {} take {:.2} GB in memory as f32 on CPU, and this \
-             machine has {:.2} GB available (MemAvailable in /proc/meminfo); free memory, \
+            "--model: the weights of {} take {} in memory as f32 on CPU, and this \
+             machine has {} available (MemAvailable in /proc/meminfo); free memory, \
              use a smaller checkpoint, or serve it on a GPU (--device cuda --dtype bf16)",
             path.display(),
-            gb(need),
-            gb(a)
+            size(need),
+            size(a)
         ),
         _ => Ok(()),
     }
@@ -67,8 +67,12 @@ fn mem_available(meminfo: &str) -> Option<u64> {
     Some(kb * 1024)
 }
 
-fn gb(bytes: u64) -> f64 {
-    bytes as f64 / 1e9
+fn size(bytes: u64) -> String {
+    if bytes >= 1_000_000_000 {
+        format!("{:.2} GB", bytes as f64 / 1e9)
+    } else {
+        format!("{:.0} MB", bytes as f64 / 1e6)
+    }
 }
 
 #[cfg(test)]
