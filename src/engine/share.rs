@@ -4,9 +4,11 @@
 //! Each tenant with requests in the scheduler has a count of the model seconds its work
 //! used (the virtual runtime of Linux's CFS): every stage's time is charged to the tenants
 //! of the work it ran, split by size (prefix tokens, rows, pairs). A tenant that joins
-//! (no request in the scheduler before) starts at the least count of those present, so
-//! time spent away is not credit. In an iteration, the work of a tenant more than a slack
-//! ahead of the least-served tenant present waits, and the others catch up first.
+//! (no request in the scheduler before) starts at the least count of those present (the
+//! highest such count seen when nobody is), so time spent away is not credit; one away for
+//! less than [`KEEP_AWAY`] keeps its count. In an iteration, the work of a tenant more than
+//! a slack ahead of the least-served tenant present waits, and the others add only what
+//! keeps them within the slack of the least-served other tenant ([`Shares::headroom`]).
 //!
 //! Why: on CPU a batch costs what its parts cost, so a client with 32 requests in flight
 //! whose prefills and rows ride along in every iteration makes a robot's step (one
