@@ -198,7 +198,8 @@ pub async fn start(
             ),
             left => tracing::warn!(
                 left,
-                "the shutdown grace ran out with {left} requests or streams in flight; they                  end unanswered (--shutdown-grace)"
+                "the shutdown grace ran out with {left} requests or streams in flight; they \
+                 end unanswered (--shutdown-grace)"
             ),
         }
     }));
