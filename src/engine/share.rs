@@ -103,12 +103,18 @@ impl Shares {
     }
 
     /// Seconds `tenant` may use in this iteration before it is more than `slack` ahead of
-    /// the least-served other tenant present (0 when it is already; unbounded alone).
+    /// the least-served other tenant, present or away within [`KEEP_AWAY`] (0 when it is
+    /// already; unbounded when it has the scheduler to itself). Counting the tenants away:
+    /// a robot between two steps is away for a round trip, and a flood alone meanwhile
+    /// would otherwise start a large iteration that the robot's next observation waits
+    /// behind (the stream flood of `tests/abuse.rs`, same sitting, three pairs: robot p99
+    /// 209-374 ms vs 313-462 ms, and twice the robot's steps). The cost: for up to
+    /// [`KEEP_AWAY`] after another tenant leaves, one alone runs in smaller iterations.
     pub fn headroom(&self, tenant: &str, slack: f64) -> f64 {
         let others = self
             .tenants
             .iter()
-            .filter(|(name, t)| &***name != tenant && t.away_since.is_none())
+            .filter(|(name, _)| &***name != tenant)
             .map(|(_, t)| t.used)
             .reduce(f64::min);
         match (self.tenants.get(tenant), others) {
@@ -178,13 +184,18 @@ mod tests {
         // Between two steps the robot has no request in the scheduler; the flood goes on.
         s.update(|x| x == "flood", now);
         assert!(!s.ahead("flood", 0.5), "alone, the flood is not held back");
-        assert_eq!(s.headroom("flood", 0.5), f64::INFINITY);
+        assert_eq!(
+            s.headroom("flood", 0.5),
+            0.0,
+            "but runs small while the robot is away"
+        );
         s.charge(1.0, [("flood", 1)]);
         s.join(&t("robot"));
         assert!(s.ahead("flood", 0.5), "the robot is back, 2 s behind");
         // Away longer than KEEP_AWAY: it comes back even with the others, not behind.
         s.update(|x| x == "flood", now);
         s.update(|x| x == "flood", now + KEEP_AWAY + Duration::from_millis(1));
+        assert_eq!(s.headroom("flood", 0.5), f64::INFINITY, "alone now");
         s.join(&t("robot"));
         assert!(!s.ahead("flood", 0.0) && !s.ahead("robot", 0.0));
         // A tenant new to the scheduler starts at the least count present.
