@@ -61,7 +61,7 @@ term=$(date +%s.%N)
 kill -TERM "$server"
 code=0
 wait "$server" || code=$?
-echo "SIGTERM with $in_flight requests in flight: exit $code after $(echo "$(date +%s.%N) - $term" | bc) s; peak RSS $peak MB"
+echo "SIGTERM with $in_flight requests in flight: exit $code after $(awk -v a="$(date +%s.%N)" -v b="$term" 'BEGIN{printf "%.2f", a - b}') s; peak RSS $peak MB"
 wait "$load" || true
 for p in "${pids[@]:2}"; do wait "$p" || true; done
 sed -e 's/\x1b\[[0-9;]*m//g' "$work/serve.log" | grep -E 'shutting down|drained|grace ran out' | tail -3
