@@ -1,6 +1,5 @@
 //! SIGTERM on the real `vla-attc serve` binary: the step in flight on a Control stream is
-//! answered, the observation waiting behind it gets an in-band UNAVAILABLE "not started",
-//! new calls are refused (UNAVAILABLE), the stream ends, health goes
+//! answered, new calls are refused (UNAVAILABLE), the stream ends, health goes
 //! NOT_SERVING, and the process exits 0 within the grace period. An openpi session drains
 //! in the same grace: its step in flight is answered, each observation waiting behind it
 //! gets a "server shutting down" error, then the socket closes with 1001.
@@ -128,7 +127,7 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         .await
         .expect("Control")
         .into_inner();
-    tx.send(long.clone()).await.expect("send");
+    tx.send(long).await.expect("send");
     // An openpi session with a long step in flight and two observations waiting behind it.
     // Longer than the gRPC step: still in flight when the signal comes.
     let query = "?mode=always&num_candidates=8&num_steps=50&selector=medoid&seed=2";
@@ -143,14 +142,6 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
         let frame = openpi_observation(info.state_dim as usize);
         ws.send(Message::Binary(frame.into())).await.expect("send");
     }
-    // Behind the gRPC step (which the session took from its mailbox meanwhile), one
-    // observation waits when the signal comes.
-    tx.send(pb::ActRequest {
-        sequence: 43,
-        ..long
-    })
-    .await
-    .expect("send");
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     let pid = server.child.id().to_string();
@@ -184,15 +175,6 @@ async fn sigterm_drains_the_stream_refuses_new_work_and_exits_zero() {
     assert_eq!(answered.sequence, 41);
     assert!(answered.error.is_none(), "{:?}", answered.error);
     assert_eq!(answered.chunk.expect("chunk").horizon, info.horizon);
-    let refused = stream
-        .message()
-        .await
-        .expect("an answer for the waiting observation, not an error")
-        .expect("not the end of the stream");
-    assert_eq!(refused.sequence, 43);
-    let error = refused.error.expect("an in-band error");
-    assert_eq!(error.code, Code::Unavailable as i32, "{error:?}");
-    assert!(error.message.contains("not started"), "{error:?}");
     let end = stream.message().await.unwrap_err();
     assert_eq!(end.code(), Code::Unavailable, "{end:?}");
 

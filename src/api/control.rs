@@ -14,9 +14,7 @@
 //!   stream with a status (UNAVAILABLE, so the robot reconnects elsewhere).
 //! - When the client goes away, the step in flight is abandoned at once (its worker job is
 //!   skipped or stopped after the prefill) and every context the session kept is released.
-//! - On shutdown the step in flight is finished and sent; an observation waiting behind it
-//!   is answered in-band UNAVAILABLE ("not started", with its sequence: every observation
-//!   the server received gets an answer, as on openpi); then the stream ends UNAVAILABLE.
+//! - On shutdown the step in flight is finished and sent, then the stream ends.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, PoisonError};
@@ -50,13 +48,6 @@ struct Shared {
 impl Shared {
     fn lock(&self) -> std::sync::MutexGuard<'_, Mailbox> {
         self.mailbox.lock().unwrap_or_else(PoisonError::into_inner)
-    }
-
-    /// The newest unserved request with the superseded total, if one waits.
-    fn take(&self) -> Option<(pb::ActRequest, u64)> {
-        let mut m = self.lock();
-        let req = m.newest.take()?;
-        Some((req, m.superseded))
     }
 
     /// The newest unserved request with the superseded total, or `None` once the client's
@@ -114,15 +105,6 @@ pub async fn run(
         let next = tokio::select! {
             biased;
             () = crate::shutdown::begun(&mut shutting_down) => {
-                if let Some((req, superseded)) = shared.take() {
-                    let status = Status::unavailable(
-                        "the server is shutting down: this observation was not started; \
-                         reconnect to another replica",
-                    );
-                    let _ = out
-                        .send(Ok(convert::act_error(&status, req.sequence, superseded)))
-                        .await;
-                }
                 let _ = out
                     .send(Err(Status::unavailable(
                         "the server is shutting down; reconnect to another replica",
