@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 from openpi_client import websocket_client_policy
+from websockets.exceptions import ConnectionClosed
 
 SIDE = 32
 
@@ -41,11 +42,11 @@ def main() -> int:
         sent = time.time()
         try:
             out = policy.infer(observation(k))
-        except Exception as e:  # an error frame (RuntimeError) or the connection closing
+        except ConnectionClosed as e:
+            last = f"closed: {type(e).__name__}: {str(e)[:120]}"
+            break
+        except Exception as e:  # an error frame (openpi-client raises it as an exception)
             msg = str(e)
-            if "ConnectionClosed" in type(e).__name__ or "closed" in msg.lower() and "server shutting down" not in msg:
-                last = f"closed: {type(e).__name__}: {msg[:120]}"
-                break
             errors[msg[:80]] = errors.get(msg[:80], 0) + 1
             last = f"error: {msg[:120]}"
             if "server shutting down" in msg:

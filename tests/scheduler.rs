@@ -442,8 +442,8 @@ async fn a_model_thread_that_keeps_panicking_ends_and_says_why() {
 /// Fair shares between callers (`engine::share`): a caller keeping 24 NEVER steps in flight
 /// gets the model in turns with a robot sending one at a time, instead of riding along in
 /// every one of the robot's iterations. Counted in requests, not time: while the robot
-/// takes 6 steps the flood (the same work per step) is answered about as often, not its
-/// batch budget's worth more (24 a robot step on the old scheduler).
+/// takes 6 steps the flood (the same work per step) is answered about as often (7-16
+/// times), not many times more (97 on the scheduler without shares).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flooding_caller_shares_the_model_in_turns_with_a_robot() {
     let e = engine("tiny_pi0", EngineConfig::default()).await;

@@ -51,7 +51,7 @@ pub fn report(args: &InspectArgs) -> anyhow::Result<serde_json::Value> {
     let mut missing: Vec<String> = Vec::new();
     let weights = Weights::load(&dir.join("model.safetensors"));
     let stored = weights.as_ref().map(|w| w.stored()).unwrap_or_default();
-    let params: usize = stored.values().sum();
+    let params = weights.as_ref().map_or(0, |w| w.value_count());
     let policy = Policy::load(
         dir,
         &LoadOptions {
@@ -65,7 +65,7 @@ pub fn report(args: &InspectArgs) -> anyhow::Result<serde_json::Value> {
             "type": cfg.kind,
             "parameters": params,
             "stored_dtypes": stored,
-            "f32_bytes_in_memory": params * 4,
+            "f32_bytes_in_memory": super::memory::cpu_bytes(params),
         },
         "send": {"cameras": cameras},
     });

@@ -20,7 +20,7 @@ pub fn preflight(dir: &Path) -> anyhow::Result<()> {
     let Some(values) = stored_values(&path) else {
         return Ok(());
     };
-    let need = values as u64 * 4;
+    let need = cpu_bytes(values);
     let available = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|s| mem_available(&s));
@@ -37,7 +37,12 @@ pub fn preflight(dir: &Path) -> anyhow::Result<()> {
 
 /// Values stored in a safetensors file, from its header.
 fn stored_values(path: &Path) -> Option<usize> {
-    Some(Weights::load(path).ok()?.stored().values().sum())
+    Some(Weights::load(path).ok()?.value_count())
+}
+
+/// Bytes `values` weights take on CPU: f32 each, whatever the file stores.
+pub(super) fn cpu_bytes(values: usize) -> u64 {
+    values as u64 * 4
 }
 
 fn check(need: u64, available: Option<u64>, path: &Path) -> anyhow::Result<()> {

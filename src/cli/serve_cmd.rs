@@ -417,7 +417,6 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         }),
         (None, Some(_)) => None,
     };
-    let placement = placement.resolve()?;
     let config = ServerConfig {
         engine: EngineConfig {
             queue_capacity: queue_capacity as usize,
@@ -496,6 +495,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let listener = TcpListener::bind(&listen)
         .await
         .with_context(|| format!("cannot listen on {listen}"))?;
+    let placement = placement.resolve()?;
     let opts = LoadOptions {
         tokenizer,
         placement: placement.clone(),

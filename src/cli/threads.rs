@@ -7,7 +7,7 @@
 //! written to `RAYON_NUM_THREADS` / `CANDLE_NUM_THREADS`, which rayon's global pool and
 //! candle then read.
 //!
-//! The default is candle's own (the physical cores, at most the CPUs this process may run
+//! The default is like candle's (the physical cores, at most the CPUs this process may run
 //! on): the matmuls of one iteration use every core, which is what a CPU prefill needs.
 //! tokio's workers (one per CPU) mostly wait on sockets; the large-image decodes run at the
 //! lowest priority (`engine::service`), so neither takes the model's cores while it works.

@@ -716,7 +716,6 @@ impl<'a> Scheduler<'a> {
         if let Some((_, took)) = critic {
             ewma(&mut self.costs.critic, took.as_secs_f64());
         }
-
         if let Some((rows, took)) = sample.filter(|(rows, _)| *rows > 0) {
             ewma(&mut self.costs.per_row, took.as_secs_f64() / rows as f64);
         }
@@ -725,10 +724,16 @@ impl<'a> Scheduler<'a> {
         }
     }
 
-    /// The tenants more than the slack (two iterations at their measured cost) ahead of
-    /// the least-served one present: their work waits this iteration ([`Shares`]).
+    /// How far a tenant may run ahead of the least-served one, in seconds: two iterations
+    /// at their measured cost.
+    fn share_slack(&self) -> f64 {
+        2.0 * self.costs.iteration
+    }
+
+    /// The tenants more than [`Self::share_slack`] ahead of the least-served one present:
+    /// their work waits this iteration ([`Shares`]).
     fn tenants_ahead(&self) -> Vec<Arc<str>> {
-        let slack = 2.0 * self.costs.iteration;
+        let slack = self.share_slack();
         let mut ahead: Vec<Arc<str>> = Vec::new();
         for job in self.jobs.iter().filter(|j| !j.done) {
             if !ahead.contains(&job.tenant) && self.shares.ahead(&job.tenant, slack) {
@@ -749,24 +754,28 @@ impl<'a> Scheduler<'a> {
     /// ([`Shares::headroom`]); each tenant's first always. Returns the kept positions in
     /// `items`, in their order.
     fn within_shares(&self, items: &[(usize, f64)]) -> Vec<usize> {
-        let slack = 2.0 * self.costs.iteration;
+        let slack = self.share_slack();
         let mut order: Vec<usize> = (0..items.len()).collect();
-        order.sort_by_key(|&k| {
-            let job = &self.jobs[items[k].0];
-            (Arc::clone(&job.tenant), job.due, job.seq)
+        order.sort_by(|&a, &b| {
+            let (ja, jb) = (&self.jobs[items[a].0], &self.jobs[items[b].0]);
+            (&ja.tenant, ja.due, ja.seq).cmp(&(&jb.tenant, jb.due, jb.seq))
         });
         let mut keep = vec![false; items.len()];
-        let mut spent: Option<(&str, f64)> = None;
+        // The tenant being walked, its headroom and what its items so far would use.
+        let mut current: Option<(&str, f64, f64)> = None;
         for k in order {
             let tenant = &*self.jobs[items[k].0].tenant;
-            let before = match spent {
-                Some((t, s)) if t == tenant => s,
-                _ => 0.0,
-            };
-            if before == 0.0 || before + items[k].1 <= self.shares.headroom(tenant, slack) {
-                keep[k] = true;
+            let cost = items[k].1;
+            match &mut current {
+                Some((t, headroom, spent)) if *t == tenant => {
+                    *spent += cost;
+                    keep[k] = *spent <= *headroom;
+                }
+                _ => {
+                    current = Some((tenant, self.shares.headroom(tenant, slack), cost));
+                    keep[k] = true;
+                }
             }
-            spent = Some((tenant, before + items[k].1.max(f64::MIN_POSITIVE)));
         }
         (0..items.len()).filter(|&k| keep[k]).collect()
     }
@@ -993,19 +1002,17 @@ impl<'a> Scheduler<'a> {
         if ready.is_empty() {
             return None;
         }
-        // Each tenant's groups within its share of the model; the others are held back
-        // (not counted as left out).
+        // Each tenant's groups within its share of the model: only those are offered.
         let per_row = self.costs.per_row;
         let items: Vec<(usize, f64)> = ready
             .iter()
             .map(|&(i, g)| (i, per_row * self.jobs[i].groups[g].rows as f64))
             .collect();
-        let kept = self.within_shares(&items);
-        let held: Vec<(usize, usize)> = (0..ready.len())
-            .filter(|k| !kept.contains(k))
+        let ready: Vec<(usize, usize)> = self
+            .within_shares(&items)
+            .into_iter()
             .map(|k| ready[k])
             .collect();
-        let ready: Vec<(usize, usize)> = kept.into_iter().map(|k| ready[k]).collect();
         let candidates: Vec<Ready> = ready
             .iter()
             .map(|&(i, g)| {
@@ -1083,30 +1090,26 @@ impl<'a> Scheduler<'a> {
             }
             return Some((rows, took));
         }
-        // Advance the chosen groups, count the others' wait (not of tenants waiting for
-        // their share: that is not the starvation bound's).
+        // Advance the chosen groups; count the wait of the others offered (what waits for
+        // its caller's share was not offered: that is not the starvation bound's).
         let mut finished: Vec<(usize, usize)> = Vec::new();
-        let waiting = &self.waiting;
-        for (i, job) in self.jobs.iter_mut().enumerate() {
-            if waiting.contains(&job.tenant) {
-                continue;
-            }
-            for (g, group) in job.groups.iter_mut().enumerate() {
-                if chosen.contains(&(i, g)) {
-                    if group.kind == RowKind::Deliberation {
-                        ewma(
-                            &mut self.costs.deliberation_every,
-                            (group.waited + 1) as f64,
-                        );
-                    }
-                    group.waited = 0;
-                    group.k += 1;
-                    if group.k >= job.steps {
-                        finished.push((i, g));
-                    }
-                } else if !held.contains(&(i, g)) {
-                    group.waited += 1;
+        for &(i, g) in &ready {
+            let steps = self.jobs[i].steps;
+            let group = &mut self.jobs[i].groups[g];
+            if chosen.contains(&(i, g)) {
+                if group.kind == RowKind::Deliberation {
+                    ewma(
+                        &mut self.costs.deliberation_every,
+                        (group.waited + 1) as f64,
+                    );
                 }
+                group.waited = 0;
+                group.k += 1;
+                if group.k >= steps {
+                    finished.push((i, g));
+                }
+            } else {
+                group.waited += 1;
             }
         }
         // Highest group index first, so removing one keeps the others' indices.

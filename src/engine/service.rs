@@ -413,19 +413,25 @@ impl Engine {
         // The admission place stays taken while the decode runs, though its caller may
         // have gone: the observation is held until then.
         let held = Arc::clone(admitted);
+        let (tx, rx) = tokio::sync::oneshot::channel();
         let work = move || {
             let _permit = permit;
             let _held = held;
             let t = Instant::now();
             let prepared = pre.preprocess(&raw);
             drop(raw);
-            (prepared, t.elapsed())
+            let _ = tx.send((prepared, t.elapsed()));
         };
-        let decode = if large {
+        // A decode that panics drops `tx`: the caller hears it below.
+        let spawned = if large {
             Lanes::background(work)
         } else {
-            let task = tokio::task::spawn_blocking(work);
-            Box::pin(async move { task.await.map_err(|e| e.to_string()) })
+            drop(tokio::task::spawn_blocking(work));
+            Ok(())
+        };
+        let decode = async move {
+            spawned.map_err(|e| format!("cannot start a decode thread: {e}"))?;
+            rx.await.map_err(|_| "the decode panicked".to_owned())
         };
         let (prepared, took) = match caller.deadline {
             None => decode.await,
@@ -609,27 +615,19 @@ impl Lanes {
         }
     }
 
-    /// Runs `work` on a new thread at nice 19 and resolves to its result. A thread of its
-    /// own because an unprivileged thread cannot take its priority back (tokio's pool
+    /// Starts `work` on a new thread at nice 19. A thread of its own because an unprivileged thread cannot take its priority back (tokio's pool
     /// reuses threads); the large lane's permits bound how many run. Measured with
     /// `tests/abuse.rs` (10 s per attack, 2 cores): the robot's p99 under the 4096x2047
     /// JPEG / PNG floods went from 4.2-5.0x / 10.4x its baseline (decodes at the model's
-    /// priority) to 2.3x / 2.6x.
-    fn background<T: Send + 'static>(
-        work: impl FnOnce() -> T + Send + 'static,
-    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<T, String>> + Send>> {
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let spawned = std::thread::Builder::new()
+    /// priority) to 2.0-3.3x / 2.6-3.7x (five runs, alone and in the full sequence).
+    fn background(work: impl FnOnce() + Send + 'static) -> std::io::Result<()> {
+        std::thread::Builder::new()
             .name("vla-attc-decode".into())
             .spawn(move || {
                 lowest_priority();
-                let _ = tx.send(work());
-            });
-        Box::pin(async move {
-            spawned.map_err(|e| format!("cannot start a decode thread: {e}"))?;
-            rx.await
-                .map_err(|_| "the decode thread panicked".to_owned())
-        })
+                work();
+            })
+            .map(drop)
     }
 }
 

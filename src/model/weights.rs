@@ -262,6 +262,11 @@ impl Weights {
         out
     }
 
+    /// The number of values over every tensor (the checkpoint's parameters).
+    pub fn value_count(&self) -> usize {
+        self.stored().values().sum()
+    }
+
     /// Whether a key exists.
     pub fn contains(&self, key: &str) -> bool {
         self.dims(key).is_some()
