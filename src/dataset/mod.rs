@@ -26,7 +26,7 @@ pub use feature_map::FeatureMap;
 pub use frames::Frame;
 pub use meta::{format_template, Episode, FeatureSpec, FeatureStats, Info};
 
-use data::{parquet_files_under, Row};
+use data::{parquet_files_under, Layout, Row};
 use meta::{invalid, read_episodes, read_json, read_stats, read_tasks};
 /// An open LeRobot dataset.
 pub struct Dataset {
@@ -138,23 +138,29 @@ impl Dataset {
             parquet_files_under(&root.join("data"))?
         };
 
-        let mut ds = Dataset {
+        let data = data::read(&Layout {
+            root: &root,
+            data_files: &data_files,
+            map: &map,
+            state_dim,
+            action_dim,
+            episodes: &episodes,
+        })?;
+        Ok(Dataset {
             root,
             info,
             stats,
             tasks,
             episodes,
             data_files,
-            rows: Vec::new(),
-            state: Vec::new(),
+            rows: data.rows,
+            state: data.state,
             state_dim,
-            action: Vec::new(),
+            action: data.action,
             action_dim,
             map,
             ffmpeg_search_path: None,
-        };
-        ds.read_data()?;
-        Ok(ds)
+        })
     }
     pub fn root(&self) -> &Path {
         &self.root
