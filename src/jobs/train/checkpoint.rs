@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::optim::AdamW;
-use super::TrainOptions;
+use super::options::TrainOptions;
 use crate::jobs::curate::Manifest;
 use crate::model::critic::{Critic, CriticConfig};
 use crate::model::weights::Weights;
