@@ -13,8 +13,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use super::{
-    device_step, features_json, normalizer_step, save, tokenizer_step, write_json,
+use super::common::{
+    action_json, device_step, features_json, normalizer_step, save, tokenizer_step, write_json,
     write_postprocessor, write_stats, Features, Gen, MakeTinyOptions, Preset, MAX_DIM,
 };
 use crate::model::Result;
@@ -297,7 +297,7 @@ fn config_json(
         "type": "smolvla",
         "n_obs_steps": 1,
         "input_features": features_json(features),
-        "output_features": super::action_json(features),
+        "output_features": action_json(features),
         "device": "cpu",
         "use_amp": false,
         "use_peft": false,

@@ -1,24 +1,15 @@
-//! `make-tiny`: writes a random checkpoint in the full LeRobot layout (config.json,
-//! model.safetensors, pre/post processor JSON + normalizer safetensors, tokenizer.json and
-//! the `vla_attc.json` sidecar) that [`crate::model::Policy::load`] reads back: PI0 / PI0.5
-//! here, SmolVLA in [`smolvla`].
-//!
-//! Weights are drawn like the shared fixtures: matrices N(0, 1/fan_in), vectors
-//! 0.1·N(0, 1), from a ChaCha8 stream seeded by `--seed`, so a seed always gives the same
-//! checkpoint.
-
-mod smolvla;
+//! What every family's `make-tiny` writer shares: the options and presets, the declared
+//! features, the seeded weight generator, and the processor JSON / stats files.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde_json::json;
 
-use super::{ModelError, PolicyKind, Result};
+use crate::model::{ModelError, PolicyKind, Result};
 
 /// Size presets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,52 +50,6 @@ pub struct MakeTinyOptions {
     pub out: PathBuf,
 }
 
-struct Dims {
-    vis: (usize, usize, usize, usize), // width, depth, mlp, heads
-    vlm: (usize, usize, usize, usize), // width, depth, mlp, head_dim
-    exp: (usize, usize, usize, usize),
-    heads: usize,
-    vocab: usize,
-    variant: &'static str,
-    max_len: usize,
-}
-
-fn dims(preset: Preset, kind: PolicyKind) -> Dims {
-    let max_len = match (preset, kind) {
-        (_, PolicyKind::Pi05) => 200,
-        (_, PolicyKind::Pi0 | PolicyKind::SmolVla) => 48,
-    };
-    match preset {
-        Preset::Tiny => Dims {
-            vis: (32, 2, 64, 2),
-            vlm: (64, 4, 128, 16),
-            exp: (64, 4, 128, 16),
-            heads: 8,
-            vocab: 1024,
-            variant: "dummy",
-            max_len,
-        },
-        Preset::Bench => Dims {
-            vis: (288, 9, 1076, 4),
-            vlm: (512, 6, 4096, 64),
-            exp: (256, 6, 1024, 64),
-            heads: 8,
-            vocab: 1024,
-            variant: "bench",
-            max_len,
-        },
-        Preset::Full => Dims {
-            vis: (1152, 27, 4304, 16),
-            vlm: (2048, 18, 16384, 256),
-            exp: (1024, 18, 4096, 256),
-            heads: 8,
-            vocab: 257_152,
-            variant: "gemma_2b",
-            max_len,
-        },
-    }
-}
-
 /// PI's state and action dims.
 pub const STATE_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
@@ -117,9 +62,8 @@ pub const LIBERO_CAMERAS: [&str; 2] = ["image", "image2"];
 pub const SMOLVLA_CAMERAS: [&str; 3] = ["camera1", "camera2", "camera3"];
 pub const SMOLVLA_STATE_DIM: usize = 6;
 pub const SMOLVLA_ACTION_DIM: usize = 6;
-const MAX_DIM: usize = 32;
-const PATCH: usize = 14;
-const IMAGE: usize = 224;
+pub(super) const MAX_DIM: usize = 32;
+pub(super) const IMAGE: usize = 224;
 
 /// The features a checkpoint declares (`config.json`'s input and output features).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -164,13 +108,13 @@ impl Features {
     }
 }
 
-struct Gen {
-    rng: ChaCha8Rng,
-    map: HashMap<String, Tensor>,
+pub(super) struct Gen {
+    pub(super) rng: ChaCha8Rng,
+    pub(super) map: HashMap<String, Tensor>,
 }
 
 impl Gen {
-    fn normal(&mut self, n: usize, std: f32) -> Vec<f32> {
+    pub(super) fn normal(&mut self, n: usize, std: f32) -> Vec<f32> {
         (0..n)
             .map(|_| {
                 let z: f32 = StandardNormal.sample(&mut self.rng);
@@ -179,50 +123,50 @@ impl Gen {
             .collect()
     }
 
-    fn put(&mut self, key: &str, shape: &[usize], data: Vec<f32>) -> Result<()> {
+    pub(super) fn put(&mut self, key: &str, shape: &[usize], data: Vec<f32>) -> Result<()> {
         let t = Tensor::from_vec(data, shape, &Device::Cpu)?;
         self.map.insert(format!("model.{key}"), t);
         Ok(())
     }
 
     /// A `[out, in]` matrix N(0, 1/in).
-    fn matrix(&mut self, key: &str, out: usize, input: usize) -> Result<()> {
+    pub(super) fn matrix(&mut self, key: &str, out: usize, input: usize) -> Result<()> {
         let v = self.normal(out * input, 1.0 / (input as f32).sqrt());
         self.put(&format!("{key}.weight"), &[out, input], v)
     }
 
-    fn vector(&mut self, key: &str, n: usize) -> Result<()> {
+    pub(super) fn vector(&mut self, key: &str, n: usize) -> Result<()> {
         let v = self.normal(n, 0.1);
         self.put(key, &[n], v)
     }
 
-    fn linear(&mut self, key: &str, out: usize, input: usize) -> Result<()> {
+    pub(super) fn linear(&mut self, key: &str, out: usize, input: usize) -> Result<()> {
         self.matrix(key, out, input)?;
         self.vector(&format!("{key}.bias"), out)
     }
 
     /// A norm scale `1 + 0.1·N(0, 1)` (LayerNorm, Llama's RMSNorm).
-    fn scale(&mut self, key: &str, n: usize) -> Result<()> {
+    pub(super) fn scale(&mut self, key: &str, n: usize) -> Result<()> {
         let w: Vec<f32> = self.normal(n, 0.1).iter().map(|x| 1.0 + x).collect();
         self.put(key, &[n], w)
     }
 
     /// A LayerNorm: scale `1 + 0.1·N`, bias `0.1·N`.
-    fn layer_norm(&mut self, key: &str, n: usize) -> Result<()> {
+    pub(super) fn layer_norm(&mut self, key: &str, n: usize) -> Result<()> {
         self.scale(&format!("{key}.weight"), n)?;
         self.vector(&format!("{key}.bias"), n)
     }
 
     /// Every tensor to bf16 (the full presets: halves the file; the loader converts per
     /// --dtype).
-    fn store_bf16(&mut self) -> Result<()> {
+    pub(super) fn store_bf16(&mut self) -> Result<()> {
         for t in self.map.values_mut() {
             *t = t.to_dtype(candle_core::DType::BF16)?;
         }
         Ok(())
     }
 
-    fn gemma(
+    pub(super) fn gemma(
         &mut self,
         prefix: &str,
         d: (usize, usize, usize, usize),
@@ -253,7 +197,7 @@ impl Gen {
     }
 }
 
-fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+pub(super) fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     let text = serde_json::to_string_pretty(v).map_err(|e| ModelError::Checkpoint {
         path: path.to_path_buf(),
         msg: e.to_string(),
@@ -264,7 +208,7 @@ fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     })
 }
 
-fn save(map: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+pub(super) fn save(map: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
     candle_core::safetensors::save(map, path).map_err(|e| ModelError::Checkpoint {
         path: path.to_path_buf(),
         msg: format!("cannot write: {e}"),
@@ -311,7 +255,7 @@ pub fn tokenizer_json() -> serde_json::Value {
 }
 
 /// `input_features`: the state and the cameras (written sorted by key).
-fn features_json(f: &Features) -> serde_json::Value {
+pub(super) fn features_json(f: &Features) -> serde_json::Value {
     let mut m = serde_json::Map::new();
     m.insert(
         "observation.state".into(),
@@ -327,17 +271,17 @@ fn features_json(f: &Features) -> serde_json::Value {
 }
 
 /// `output_features`.
-fn action_json(f: &Features) -> serde_json::Value {
+pub(super) fn action_json(f: &Features) -> serde_json::Value {
     json!({"action": {"type": "ACTION", "shape": [f.action_dim]}})
 }
 
 /// The postprocessor's state file (LeRobot's name for step 0's stats).
-const POST_FILE: &str = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
+pub(super) const POST_FILE: &str = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
 
 /// Draws the state and action stats (MEAN_STD: mean 0.5·N, std 0.5 + min(|mean|, 1);
 /// QUANTILES: q01 0.5·N, q99 above it), writes them to `pre_file` and [`POST_FILE`], and
 /// returns the `norm_map` (images IDENTITY).
-fn write_stats(
+pub(super) fn write_stats(
     g: &mut Gen,
     out: &Path,
     f: &Features,
@@ -372,7 +316,7 @@ fn write_stats(
 }
 
 /// The preprocessor's `normalizer_processor` step (every feature, the stats in `pre_file`).
-fn normalizer_step(
+pub(super) fn normalizer_step(
     f: &Features,
     norm_map: &serde_json::Value,
     pre_file: &str,
@@ -385,18 +329,22 @@ fn normalizer_step(
 }
 
 /// The preprocessor's `tokenizer_processor` step.
-fn tokenizer_step(max_len: usize, tokenizer_name: &str) -> serde_json::Value {
+pub(super) fn tokenizer_step(max_len: usize, tokenizer_name: &str) -> serde_json::Value {
     json!({"registry_name": "tokenizer_processor", "config": {
         "max_length": max_len, "task_key": "task", "padding_side": "right",
         "padding": "max_length", "truncation": true, "tokenizer_name": tokenizer_name}})
 }
 
-fn device_step() -> serde_json::Value {
+pub(super) fn device_step() -> serde_json::Value {
     json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}})
 }
 
 /// `policy_postprocessor.json`: unnormalize the actions, then the device step.
-fn write_postprocessor(out: &Path, f: &Features, norm_map: &serde_json::Value) -> Result<()> {
+pub(super) fn write_postprocessor(
+    out: &Path,
+    f: &Features,
+    norm_map: &serde_json::Value,
+) -> Result<()> {
     write_json(
         &out.join("policy_postprocessor.json"),
         &json!({"name": "policy_postprocessor", "steps": [
@@ -407,192 +355,9 @@ fn write_postprocessor(out: &Path, f: &Features, norm_map: &serde_json::Value) -
     )
 }
 
-fn create_dir(out: &Path) -> Result<()> {
+pub(super) fn create_dir(out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).map_err(|source| ModelError::Io {
         path: out.to_path_buf(),
         source,
     })
-}
-
-/// Writes a random checkpoint directory with the family's default features
-/// ([`Features::default_for`]).
-pub fn write_checkpoint(opts: &MakeTinyOptions) -> Result<()> {
-    write_checkpoint_with(opts, &Features::default_for(opts.kind))
-}
-
-/// Writes a random checkpoint directory whose image features are `cameras` (the other
-/// features the family's defaults: PI state 8, actions 7; [`LIBERO_CAMERAS`] gives
-/// LIBERO-shaped features for PI, [`Features::libero`] for any family).
-pub fn write_checkpoint_with_cameras(opts: &MakeTinyOptions, cameras: &[&str]) -> Result<()> {
-    write_checkpoint_with(
-        opts,
-        &Features {
-            cameras: cameras.iter().map(|c| c.to_string()).collect(),
-            ..Features::default_for(opts.kind)
-        },
-    )
-}
-
-/// Writes a random checkpoint directory declaring `features`.
-pub fn write_checkpoint_with(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
-    if features.cameras.is_empty() {
-        return Err(ModelError::invalid(
-            "cameras",
-            "a checkpoint needs at least one camera",
-        ));
-    }
-    create_dir(&opts.out)?;
-    match opts.kind {
-        PolicyKind::Pi0 | PolicyKind::Pi05 => write_pi(opts, features),
-        PolicyKind::SmolVla => smolvla::write(opts, features),
-    }
-}
-
-/// PI0 / PI0.5.
-fn write_pi(opts: &MakeTinyOptions, features: &Features) -> Result<()> {
-    let out = &opts.out;
-    let d = dims(opts.preset, opts.kind);
-    let pi05 = opts.kind == PolicyKind::Pi05;
-    let mut g = Gen {
-        rng: ChaCha8Rng::seed_from_u64(opts.seed),
-        map: HashMap::new(),
-    };
-    let vis = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
-    let (vw, vdepth, vmlp, vheads) = d.vis;
-    let n_patches = (IMAGE / PATCH) * (IMAGE / PATCH);
-    let conv = g.normal(
-        vw * 3 * PATCH * PATCH,
-        1.0 / ((3 * PATCH * PATCH) as f32).sqrt(),
-    );
-    g.put(
-        &format!("{vis}.embeddings.patch_embedding.weight"),
-        &[vw, 3, PATCH, PATCH],
-        conv,
-    )?;
-    g.vector(&format!("{vis}.embeddings.patch_embedding.bias"), vw)?;
-    let pos = g.normal(n_patches * vw, 0.1);
-    g.put(
-        &format!("{vis}.embeddings.position_embedding.weight"),
-        &[n_patches, vw],
-        pos,
-    )?;
-    for i in 0..vdepth {
-        let l = format!("{vis}.encoder.layers.{i}");
-        for n in ["layer_norm1", "layer_norm2"] {
-            g.layer_norm(&format!("{l}.{n}"), vw)?;
-        }
-        for p in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            g.linear(&format!("{l}.self_attn.{p}"), vw, vw)?;
-        }
-        g.linear(&format!("{l}.mlp.fc1"), vmlp, vw)?;
-        g.linear(&format!("{l}.mlp.fc2"), vw, vmlp)?;
-    }
-    g.layer_norm(&format!("{vis}.post_layernorm"), vw)?;
-    let (lw, ew) = (d.vlm.0, d.exp.0);
-    g.linear(
-        "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
-        lw,
-        vw,
-    )?;
-    let emb = g.normal(d.vocab * lw, 1.0 / (lw as f32).sqrt());
-    g.put(
-        "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight",
-        &[d.vocab, lw],
-        emb,
-    )?;
-    g.matrix("paligemma_with_expert.paligemma.lm_head", d.vocab, lw)?;
-    g.gemma(
-        "paligemma_with_expert.paligemma.model.language_model",
-        d.vlm,
-        d.heads,
-        false,
-    )?;
-    g.gemma(
-        "paligemma_with_expert.gemma_expert.model",
-        d.exp,
-        d.heads,
-        pi05,
-    )?;
-    g.matrix("paligemma_with_expert.gemma_expert.lm_head", d.vocab, ew)?;
-    g.linear("action_in_proj", ew, MAX_DIM)?;
-    g.linear("action_out_proj", MAX_DIM, ew)?;
-    if pi05 {
-        g.linear("time_mlp_in", ew, ew)?;
-        g.linear("time_mlp_out", ew, ew)?;
-    } else {
-        g.linear("state_proj", ew, MAX_DIM)?;
-        g.linear("action_time_mlp_in", ew, 2 * ew)?;
-        g.linear("action_time_mlp_out", ew, ew)?;
-    }
-    if opts.preset == Preset::Full {
-        // Halves the file (7 GB); the loader converts per --dtype.
-        g.store_bf16()?;
-    }
-    save(&g.map, &out.join("model.safetensors"))?;
-
-    // Normalization stats, as LeRobot's processors store them.
-    let pre_file = if pi05 {
-        "policy_preprocessor_step_3_normalizer_processor.safetensors"
-    } else {
-        "policy_preprocessor_step_6_normalizer_processor.safetensors"
-    };
-    let norm_map = write_stats(&mut g, out, features, pi05, pre_file)?;
-    let normalizer = normalizer_step(features, &norm_map, pre_file);
-    let tokenizer_step = tokenizer_step(d.max_len, "google/paligemma-3b-pt-224");
-    let steps = if pi05 {
-        vec![
-            json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
-            json!({"registry_name": "to_batch_processor", "config": {}}),
-            normalizer,
-            json!({"registry_name": "pi05_prepare_state_tokenizer_processor_step", "config": {}}),
-            tokenizer_step,
-            device_step(),
-        ]
-    } else {
-        vec![
-            json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
-            json!({"registry_name": "to_batch_processor", "config": {}}),
-            json!({"registry_name": "pi0_new_line_processor", "config": {}}),
-            tokenizer_step,
-            device_step(),
-            normalizer,
-        ]
-    };
-    write_json(
-        &out.join("policy_preprocessor.json"),
-        &json!({"name": "policy_preprocessor", "steps": steps}),
-    )?;
-    write_postprocessor(out, features, &norm_map)?;
-    write_json(
-        &out.join("config.json"),
-        &json!({
-            "type": opts.kind.as_str(),
-            "n_obs_steps": 1,
-            "input_features": features_json(features),
-            "output_features": action_json(features),
-            "device": "cpu",
-            "paligemma_variant": d.variant,
-            "action_expert_variant": if d.variant == "gemma_2b" { "gemma_300m" } else { d.variant },
-            "dtype": "float32",
-            "chunk_size": 50,
-            "n_action_steps": 50,
-            "max_state_dim": MAX_DIM,
-            "max_action_dim": MAX_DIM,
-            "num_inference_steps": 10,
-            "min_period": 0.004,
-            "max_period": 4.0,
-            "image_resolution": [IMAGE, IMAGE],
-            "empty_cameras": 0,
-            "normalization_mapping": norm_map,
-            "tokenizer_max_length": d.max_len,
-        }),
-    )?;
-    write_json(
-        &out.join("vla_attc.json"),
-        &json!({"vision": {"num_attention_heads": vheads},
-                "vlm": {"num_heads": d.heads, "num_kv_heads": 1},
-                "expert": {"num_heads": d.heads, "num_kv_heads": 1}}),
-    )?;
-    write_json(&out.join("tokenizer.json"), &tokenizer_json())?;
-    Ok(())
 }
