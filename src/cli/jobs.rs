@@ -28,7 +28,7 @@ pub struct ModelDatasetArgs {
     #[arg(long, value_name = "FEATURE=NAME", env = "VLA_ATTC_RENAME")]
     pub rename: Vec<String>,
     #[command(flatten)]
-    pub placement: super::PlacementArgs,
+    pub placement: super::placement::PlacementArgs,
 }
 
 /// Flags of `calibrate`.

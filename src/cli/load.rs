@@ -547,7 +547,7 @@ pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let handle = server::start(
         listener,
         config,
-        super::demo_model(kind, crate::model::Placement::default())?,
+        super::placement::demo_model(kind, crate::model::Placement::default())?,
     )
     .await?;
     let addr = handle.local_addr();

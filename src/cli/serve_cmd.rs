@@ -8,8 +8,8 @@ use anyhow::Context;
 use clap::Args;
 use tokio::net::TcpListener;
 
+use super::placement::{demo_model, PlacementArgs};
 use super::serve::{self as server, ServerConfig};
-use super::{demo_model, PlacementArgs};
 use crate::api::server::GrpcLimits;
 use crate::auth::{AuthTokens, TlsFiles};
 use crate::engine::calibration::Calibration;

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
-use super::PlacementArgs;
+use super::placement::PlacementArgs;
 use crate::model::critic::Critic;
 use crate::model::make_tiny::{self, Features, MakeTinyOptions, Preset};
 use crate::model::{LoadOptions, Policy, PolicyKind};
