@@ -7,6 +7,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
+use super::keys::{EXPERT, VISION as VIS, VLM};
 use super::weights::Weights;
 use super::{ModelError, PolicyKind, Result};
 
@@ -318,19 +319,6 @@ impl Sidecar {
         }
         Ok(Some(s))
     }
-}
-
-const VIS: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
-const VLM: &str = "paligemma_with_expert.paligemma.model.language_model";
-const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
-
-/// Key prefixes of the three towers.
-pub mod keys {
-    pub const VISION: &str = super::VIS;
-    pub const VLM: &str = super::VLM;
-    pub const EXPERT: &str = super::EXPERT;
-    pub const PROJECTOR: &str =
-        "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
 }
 
 fn decoder_dims(

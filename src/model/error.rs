@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+pub type Result<T> = std::result::Result<T, ModelError>;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("cannot read {path}: {source}")]

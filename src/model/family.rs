@@ -1,10 +1,10 @@
 //! Where a policy family plugs in. [`Policy`](super::Policy) is the one type the engine
 //! and the jobs use; it holds what every family shares (normalizers, tokenizer, the
-//! description clients get) and a family's network behind [`Network`]. [`load`] is the
-//! registry: `config.json`'s `type` picks the family's loader.
+//! description clients get) and a family's network behind [`Network`]. `registry.rs`
+//! picks the family's loader from `config.json`'s `type`.
 //!
-//! A new family touches: [`PolicyKind`] (its name), [`load`] and
-//! [`default_tokenizer_max_length`] here, a module of its own beside `pi.rs` /
+//! A new family touches: [`PolicyKind`](super::PolicyKind) (its name), `load` and
+//! `default_tokenizer_max_length` in `registry.rs`, a module of its own beside `pi.rs` /
 //! `smolvla.rs` implementing [`Network`], its prompt rule in
 //! [`super::processor::build_prompt`], and `make_tiny` if it gets a generator. The engine,
 //! the scheduler, the clutch, RTC, the critic and the front ends do not change.
@@ -16,10 +16,10 @@ use candle_core::{Device, Tensor};
 use super::config::{DecoderDims, LeRobotConfig, Sidecar};
 use super::decoder::Decoder;
 use super::layers::sincos_time;
-use super::policy::PrefixContext;
+use super::prefix::{PrefixContext, PreparedObservation};
 use super::processor::PromptTokenizer;
 use super::weights::Weights;
-use super::{ModelError, PolicyInfo, PolicyKind, PreparedObservation, Result};
+use super::{ModelError, PolicyInfo, Result};
 
 /// What differs between families: how an observation becomes a prefix and its K/V cache,
 /// and how the expert turns `(x_t, t)` into a velocity over that cache. Everything else
@@ -63,34 +63,6 @@ pub struct Source<'a> {
 pub struct Loaded {
     pub net: Box<dyn Network>,
     pub info: PolicyInfo,
-}
-
-/// The registry of families: loads `kind`'s network from `src`, then checks what every
-/// family must satisfy.
-pub fn load(kind: PolicyKind, src: &Source<'_>) -> Result<Loaded> {
-    let loaded = match kind {
-        PolicyKind::Pi0 | PolicyKind::Pi05 => super::pi::load(src)?,
-        PolicyKind::SmolVla => super::smolvla::load(src)?,
-    };
-    let info = &loaded.info;
-    if info.state_dim > info.max_state_dim || info.action_dim > info.max_action_dim {
-        return Err(ModelError::Checkpoint {
-            path: src.dir.join("config.json"),
-            msg: format!(
-                "state dim {} / action dim {} exceed max_state_dim {} / max_action_dim {}",
-                info.state_dim, info.action_dim, info.max_state_dim, info.max_action_dim
-            ),
-        });
-    }
-    Ok(loaded)
-}
-
-/// `tokenizer_max_length` when `config.json` does not say (LeRobot's class defaults).
-pub fn default_tokenizer_max_length(kind: PolicyKind) -> usize {
-    match kind {
-        PolicyKind::Pi0 | PolicyKind::SmolVla => 48,
-        PolicyKind::Pi05 => 200,
-    }
 }
 
 /// The short camera names (`observation.images.<name>`) in config order; at least one.

@@ -4,15 +4,16 @@
 
 use candle_core::{Device, Tensor};
 
-use super::config::{keys, ArchConfig, DecoderDims};
+use super::config::{ArchConfig, DecoderDims};
 use super::decoder::{Decoder, Flavor, StepModulation, SuffixGroup};
 use super::family::{
     decoder_block_hidden, group_rows, padded_state, part, present_images, prompt_embeddings,
     row_groups, split_rows, time_embeddings, Loaded, Network, Source,
 };
 use super::image::Pad;
+use super::keys;
 use super::layers::Linear;
-use super::policy::{block_mask, PrefixContext};
+use super::prefix::{block_mask, PrefixContext};
 use super::siglip::Siglip;
 use super::{ModelError, PolicyInfo, PolicyKind, PrefixLayout, PreparedObservation, Result};
 

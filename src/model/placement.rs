@@ -9,7 +9,7 @@
 
 use candle_core::{DType, Device};
 
-use super::config::keys;
+use super::keys;
 use super::{ModelError, Result};
 
 /// The compute dtype of the VLM and expert stacks.
@@ -94,7 +94,7 @@ impl Placement {
     pub fn keeps_compute_dtype(key: &str) -> bool {
         (key.starts_with(keys::VLM)
             || key.starts_with(keys::EXPERT)
-            || key.starts_with(super::smolvla::ROOT))
+            || key.starts_with(keys::SMOLVLA))
             && !key.contains("norm")
     }
 

@@ -25,14 +25,11 @@ use super::family::{
 };
 use super::image::Pad;
 use super::layers::{softmax, split_heads, Linear, RmsNorm};
-use super::policy::{block_mask, PrefixContext};
+use super::prefix::{block_mask, PrefixContext};
 use super::siglip::Siglip;
 use super::weights::Weights;
 use super::{ModelError, PolicyInfo, PolicyKind, PrefixLayout, PreparedObservation, Result};
 
-/// Every SmolVLA tensor but the policy's own projections lives under this prefix (the
-/// placement's bf16 rule reads it).
-pub(super) const ROOT: &str = "vlm_with_expert.";
 const VISION: &str = "vlm_with_expert.vlm.model.vision_model";
 const CONNECTOR: &str = "vlm_with_expert.vlm.model.connector.modality_projection.proj";
 const TEXT: &str = "vlm_with_expert.vlm.model.text_model";
