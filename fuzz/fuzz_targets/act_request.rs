@@ -15,7 +15,7 @@ use vla_attc::api::validate::{self, ProtoNames};
 use vla_attc::api::convert;
 use vla_attc::engine::{
     ActOutput, ActRequest, Chunks, Clutch, ClutchDefaults, ClutchMode, Deliberation, EngineError,
-    EngineInfo, Observation, Rtc, Selector, Timing,
+    EngineInfo, Observation, Rtc, Rules, Selector, Timing,
 };
 use vla_attc::proto as pb;
 use vla_attc::model::image::{decode, resize_with_pad, to_chw_signed};
@@ -61,7 +61,12 @@ fuzz_target!(|data: &[u8]| {
     }
     let valid = Observation::new(parts.observation, info, &names)
         .and_then(|obs| {
-            let clutch = Clutch::resolve(parts.clutch, info, None, defaults, &names)?;
+            let rules = Rules {
+                info,
+                calibration: None,
+                defaults,
+            };
+            let clutch = Clutch::new(parts.clutch, rules, &names)?;
             ActRequest::with(obs, clutch, parts.noise, parts.keep_context, info, &names)
         });
     let valid = match valid {

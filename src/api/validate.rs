@@ -9,7 +9,7 @@
 
 use super::pb;
 use crate::domain::{Pixels, RawImage, RawObservation};
-use crate::engine::request::{chunk_part, image_part, noise_part, plain_name, Field, ImagePart};
+use crate::engine::fields::{chunk_part, image_part, noise_part, plain_name, Field, ImagePart};
 use crate::engine::{
     ActRequest, ChunkInput, ClutchMode, ClutchOptions, CompareRequest, ContextId, Engine,
     EngineError, EngineInfo, FieldNames, NoiseSpec, PrefillRequest, Rtc, RtcOptions, RtcReport,
@@ -369,7 +369,7 @@ fn image_of(index: usize, image: pb::Image) -> Result<RawImage, EngineError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::request::ChunkPart;
+    use crate::engine::fields::ChunkPart;
 
     #[test]
     fn proto_names_are_request_paths() {
@@ -386,7 +386,7 @@ mod tests {
         assert_eq!(act.name(Field::NumSteps), "clutch.num_steps");
         assert_eq!(other.name(Field::NumSteps), "num_steps");
         assert_eq!(
-            other.name(Field::Noise(crate::engine::request::NoisePart::Value(17))),
+            other.name(Field::Noise(crate::engine::fields::NoisePart::Value(17))),
             "noise.values[17]"
         );
         let pair = Field::Pair {

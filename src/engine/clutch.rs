@@ -21,8 +21,9 @@
 use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
-use super::request::{Noise, Pick};
+use super::request::Noise;
 use super::tournament::Bracket;
+use super::types::{Pick, Shed};
 
 /// What an Act job draws after its prefill.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,22 +38,6 @@ pub(crate) enum ActPlan {
         candidates: usize,
         pick: Pick,
     },
-}
-
-/// Why a triggered deliberation was not run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Shed {
-    /// It could not finish inside the caller's deadline at the current load.
-    Deadline,
-}
-
-impl Shed {
-    /// The `reason` label and the `Deliberation.shed` value.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Shed::Deadline => "deadline",
-        }
-    }
 }
 
 /// Where one Act is (see the module docs).

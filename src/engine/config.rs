@@ -6,7 +6,6 @@ use std::time::Duration;
 
 use super::admission::AdmissionLimits;
 use super::calibration::Calibration;
-use super::scheduler::{IterationHook, SchedulerConfig};
 use super::types::Limits;
 use crate::telemetry::Metrics;
 
@@ -97,5 +96,51 @@ impl Default for DemoCalibration {
             observations: 16,
             seed: 0,
         }
+    }
+}
+
+/// What AUTO falls back on when a request names no threshold or percentile.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ClutchDefaults {
+    /// The percentile looked up in the calibration (80 when `None`).
+    pub percentile: Option<f32>,
+    /// The threshold used when there is no calibration.
+    pub threshold: Option<f32>,
+}
+
+/// The scheduler's budgets (`serve --max-batch-prefill-tokens --max-batch-rows
+/// --max-wait-iterations`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SchedulerConfig {
+    /// Prefix tokens one iteration's prefill may hold (at least one observation runs).
+    pub max_batch_prefill_tokens: usize,
+    /// Rows one Euler step holds when base and deliberation rows compete.
+    pub max_batch_rows: usize,
+    /// Times in a row ready work may be left out of an iteration before it goes first.
+    pub max_wait_iterations: usize,
+    /// A request is due at its deadline but at most this long after it arrived (and this
+    /// long after arrival without a deadline): the order of scheduling.
+    pub due_within: Duration,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        SchedulerConfig {
+            max_batch_prefill_tokens: 4096,
+            max_batch_rows: 16,
+            max_wait_iterations: 4,
+            due_within: Duration::from_secs(1),
+        }
+    }
+}
+
+/// Called on the model thread at the start of every iteration with its number (from 0):
+/// the fault-injection seam of `EngineConfig::iteration_hook`.
+#[derive(Clone)]
+pub struct IterationHook(pub Arc<dyn Fn(u64) + Send + Sync>);
+
+impl std::fmt::Debug for IterationHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("IterationHook")
     }
 }

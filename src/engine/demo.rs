@@ -11,8 +11,10 @@ use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::clutch::ActPlan;
 use super::config::DemoCalibration;
 use super::error::EngineError;
-use super::request::{Noise, Pick};
-use super::worker::{Command, Whose, Worker};
+use super::protocol::{Command, Whose};
+use super::request::Noise;
+use super::types::Pick;
+use super::worker::Worker;
 use crate::domain::{Pixels, RawImage, RawObservation};
 use crate::model::{PolicyInfo, Preprocessor};
 

@@ -5,13 +5,16 @@
 pub mod admission;
 mod batch;
 pub mod calibration;
+mod chunk;
 pub mod clutch;
 pub mod config;
 pub mod contexts;
 mod demo;
 pub mod dtw;
 pub mod error;
+pub mod fields;
 pub mod noise;
+mod protocol;
 pub mod request;
 pub mod rtc;
 pub mod scheduler;
@@ -23,17 +26,20 @@ pub mod worker;
 
 pub use crate::model::RtcSchedule;
 pub use admission::AdmissionLimits;
-pub use clutch::Shed;
-pub use config::{CriticSource, DemoCalibration, EngineConfig};
-pub use error::EngineError;
-pub use request::{
-    ActRequest, ChunkInput, Clutch, ClutchOptions, CompareRequest, ContextId, Field, FieldNames,
-    Noise, NoiseSpec, Observation, PlainNames, PrefillRequest, SampleRequest,
+pub use chunk::ChunkInput;
+pub use config::{
+    ClutchDefaults, CriticSource, DemoCalibration, EngineConfig, IterationHook, SchedulerConfig,
 };
-pub use rtc::{Rtc, RtcOptions, RtcPart, RtcReport, RtcStream, StreamRtc};
-pub use scheduler::{IterationHook, SchedulerConfig};
-pub use service::{ClutchDefaults, Engine};
+pub use error::EngineError;
+pub use fields::{Field, FieldNames, PlainNames, RtcPart};
+pub use request::{
+    ActRequest, Clutch, ClutchOptions, CompareRequest, Noise, NoiseSpec, Observation,
+    PrefillRequest, Rules, SampleRequest,
+};
+pub use rtc::{Rtc, RtcOptions, RtcStream, StreamRtc};
+pub use service::Engine;
 pub use types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
-    EngineStats, Limits, PrefillOutput, SampleOutput, Selector, Timing,
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId, Deliberation,
+    EngineInfo, EngineStats, Limits, PrefillOutput, RtcReport, SampleOutput, Selector, Shed,
+    Timing,
 };

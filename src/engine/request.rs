@@ -13,163 +13,13 @@ use std::io::Cursor;
 use super::calibration::{
     resolve_threshold, valid_percentile, valid_threshold, Calibration, ThresholdError,
 };
+use super::chunk::{check_chunk, ChunkHorizon, ChunkInput};
+use super::config::ClutchDefaults;
 use super::error::EngineError;
-use super::rtc::{rtc_part, Rtc, RtcPart};
-use super::service::{ClutchDefaults, Engine};
-use super::types::{ClutchMode, EngineInfo, Selector};
+use super::fields::{invalid, ChunkPart, Field, FieldNames, ImagePart, NoisePart};
+use super::rtc::Rtc;
+use super::types::{ClutchMode, ContextId, EngineInfo, Pick, Selector};
 use crate::domain::{Pixels, RawImage, RawObservation};
-
-/// The part of a request a rule is about. Front ends render it with [`FieldNames`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Field {
-    /// The observation's image list as a whole.
-    Images,
-    /// Part of the `index`-th image of the observation (in the order given).
-    Image {
-        index: usize,
-        part: ImagePart,
-    },
-    /// The state vector as a whole.
-    State,
-    /// One state value.
-    StateValue(usize),
-    Instruction,
-    /// The token id list as a whole.
-    TokenIds,
-    TokenId(usize),
-    Threshold,
-    Percentile,
-    NumCandidates,
-    NumSteps,
-    Selector,
-    Noise(NoisePart),
-    NumSamples,
-    ContextId,
-    /// The pair list of a Compare.
-    Pairs,
-    /// Part of chunk `a` (`b == false`) or `b` of pair `index`.
-    Pair {
-        index: usize,
-        b: bool,
-        part: ChunkPart,
-    },
-    /// Part of the real-time chunking settings.
-    Rtc(RtcPart),
-}
-
-/// Which part of an image.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ImagePart {
-    Camera,
-    Height,
-    Width,
-    /// Raw HWC RGB8 bytes.
-    Rgb8,
-    /// A JPEG or PNG file.
-    Encoded,
-    /// Neither raw nor encoded pixels were given.
-    Pixels,
-}
-
-/// Which part of explicit noise.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NoisePart {
-    Count,
-    Horizon,
-    Dim,
-    Values,
-    Value(usize),
-}
-
-/// Which part of an action chunk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ChunkPart {
-    Whole,
-    Horizon,
-    ActionDim,
-    Values,
-}
-
-/// How a front end names [`Field`]s in its error messages.
-pub trait FieldNames {
-    fn name(&self, field: Field) -> String;
-}
-
-/// Plain names without any transport's nesting (`images[1].camera`, `state[3]`,
-/// `num_candidates`): what the offline jobs and the engine's own callers use.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct PlainNames;
-
-impl FieldNames for PlainNames {
-    fn name(&self, field: Field) -> String {
-        plain_name(field)
-    }
-}
-
-/// The plain name of a field (see [`PlainNames`]); front ends build theirs on it.
-pub fn plain_name(field: Field) -> String {
-    match field {
-        Field::Images => "images".into(),
-        Field::Image { index, part } => format!("images[{index}]{}", image_part(part)),
-        Field::State => "state".into(),
-        Field::StateValue(i) => format!("state[{i}]"),
-        Field::Instruction => "instruction".into(),
-        Field::TokenIds => "token_ids".into(),
-        Field::TokenId(i) => format!("token_ids[{i}]"),
-        Field::Threshold => "threshold".into(),
-        Field::Percentile => "percentile".into(),
-        Field::NumCandidates => "num_candidates".into(),
-        Field::NumSteps => "num_steps".into(),
-        Field::Selector => "selector".into(),
-        Field::Noise(part) => format!("noise{}", noise_part(part)),
-        Field::NumSamples => "num_samples".into(),
-        Field::ContextId => "context_id".into(),
-        Field::Pairs => "pairs".into(),
-        Field::Pair { index, b, part } => format!(
-            "pairs[{index}].{}{}",
-            if b { "b" } else { "a" },
-            chunk_part(part)
-        ),
-        Field::Rtc(part) => format!("rtc.{}", rtc_part(part)),
-    }
-}
-
-/// `.camera`, `.height`, ... (empty for none).
-pub fn image_part(part: ImagePart) -> &'static str {
-    match part {
-        ImagePart::Camera => ".camera",
-        ImagePart::Height => ".height",
-        ImagePart::Width => ".width",
-        ImagePart::Rgb8 => ".rgb8",
-        ImagePart::Encoded => ".encoded",
-        ImagePart::Pixels => ".pixels",
-    }
-}
-
-/// `.count`, `.values[3]`, ...
-pub fn noise_part(part: NoisePart) -> String {
-    match part {
-        NoisePart::Count => ".count".into(),
-        NoisePart::Horizon => ".horizon".into(),
-        NoisePart::Dim => ".dim".into(),
-        NoisePart::Values => ".values".into(),
-        NoisePart::Value(i) => format!(".values[{i}]"),
-    }
-}
-
-/// `.horizon`, `.action_dim`, `.values` (empty for the whole chunk).
-pub fn chunk_part(part: ChunkPart) -> &'static str {
-    match part {
-        ChunkPart::Whole => "",
-        ChunkPart::Horizon => ".horizon",
-        ChunkPart::ActionDim => ".action_dim",
-        ChunkPart::Values => ".values",
-    }
-}
-
-fn invalid(names: &dyn FieldNames, field: Field, rule: impl Into<String>) -> EngineError {
-    EngineError::invalid(names.name(field), rule)
-}
 
 /// A validated observation: at least one image, each camera known and at most once, image
 /// sides within the limit, raw pixels of the right length, encoded images JPEG or PNG
@@ -537,15 +387,6 @@ impl ClutchOptions {
     }
 }
 
-/// How a deliberating Act picks its winner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Pick {
-    /// The least summed DTW to the others.
-    Medoid,
-    /// The critic tournament (a critic is loaded).
-    Critic { symmetric: bool },
-}
-
 /// A validated clutch: the mode resolved against the server's default, AUTO's threshold
 /// resolved in the threshold order (`docs/CLUTCH.md#threshold-order`), the candidate count,
 /// the Euler steps and the selector resolved against what is loaded.
@@ -562,30 +403,27 @@ pub struct Clutch {
     pub pick: Pick,
 }
 
-impl Clutch {
-    pub fn new(
-        options: ClutchOptions,
-        engine: &Engine,
-        names: &dyn FieldNames,
-    ) -> Result<Self, EngineError> {
-        Self::resolve(
-            options,
-            engine.info(),
-            engine.calibration(),
-            engine.clutch_defaults(),
-            names,
-        )
-    }
+/// What the request constructors check against: the served policy and limits, the
+/// calibration and the server's clutch defaults. `&Engine` gives the served engine's
+/// ([`Engine::rules`](super::Engine::rules)); tests and fuzzing build one directly.
+#[derive(Debug, Clone, Copy)]
+pub struct Rules<'a> {
+    pub info: &'a EngineInfo,
+    pub calibration: Option<&'a Calibration>,
+    pub defaults: ClutchDefaults,
+}
 
-    /// [`Clutch::new`] against a calibration and defaults given directly (for callers
-    /// without an [`Engine`]: tests, fuzzing).
-    pub fn resolve(
+impl Clutch {
+    pub fn new<'a>(
         options: ClutchOptions,
-        info: &EngineInfo,
-        calibration: Option<&Calibration>,
-        defaults: ClutchDefaults,
+        rules: impl Into<Rules<'a>>,
         names: &dyn FieldNames,
     ) -> Result<Self, EngineError> {
+        let Rules {
+            info,
+            calibration,
+            defaults,
+        } = rules.into();
         let ClutchOptions {
             mode,
             threshold,
@@ -728,24 +566,18 @@ pub struct ActRequest {
 
 impl ActRequest {
     /// Validates an observation, its clutch and its noise.
-    pub fn new(
+    pub fn new<'a>(
         observation: RawObservation,
         clutch: ClutchOptions,
         noise: NoiseSpec,
         keep_context: bool,
-        engine: &Engine,
+        rules: impl Into<Rules<'a>>,
         names: &dyn FieldNames,
     ) -> Result<Self, EngineError> {
-        let observation = Observation::new(observation, engine.info(), names)?;
-        let clutch = Clutch::new(clutch, engine, names)?;
-        Self::with(
-            observation,
-            clutch,
-            noise,
-            keep_context,
-            engine.info(),
-            names,
-        )
+        let rules = rules.into();
+        let observation = Observation::new(observation, rules.info, names)?;
+        let clutch = Clutch::new(clutch, rules, names)?;
+        Self::with(observation, clutch, noise, keep_context, rules.info, names)
     }
 
     /// From an already validated observation and clutch (a front end that checks its
@@ -823,45 +655,6 @@ impl PrefillRequest {
     }
 }
 
-/// The longest context id accepted (ids handed out are 32 hex digits).
-pub const MAX_CONTEXT_ID_BYTES: usize = 64;
-
-/// A context id of plausible shape (whether it exists is the store's business).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ContextId(String);
-
-impl ContextId {
-    pub fn new(id: String, names: &dyn FieldNames) -> Result<Self, EngineError> {
-        if id.is_empty() {
-            return Err(invalid(
-                names,
-                Field::ContextId,
-                "is required (the id returned by Prefill)",
-            ));
-        }
-        if id.len() > MAX_CONTEXT_ID_BYTES {
-            return Err(invalid(
-                names,
-                Field::ContextId,
-                format!(
-                    "must be at most {MAX_CONTEXT_ID_BYTES} bytes, got {}",
-                    id.len()
-                ),
-            ));
-        }
-        Ok(ContextId(id))
-    }
-
-    /// An id the context store handed out.
-    pub(crate) fn issued(id: String) -> Self {
-        ContextId(id)
-    }
-
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
-}
-
 /// A validated Sample.
 #[derive(Debug, Clone)]
 pub struct SampleRequest {
@@ -931,14 +724,6 @@ impl SampleRequest {
     }
 }
 
-/// An action chunk as a client sends it: `[horizon, action_dim]` row-major, robot units.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChunkInput {
-    pub horizon: usize,
-    pub action_dim: usize,
-    pub values: Vec<f32>,
-}
-
 /// A validated Compare: every chunk has the model's shape and finite values.
 #[derive(Debug, Clone)]
 pub struct CompareRequest {
@@ -1001,7 +786,7 @@ impl CompareRequest {
                 };
                 let chunk =
                     chunk.ok_or_else(|| invalid(names, field(ChunkPart::Whole), "is required"))?;
-                check_chunk(&chunk, info, &|part, rule| {
+                check_chunk(&chunk, ChunkHorizon::Full, info, &|part, rule| {
                     invalid(names, field(part), rule)
                 })?;
                 out.extend_from_slice(&chunk.values);
@@ -1017,50 +802,10 @@ impl CompareRequest {
     }
 }
 
-/// Checks a full-horizon real-unit chunk against the model's shape.
-fn check_chunk(
-    chunk: &ChunkInput,
-    info: &EngineInfo,
-    bad: &dyn Fn(ChunkPart, String) -> EngineError,
-) -> Result<(), EngineError> {
-    let (h, ad) = (info.policy.horizon, info.policy.action_dim);
-    if chunk.horizon != h {
-        return Err(bad(
-            ChunkPart::Horizon,
-            format!("must be the model's horizon {h}, got {}", chunk.horizon),
-        ));
-    }
-    if chunk.action_dim != ad {
-        return Err(bad(
-            ChunkPart::ActionDim,
-            format!(
-                "must be the model's action_dim {ad}, got {}",
-                chunk.action_dim
-            ),
-        ));
-    }
-    if chunk.values.len() != h * ad {
-        return Err(bad(
-            ChunkPart::Values,
-            format!(
-                "must hold horizon*action_dim = {h}*{ad} = {} values, got {}",
-                h * ad,
-                chunk.values.len()
-            ),
-        ));
-    }
-    if let Some(i) = chunk.values.iter().position(|v| !v.is_finite()) {
-        return Err(bad(
-            ChunkPart::Values,
-            format!("must be finite, got {} at index {i}", chunk.values[i]),
-        ));
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::fields::PlainNames;
 
     fn info() -> EngineInfo {
         EngineInfo::example_pi0(1024)
@@ -1267,7 +1012,13 @@ mod tests {
         cal: Option<&Calibration>,
         defaults: ClutchDefaults,
     ) -> Result<Clutch, EngineError> {
-        Clutch::resolve(options, &info(), cal, defaults, &PlainNames)
+        let info = info();
+        let rules = Rules {
+            info: &info,
+            calibration: cal,
+            defaults,
+        };
+        Clutch::new(options, rules, &PlainNames)
     }
 
     #[test]

@@ -10,9 +10,11 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use super::chunk::{check_chunk, ChunkHorizon, ChunkInput};
 use super::error::EngineError;
-use super::request::{ChunkInput, ChunkPart, Field, FieldNames};
+use super::fields::{ChunkPart, Field, FieldNames, RtcPart};
 use super::types::EngineInfo;
+use super::types::RtcReport;
 use crate::model::{RtcConfig, RtcSchedule};
 
 /// `execution_horizon` when a request gives 0 (LeRobot's default).
@@ -21,37 +23,6 @@ pub const DEFAULT_EXECUTION_HORIZON: usize = 10;
 pub const DEFAULT_MAX_GUIDANCE_WEIGHT: f32 = 10.0;
 /// Step latencies a stream's delay estimate looks back over (LeRobot's `LatencyTracker`).
 pub const LATENCY_WINDOW: usize = 100;
-
-/// Which part of an `rtc`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum RtcPart {
-    PrevChunk(ChunkPart),
-    InferenceDelay,
-    ExecutionHorizon,
-    Schedule,
-    MaxGuidanceWeight,
-    ExecutedSteps,
-    ControlPeriod,
-}
-
-/// `prev_chunk.values`, `inference_delay`, ... (without the `rtc.` a front end adds).
-pub fn rtc_part(part: RtcPart) -> String {
-    let chunk = |p| match p {
-        ChunkPart::Whole => "",
-        ChunkPart::Horizon => ".horizon",
-        ChunkPart::ActionDim => ".action_dim",
-        ChunkPart::Values => ".values",
-    };
-    match part {
-        RtcPart::PrevChunk(p) => format!("prev_chunk{}", chunk(p)),
-        RtcPart::InferenceDelay => "inference_delay".into(),
-        RtcPart::ExecutionHorizon => "execution_horizon".into(),
-        RtcPart::Schedule => "schedule".into(),
-        RtcPart::MaxGuidanceWeight => "max_guidance_weight".into(),
-        RtcPart::ExecutedSteps => "executed_steps".into(),
-        RtcPart::ControlPeriod => "control_period_s".into(),
-    }
-}
 
 /// RTC settings as a client gives them (`None` and zeros: the defaults).
 #[derive(Debug, Clone, PartialEq)]
@@ -93,20 +64,6 @@ pub struct Rtc {
     pub(crate) config: RtcConfig,
 }
 
-/// What RTC did for one answer.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
-pub struct RtcReport {
-    pub guided: bool,
-    /// The delay d the guidance assumed (the robot's estimate or the stream's).
-    pub inference_delay: usize,
-    /// The execution horizon used, clamped to the left-over.
-    pub execution_horizon: usize,
-    /// Steps of the left-over.
-    pub left_over: usize,
-    /// Empty, or why the answer was not guided.
-    pub reason: String,
-}
-
 impl Rtc {
     /// Checks `opts`; `opts.prev_chunk` is required (a stream fills in its last answer
     /// before this), and a missing `inference_delay` is 0.
@@ -125,7 +82,7 @@ impl Rtc {
             executed_steps,
             control_period_s,
         } = opts;
-        let (horizon, ad) = (info.policy.horizon, info.policy.action_dim);
+        let ad = info.policy.action_dim;
         let prev = prev_chunk.ok_or_else(|| {
             bad(
                 RtcPart::PrevChunk(ChunkPart::Whole),
@@ -134,39 +91,10 @@ impl Rtc {
                     .into(),
             )
         })?;
-        let chunk = |p| RtcPart::PrevChunk(p);
+        check_chunk(&prev, ChunkHorizon::UpTo, info, &|p, rule| {
+            bad(RtcPart::PrevChunk(p), rule)
+        })?;
         let l = prev.horizon;
-        if l == 0 || l > horizon {
-            return Err(bad(
-                chunk(ChunkPart::Horizon),
-                format!("must be in 1..={horizon} (the model's horizon), got {l}"),
-            ));
-        }
-        if prev.action_dim != ad {
-            return Err(bad(
-                chunk(ChunkPart::ActionDim),
-                format!(
-                    "must be the model's action_dim {ad}, got {}",
-                    prev.action_dim
-                ),
-            ));
-        }
-        if prev.values.len() != l * ad {
-            return Err(bad(
-                chunk(ChunkPart::Values),
-                format!(
-                    "must hold horizon*action_dim = {l}*{ad} = {} values, got {}",
-                    l * ad,
-                    prev.values.len()
-                ),
-            ));
-        }
-        if let Some(i) = prev.values.iter().position(|v| !v.is_finite()) {
-            return Err(bad(
-                chunk(ChunkPart::Values),
-                format!("must be finite, got {} at index {i}", prev.values[i]),
-            ));
-        }
         if executed_steps >= l {
             return Err(bad(
                 RtcPart::ExecutedSteps,
@@ -325,7 +253,7 @@ impl RtcStream {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::request::PlainNames;
+    use crate::engine::fields::PlainNames;
 
     fn info() -> EngineInfo {
         EngineInfo::example_pi0(1000)

@@ -48,57 +48,22 @@ use tokio::sync::mpsc;
 use tracing::Span;
 
 use super::batch::{self, StepRows};
-use super::clutch::{ActMachine, Next, NoiseSource, RowKind, Shed};
+use super::clutch::{ActMachine, Next, NoiseSource, RowKind};
+use super::config::{IterationHook, SchedulerConfig};
 use super::dtw::dtw_distance;
 use super::error::EngineError;
+use super::protocol::{
+    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
+    Sampled, Stages, StoredContext,
+};
 use super::request::Noise;
 use super::share::Shares;
 use super::tournament::rounds_for;
-use super::worker::{
-    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
-    Sampled, Stages, StoredContext, WorkerStats,
-};
+use super::types::{Shed, WorkerStats};
 use crate::model::critic::Critic;
 use crate::model::preprocess::prefix_tokens;
 use crate::model::{Guidance, Policy, PrefixContext, PreparedObservation};
 use crate::telemetry::Metrics;
-
-/// The scheduler's budgets (`serve --max-batch-prefill-tokens --max-batch-rows
-/// --max-wait-iterations`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SchedulerConfig {
-    /// Prefix tokens one iteration's prefill may hold (at least one observation runs).
-    pub max_batch_prefill_tokens: usize,
-    /// Rows one Euler step holds when base and deliberation rows compete.
-    pub max_batch_rows: usize,
-    /// Times in a row ready work may be left out of an iteration before it goes first.
-    pub max_wait_iterations: usize,
-    /// A request is due at its deadline but at most this long after it arrived (and this
-    /// long after arrival without a deadline): the order of scheduling.
-    pub due_within: Duration,
-}
-
-impl Default for SchedulerConfig {
-    fn default() -> Self {
-        SchedulerConfig {
-            max_batch_prefill_tokens: 4096,
-            max_batch_rows: 16,
-            max_wait_iterations: 4,
-            due_within: Duration::from_secs(1),
-        }
-    }
-}
-
-/// Called on the model thread at the start of every iteration with its number (from 0):
-/// the fault-injection seam of `EngineConfig::iteration_hook`.
-#[derive(Clone)]
-pub struct IterationHook(pub Arc<dyn Fn(u64) + Send + Sync>);
-
-impl std::fmt::Debug for IterationHook {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("IterationHook")
-    }
-}
 
 /// Rows of one request integrated together.
 struct Group {

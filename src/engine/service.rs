@@ -22,32 +22,24 @@ use tokio::sync::Semaphore;
 use super::admission::{Admission, Admitted};
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::clutch::ActPlan;
-use super::config::EngineConfig;
+use super::config::{ClutchDefaults, EngineConfig};
 use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
-use super::request::Observation;
+use super::fields::PlainNames;
+use super::protocol::{deadline_exceeded, Acted, Command, Compared, Stages, StoredContext, Whose};
 use super::request::{
-    ActRequest, ClutchOptions, CompareRequest, ContextId, NoiseSpec, PlainNames, PrefillRequest,
+    ActRequest, ClutchOptions, CompareRequest, NoiseSpec, Observation, PrefillRequest, Rules,
     SampleRequest,
 };
 use super::rtc::Rtc;
 use super::types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, Deliberation, EngineInfo,
-    EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId, Deliberation,
+    EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
 };
-use super::worker::{Acted, Command, Compared, Stages, StoredContext, Whose, Worker};
+use super::worker::Worker;
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
 use crate::telemetry::{Metrics, Snapshot};
-
-/// What AUTO falls back on when a request names no threshold or percentile.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct ClutchDefaults {
-    /// The percentile looked up in the calibration (80 when `None`).
-    pub percentile: Option<f32>,
-    /// The threshold used when there is no calibration.
-    pub threshold: Option<f32>,
-}
 
 struct Inner {
     worker: Worker,
@@ -166,6 +158,15 @@ impl Engine {
     /// What AUTO falls back on (see `docs/CLUTCH.md#threshold-order`).
     pub fn clutch_defaults(&self) -> ClutchDefaults {
         self.inner.defaults
+    }
+
+    /// What this engine's requests are checked against (the request constructors take it).
+    pub fn rules(&self) -> Rules<'_> {
+        Rules {
+            info: self.info(),
+            calibration: self.calibration(),
+            defaults: self.clutch_defaults(),
+        }
     }
 
     /// Why the model thread has ended (a broken model: every call now fails); `None`
@@ -405,7 +406,7 @@ impl Engine {
             None => acquire.await,
             Some(d) => tokio::time::timeout_at(d.into(), acquire)
                 .await
-                .map_err(|_| super::worker::deadline_exceeded())?,
+                .map_err(|_| deadline_exceeded())?,
         }
         .map_err(|_| EngineError::Unavailable("the engine is stopping".into()))?;
         let pre = Arc::clone(&self.inner.preprocessor);
@@ -437,7 +438,7 @@ impl Engine {
             None => decode.await,
             Some(d) => tokio::time::timeout_at(d.into(), decode)
                 .await
-                .map_err(|_| super::worker::deadline_exceeded())?,
+                .map_err(|_| deadline_exceeded())?,
         }
         .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
         Ok((
@@ -664,5 +665,11 @@ fn timing(stages: Stages, start: Instant) -> Timing {
         sample_us: stages.sample_us,
         critic_us: stages.critic_us,
         total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
+    }
+}
+
+impl<'a> From<&'a Engine> for Rules<'a> {
+    fn from(engine: &'a Engine) -> Self {
+        engine.rules()
     }
 }

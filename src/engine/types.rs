@@ -1,14 +1,15 @@
 //! The engine's domain types: what it serves ([`EngineInfo`]), the clutch's modes and
-//! selectors, and what it answers (chunks, deliberation, timing).
+//! selectors, and what it answers (chunks, deliberation, timing); the value types the
+//! engine's files share (context ids, shed reasons, RTC reports, the worker's counters).
+//! A leaf: it uses no other file of the engine but `error`, `fields` and `contexts`.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::clutch::Shed;
 use super::contexts::Evictions;
-use super::request::ContextId;
-use super::rtc::RtcReport;
-use super::worker::WorkerCounters;
+use super::error::EngineError;
+use super::fields::{invalid, Field, FieldNames};
 use crate::model::PolicyInfo;
 use crate::telemetry::{Frontend, StageTimes};
 
@@ -303,4 +304,129 @@ impl EngineInfo {
             context_ttl: Duration::from_secs(30),
         }
     }
+}
+
+/// Why a triggered deliberation was not run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shed {
+    /// It could not finish inside the caller's deadline at the current load.
+    Deadline,
+}
+
+impl Shed {
+    /// The `reason` label and the `Deliberation.shed` value.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Shed::Deadline => "deadline",
+        }
+    }
+}
+
+/// The longest context id accepted (ids handed out are 32 hex digits).
+pub const MAX_CONTEXT_ID_BYTES: usize = 64;
+
+/// A context id of plausible shape (whether it exists is the store's business).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ContextId(String);
+
+impl ContextId {
+    pub fn new(id: String, names: &dyn FieldNames) -> Result<Self, EngineError> {
+        if id.is_empty() {
+            return Err(invalid(
+                names,
+                Field::ContextId,
+                "is required (the id returned by Prefill)",
+            ));
+        }
+        if id.len() > MAX_CONTEXT_ID_BYTES {
+            return Err(invalid(
+                names,
+                Field::ContextId,
+                format!(
+                    "must be at most {MAX_CONTEXT_ID_BYTES} bytes, got {}",
+                    id.len()
+                ),
+            ));
+        }
+        Ok(ContextId(id))
+    }
+
+    /// An id the context store handed out.
+    pub(crate) fn issued(id: String) -> Self {
+        ContextId(id)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+/// What RTC did for one answer.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct RtcReport {
+    pub guided: bool,
+    /// The delay d the guidance assumed (the robot's estimate or the stream's).
+    pub inference_delay: usize,
+    /// The execution horizon used, clamped to the left-over.
+    pub execution_horizon: usize,
+    /// Steps of the left-over.
+    pub left_over: usize,
+    /// Empty, or why the answer was not guided.
+    pub reason: String,
+}
+
+/// Counters of the worker, readable from any thread. A job is counted before its answer
+/// is sent, so a caller holding an answer always sees its job in the counts.
+#[derive(Debug, Default)]
+pub struct WorkerStats {
+    pub(crate) executed: AtomicU64,
+    pub(crate) skipped: AtomicU64,
+    pub(crate) failed: AtomicU64,
+    pub(crate) panicked: AtomicU64,
+    pub(crate) critic_context_builds: AtomicU64,
+    pub(crate) critic_comparisons: AtomicU64,
+    /// Jobs sent into the queue and not yet taken by the scheduler (places reserved for
+    /// jobs still preprocessing are not counted).
+    pub(crate) queued: AtomicU64,
+}
+
+/// A snapshot of [`WorkerStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkerCounters {
+    /// Jobs run to completion (successfully or with an error reply).
+    pub executed: u64,
+    /// Jobs dropped unrun because their caller had gone (including an Act abandoned
+    /// between its prefill and its sampling).
+    pub skipped: u64,
+    /// Executed jobs that answered an error.
+    pub failed: u64,
+    /// Executed jobs whose model code panicked (a bug; also counted in `failed`).
+    pub panicked: u64,
+    /// The critic's own count of per-context K/V builds ([`Critic::context_builds`]).
+    pub critic_context_builds: u64,
+    /// Tournament matches decided plus pairs scored by Compare.
+    pub critic_comparisons: u64,
+}
+
+impl WorkerStats {
+    /// The current values.
+    pub fn snapshot(&self) -> WorkerCounters {
+        WorkerCounters {
+            executed: self.executed.load(Ordering::Relaxed),
+            skipped: self.skipped.load(Ordering::Relaxed),
+            failed: self.failed.load(Ordering::Relaxed),
+            panicked: self.panicked.load(Ordering::Relaxed),
+            critic_context_builds: self.critic_context_builds.load(Ordering::Relaxed),
+            critic_comparisons: self.critic_comparisons.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// How a deliberating Act picks its winner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pick {
+    /// The least summed DTW to the others.
+    Medoid,
+    /// The critic tournament (a critic is loaded).
+    Critic { symmetric: bool },
 }

@@ -17,224 +17,27 @@
 //!   prefill keeps the per-layer hidden states when one of its jobs may need them (the
 //!   scheduler's `Job::needs_hidden`; the K/V and the samples are bit-identical either
 //!   way), and the critic's per-context K/V projections are
-//!   built at most once per prefix context ([`StoredContext`]) and shared by every
+//!   built at most once per prefix context (`protocol::StoredContext`) and shared by every
 //!   tournament round and every Compare on it.
 //!
 //! Contexts are not stored here; see [`super::contexts`] for why the store is outside.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::Instant;
 
 use tokio::sync::{mpsc, oneshot, watch};
 use tracing::Span;
 
-use super::clutch::{ActPlan, Shed};
-use super::config::CriticSource;
+use super::config::{CriticSource, IterationHook, SchedulerConfig};
 use super::error::EngineError;
-use super::request::Noise;
-use super::rtc::Rtc;
-use super::scheduler::{IterationHook, Scheduler, SchedulerConfig};
-use crate::model::critic::{Critic, CriticContext};
-use crate::model::{
-    ModelError, Policy, PolicyInfo, PrefixContext, PreparedObservation, Preprocessor,
-};
+use super::protocol::{deadline_exceeded, panic_message, Command, Envelope, Reply, Whose};
+use super::scheduler::Scheduler;
+use super::types::WorkerStats;
+use crate::model::critic::Critic;
+use crate::model::{ModelError, Policy, PolicyInfo, Preprocessor};
 use crate::telemetry::Metrics;
-
-/// Where a reply goes.
-pub(crate) type Reply<T> = oneshot::Sender<Result<T, EngineError>>;
-
-/// A job for the model thread.
-pub(crate) enum Command {
-    /// Prefill one (preprocessed) observation.
-    Prefill {
-        obs: PreparedObservation,
-        preprocess_us: u64,
-        reply: Reply<Prefilled>,
-    },
-    /// Draw `n` chunks from a context with `steps` Euler steps.
-    Sample {
-        ctx: Arc<StoredContext>,
-        n: usize,
-        steps: usize,
-        noise: Noise,
-        rtc: Option<Rtc>,
-        reply: Reply<Sampled>,
-    },
-    /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
-    /// the context is handed back for the store.
-    Act {
-        obs: PreparedObservation,
-        preprocess_us: u64,
-        steps: usize,
-        noise: Noise,
-        plan: ActPlan,
-        keep: bool,
-        rtc: Option<Rtc>,
-        reply: Reply<Acted>,
-    },
-    /// Critic `p(a_k > b_k)` for `n` pairs of real-unit chunks `[n, H, action_dim]`.
-    Compare {
-        ctx: Arc<StoredContext>,
-        a: Vec<f32>,
-        b: Vec<f32>,
-        n: usize,
-        symmetric: bool,
-        reply: Reply<Compared>,
-    },
-}
-
-/// Time spent in each stage of one job, in microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub(crate) struct Stages {
-    pub queue_us: u64,
-    /// Preprocess and the VLM pass together.
-    pub prefill_us: u64,
-    /// The part of `prefill_us` spent in preprocess (decode, resize, tokenize).
-    pub preprocess_us: u64,
-    pub sample_us: u64,
-    /// In the critic: its per-context K/V build (when not built before) and every pass.
-    pub critic_us: u64,
-}
-
-/// A prefix context as the store holds it, with the critic's per-context part built
-/// lazily, at most once, on the model thread.
-pub(crate) struct StoredContext {
-    pub ctx: PrefixContext,
-    critic: OnceLock<CriticContext>,
-}
-
-impl StoredContext {
-    pub(crate) fn new(ctx: PrefixContext) -> Self {
-        StoredContext {
-            ctx,
-            critic: OnceLock::new(),
-        }
-    }
-
-    /// The critic's context features, built on first use. Only the model thread calls
-    /// this, so two builds never race; a failed build is not cached.
-    pub(crate) fn critic_context(
-        &self,
-        critic: &Critic,
-        policy: &Policy,
-        stats: &WorkerStats,
-    ) -> Result<&CriticContext, EngineError> {
-        if let Some(c) = self.critic.get() {
-            return Ok(c);
-        }
-        let built = critic.context(policy, &self.ctx)?;
-        stats
-            .critic_context_builds
-            .store(critic.context_builds(), Ordering::Relaxed);
-        Ok(self.critic.get_or_init(|| built))
-    }
-
-    /// The critic's context features, if built.
-    pub(crate) fn built_critic_context(&self) -> Option<&CriticContext> {
-        self.critic.get()
-    }
-}
-
-/// A prefilled context, not yet stored.
-pub(crate) struct Prefilled {
-    pub ctx: StoredContext,
-    pub prefix_tokens: usize,
-    pub bytes: usize,
-    pub stages: Stages,
-}
-
-/// Drawn chunks, `[n, H, action_dim]` both normalized and in real units.
-pub(crate) struct Sampled {
-    pub normalized: Vec<f32>,
-    pub actions: Vec<f32>,
-    /// DTW of the first two normalized chunks; 0 when `n < 2`.
-    pub uncertainty: f32,
-    pub stages: Stages,
-}
-
-/// Critic probabilities for pairs, in pair order.
-pub(crate) struct Compared {
-    pub p: Vec<f32>,
-    pub stages: Stages,
-}
-
-/// The answer of an Act job: one chosen chunk `[H, action_dim]`.
-pub(crate) struct Acted {
-    pub actions: Vec<f32>,
-    /// DTW of the first two normalized chunks; 0 for [`ActPlan::Single`].
-    pub uncertainty: f32,
-    pub triggered: bool,
-    /// How many candidates the winner was chosen among (1 when not triggered).
-    pub candidates: usize,
-    pub winner: usize,
-    /// Why a triggered deliberation was not run, if it was not.
-    pub shed: Option<Shed>,
-    /// Tournament rounds and matches (0 unless the critic picked).
-    pub rounds: usize,
-    pub comparisons: usize,
-    pub stages: Stages,
-    /// The prefix context and its byte size, when the job was asked to keep it.
-    pub kept: Option<(StoredContext, usize)>,
-}
-
-pub(crate) struct Envelope {
-    pub cmd: Command,
-    pub span: Span,
-    pub enqueued: Instant,
-    pub deadline: Option<Instant>,
-    /// Whose share of the model it uses (`Caller::tenant`): the scheduler serves each
-    /// caller's oldest work before anyone's second.
-    pub tenant: Arc<str>,
-}
-
-/// Counters of the worker, readable from any thread. A job is counted before its answer
-/// is sent, so a caller holding an answer always sees its job in the counts.
-#[derive(Debug, Default)]
-pub struct WorkerStats {
-    pub(crate) executed: AtomicU64,
-    pub(crate) skipped: AtomicU64,
-    pub(crate) failed: AtomicU64,
-    pub(crate) panicked: AtomicU64,
-    pub(crate) critic_context_builds: AtomicU64,
-    pub(crate) critic_comparisons: AtomicU64,
-    /// Jobs sent into the queue and not yet taken by the scheduler (places reserved for
-    /// jobs still preprocessing are not counted).
-    pub(crate) queued: AtomicU64,
-}
-
-/// A snapshot of [`WorkerStats`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct WorkerCounters {
-    /// Jobs run to completion (successfully or with an error reply).
-    pub executed: u64,
-    /// Jobs dropped unrun because their caller had gone (including an Act abandoned
-    /// between its prefill and its sampling).
-    pub skipped: u64,
-    /// Executed jobs that answered an error.
-    pub failed: u64,
-    /// Executed jobs whose model code panicked (a bug; also counted in `failed`).
-    pub panicked: u64,
-    /// The critic's own count of per-context K/V builds ([`Critic::context_builds`]).
-    pub critic_context_builds: u64,
-    /// Tournament matches decided plus pairs scored by Compare.
-    pub critic_comparisons: u64,
-}
-
-impl WorkerStats {
-    /// The current values.
-    pub fn snapshot(&self) -> WorkerCounters {
-        WorkerCounters {
-            executed: self.executed.load(Ordering::Relaxed),
-            skipped: self.skipped.load(Ordering::Relaxed),
-            failed: self.failed.load(Ordering::Relaxed),
-            panicked: self.panicked.load(Ordering::Relaxed),
-            critic_context_builds: self.critic_context_builds.load(Ordering::Relaxed),
-            critic_comparisons: self.critic_comparisons.load(Ordering::Relaxed),
-        }
-    }
-}
 
 /// The sending side of the model queue. Dropping every clone stops the thread once the
 /// queue is drained.
@@ -423,12 +226,6 @@ impl Worker {
     }
 }
 
-/// What the scheduler needs of a job's caller: its deadline and whose share it uses.
-pub(crate) struct Whose {
-    pub deadline: Option<Instant>,
-    pub tenant: Arc<str>,
-}
-
 /// A reserved place in the model queue ([`Worker::reserve`]); dropping it frees the place.
 pub(crate) struct Slot {
     permit: mpsc::OwnedPermit<Envelope>,
@@ -514,23 +311,5 @@ fn load_critic(policy: &Policy, source: &CriticSource) -> Result<Critic, EngineE
             );
             Ok(critic)
         }
-    }
-}
-
-pub(crate) fn deadline_exceeded() -> EngineError {
-    EngineError::DeadlineExceeded(
-        "the request's deadline passed before the model got to it; the work was skipped \
-         (allow more time, or lower num_candidates / num_steps)"
-            .into(),
-    )
-}
-
-pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
-    if let Some(s) = panic.downcast_ref::<&str>() {
-        (*s).to_owned()
-    } else if let Some(s) = panic.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "(non-string panic payload)".to_owned()
     }
 }

@@ -22,8 +22,7 @@ use std::collections::HashMap;
 use rmpv::Value;
 
 use crate::domain::{Pixels, RawImage, RawObservation};
-use crate::engine::request::plain_name;
-use crate::engine::rtc::rtc_part;
+use crate::engine::fields::{plain_name, rtc_part};
 use crate::engine::{
     ChunkInput, ClutchMode, ClutchOptions, EngineInfo, Field, FieldNames, RtcOptions, RtcSchedule,
     Selector,

@@ -44,7 +44,7 @@ use super::{decode_observation, ConnClutch, Mapping, OpenpiNames, OpenpiOptions}
 use crate::auth::{
     credential, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT,
 };
-use crate::engine::request::Pick;
+use crate::engine::types::Pick;
 use crate::engine::{
     ActOutput, ActRequest, Caller, ChunkInput, Clutch, ClutchMode, Engine, EngineInfo, NoiseSpec,
     Observation, RtcStream, Selector, StreamRtc,
