@@ -11,7 +11,7 @@
 //!   [`MAX_PENDING`]; more get a text error each); with [`MAX_OWED`] answers owed the
 //!   socket is not read until some are sent.
 //! - A frame is walked before it is built ([`super::codec::check`], limits from
-//!   [`super::frame_limits`]), on the blocking pool; inference runs in a spawned task; the
+//!   [`super::observation::frame_limits`]), on the blocking pool; inference runs in a spawned task; the
 //!   socket task keeps reading, so pings are answered while the model works. A closed
 //!   connection abandons its step (the engine skips work whose caller is gone).
 //! - With auth on, a websocket upgrade needs `Authorization: Api-Key <token>` (what
@@ -39,8 +39,11 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 use tokio_rustls::TlsAcceptor;
 
+use super::clutch::ConnClutch;
 use super::codec::{self, map};
-use super::{decode_observation, ConnClutch, Mapping, OpenpiNames, OpenpiOptions};
+use super::mapping::{Mapping, OpenpiOptions};
+use super::names::OpenpiNames;
+use super::observation::decode_observation;
 use crate::auth::{
     credential, AuthTokens, Identity, Scheme, TlsError, TlsFiles, TLS_HANDSHAKE_TIMEOUT,
 };
