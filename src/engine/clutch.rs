@@ -21,23 +21,78 @@
 use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
+use super::request::Clutch;
 use super::request::Noise;
-use super::tournament::Bracket;
-use super::types::{Pick, Shed};
+use super::tournament::{Bracket, TournamentResult};
+use super::types::{ClutchMode, Deliberation, Pick, Selector, Shed};
 
-/// What an Act job draws after its prefill.
+/// What an Act job draws after its prefill: the request's clutch mode as the machine plays
+/// it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum ActPlan {
     /// One chunk (noise row 0).
-    Single,
-    /// Two chunks (rows 0..2); if their DTW exceeds `threshold`, rows `2..candidates` of
-    /// the same noise on the same context, and `pick` chooses among all `candidates`.
-    /// With no threshold (ALWAYS) every row is drawn.
-    Deliberate {
-        threshold: Option<f32>,
-        candidates: usize,
-        pick: Pick,
+    Never,
+    /// Two chunks (rows 0..2); if their DTW exceeds `threshold`, the rest of the
+    /// deliberation's candidates (rows `2..candidates` of the same noise on the same context).
+    Auto {
+        threshold: f32,
+        deliberation: Deliberate,
     },
+    /// Every candidate at once; nothing waits on the first two.
+    Always(Deliberate),
+}
+
+/// A deliberation: `candidates` chunks of one prefix, `pick` chooses among them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Deliberate {
+    pub candidates: usize,
+    pub pick: Pick,
+}
+
+impl ActPlan {
+    /// The plan of a validated clutch.
+    pub(crate) fn of(clutch: &Clutch) -> ActPlan {
+        let deliberation = Deliberate {
+            candidates: clutch.candidates,
+            pick: clutch.pick,
+        };
+        match (clutch.mode, clutch.threshold) {
+            (ClutchMode::Never, _) => ActPlan::Never,
+            (ClutchMode::Auto, Some(threshold)) => ActPlan::Auto {
+                threshold,
+                deliberation,
+            },
+            // A validated AUTO clutch always has its threshold (`Clutch::new`).
+            (ClutchMode::Always | ClutchMode::Auto, _) => ActPlan::Always(deliberation),
+        }
+    }
+
+    fn deliberation(&self) -> Option<Deliberate> {
+        match *self {
+            ActPlan::Never => None,
+            ActPlan::Auto { deliberation, .. } | ActPlan::Always(deliberation) => {
+                Some(deliberation)
+            }
+        }
+    }
+}
+
+/// Rows to draw: `rows` chunks of `kind` from `noise` `[rows, H, D]`.
+#[derive(Debug)]
+pub(crate) struct Draw {
+    pub kind: RowKind,
+    pub rows: usize,
+    pub noise: Vec<f32>,
+}
+
+/// A critic round: `pairs` pairs of normalized chunks `a`, `b` (`[pairs, H, action_dim]`
+/// each), judged both ways when `symmetric`.
+#[derive(Debug, Clone)]
+pub(crate) struct Round {
+    pub a: Vec<f32>,
+    pub b: Vec<f32>,
+    pub pairs: usize,
+    pub symmetric: bool,
 }
 
 /// Where one Act is (see the module docs).
@@ -73,18 +128,11 @@ pub(crate) enum Next {
     Done,
 }
 
-/// The chosen chunk and the clutch's report.
+/// The chosen chunk (normalized `[H, action_dim]`) and the clutch's report on it.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Chosen {
-    /// Normalized `[H, action_dim]`.
     pub normalized: Vec<f32>,
-    pub uncertainty: f32,
-    pub triggered: bool,
-    pub shed: Option<Shed>,
-    pub candidates: usize,
-    pub winner: usize,
-    pub rounds: usize,
-    pub comparisons: usize,
+    pub deliberation: Deliberation,
 }
 
 /// Noise handed out a few rows at a time: a seeded stream continues where it left off,
@@ -132,7 +180,7 @@ pub(crate) struct ActMachine {
     uncertainty: f32,
     triggered: bool,
     shed: Option<Shed>,
-    result: Option<(usize, usize, usize)>,
+    result: Option<TournamentResult>,
 }
 
 impl ActMachine {
@@ -159,32 +207,31 @@ impl ActMachine {
 
     fn base_rows(&self) -> usize {
         match self.plan {
-            ActPlan::Single => 1,
-            ActPlan::Deliberate { .. } => 2,
+            ActPlan::Never => 1,
+            ActPlan::Auto { .. } | ActPlan::Always(_) => 2,
         }
     }
 
     fn candidates(&self) -> usize {
-        match self.plan {
-            ActPlan::Single => 1,
-            ActPlan::Deliberate { candidates, .. } => candidates.max(2),
-        }
+        self.plan.deliberation().map_or(1, |d| d.candidates.max(2))
     }
 
-    /// After the prefill: the draws to start, each `(kind, rows, noise [rows, H, D])`.
-    pub(crate) fn start(&mut self) -> Result<Vec<(RowKind, usize, Vec<f32>)>, EngineError> {
+    fn draw(&mut self, kind: RowKind, rows: usize) -> Result<Draw, EngineError> {
+        Ok(Draw {
+            kind,
+            rows,
+            noise: self.noise.next(rows)?,
+        })
+    }
+
+    /// After the prefill: the draws to start.
+    pub(crate) fn start(&mut self) -> Result<Vec<Draw>, EngineError> {
         let base = self.base_rows();
-        let mut draws = vec![(RowKind::Base, base, self.noise.next(base)?)];
-        if let ActPlan::Deliberate {
-            threshold: None,
-            candidates,
-            ..
-        } = self.plan
-        {
-            // ALWAYS: no decision waits on the first two.
-            let more = candidates.max(2) - base;
+        let mut draws = vec![self.draw(RowKind::Base, base)?];
+        if let ActPlan::Always(_) = self.plan {
+            let more = self.candidates() - base;
             if more > 0 {
-                draws.push((RowKind::Deliberation, more, self.noise.next(more)?));
+                draws.push(self.draw(RowKind::Deliberation, more)?);
             }
             self.triggered = true;
         }
@@ -209,19 +256,20 @@ impl ActMachine {
             RowKind::Deliberation => self.deliberation = Some(normalized),
         }
         match self.plan {
-            ActPlan::Single => self.done(0, 0, 0),
-            ActPlan::Deliberate {
-                threshold: Some(tau),
-                ..
-            } if self.deliberation.is_none() => {
-                if self.uncertainty > tau {
+            ActPlan::Never => self.done(0, 0, 0),
+            ActPlan::Auto { threshold, .. } if self.deliberation.is_none() => {
+                if self.uncertainty > threshold {
                     self.triggered = true;
                     Next::Decide
                 } else {
                     self.done(0, 0, 0)
                 }
             }
-            ActPlan::Deliberate { pick, .. } => {
+            ActPlan::Auto {
+                deliberation: Deliberate { pick, .. },
+                ..
+            }
+            | ActPlan::Always(Deliberate { pick, .. }) => {
                 if self.base.is_none() || (self.deliberation.is_none() && self.candidates() > 2) {
                     return Next::Wait;
                 }
@@ -231,11 +279,11 @@ impl ActMachine {
         }
     }
 
-    /// AUTO deliberates: the noise of the rows `2..N` to draw.
-    pub(crate) fn deliberate(&mut self) -> Result<(usize, Vec<f32>), EngineError> {
+    /// AUTO deliberates: the rows `2..N` to draw.
+    pub(crate) fn deliberate(&mut self) -> Result<Draw, EngineError> {
         let more = self.candidates() - self.base_rows();
         self.state = ActState::Deliberate;
-        Ok((more, self.noise.next(more)?))
+        self.draw(RowKind::Deliberation, more)
     }
 
     /// AUTO answers its first chunk instead of deliberating.
@@ -252,11 +300,11 @@ impl ActMachine {
 
     /// Candidates a critic tournament would be played over (0 when MEDOID picks).
     pub(crate) fn round_count(&self) -> usize {
-        match self.plan {
-            ActPlan::Deliberate {
+        match self.plan.deliberation() {
+            Some(Deliberate {
                 pick: Pick::Critic { .. },
                 ..
-            } => self.candidates(),
+            }) => self.candidates(),
             _ => 0,
         }
     }
@@ -264,9 +312,9 @@ impl ActMachine {
     /// Marks the deliberation draw as empty (2 candidates: nothing more to draw) and picks.
     pub(crate) fn nothing_more_to_draw(&mut self) -> Next {
         self.deliberation = Some(Vec::new());
-        match self.plan {
-            ActPlan::Deliberate { pick, .. } => self.pick(pick),
-            ActPlan::Single => self.done(0, 0, 0),
+        match self.plan.deliberation() {
+            Some(d) => self.pick(d.pick),
+            None => self.done(0, 0, 0),
         }
     }
 
@@ -296,17 +344,15 @@ impl ActMachine {
         }
     }
 
-    /// The critic round due: `(a, b, n, symmetric)`, the pairs as normalized chunks.
-    /// `None` unless a round is due.
-    #[allow(clippy::type_complexity)]
-    pub(crate) fn round(&self) -> Option<(Vec<f32>, Vec<f32>, usize, bool)> {
+    /// The critic round due, `None` unless one is.
+    pub(crate) fn round(&self) -> Option<Round> {
         let (
             ActState::Tournament(bracket),
-            ActPlan::Deliberate {
+            Some(Deliberate {
                 pick: Pick::Critic { symmetric },
                 ..
-            },
-        ) = (&self.state, self.plan)
+            }),
+        ) = (&self.state, self.plan.deliberation())
         else {
             return None;
         };
@@ -318,7 +364,12 @@ impl ActMachine {
             a.extend_from_slice(chunks.get(i)?);
             b.extend_from_slice(chunks.get(j)?);
         }
-        Some((a, b, pairs.len(), symmetric))
+        Some(Round {
+            a,
+            b,
+            pairs: pairs.len(),
+            symmetric,
+        })
     }
 
     /// The critic scored the round.
@@ -334,20 +385,28 @@ impl ActMachine {
             return Next::Done;
         };
         match bracket.result() {
-            Some(r) => self.done(r.winner, r.rounds as usize, r.comparisons as usize),
+            Some(r) => self.done(r.winner, r.rounds, r.comparisons),
             None => Next::Critic,
         }
     }
 
-    fn done(&mut self, winner: usize, rounds: usize, comparisons: usize) -> Next {
-        self.result = Some((winner, rounds, comparisons));
+    fn done(&mut self, winner: usize, rounds: u32, comparisons: u32) -> Next {
+        self.result = Some(TournamentResult {
+            winner,
+            rounds,
+            comparisons,
+        });
         self.state = ActState::Done;
         Next::Done
     }
 
     /// The answer, once [`Next::Done`] was returned.
     pub(crate) fn answer(&self) -> Result<Chosen, EngineError> {
-        let (winner, rounds, comparisons) = self
+        let TournamentResult {
+            winner,
+            rounds,
+            comparisons,
+        } = self
             .result
             .ok_or_else(|| EngineError::Internal("the act has no answer yet".into()))?;
         let normalized = self
@@ -355,15 +414,27 @@ impl ActMachine {
             .nth(winner)
             .ok_or_else(|| EngineError::Internal(format!("candidate {winner} was not drawn")))?
             .to_vec();
+        let (threshold, selector) = match self.plan {
+            ActPlan::Never => (0.0, Selector::Default),
+            ActPlan::Auto {
+                threshold,
+                deliberation,
+            } => (threshold, deliberation.pick.selector()),
+            ActPlan::Always(deliberation) => (0.0, deliberation.pick.selector()),
+        };
         Ok(Chosen {
             normalized,
-            uncertainty: self.uncertainty,
-            triggered: self.triggered,
-            shed: self.shed,
-            candidates: if self.triggered { self.candidates() } else { 1 },
-            winner,
-            rounds,
-            comparisons,
+            deliberation: Deliberation {
+                triggered: self.triggered,
+                uncertainty: self.uncertainty,
+                threshold,
+                candidates: if self.triggered { self.candidates() } else { 1 },
+                rounds: rounds as usize,
+                comparisons: comparisons as usize,
+                winner,
+                selector,
+                shed: self.shed,
+            },
         })
     }
 }
@@ -386,51 +457,61 @@ mod tests {
 
     #[test]
     fn never_draws_one_row_and_answers_it() {
-        let mut m = machine(ActPlan::Single);
+        let mut m = machine(ActPlan::Never);
         let draws = m.start().unwrap();
         assert_eq!(draws.len(), 1);
         assert_eq!(
-            (draws[0].0, draws[0].1, draws[0].2.len()),
+            (draws[0].kind, draws[0].rows, draws[0].noise.len()),
             (RowKind::Base, 1, H * 4)
         );
         assert_eq!(m.drawn(RowKind::Base, rows(1, 0.0)), Next::Done);
-        let c = m.answer().unwrap();
+        let c = m.answer().unwrap().deliberation;
         assert_eq!(
             (c.triggered, c.candidates, c.winner, c.uncertainty),
             (false, 1, 0, 0.0)
         );
+        assert_eq!((c.threshold, c.selector), (0.0, Selector::Default));
     }
 
     #[test]
     fn auto_below_the_threshold_answers_the_first_chunk() {
-        let plan = ActPlan::Deliberate {
-            threshold: Some(1e9),
-            candidates: 4,
-            pick: Pick::Medoid,
+        let plan = ActPlan::Auto {
+            threshold: 1e9,
+            deliberation: Deliberate {
+                candidates: 4,
+                pick: Pick::Medoid,
+            },
         };
         let mut m = machine(plan);
         assert_eq!(m.start().unwrap().len(), 1);
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Done);
         let c = m.answer().unwrap();
-        assert!(!c.triggered && c.uncertainty > 0.0);
+        let d = &c.deliberation;
+        assert!(!d.triggered && d.uncertainty > 0.0);
+        assert_eq!((d.threshold, d.selector), (1e9, Selector::Medoid));
         assert_eq!(c.normalized, vec![0.0; H * AD]);
     }
 
     #[test]
     fn auto_above_the_threshold_deliberates_or_sheds() {
-        let plan = ActPlan::Deliberate {
-            threshold: Some(0.0),
-            candidates: 4,
-            pick: Pick::Medoid,
+        let plan = ActPlan::Auto {
+            threshold: 0.0,
+            deliberation: Deliberate {
+                candidates: 4,
+                pick: Pick::Medoid,
+            },
         };
         let mut m = machine(plan);
         m.start().unwrap();
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
-        let (more, noise) = m.deliberate().unwrap();
-        assert_eq!((more, noise.len()), (2, 2 * H * 4));
+        let draw = m.deliberate().unwrap();
+        assert_eq!(
+            (draw.kind, draw.rows, draw.noise.len()),
+            (RowKind::Deliberation, 2, 2 * H * 4)
+        );
         // Rows 0, 1, 2, 3 = values 0, 1, 10, 11: the medoid of {0, 1, 10, 11} is 1 or 10.
         assert_eq!(m.drawn(RowKind::Deliberation, rows(2, 10.0)), Next::Done);
-        let c = m.answer().unwrap();
+        let c = m.answer().unwrap().deliberation;
         assert!(c.triggered && c.shed.is_none());
         assert_eq!(c.candidates, 4);
         assert!(c.winner == 1 || c.winner == 2, "{c:?}");
@@ -439,7 +520,7 @@ mod tests {
         m.start().unwrap();
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Decide);
         m.shed(Shed::Deadline);
-        let c = m.answer().unwrap();
+        let c = m.answer().unwrap().deliberation;
         assert_eq!(
             (c.triggered, c.shed, c.candidates, c.winner),
             (false, Some(Shed::Deadline), 1, 0)
@@ -448,22 +529,26 @@ mod tests {
 
     #[test]
     fn always_draws_everything_at_once_and_runs_the_tournament() {
-        let plan = ActPlan::Deliberate {
-            threshold: None,
+        let plan = ActPlan::Always(Deliberate {
             candidates: 5,
             pick: Pick::Critic { symmetric: false },
-        };
+        });
         let mut m = machine(plan);
         let draws = m.start().unwrap();
         assert_eq!(
-            draws.iter().map(|d| (d.0, d.1)).collect::<Vec<_>>(),
+            draws.iter().map(|d| (d.kind, d.rows)).collect::<Vec<_>>(),
             vec![(RowKind::Base, 2), (RowKind::Deliberation, 3)]
         );
         assert_eq!(m.drawn(RowKind::Deliberation, rows(3, 10.0)), Next::Wait);
         assert_eq!(m.drawn(RowKind::Base, rows(2, 0.0)), Next::Critic);
         let mut rounds = 0;
         loop {
-            let (a, b, n, symmetric) = m.round().expect("a round");
+            let Round {
+                a,
+                b,
+                pairs: n,
+                symmetric,
+            } = m.round().expect("a round");
             assert!(!symmetric);
             assert_eq!((a.len(), b.len()), (n * H * AD, n * H * AD));
             // The later candidate (the larger values) always wins.
@@ -482,10 +567,12 @@ mod tests {
             }
         }
         let c = m.answer().unwrap();
+        let d = &c.deliberation;
         assert_eq!(
-            (c.winner, c.rounds, c.comparisons, c.candidates),
+            (d.winner, d.rounds, d.comparisons, d.candidates),
             (4, 3, 4, 5)
         );
+        assert_eq!((d.threshold, d.selector), (0.0, Selector::Critic));
         assert_eq!(rounds, 3);
         assert_eq!(c.normalized, vec![12.0; H * AD]);
     }

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::calibration::{Calibration, DEFAULT_PERCENTILE};
-use super::clutch::ActPlan;
+use super::clutch::{ActPlan, Deliberate};
 use super::config::DemoCalibration;
 use super::error::EngineError;
 use super::protocol::{Command, Whose};
@@ -79,10 +79,12 @@ pub(crate) async fn calibration(
                     preprocess_us: 0,
                     steps: policy.default_steps,
                     noise,
-                    plan: ActPlan::Deliberate {
-                        threshold: Some(f32::INFINITY),
-                        candidates: 2,
-                        pick: Pick::Medoid,
+                    plan: ActPlan::Auto {
+                        threshold: f32::INFINITY,
+                        deliberation: Deliberate {
+                            candidates: 2,
+                            pick: Pick::Medoid,
+                        },
                     },
                     keep: false,
                     rtc: None,
@@ -94,7 +96,7 @@ pub(crate) async fn calibration(
                 },
             )
             .await?;
-        values.push(acted.uncertainty);
+        values.push(acted.deliberation.uncertainty);
     }
     let steps = u32::try_from(policy.default_steps).unwrap_or(u32::MAX);
     let cal = Calibration::from_samples(&values, steps, "embedded demo model (random weights)")

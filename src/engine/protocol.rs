@@ -13,7 +13,7 @@ use super::clutch::ActPlan;
 use super::error::EngineError;
 use super::request::Noise;
 use super::rtc::Rtc;
-use super::types::{Shed, WorkerStats};
+use super::types::{Deliberation, Timing, WorkerStats};
 use crate::model::critic::{Critic, CriticContext};
 use crate::model::{Policy, PrefixContext, PreparedObservation};
 
@@ -60,19 +60,6 @@ pub(crate) enum Command {
     },
 }
 
-/// Time spent in each stage of one job, in microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub(crate) struct Stages {
-    pub queue_us: u64,
-    /// Preprocess and the VLM pass together.
-    pub prefill_us: u64,
-    /// The part of `prefill_us` spent in preprocess (decode, resize, tokenize).
-    pub preprocess_us: u64,
-    pub sample_us: u64,
-    /// In the critic: its per-context K/V build (when not built before) and every pass.
-    pub critic_us: u64,
-}
-
 /// A prefix context as the store holds it, with the critic's per-context part built
 /// lazily, at most once, on the model thread.
 pub(crate) struct StoredContext {
@@ -117,7 +104,7 @@ pub(crate) struct Prefilled {
     pub ctx: StoredContext,
     pub prefix_tokens: usize,
     pub bytes: usize,
-    pub stages: Stages,
+    pub timing: Timing,
 }
 
 /// Drawn chunks, `[n, H, action_dim]` both normalized and in real units.
@@ -126,32 +113,29 @@ pub(crate) struct Sampled {
     pub actions: Vec<f32>,
     /// DTW of the first two normalized chunks; 0 when `n < 2`.
     pub uncertainty: f32,
-    pub stages: Stages,
+    pub timing: Timing,
 }
 
 /// Critic probabilities for pairs, in pair order.
 pub(crate) struct Compared {
     pub p: Vec<f32>,
-    pub stages: Stages,
+    pub timing: Timing,
 }
 
-/// The answer of an Act job: one chosen chunk `[H, action_dim]`.
+/// The answer of an Act job: one chosen chunk `[H, action_dim]` in robot units and the
+/// clutch's report on it.
 pub(crate) struct Acted {
     pub actions: Vec<f32>,
-    /// DTW of the first two normalized chunks; 0 for [`ActPlan::Single`].
-    pub uncertainty: f32,
-    pub triggered: bool,
-    /// How many candidates the winner was chosen among (1 when not triggered).
-    pub candidates: usize,
-    pub winner: usize,
-    /// Why a triggered deliberation was not run, if it was not.
-    pub shed: Option<Shed>,
-    /// Tournament rounds and matches (0 unless the critic picked).
-    pub rounds: usize,
-    pub comparisons: usize,
-    pub stages: Stages,
-    /// The prefix context and its byte size, when the job was asked to keep it.
-    pub kept: Option<(StoredContext, usize)>,
+    pub deliberation: Deliberation,
+    pub timing: Timing,
+    /// The prefix context, when the job was asked to keep it.
+    pub kept: Option<Kept>,
+}
+
+/// A prefix context an Act hands back for the store, with its size.
+pub(crate) struct Kept {
+    pub ctx: StoredContext,
+    pub bytes: usize,
 }
 
 pub(crate) struct Envelope {

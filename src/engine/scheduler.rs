@@ -48,18 +48,18 @@ use tokio::sync::mpsc;
 use tracing::Span;
 
 use super::batch::{self, StepRows};
-use super::clutch::{ActMachine, Next, NoiseSource, RowKind};
+use super::clutch::{ActMachine, Draw, Next, NoiseSource, Round, RowKind};
 use super::config::{IterationHook, SchedulerConfig};
 use super::dtw::dtw_distance;
 use super::error::EngineError;
 use super::protocol::{
-    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Prefilled, Reply,
-    Sampled, Stages, StoredContext,
+    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Kept, Prefilled, Reply,
+    Sampled, StoredContext,
 };
 use super::request::Noise;
 use super::share::Shares;
 use super::tournament::rounds_for;
-use super::types::{Shed, WorkerStats};
+use super::types::{Shed, Timing, WorkerStats};
 use crate::model::critic::Critic;
 use crate::model::preprocess::prefix_tokens;
 use crate::model::{Guidance, Policy, PrefixContext, PreparedObservation};
@@ -123,7 +123,7 @@ struct Job {
     /// Iterations its prefill was ready but left out, in a row.
     waited: usize,
     groups: Vec<Group>,
-    stages: Stages,
+    timing: Timing,
     sample_start: Option<Instant>,
     critic_start: Option<Instant>,
     done: bool,
@@ -232,14 +232,16 @@ impl Job {
             Work::Act { machine, .. } => machine.round(),
             Work::Compare {
                 a, b, n, symmetric, ..
-            } => Some((a.clone(), b.clone(), *n, *symmetric)),
+            } => Some(Round {
+                a: a.clone(),
+                b: b.clone(),
+                pairs: *n,
+                symmetric: *symmetric,
+            }),
             _ => None,
         }
     }
 }
-
-/// A critic round: pairs `a`, `b` (normalized, `[n, H, action_dim]`), `n`, symmetric.
-type Round = (Vec<f32>, Vec<f32>, usize, bool);
 
 /// A reply nobody waits for (the placeholder left behind by `mem::replace`).
 fn closed<T>() -> Reply<T> {
@@ -632,9 +634,9 @@ impl<'a> Scheduler<'a> {
             steps,
             waited: 0,
             groups: Vec::new(),
-            stages: Stages {
+            timing: Timing {
                 preprocess_us,
-                ..Stages::default()
+                ..Timing::default()
             },
             sample_start: None,
             critic_start: None,
@@ -762,7 +764,7 @@ impl<'a> Scheduler<'a> {
             });
             match x {
                 Ok(x) => {
-                    job.stages.queue_us = micros(job.enqueued.elapsed());
+                    job.timing.queue_us = micros(job.enqueued.elapsed());
                     job.groups.push(Group {
                         kind: RowKind::Base,
                         x,
@@ -878,8 +880,8 @@ impl<'a> Scheduler<'a> {
         for (&i, result) in chosen.iter().zip(results) {
             let queue_us = micros(start.saturating_duration_since(self.jobs[i].enqueued));
             let job = &mut self.jobs[i];
-            job.stages.queue_us = queue_us;
-            job.stages.prefill_us = job.stages.preprocess_us + micros(took);
+            job.timing.queue_us = queue_us;
+            job.timing.prefill_us = job.timing.preprocess_us + micros(took);
             match result {
                 Err(e) => job.fail(self.stats, e),
                 Ok(ctx) => self.prefilled(i, ctx),
@@ -900,7 +902,7 @@ impl<'a> Scheduler<'a> {
         let stored = StoredContext::new(ctx);
         match &mut job.work {
             Work::Prefill { .. } => {
-                let stages = job.stages;
+                let timing = job.timing;
                 let reply = match std::mem::replace(
                     &mut job.work,
                     Work::Prefill {
@@ -917,7 +919,7 @@ impl<'a> Scheduler<'a> {
                     ctx: stored,
                     prefix_tokens,
                     bytes,
-                    stages,
+                    timing,
                 }));
             }
             Work::Act {
@@ -932,7 +934,7 @@ impl<'a> Scheduler<'a> {
                 let groups = draws.and_then(|draws| {
                     draws
                         .into_iter()
-                        .map(|(kind, rows, noise)| {
+                        .map(|Draw { kind, rows, noise }| {
                             let x = Tensor::from_vec(noise, (rows, h, d), &device)
                                 .map_err(|e| EngineError::Internal(e.to_string()))?;
                             Ok(Group {
@@ -1100,7 +1102,7 @@ impl<'a> Scheduler<'a> {
         };
         let job = &mut self.jobs[i];
         if let Some(s) = job.sample_start {
-            job.stages.sample_us = micros(at.saturating_duration_since(s));
+            job.timing.sample_us = micros(at.saturating_duration_since(s));
         }
         let next = match &mut job.work {
             Work::Sample { .. } => {
@@ -1127,7 +1129,7 @@ impl<'a> Scheduler<'a> {
         } else {
             0.0
         };
-        let stages = job.stages;
+        let timing = job.timing;
         let reply = match std::mem::replace(
             &mut job.work,
             Work::Prefill {
@@ -1144,7 +1146,7 @@ impl<'a> Scheduler<'a> {
             normalized,
             actions,
             uncertainty,
-            stages,
+            timing,
         }));
     }
 
@@ -1196,8 +1198,8 @@ impl<'a> Scheduler<'a> {
         }
         let next = match machine.deliberate() {
             Err(e) => return job.fail(stats, e),
-            Ok((0, _)) => machine.nothing_more_to_draw(),
-            Ok((rows, noise)) => match Tensor::from_vec(noise, (rows, h, d), &device) {
+            Ok(Draw { rows: 0, .. }) => machine.nothing_more_to_draw(),
+            Ok(Draw { rows, noise, .. }) => match Tensor::from_vec(noise, (rows, h, d), &device) {
                 Ok(x) => {
                     job.groups.push(Group {
                         kind: RowKind::Deliberation,
@@ -1220,9 +1222,9 @@ impl<'a> Scheduler<'a> {
         let stats = self.stats;
         let job = &mut self.jobs[i];
         if let Some(s) = job.critic_start {
-            job.stages.critic_us = micros(s.elapsed()).max(1);
+            job.timing.critic_us = micros(s.elapsed()).max(1);
         }
-        let stages = job.stages;
+        let timing = job.timing;
         let Work::Act { machine, .. } = &job.work else {
             return;
         };
@@ -1249,20 +1251,18 @@ impl<'a> Scheduler<'a> {
         };
         stats
             .critic_comparisons
-            .fetch_add(chosen.comparisons as u64, Ordering::Relaxed);
+            .fetch_add(chosen.deliberation.comparisons as u64, Ordering::Relaxed);
         stats.executed.fetch_add(1, Ordering::Relaxed);
         job.done = true;
         let _ = reply.send(Ok(Acted {
             actions: policy.unnormalize_actions(&chosen.normalized),
-            uncertainty: chosen.uncertainty,
-            triggered: chosen.triggered,
-            shed: chosen.shed,
-            candidates: chosen.candidates,
-            winner: chosen.winner,
-            rounds: chosen.rounds,
-            comparisons: chosen.comparisons,
-            stages,
-            kept: if keep { ctx.map(|c| (c, bytes)) } else { None },
+            deliberation: chosen.deliberation,
+            timing,
+            kept: if keep {
+                ctx.map(|ctx| Kept { ctx, bytes })
+            } else {
+                None
+            },
         }));
     }
 
@@ -1304,13 +1304,13 @@ impl<'a> Scheduler<'a> {
                 None => self.jobs[i].fail(self.stats, EngineError::Internal("no context".into())),
             }
         }
-        let pairs: usize = ok.iter().map(|(_, r)| r.2).sum();
+        let pairs: usize = ok.iter().map(|(_, r)| r.pairs).sum();
         let result = {
             let groups: Vec<_> = ok
                 .iter()
-                .filter_map(|(i, (a, b, n, symmetric))| {
+                .filter_map(|(i, r)| {
                     let cctx = self.jobs[*i].context()?.built_critic_context()?;
-                    Some((cctx, a.as_slice(), b.as_slice(), *n, *symmetric))
+                    Some((cctx, r.a.as_slice(), r.b.as_slice(), r.pairs, r.symmetric))
                 })
                 .collect();
             if groups.len() == ok.len() {
@@ -1323,7 +1323,7 @@ impl<'a> Scheduler<'a> {
         let jobs = &self.jobs;
         self.shares.charge(
             took.as_secs_f64(),
-            ok.iter().map(|(i, r)| (&*jobs[*i].tenant, r.2)),
+            ok.iter().map(|(i, r)| (&*jobs[*i].tenant, r.pairs)),
         );
         match result {
             Err(e) => {
@@ -1332,8 +1332,8 @@ impl<'a> Scheduler<'a> {
                 }
             }
             Ok(probs) => {
-                for ((i, (_, _, n, _)), p) in ok.into_iter().zip(probs) {
-                    self.scored(i, n, p);
+                for ((i, round), p) in ok.into_iter().zip(probs) {
+                    self.scored(i, round.pairs, p);
                 }
             }
         }
@@ -1353,14 +1353,14 @@ impl<'a> Scheduler<'a> {
                     .critic_comparisons
                     .fetch_add(n as u64, Ordering::Relaxed);
                 if let Some(s) = job.critic_start {
-                    job.stages.critic_us = micros(s.elapsed()).max(1);
+                    job.timing.critic_us = micros(s.elapsed()).max(1);
                 }
-                job.stages.queue_us = micros(
+                job.timing.queue_us = micros(
                     job.critic_start
                         .unwrap_or_else(Instant::now)
                         .saturating_duration_since(job.enqueued),
                 );
-                let stages = job.stages;
+                let timing = job.timing;
                 let reply = match std::mem::replace(
                     &mut job.work,
                     Work::Prefill {
@@ -1373,7 +1373,7 @@ impl<'a> Scheduler<'a> {
                 };
                 self.stats.executed.fetch_add(1, Ordering::Relaxed);
                 job.done = true;
-                let _ = reply.send(Ok(Compared { p, stages }));
+                let _ = reply.send(Ok(Compared { p, timing }));
             }
             Work::Prefill { .. } | Work::Sample { .. } => {}
         }

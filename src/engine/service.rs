@@ -27,15 +27,15 @@ use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
 use super::fields::PlainNames;
-use super::protocol::{deadline_exceeded, Acted, Command, Compared, Stages, StoredContext, Whose};
+use super::protocol::{deadline_exceeded, Acted, Command, Compared, Kept, StoredContext, Whose};
 use super::request::{
     ActRequest, ClutchOptions, CompareRequest, NoiseSpec, Observation, PrefillRequest, Rules,
     SampleRequest,
 };
 use super::rtc::Rtc;
 use super::types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId, Deliberation,
-    EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector, Timing,
+    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId, EngineInfo,
+    EngineStats, PrefillOutput, SampleOutput, Selector,
 };
 use super::worker::Worker;
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
@@ -222,7 +222,7 @@ impl Engine {
             )
             .await?;
         let context_id = self.store(p.ctx, p.bytes, caller)?;
-        let timing = timing(p.stages, start);
+        let timing = p.timing.finished(start);
         self.inner
             .metrics
             .record_stages(caller.frontend, &timing.stages());
@@ -268,7 +268,7 @@ impl Engine {
             )
             .await?;
         let (chunks, normalized) = self.chunks(n, s.actions, s.normalized);
-        let timing = timing(s.stages, start);
+        let timing = s.timing.finished(start);
         self.inner
             .metrics
             .record_stages(caller.frontend, &timing.stages());
@@ -311,28 +311,15 @@ impl Engine {
             rtc,
         } = req;
         let report = rtc.as_ref().map(Rtc::report);
-        let plan = match clutch.mode {
-            ClutchMode::Never => ActPlan::Single,
-            ClutchMode::Auto | ClutchMode::Always => ActPlan::Deliberate {
-                threshold: clutch.threshold,
-                candidates: clutch.candidates,
-                pick: clutch.pick,
-            },
-        };
+        let plan = ActPlan::of(&clutch);
         let bytes = observation.in_flight_bytes() + self.chunk_bytes(clutch.candidates);
         let admitted = Arc::new(self.admit(caller, bytes)?);
         let slot = self.inner.worker.reserve()?;
         let (obs, preprocess_us) = self.preprocess(observation, caller, &admitted).await?;
         let Acted {
             actions,
-            uncertainty,
-            triggered,
-            shed,
-            candidates,
-            winner,
-            rounds,
-            comparisons,
-            stages,
+            deliberation,
+            timing,
             kept,
         } = slot
             .call(
@@ -350,24 +337,14 @@ impl Engine {
             )
             .await?;
         let context_id = match kept {
-            Some((ctx, bytes)) => Some(ContextId::issued(self.store(ctx, bytes, caller)?)),
+            Some(Kept { ctx, bytes }) => Some(ContextId::issued(self.store(ctx, bytes, caller)?)),
             None => None,
         };
         let (chunk, _) = self.chunks(1, actions, Vec::new());
-        let timing = timing(stages, start);
+        let timing = timing.finished(start);
         Ok(ActOutput {
             chunk,
-            deliberation: Deliberation {
-                triggered,
-                uncertainty,
-                threshold: clutch.threshold.unwrap_or(0.0),
-                candidates,
-                rounds,
-                comparisons,
-                winner,
-                selector: clutch.selector,
-                shed,
-            },
+            deliberation,
             timing,
             context_id,
             rtc: report,
@@ -466,7 +443,7 @@ impl Engine {
         } = req;
         let _admitted = self.admit(caller, 4 * (a.len() + b.len()))?;
         let ctx = self.context(&context_id, caller)?;
-        let Compared { p, stages } = self
+        let Compared { p, timing } = self
             .inner
             .worker
             .call(
@@ -481,7 +458,7 @@ impl Engine {
                 whose(caller),
             )
             .await?;
-        let timing = timing(stages, start);
+        let timing = timing.finished(start);
         self.inner
             .metrics
             .record_stages(caller.frontend, &timing.stages());
@@ -655,17 +632,6 @@ fn not_found(id: &str) -> EngineError {
     EngineError::NotFound(format!(
         "context_id: no context `{id}` (unknown, expired or released); run Prefill again"
     ))
-}
-
-fn timing(stages: Stages, start: Instant) -> Timing {
-    Timing {
-        queue_us: stages.queue_us,
-        prefill_us: stages.prefill_us,
-        preprocess_us: stages.preprocess_us,
-        sample_us: stages.sample_us,
-        critic_us: stages.critic_us,
-        total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
-    }
 }
 
 impl<'a> From<&'a Engine> for Rules<'a> {

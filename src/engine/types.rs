@@ -121,7 +121,8 @@ impl Chunks {
     }
 }
 
-/// Where the time of one request went, in microseconds.
+/// Where the time of one request went, in microseconds. The model thread fills in the
+/// stages; [`Timing::finished`] adds the total when the answer leaves the engine.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Timing {
     pub queue_us: u64,
@@ -131,11 +132,20 @@ pub struct Timing {
     /// proto's `Timing`.
     pub preprocess_us: u64,
     pub sample_us: u64,
+    /// In the critic: its per-context K/V build (when not built before) and every pass.
     pub critic_us: u64,
     pub total_us: u64,
 }
 
 impl Timing {
+    /// With the total: the time since `start` (the request's arrival at the engine).
+    pub fn finished(self, start: Instant) -> Timing {
+        Timing {
+            total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
+            ..self
+        }
+    }
+
     /// The stages that ran, for the metrics (prefill is the VLM pass without preprocess).
     pub fn stages(&self) -> StageTimes {
         let ran = |us: u64| (us > 0).then_some(us);
@@ -429,4 +439,14 @@ pub enum Pick {
     Medoid,
     /// The critic tournament (a critic is loaded).
     Critic { symmetric: bool },
+}
+
+impl Pick {
+    /// The selector that picks this way (what `Deliberation.selector` reports).
+    pub fn selector(&self) -> Selector {
+        match self {
+            Pick::Medoid => Selector::Medoid,
+            Pick::Critic { .. } => Selector::Critic,
+        }
+    }
 }
