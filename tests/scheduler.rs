@@ -1,8 +1,9 @@
 //! The iteration-level scheduler, through the engine: requests batched together answer what
 //! they answer alone (LeRobot goldens included, requests joining mid-flight), a caller gone
-//! mid-batch takes its rows out, a full queue refuses at once under a mixed load, one stream
-//! of ALWAYS steps starves nobody and is not starved, and the load-aware clutch sheds an AUTO
-//! deliberation that cannot finish inside its deadline (ALWAYS never sheds).
+//! mid-batch takes its rows out, a full queue refuses at once under a mixed load, no request
+//! waits past the starvation bound beside a stream of ALWAYS steps (nor do they), and the
+//! load-aware clutch sheds an AUTO deliberation that cannot finish inside its deadline
+//! (ALWAYS never sheds).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -223,35 +224,58 @@ async fn a_full_queue_refuses_at_once_under_a_mixed_load() {
 
 /// One caller keeps ALWAYS steps coming; another's NEVER steps are answered in between,
 /// and the ALWAYS steps are answered too.
+/// The starvation bound (`docs/ARCHITECTURE.md#the-scheduler`): ready work is left out of at
+/// most `max_wait_iterations` iterations in a row, so a request with S stages (its prefill
+/// and each Euler step of its row groups, which step side by side) is answered within
+/// S x (max_wait_iterations + 1) iterations of the model thread, plus one to be admitted and
+/// one for the answer to arrive. Asserted here for a stream of 20-step NEVER steps beside a
+/// caller flooding 16-candidate ALWAYS steps through a row budget of 4, and for the ALWAYS
+/// steps themselves: base rows going first starves no deliberation past the bound.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_flood_of_always_starves_no_never_and_is_not_starved() {
+async fn no_request_waits_past_the_starvation_bound_beside_a_flood_of_always() {
+    let iterations = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let scheduler = SchedulerConfig {
+        max_batch_rows: 4,
+        ..SchedulerConfig::default()
+    };
+    let bound = |stages: u64| stages * (scheduler.max_wait_iterations as u64 + 1) + 2;
     let e = engine(
         "tiny_pi0",
         EngineConfig {
-            scheduler: SchedulerConfig {
-                max_batch_rows: 4,
-                ..SchedulerConfig::default()
-            },
+            scheduler,
+            iteration_hook: Some({
+                let iterations = Arc::clone(&iterations);
+                IterationHook(Arc::new(move |n| iterations.store(n + 1, Ordering::SeqCst)))
+            }),
             ..EngineConfig::default()
         },
     )
     .await;
+    // Iterations of the model thread while `step` runs.
+    let counted = |iterations: &Arc<std::sync::atomic::AtomicU64>| {
+        let iterations = Arc::clone(iterations);
+        move |start: u64| iterations.load(Ordering::SeqCst) - start
+    };
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flood = {
-        let (e, stop) = (e.clone(), Arc::clone(&stop));
+        let (e, stop, iterations) = (e.clone(), Arc::clone(&stop), Arc::clone(&iterations));
+        let since = counted(&iterations);
         tokio::spawn(async move {
-            let mut answered = 0;
+            let mut took = Vec::new();
             let mut k = 0;
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            while !stop.load(Ordering::Relaxed) {
                 let req = wide(&e, 16, 10, k);
+                let start = iterations.load(Ordering::SeqCst);
                 act(&e, req, &Caller::default()).await.unwrap();
-                answered += 1;
+                took.push(since(start));
                 k += 1;
             }
-            answered
+            took
         })
     };
     let g = Golden::load("tiny_pi0");
+    let since = counted(&iterations);
+    let mut never = Vec::new();
     for k in 0..6u64 {
         let req = act_request(
             &e,
@@ -262,18 +286,29 @@ async fn a_flood_of_always_starves_no_never_and_is_not_starved() {
             },
             NoiseSpec::Seed(k),
         );
+        let start = iterations.load(Ordering::SeqCst);
         act(&e, req, &Caller::default())
             .await
             .expect("NEVER answered beside the flood");
+        never.push(since(start));
     }
-    // The ALWAYS stream progresses too.
     tokio::time::sleep(Duration::from_millis(200)).await;
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let answered = tokio::time::timeout(Duration::from_secs(120), flood)
+    stop.store(true, Ordering::Relaxed);
+    let always = tokio::time::timeout(Duration::from_secs(120), flood)
         .await
         .expect("the ALWAYS stream finishes")
         .unwrap();
-    assert!(answered >= 1, "the ALWAYS stream was starved");
+    assert!(!always.is_empty(), "the ALWAYS stream was starved");
+    // NEVER: a prefill and 20 steps; ALWAYS: a prefill and 10 steps of each group.
+    let (never_bound, always_bound) = (bound(21), bound(11));
+    assert!(
+        never.iter().all(|&n| n <= never_bound),
+        "NEVER steps took {never:?} iterations, the bound is {never_bound}"
+    );
+    assert!(
+        always.iter().all(|&n| n <= always_bound),
+        "ALWAYS steps took {always:?} iterations, the bound is {always_bound}"
+    );
 }
 
 /// AUTO sheds a deliberation that cannot finish inside its deadline at the measured load
