@@ -58,7 +58,13 @@ print(next(p["manifest_path"] for p in pkgs if p["name"] == "cudarc"))')"
   echo "libcuda.so link stub: $(wc -l < "$stubs/libcuda_stub.c") driver entry points from $sys_rs" >&2
 fi
 
+# candle-kernels' build (cudaforge 0.1) compiles its .cu files on half the CPUs unless
+# CUDAFORGE_THREADS says otherwise: one nvcc at a time on a 2-core machine, about 8 minutes
+# of the CUDA build there. Every CPU instead.
+threads="$(nproc 2>/dev/null || echo 2)"
+
 cat <<ENV
+export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$threads}"
 export CUDA_ROOT="$root"
 export CUDA_PATH="$root"
 export CUDA_HOME="$root"
