@@ -7,8 +7,8 @@
 //! that all read the same prefix K/V) -> `postprocess` (slice + unnormalize).
 //!
 //! [`Policy`] is the one type the engine and the jobs use; what differs between families
-//! lives behind the [`family::Network`] trait (`pi.rs`, `smolvla.rs`), chosen by
-//! [`family::load`] from `config.json`'s `type`. docs/ARCHITECTURE.md lists the places a new
+//! lives behind the [`family::Network`] trait (`pi.rs`, `smolvla.rs`), chosen by the
+//! registry (`registry.rs`) from `config.json`'s `type`. docs/ARCHITECTURE.md lists the places a new
 //! family touches.
 
 mod error;
