@@ -8,8 +8,8 @@
 //!
 //! [`Policy`] is the one type the engine and the jobs use; what differs between families
 //! lives behind the [`family::Network`] trait (`pi.rs`, `smolvla.rs`), chosen by the
-//! registry (`registry.rs`) from `config.json`'s `type`. docs/ARCHITECTURE.md lists the places a new
-//! family touches.
+//! registry (`registry.rs`) from `config.json`'s `type`. docs/ARCHITECTURE.md lists the
+//! places a new family touches.
 
 mod error;
 pub use error::{ModelError, Result};
