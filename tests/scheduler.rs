@@ -301,6 +301,9 @@ async fn no_request_waits_past_the_starvation_bound_beside_a_flood_of_always() {
     assert!(!always.is_empty(), "the ALWAYS stream was starved");
     // NEVER: a prefill and 20 steps; ALWAYS: a prefill and 10 steps of each group.
     let (never_bound, always_bound) = (bound(21), bound(11));
+    eprintln!(
+        "iterations per step: NEVER {never:?} (bound {never_bound}), ALWAYS {always:?} (bound {always_bound})"
+    );
     assert!(
         never.iter().all(|&n| n <= never_bound),
         "NEVER steps took {never:?} iterations, the bound is {never_bound}"
