@@ -3,7 +3,9 @@
 //! setting and seed (checked against `Engine::act`); only the critic's held-out frames are
 //! evaluated; progress lines on a non-terminal stderr; Ctrl-C keeps what is done.
 //!
-//! One test function: it sets the progress environment before anything runs.
+//! One test function: it sets the progress environment before anything runs. It runs on a
+//! current-thread runtime (`#[tokio::test]`'s default): the critic tournament used to
+//! block on the runtime (`block_in_place`), which panics there.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -42,7 +44,7 @@ impl std::io::Write for Captured {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
     // Progress as lines, every update (stderr of a test is not a terminal anyway).
     std::env::set_var("VLA_ATTC_PROGRESS", "lines");

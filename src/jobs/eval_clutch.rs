@@ -43,7 +43,7 @@ use super::Interrupt;
 use crate::engine::calibration::Calibration;
 use crate::engine::dtw::{dtw_distance, medoid};
 use crate::engine::noise::NoiseStream;
-use crate::engine::tournament::run_tournament;
+use crate::engine::tournament::Bracket;
 use crate::engine::{
     Caller, ChunkInput, CompareOutput, CompareRequest, ContextId, CriticSource, Engine,
     EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleOutput, SampleRequest,
@@ -550,6 +550,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
                             critic_build_us = Some(out.timing.critic_us);
                         }
                         let (w, us) = critic_tournament(&engine, &id, real, n, len, &caller)
+                            .await
                             .with_context(fail)?;
                         (w, us + critic_build_us.unwrap_or(0))
                     }
@@ -693,8 +694,9 @@ async fn compare(
 }
 
 /// The server's tournament over `n` real-unit candidates on a stored context, each round
-/// one `Compare`; the winner and the critic's time (us) from the server's `Timing`.
-fn critic_tournament(
+/// one `Compare`; the winner and the critic's time (us) from the server's `Timing`. Async
+/// all the way (no blocking on the runtime), so it runs on any tokio runtime.
+async fn critic_tournament(
     engine: &Engine,
     id: &str,
     real: &[f32],
@@ -702,22 +704,29 @@ fn critic_tournament(
     len: usize,
     caller: &Caller,
 ) -> anyhow::Result<(usize, u64)> {
-    let handle = tokio::runtime::Handle::current();
+    let mut bracket = Bracket::new(n);
     let mut us = 0u64;
-    let result = tokio::task::block_in_place(|| {
-        run_tournament(n, |round| -> anyhow::Result<Vec<f32>> {
-            let mut a = Vec::with_capacity(round.len() * len);
-            let mut b = Vec::with_capacity(round.len() * len);
-            for &(x, y) in round {
-                a.extend_from_slice(&real[x * len..(x + 1) * len]);
-                b.extend_from_slice(&real[y * len..(y + 1) * len]);
-            }
-            let out = handle.block_on(compare(engine, id, &a, &b, caller))?;
-            us += out.timing.critic_us;
-            Ok(out.p)
-        })
-    })?;
-    Ok((result.winner, us))
+    loop {
+        if let Some(r) = bracket.result() {
+            return Ok((r.winner, us));
+        }
+        let round = bracket.pairs();
+        let mut a = Vec::with_capacity(round.len() * len);
+        let mut b = Vec::with_capacity(round.len() * len);
+        for &(x, y) in round {
+            a.extend_from_slice(&real[x * len..(x + 1) * len]);
+            b.extend_from_slice(&real[y * len..(y + 1) * len]);
+        }
+        let out = compare(engine, id, &a, &b, caller).await?;
+        anyhow::ensure!(
+            out.p.len() == round.len(),
+            "Compare answered {} probabilities for {} pairs",
+            out.p.len(),
+            round.len()
+        );
+        us += out.timing.critic_us;
+        bracket.play(&out.p);
+    }
 }
 
 impl EvalClutchReport {
