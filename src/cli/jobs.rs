@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use serde::Serialize;
 
 use crate::jobs::calibrate::{self, CalibrateOptions};
 use crate::jobs::curate::{self, CurateOptions};
@@ -70,10 +71,7 @@ pub async fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
         "wrote {}",
         summary.out.display()
     );
-    println!(
-        "{}",
-        serde_json::to_string(&summary).expect("the summary serializes")
-    );
+    print_summary(&summary);
     Ok(())
 }
 
@@ -147,10 +145,7 @@ pub async fn curate(args: CurateArgs) -> anyhow::Result<()> {
         "wrote {}",
         summary.out.display()
     );
-    println!(
-        "{}",
-        serde_json::to_string(&summary).expect("the summary serializes")
-    );
+    print_summary(&summary);
     Ok(())
 }
 
@@ -310,10 +305,7 @@ pub async fn train_critic(args: TrainCriticArgs) -> anyhow::Result<()> {
         summary.out.display()
     );
     summary.log.clear();
-    println!(
-        "{}",
-        serde_json::to_string(&summary).expect("the summary serializes")
-    );
+    print_summary(&summary);
     Ok(())
 }
 
@@ -397,79 +389,9 @@ pub async fn eval_critic(args: EvalCriticArgs) -> anyhow::Result<()> {
         ..EvalOptions::new(args.model, args.critic, args.pairs)
     };
     let summary = tokio::task::spawn_blocking(move || train::evaluate_critic(&o)).await??;
-    print!("{}", eval_critic_lines(&summary));
-    if let Some(path) = json {
-        std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
-            .map_err(|e| anyhow::anyhow!("cannot write --json {}: {e}", path.display()))?;
-    }
+    print!("{}", summary.lines());
+    write_json(json, &summary)?;
     Ok(())
-}
-
-/// What `eval-critic` prints.
-pub fn eval_critic_lines(s: &train::EvalSummary) -> String {
-    let mut out = format!(
-        "pairs scored: {} ({} frames, {})\n",
-        s.pairs.pairs, s.frames, s.split
-    );
-    out.push_str(&format!("accuracy: {:.3}\n", s.pairs.accuracy));
-    for (kind, acc) in &s.pairs.by_type {
-        out.push_str(&format!("{kind} accuracy: {acc:.3}\n"));
-    }
-    if let Some(acc) = s.pairs.cross_noise {
-        out.push_str(&format!("cross-noise accuracy: {acc:.3}\n"));
-    }
-    for (mix, acc) in &s.pairs.cross_good_bad_by_mixture {
-        out.push_str(&format!("cross_good_bad {mix} accuracy: {acc:.3}\n"));
-    }
-    out.push_str(&format!(
-        "tournament good-winner rate: {:.3}\n",
-        s.tournament_good_rate
-    ));
-    out.push_str(&format!(
-        "tournament setting: {} tournaments over {} {} frames, {} candidates each ({} good: {} \
-         Euler steps, {} bad: {} steps, every one from its own noise, seeded order, seed {}, \
-         {} judge), {} good winners\n",
-        s.tournaments,
-        s.tournament_frames,
-        s.split,
-        s.tournament_candidates,
-        s.tournament_candidates / 2,
-        s.good_steps,
-        s.tournament_candidates - s.tournament_candidates / 2,
-        s.bad_steps,
-        s.seed,
-        if s.symmetric {
-            "symmetric"
-        } else {
-            "one-sided"
-        },
-        s.tournament_good_wins
-    ));
-    let p = &s.premise;
-    out.push_str(&format!(
-        "premise: the {}-step chunk is at RMS {:.4} and the {}-step one at {:.4} from a \
-         {}-step solution of the same noise (ratio {:.2}; the good one closer on {} of {} \
-         frames)\n",
-        s.good_steps,
-        p.good_distance,
-        s.bad_steps,
-        p.bad_distance,
-        p.reference_steps,
-        p.ratio,
-        p.good_closer,
-        p.frames
-    ));
-    if p.is_weak() {
-        out.push_str(&format!(
-            "warning: {} Euler steps are hardly better than {} on this checkpoint (ratio >= \
-             {}): the pairs mark step counts more than quality, so a low good-winner rate \
-             says little about the critic\n",
-            s.good_steps,
-            s.bad_steps,
-            train::eval::PREMISE_WEAK_RATIO
-        ));
-    }
-    out
 }
 
 /// Flags of `eval-clutch`.
@@ -557,8 +479,22 @@ pub async fn eval_clutch(args: EvalClutchArgs) -> anyhow::Result<()> {
     let opts = args.options()?;
     let report = eval_clutch::run(&opts, &Interrupt::on_signals()).await?;
     print!("{}", report.tables());
-    if let Some(path) = json {
-        std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+    write_json(json, &report)?;
+    Ok(())
+}
+
+/// A job's summary on stdout: one JSON line (what scripts read).
+fn print_summary(summary: &impl Serialize) {
+    println!(
+        "{}",
+        serde_json::to_string(summary).expect("the summary serializes")
+    );
+}
+
+/// A report as pretty JSON to `--json FILE`, when given.
+fn write_json(path: Option<PathBuf>, report: &impl Serialize) -> anyhow::Result<()> {
+    if let Some(path) = path {
+        std::fs::write(&path, serde_json::to_string_pretty(report)? + "\n")
             .map_err(|e| anyhow::anyhow!("cannot write --json {}: {e}", path.display()))?;
     }
     Ok(())
@@ -568,50 +504,6 @@ pub async fn eval_clutch(args: EvalClutchArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use clap::Parser;
-
-    #[test]
-    fn eval_critic_warns_when_the_good_steps_are_hardly_better() {
-        let summary = |good: f64, bad: f64| train::EvalSummary {
-            split: "heldout",
-            frames: 14,
-            pairs: Default::default(),
-            tournaments: 128,
-            tournament_frames: 14,
-            tournament_candidates: 8,
-            good_steps: 10,
-            bad_steps: 3,
-            tournament_good_wins: 80,
-            tournament_good_rate: 0.625,
-            seed: 0,
-            symmetric: false,
-            premise: train::Premise {
-                frames: 8,
-                reference_steps: 100,
-                good_distance: good,
-                bad_distance: bad,
-                ratio: good / bad,
-                good_closer: 8,
-            },
-        };
-        let lines = eval_critic_lines(&summary(0.0906, 0.1018));
-        assert!(
-            lines.contains("tournament good-winner rate: 0.625\n"),
-            "{lines}"
-        );
-        assert!(
-            lines.contains("the 10-step chunk is at RMS 0.0906 and the 3-step one at 0.1018"),
-            "{lines}"
-        );
-        assert!(lines.contains("(ratio 0.89;"), "{lines}");
-        assert!(
-            lines.contains("warning: 10 Euler steps are hardly better than 3"),
-            "{lines}"
-        );
-        let lines = eval_critic_lines(&summary(0.15, 0.30));
-        assert!(!lines.contains("warning"), "{lines}");
-        // No distance to compare (a degenerate checkpoint): warned, not silent.
-        assert!(eval_critic_lines(&summary(0.0, 0.0)).contains("warning"));
-    }
 
     #[derive(Debug, Parser)]
     enum Jobs {

@@ -177,6 +177,74 @@ pub struct EvalSummary {
     pub premise: Premise,
 }
 
+impl EvalSummary {
+    /// What `eval-critic` prints: the accuracies, the tournament and its setting, the
+    /// premise (with a warning when it is weak).
+    pub fn lines(&self) -> String {
+        let mut out = format!(
+            "pairs scored: {} ({} frames, {})\n",
+            self.pairs.pairs, self.frames, self.split
+        );
+        out.push_str(&format!("accuracy: {:.3}\n", self.pairs.accuracy));
+        for (kind, acc) in &self.pairs.by_type {
+            out.push_str(&format!("{kind} accuracy: {acc:.3}\n"));
+        }
+        if let Some(acc) = self.pairs.cross_noise {
+            out.push_str(&format!("cross-noise accuracy: {acc:.3}\n"));
+        }
+        for (mix, acc) in &self.pairs.cross_good_bad_by_mixture {
+            out.push_str(&format!("cross_good_bad {mix} accuracy: {acc:.3}\n"));
+        }
+        out.push_str(&format!(
+            "tournament good-winner rate: {:.3}\n",
+            self.tournament_good_rate
+        ));
+        out.push_str(&format!(
+            "tournament setting: {} tournaments over {} {} frames, {} candidates each ({} good: {} \
+             Euler steps, {} bad: {} steps, every one from its own noise, seeded order, seed {}, \
+             {} judge), {} good winners\n",
+            self.tournaments,
+            self.tournament_frames,
+            self.split,
+            self.tournament_candidates,
+            self.tournament_candidates / 2,
+            self.good_steps,
+            self.tournament_candidates - self.tournament_candidates / 2,
+            self.bad_steps,
+            self.seed,
+            if self.symmetric {
+                "symmetric"
+            } else {
+                "one-sided"
+            },
+            self.tournament_good_wins
+        ));
+        let p = &self.premise;
+        out.push_str(&format!(
+            "premise: the {}-step chunk is at RMS {:.4} and the {}-step one at {:.4} from a \
+             {}-step solution of the same noise (ratio {:.2}; the good one closer on {} of {} \
+             frames)\n",
+            self.good_steps,
+            p.good_distance,
+            self.bad_steps,
+            p.bad_distance,
+            p.reference_steps,
+            p.ratio,
+            p.good_closer,
+            p.frames
+        ));
+        if p.is_weak() {
+            out.push_str(&format!(
+                "warning: {} Euler steps are hardly better than {} on this checkpoint (ratio >= \
+                 {}): the pairs mark step counts more than quality, so a low good-winner rate \
+                 says little about the critic\n",
+                self.good_steps, self.bad_steps, PREMISE_WEAK_RATIO
+            ));
+        }
+        out
+    }
+}
+
 /// The premise the curated labels rest on, measured: chunks of `good_steps` and of
 /// `bad_steps` Euler steps and one of [`PREMISE_STEPS`], all from the same noise, on up to
 /// [`PREMISE_FRAMES`] of the evaluated frames. `good_distance` / `bad_distance`: mean RMS
@@ -364,4 +432,53 @@ pub fn evaluate_critic(o: &EvalOptions) -> anyhow::Result<EvalSummary> {
         symmetric: o.symmetric,
         premise,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_report_warns_when_the_good_steps_are_hardly_better() {
+        let summary = |good: f64, bad: f64| EvalSummary {
+            split: "heldout",
+            frames: 14,
+            pairs: Default::default(),
+            tournaments: 128,
+            tournament_frames: 14,
+            tournament_candidates: 8,
+            good_steps: 10,
+            bad_steps: 3,
+            tournament_good_wins: 80,
+            tournament_good_rate: 0.625,
+            seed: 0,
+            symmetric: false,
+            premise: Premise {
+                frames: 8,
+                reference_steps: 100,
+                good_distance: good,
+                bad_distance: bad,
+                ratio: good / bad,
+                good_closer: 8,
+            },
+        };
+        let lines = summary(0.0906, 0.1018).lines();
+        assert!(
+            lines.contains("tournament good-winner rate: 0.625\n"),
+            "{lines}"
+        );
+        assert!(
+            lines.contains("the 10-step chunk is at RMS 0.0906 and the 3-step one at 0.1018"),
+            "{lines}"
+        );
+        assert!(lines.contains("(ratio 0.89;"), "{lines}");
+        assert!(
+            lines.contains("warning: 10 Euler steps are hardly better than 3"),
+            "{lines}"
+        );
+        let lines = summary(0.15, 0.30).lines();
+        assert!(!lines.contains("warning"), "{lines}");
+        // No distance to compare (a degenerate checkpoint): warned, not silent.
+        assert!(summary(0.0, 0.0).lines().contains("warning"));
+    }
 }
