@@ -40,7 +40,7 @@ use serde::Serialize;
 
 use super::train::{data::same_path, Split};
 use super::Interrupt;
-use crate::engine::calibration::Calibration;
+use crate::engine::calibration::{valid_percentile, Calibration};
 use crate::engine::dtw::{dtw_distance, medoid};
 use crate::engine::noise::NoiseStream;
 use crate::engine::tournament::Bracket;
@@ -345,10 +345,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
     anyhow::ensure!(!o.candidates.is_empty(), "--candidates is empty");
     anyhow::ensure!(!o.selectors.is_empty(), "--selectors is empty");
     for &p in &o.percentiles {
-        anyhow::ensure!(
-            (0.0..=100.0).contains(&p),
-            "--percentiles {p}: must be in 0..=100"
-        );
+        anyhow::ensure!(valid_percentile(p), "--percentiles {p}: must be in 0..=100");
     }
     let with_critic = o.selectors.contains(&EvalSelector::Critic);
     anyhow::ensure!(
@@ -417,7 +414,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
         }
     });
     anyhow::ensure!(
-        (0.0..=100.0).contains(&at_p),
+        valid_percentile(at_p),
         "--at-percentile {at_p}: must be in 0..=100"
     );
     let steps = o.steps.unwrap_or(cal.steps as usize);
