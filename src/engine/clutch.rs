@@ -21,8 +21,7 @@
 use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
 use super::noise::NoiseStream;
-use super::request::Clutch;
-use super::request::Noise;
+use super::request::{Clutch, Noise};
 use super::tournament::{Bracket, TournamentResult};
 use super::types::{ClutchMode, Deliberation, Pick, Selector, Shed};
 
@@ -414,14 +413,14 @@ impl ActMachine {
             .nth(winner)
             .ok_or_else(|| EngineError::Internal(format!("candidate {winner} was not drawn")))?
             .to_vec();
-        let (threshold, selector) = match self.plan {
-            ActPlan::Never => (0.0, Selector::Default),
-            ActPlan::Auto {
-                threshold,
-                deliberation,
-            } => (threshold, deliberation.pick.selector()),
-            ActPlan::Always(deliberation) => (0.0, deliberation.pick.selector()),
+        let threshold = match self.plan {
+            ActPlan::Auto { threshold, .. } => threshold,
+            ActPlan::Never | ActPlan::Always(_) => 0.0,
         };
+        let selector = self
+            .plan
+            .deliberation()
+            .map_or(Selector::Default, |d| d.pick.selector());
         Ok(Chosen {
             normalized,
             deliberation: Deliberation {
