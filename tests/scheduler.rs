@@ -224,6 +224,18 @@ async fn a_full_queue_refuses_at_once_under_a_mixed_load() {
 
 /// One caller keeps ALWAYS steps coming; another's NEVER steps are answered in between,
 /// and the ALWAYS steps are answered too.
+/// An Act by the default caller, and the iterations the model thread ran while it took
+/// (`iterations` counts them from the iteration hook).
+async fn iterations_of(
+    e: &Engine,
+    req: ActRequest,
+    iterations: &std::sync::atomic::AtomicU64,
+) -> Result<u64, EngineError> {
+    let start = iterations.load(Ordering::SeqCst);
+    act(e, req, &Caller::default()).await?;
+    Ok(iterations.load(Ordering::SeqCst) - start)
+}
+
 /// The starvation bound (`docs/ARCHITECTURE.md#the-scheduler`): ready work is left out of at
 /// most `max_wait_iterations` iterations in a row, so a request with S stages (its prefill
 /// and each Euler step of its row groups, which step side by side) is answered within
@@ -251,30 +263,21 @@ async fn no_request_waits_past_the_starvation_bound_beside_a_flood_of_always() {
         },
     )
     .await;
-    // Iterations of the model thread while `step` runs.
-    let counted = |iterations: &Arc<std::sync::atomic::AtomicU64>| {
-        let iterations = Arc::clone(iterations);
-        move |start: u64| iterations.load(Ordering::SeqCst) - start
-    };
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flood = {
         let (e, stop, iterations) = (e.clone(), Arc::clone(&stop), Arc::clone(&iterations));
-        let since = counted(&iterations);
         tokio::spawn(async move {
             let mut took = Vec::new();
             let mut k = 0;
             while !stop.load(Ordering::Relaxed) {
                 let req = wide(&e, 16, 10, k);
-                let start = iterations.load(Ordering::SeqCst);
-                act(&e, req, &Caller::default()).await.unwrap();
-                took.push(since(start));
+                took.push(iterations_of(&e, req, &iterations).await.unwrap());
                 k += 1;
             }
             took
         })
     };
     let g = Golden::load("tiny_pi0");
-    let since = counted(&iterations);
     let mut never = Vec::new();
     for k in 0..6u64 {
         let req = act_request(
@@ -286,11 +289,10 @@ async fn no_request_waits_past_the_starvation_bound_beside_a_flood_of_always() {
             },
             NoiseSpec::Seed(k),
         );
-        let start = iterations.load(Ordering::SeqCst);
-        act(&e, req, &Caller::default())
+        let took = iterations_of(&e, req, &iterations)
             .await
             .expect("NEVER answered beside the flood");
-        never.push(since(start));
+        never.push(took);
     }
     tokio::time::sleep(Duration::from_millis(200)).await;
     stop.store(true, Ordering::Relaxed);
