@@ -1,7 +1,8 @@
 //! Dependencies point the way `docs/ARCHITECTURE.md` says: every `crate::<module>` a file
 //! under `src/<module>` names must be listed for its module in the document's
-//! "Dependencies" table. `.ci/run` runs this first, so an import against the stated
-//! direction fails CI, and the table cannot drift from the code.
+//! "Dependencies" table, and no files of `src/` import each other around a circle.
+//! `.ci/run` runs this first, so an import against the stated direction fails CI, and the
+//! table cannot drift from the code.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -159,7 +160,7 @@ fn the_check_reads_paths_as_written() {
 // ---- No import circle between the files of `src/` ------------------------------------------
 //
 // The table above orders the top-level modules; inside a module the files must form no
-// circle either (`docs/ARCHITECTURE.md`, "Layers inside a module"). Each file is read as Rust
+// circle either (`docs/ARCHITECTURE.md`, "Dependencies"). Each file is read as Rust
 // (syn): every path its code names (`use` trees, types, calls; `crate::`, `super::`,
 // `self::` or a child module's name) is followed to the file that defines the item, through
 // the `pub use` re-exports of the files on the way, so a facade `mod.rs` that re-exports
