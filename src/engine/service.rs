@@ -155,17 +155,13 @@ impl Engine {
         self.inner.calibration.as_ref()
     }
 
-    /// What AUTO falls back on (see `docs/CLUTCH.md#threshold-order`).
-    pub fn clutch_defaults(&self) -> ClutchDefaults {
-        self.inner.defaults
-    }
-
-    /// What this engine's requests are checked against (the request constructors take it).
+    /// What this engine's requests are checked against (the request constructors take it):
+    /// with the calibration, what AUTO falls back on (`docs/CLUTCH.md#threshold-order`).
     pub fn rules(&self) -> Rules<'_> {
         Rules {
             info: self.info(),
             calibration: self.calibration(),
-            defaults: self.clutch_defaults(),
+            defaults: self.inner.defaults,
         }
     }
 
