@@ -6,6 +6,7 @@
 
 use candle_core::Tensor;
 
+use super::clutch::Round;
 use crate::model::critic::{Critic, CriticContext, CriticGroup};
 use crate::model::{Guidance, ModelError, Policy, PrefixContext, PreparedObservation, StepGroup};
 
@@ -50,22 +51,23 @@ pub(crate) fn prefill(
     policy.prefill_batch(obs, keep_hidden)
 }
 
-/// One context's pairs for the critic: `(context, a, b, n, symmetric)`, normalized chunks.
-pub(crate) type PairGroup<'a> = (&'a CriticContext, &'a [f32], &'a [f32], usize, bool);
-
-/// Critic probabilities for each group's pairs: the symmetric groups in one pass, the
-/// one-sided ones in another (a pass is symmetric or not as a whole).
+/// Critic probabilities for each context's round of pairs (normalized chunks): the
+/// symmetric rounds in one pass, the one-sided ones in another (a pass is symmetric or not
+/// as a whole).
 pub(crate) fn compare(
     critic: &Critic,
-    groups: &[PairGroup<'_>],
+    groups: &[(&CriticContext, &Round)],
 ) -> Result<Vec<Vec<f32>>, ModelError> {
     let mut out: Vec<Vec<f32>> = vec![Vec::new(); groups.len()];
     for symmetric in [true, false] {
         let (index, part): (Vec<usize>, Vec<CriticGroup<'_>>) = groups
             .iter()
             .enumerate()
-            .filter(|(_, g)| g.4 == symmetric)
-            .map(|(i, &(ctx, a, b, n, _))| (i, CriticGroup { ctx, a, b, n }))
+            .filter(|(_, (_, round))| round.symmetric == symmetric)
+            .map(|(i, &(ctx, round))| {
+                let (a, b, n) = (round.a.as_slice(), round.b.as_slice(), round.pairs);
+                (i, CriticGroup { ctx, a, b, n })
+            })
             .unzip();
         if part.is_empty() {
             continue;

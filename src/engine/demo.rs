@@ -11,7 +11,7 @@ use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::clutch::{ActPlan, Deliberate};
 use super::config::DemoCalibration;
 use super::error::EngineError;
-use super::protocol::{Command, Whose};
+use super::protocol::{Acted, Command, Whose};
 use super::request::Noise;
 use super::types::Pick;
 use super::worker::Worker;
@@ -72,9 +72,9 @@ pub(crate) async fn calibration(
         )?;
         let noise = Noise::Seed(rng.random());
         let obs = preprocessor.preprocess(&obs)?;
-        let acted = worker
+        let acted: Acted = worker
             .call(
-                |reply| Command::Act {
+                Command::Act {
                     obs,
                     preprocess_us: 0,
                     steps: policy.default_steps,
@@ -88,7 +88,6 @@ pub(crate) async fn calibration(
                     },
                     keep: false,
                     rtc: None,
-                    reply,
                 },
                 Whose {
                     deadline: None,

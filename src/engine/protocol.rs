@@ -17,8 +17,8 @@ use super::types::{Deliberation, Timing, WorkerStats};
 use crate::model::critic::{Critic, CriticContext};
 use crate::model::{Policy, PrefixContext, PreparedObservation};
 
-/// Where a reply goes.
-pub(crate) type Reply<T> = oneshot::Sender<Result<T, EngineError>>;
+/// Where a job's answer goes: one channel type for every kind of job.
+pub(crate) type Reply = oneshot::Sender<Result<Answer, EngineError>>;
 
 /// A job for the model thread.
 pub(crate) enum Command {
@@ -26,7 +26,6 @@ pub(crate) enum Command {
     Prefill {
         obs: PreparedObservation,
         preprocess_us: u64,
-        reply: Reply<Prefilled>,
     },
     /// Draw `n` chunks from a context with `steps` Euler steps.
     Sample {
@@ -35,7 +34,6 @@ pub(crate) enum Command {
         steps: usize,
         noise: Noise,
         rtc: Option<Rtc>,
-        reply: Reply<Sampled>,
     },
     /// Preprocess, prefill once and run the clutch plan on that one context; with `keep`
     /// the context is handed back for the store.
@@ -47,7 +45,6 @@ pub(crate) enum Command {
         plan: ActPlan,
         keep: bool,
         rtc: Option<Rtc>,
-        reply: Reply<Acted>,
     },
     /// Critic `p(a_k > b_k)` for `n` pairs of real-unit chunks `[n, H, action_dim]`.
     Compare {
@@ -56,7 +53,6 @@ pub(crate) enum Command {
         b: Vec<f32>,
         n: usize,
         symmetric: bool,
-        reply: Reply<Compared>,
     },
 }
 
@@ -99,9 +95,37 @@ impl StoredContext {
     }
 }
 
+/// The answer of a job, one variant per [`Command`].
+pub(crate) enum Answer {
+    Prefilled(Prefilled),
+    Sampled(Sampled),
+    Acted(Acted),
+    Compared(Compared),
+}
+
+/// Each answer type out of an [`Answer`]: [`super::worker::Slot::call`] asks for the one its
+/// command gets.
+macro_rules! answer_of {
+    ($($kind:ident),*) => {$(
+        impl TryFrom<Answer> for $kind {
+            type Error = EngineError;
+            fn try_from(answer: Answer) -> Result<Self, EngineError> {
+                match answer {
+                    Answer::$kind(a) => Ok(a),
+                    _ => Err(EngineError::Internal(concat!(
+                        "the model thread answered a job that expects ", stringify!($kind),
+                        " with another kind of answer"
+                    ).into())),
+                }
+            }
+        }
+    )*};
+}
+answer_of!(Prefilled, Sampled, Acted, Compared);
+
 /// A prefilled context, not yet stored.
 pub(crate) struct Prefilled {
-    pub ctx: StoredContext,
+    pub ctx: Arc<StoredContext>,
     pub prefix_tokens: usize,
     pub bytes: usize,
     pub timing: Timing,
@@ -134,12 +158,13 @@ pub(crate) struct Acted {
 
 /// A prefix context an Act hands back for the store, with its size.
 pub(crate) struct Kept {
-    pub ctx: StoredContext,
+    pub ctx: Arc<StoredContext>,
     pub bytes: usize,
 }
 
 pub(crate) struct Envelope {
     pub cmd: Command,
+    pub reply: Reply,
     pub span: Span,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,

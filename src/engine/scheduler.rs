@@ -1,11 +1,17 @@
 //! The iteration-level scheduler on the model thread (the Orca / vLLM / TGI idea, applied to
-//! flow matching). Every admitted request is a small state machine; each iteration runs
+//! flow matching). Every admitted request is a [`Job`] in [`Scheduler::jobs`], in one
+//! [`Stage`] at a time, each stage holding what it works on: an observation awaiting its
+//! prefill, row groups sampling on a prefix context, a round awaiting the critic. Each
+//! iteration runs
 //!
-//! 1. one batched prefill over observations waiting for it, up to a token budget;
+//! 1. one batched prefill over observations awaiting it, up to a token budget;
 //! 2. one Euler step over sampling rows of many requests, each request's rows on its own
 //!    prefix context at its own time `t`, up to a row budget;
 //! 3. one critic pass over the pending tournament rounds and Compare pairs.
 //!
+//! and each stage is decided (a pure choice of what runs: [`choose_prefill`],
+//! [`choose_rows`]), run (one batched model call) and applied (the jobs move on to their
+//! next stage, or are answered and removed), as vLLM's `schedule` / `update_from_output`.
 //! New requests are admitted between iterations, so a request that arrives mid-way joins at
 //! the next step instead of waiting for the others to finish.
 //!
@@ -35,9 +41,11 @@
 //!
 //! Invariants kept from the one-job worker: a request whose caller has gone is dropped
 //! before its next stage and one whose deadline passed is answered DEADLINE_EXCEEDED (both
-//! `skipped`, never `executed`); every other request is answered exactly once; a panic in
-//! the model fails the requests of that batch with `Internal` and the thread lives on.
+//! `skipped`, never `executed`); every other request is answered exactly once, when it
+//! leaves the map ([`Scheduler::finish`]); a panic in the model fails the requests of that
+//! batch with `Internal` and the thread lives on.
 
+use std::collections::BTreeMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -53,10 +61,9 @@ use super::config::{IterationHook, SchedulerConfig};
 use super::dtw::dtw_distance;
 use super::error::EngineError;
 use super::protocol::{
-    deadline_exceeded, panic_message, Acted, Command, Compared, Envelope, Kept, Prefilled, Reply,
-    Sampled, StoredContext,
+    deadline_exceeded, panic_message, Acted, Answer, Command, Compared, Envelope, Kept, Prefilled,
+    Reply, Sampled, StoredContext,
 };
-use super::request::Noise;
 use super::share::Shares;
 use super::tournament::rounds_for;
 use super::types::{Shed, Timing, WorkerStats};
@@ -77,131 +84,81 @@ struct Group {
     waited: usize,
 }
 
-/// What a request is and where it is.
-enum Work {
-    Prefill {
-        /// Until it is prefilled.
-        input: Option<PreparedObservation>,
-        reply: Reply<Prefilled>,
-    },
-    Sample {
-        ctx: Arc<StoredContext>,
-        n: usize,
-        noise: Option<Noise>,
-        reply: Reply<Sampled>,
-    },
-    Act {
-        input: Option<PreparedObservation>,
-        ctx: Option<StoredContext>,
-        bytes: usize,
-        keep: bool,
-        machine: Box<ActMachine>,
-        reply: Reply<Acted>,
-    },
-    Compare {
-        ctx: Arc<StoredContext>,
-        /// Normalized `[n, H, action_dim]`.
-        a: Vec<f32>,
-        b: Vec<f32>,
-        n: usize,
-        symmetric: bool,
-        reply: Reply<Compared>,
-    },
+impl Group {
+    /// The rows of a draw, at step 0.
+    fn new(policy: &Policy, draw: Draw) -> Result<Group, EngineError> {
+        let Draw { kind, rows, noise } = draw;
+        let shape = (rows, policy.info().horizon, policy.info().max_action_dim);
+        Ok(Group {
+            kind,
+            x: Tensor::from_vec(noise, shape, policy.device())
+                .map_err(|e| EngineError::Internal(e.to_string()))?,
+            rows,
+            k: 0,
+            waited: 0,
+        })
+    }
 }
 
-/// One admitted request.
+/// Where a job is, with what that stage works on.
+enum Stage {
+    /// Awaiting its prefill (a Prefill, an Act).
+    Prefill(PreparedObservation),
+    /// Its row groups sampling on its context (a Sample; an Act after its prefill, with one
+    /// group, or two at once in ALWAYS).
+    Sampling(Vec<Group>),
+    /// Awaiting a critic pass over its round (a Compare; an Act's tournament).
+    Critic(Round),
+}
+
+/// What a job is, with what it keeps through its stages.
+enum Work {
+    Prefill,
+    Sample,
+    Act {
+        /// Hand the context back for the store.
+        keep: bool,
+        machine: Box<ActMachine>,
+    },
+    Compare,
+}
+
+/// One admitted request, in [`Scheduler::jobs`] until it is answered or skipped.
 struct Job {
-    seq: u64,
     span: Span,
+    reply: Reply,
     enqueued: Instant,
     deadline: Option<Instant>,
     /// When it is due, for the order of scheduling ([`SchedulerConfig::due_within`]).
     due: Instant,
     /// Whose share of the model it uses ([`with_caller_ranks`]).
     tenant: Arc<str>,
+    /// Euler steps of its chunks.
     steps: usize,
     /// Iterations its prefill was ready but left out, in a row.
     waited: usize,
-    groups: Vec<Group>,
-    timing: Timing,
-    sample_start: Option<Instant>,
-    critic_start: Option<Instant>,
-    done: bool,
+    /// The prefix context its rows and critic rounds run on (an Act's once prefilled).
+    ctx: Option<Arc<StoredContext>>,
     /// Real-time chunking guidance for every row of the job.
     guidance: Option<Guidance>,
+    timing: Timing,
+    /// When its first stage, its first Euler step and its first critic pass started.
+    started: Option<Instant>,
+    sample_start: Option<Instant>,
+    critic_start: Option<Instant>,
+    stage: Stage,
     work: Work,
 }
 
 impl Job {
-    fn caller_gone(&self) -> bool {
-        match &self.work {
-            Work::Prefill { reply, .. } => reply.is_closed(),
-            Work::Sample { reply, .. } => reply.is_closed(),
-            Work::Act { reply, .. } => reply.is_closed(),
-            Work::Compare { reply, .. } => reply.is_closed(),
-        }
-    }
-
-    /// Answers an error (the job ran: `executed`, `failed`).
-    fn fail(&mut self, stats: &WorkerStats, e: EngineError) {
-        tracing::debug!(parent: &self.span, kind = e.kind(), "job failed: {e}");
-        stats.failed.fetch_add(1, Ordering::Relaxed);
-        stats.executed.fetch_add(1, Ordering::Relaxed);
-        self.done = true;
-        match std::mem::replace(
-            &mut self.work,
-            Work::Prefill {
-                input: None,
-                reply: closed(),
-            },
-        ) {
-            Work::Prefill { reply, .. } => drop(reply.send(Err(e))),
-            Work::Sample { reply, .. } => drop(reply.send(Err(e))),
-            Work::Act { reply, .. } => drop(reply.send(Err(e))),
-            Work::Compare { reply, .. } => drop(reply.send(Err(e))),
-        }
-    }
-
-    /// Drops the job unfinished (`skipped`): its caller left, or (`deadline`) its deadline
-    /// passed, which is answered.
-    fn skip(&mut self, stats: &WorkerStats, deadline: bool) {
-        tracing::debug!(parent: &self.span, deadline, "caller gone or deadline passed; job skipped");
-        stats.skipped.fetch_add(1, Ordering::Relaxed);
-        self.done = true;
-        let work = std::mem::replace(
-            &mut self.work,
-            Work::Prefill {
-                input: None,
-                reply: closed(),
-            },
-        );
-        if deadline {
-            let e = deadline_exceeded();
-            match work {
-                Work::Prefill { reply, .. } => drop(reply.send(Err(e))),
-                Work::Sample { reply, .. } => drop(reply.send(Err(e))),
-                Work::Act { reply, .. } => drop(reply.send(Err(e))),
-                Work::Compare { reply, .. } => drop(reply.send(Err(e))),
-            }
-        }
-    }
-
+    /// `Some(false)`: its caller has gone; `Some(true)`: its deadline passed.
     fn gone_or_late(&self) -> Option<bool> {
-        if self.caller_gone() {
+        if self.reply.is_closed() {
             Some(false)
         } else if self.deadline.is_some_and(|d| Instant::now() >= d) {
             Some(true)
         } else {
             None
-        }
-    }
-
-    fn input(&mut self) -> Option<&mut Option<PreparedObservation>> {
-        match &mut self.work {
-            Work::Prefill { input, .. } | Work::Act { input, .. } => {
-                input.is_some().then_some(input)
-            }
-            _ => None,
         }
     }
 
@@ -212,44 +169,52 @@ impl Job {
     /// attention and MLP and the copies.
     fn needs_hidden(&self) -> bool {
         match &self.work {
-            Work::Prefill { .. } => true,
-            Work::Act { keep, machine, .. } => *keep || machine.round_count() > 0,
-            Work::Sample { .. } | Work::Compare { .. } => false,
+            Work::Prefill => true,
+            Work::Act { keep, machine } => *keep || machine.round_count() > 0,
+            Work::Sample | Work::Compare => false,
         }
     }
 
-    fn context(&self) -> Option<&StoredContext> {
-        match &self.work {
-            Work::Prefill { .. } => None,
-            Work::Sample { ctx, .. } | Work::Compare { ctx, .. } => Some(ctx),
-            Work::Act { ctx, .. } => ctx.as_ref(),
+    /// Its timing as answered now: queued until its first stage started; in the critic
+    /// from its first pass (or the tournament's start) until now.
+    fn timing(&self) -> Timing {
+        let mut t = self.timing;
+        if let Some(s) = self.started {
+            t.queue_us = micros(s.saturating_duration_since(self.enqueued));
         }
-    }
-
-    /// The critic round this job waits for.
-    fn critic_round(&self) -> Option<Round> {
-        match &self.work {
-            Work::Act { machine, .. } => machine.round(),
-            Work::Compare {
-                a, b, n, symmetric, ..
-            } => Some(Round {
-                a: a.clone(),
-                b: b.clone(),
-                pairs: *n,
-                symmetric: *symmetric,
-            }),
-            _ => None,
+        if let Some(s) = self.critic_start {
+            t.critic_us = micros(s.elapsed()).max(1);
         }
+        t
     }
 }
 
-/// A reply nobody waits for (the placeholder left behind by `mem::replace`).
-fn closed<T>() -> Reply<T> {
-    tokio::sync::oneshot::channel().0
+/// Sends a job's answer (it ran: `executed`, and `failed` on an error).
+fn send(stats: &WorkerStats, span: &Span, reply: Reply, answer: Result<Answer, EngineError>) {
+    if let Err(e) = &answer {
+        tracing::debug!(parent: span, kind = e.kind(), "job failed: {e}");
+        stats.failed.fetch_add(1, Ordering::Relaxed);
+    }
+    stats.executed.fetch_add(1, Ordering::Relaxed);
+    let _ = reply.send(answer);
 }
 
 fn micros(d: Duration) -> u64 {
     u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+fn internal(e: impl std::fmt::Display) -> EngineError {
+    EngineError::Internal(e.to_string())
+}
+
+/// One item a stage may run: `key` (a job, or one of its groups) of job `job`, of `size`
+/// (prefix tokens, rows), base or deliberation, left out `waited` times in a row.
+struct Candidate<K> {
+    key: K,
+    job: u64,
+    size: usize,
+    base: bool,
+    waited: usize,
 }
 
 /// What the choice of an iteration's work sees of one ready item (a row group, or an
@@ -402,7 +367,8 @@ pub(crate) struct Scheduler<'a> {
     metrics: &'a Metrics,
     config: SchedulerConfig,
     hook: Option<IterationHook>,
-    jobs: Vec<Job>,
+    /// The jobs admitted and not yet answered, by admission order.
+    jobs: BTreeMap<u64, Job>,
     next_seq: u64,
     /// Iterations started.
     iterations: u64,
@@ -433,7 +399,7 @@ impl<'a> Scheduler<'a> {
             metrics,
             config,
             hook,
-            jobs: Vec::new(),
+            jobs: BTreeMap::new(),
             next_seq: 0,
             iterations: 0,
             costs: Costs::default(),
@@ -502,66 +468,67 @@ impl<'a> Scheduler<'a> {
     /// clean with the requests admitted after it.
     fn abandon_iteration(&mut self, msg: &str) {
         self.stats.panicked.fetch_add(1, Ordering::Relaxed);
-        let jobs = self.jobs.iter().filter(|j| !j.done).count();
         tracing::error!(
-            jobs,
+            jobs = self.jobs.len(),
             "a scheduler iteration panicked: {msg}; its requests fail"
         );
-        for job in self.jobs.iter_mut().filter(|j| !j.done) {
-            job.fail(
-                self.stats,
-                EngineError::Internal(format!(
-                    "the model thread panicked in this request's iteration ({msg}); the \
-                     request was dropped and the server goes on: retry it"
-                )),
-            );
+        for job in std::mem::take(&mut self.jobs).into_values() {
+            let e = EngineError::Internal(format!(
+                "the model thread panicked in this request's iteration ({msg}); the request \
+                 was dropped and the server goes on: retry it"
+            ));
+            send(self.stats, &job.span, job.reply, Err(e));
         }
-        self.jobs.clear();
     }
 
+    /// A command becomes a job in the stage it starts at: Prefill and Act await their
+    /// prefill, a Sample samples its rows, a Compare awaits the critic.
     fn admit(&mut self, e: Envelope) {
         self.stats.queued.fetch_sub(1, Ordering::Relaxed);
         let Envelope {
             cmd,
+            reply,
             span,
             enqueued,
             deadline,
             tenant,
         } = e;
-        let info = self.policy.info();
-        let (h, ad) = (info.horizon, info.action_dim);
-        let (steps, preprocess_us, rtc, work) = match cmd {
-            Command::Prefill {
-                obs,
-                preprocess_us,
-                reply,
-            } => (
+        let policy = self.policy;
+        let info = policy.info();
+        let (h, ad, max_ad) = (info.horizon, info.action_dim, info.max_action_dim);
+        let mut rtc = None;
+        let (steps, preprocess_us, ctx, stage, work) = match cmd {
+            Command::Prefill { obs, preprocess_us } => (
                 0,
                 preprocess_us,
                 None,
-                Work::Prefill {
-                    input: Some(obs),
-                    reply,
-                },
+                Ok(Stage::Prefill(obs)),
+                Work::Prefill,
             ),
             Command::Sample {
                 ctx,
                 n,
                 steps,
                 noise,
-                rtc,
-                reply,
-            } => (
-                steps,
-                0,
-                rtc,
-                Work::Sample {
-                    ctx,
-                    n,
-                    noise: Some(noise),
-                    reply,
-                },
-            ),
+                rtc: r,
+            } => {
+                rtc = r;
+                let group = NoiseSource::new(noise, h, max_ad)
+                    .next(n)
+                    .and_then(|noise| {
+                        let kind = RowKind::Base;
+                        Group::new(
+                            policy,
+                            Draw {
+                                kind,
+                                rows: n,
+                                noise,
+                            },
+                        )
+                    });
+                let stage = group.map(|g| Stage::Sampling(vec![g]));
+                (steps, 0, Some(ctx), stage, Work::Sample)
+            }
             Command::Act {
                 obs,
                 preprocess_us,
@@ -569,112 +536,117 @@ impl<'a> Scheduler<'a> {
                 noise,
                 plan,
                 keep,
-                rtc,
-                reply,
-            } => (
-                steps,
-                preprocess_us,
-                rtc,
-                Work::Act {
-                    input: Some(obs),
-                    ctx: None,
-                    bytes: 0,
+                rtc: r,
+            } => {
+                rtc = r;
+                let machine = ActMachine::new(plan, NoiseSource::new(noise, h, max_ad), h, ad);
+                let work = Work::Act {
                     keep,
-                    machine: Box::new(ActMachine::new(
-                        plan,
-                        NoiseSource::new(noise, h, info.max_action_dim),
-                        h,
-                        ad,
-                    )),
-                    reply,
-                },
-            ),
+                    machine: Box::new(machine),
+                };
+                (steps, preprocess_us, None, Ok(Stage::Prefill(obs)), work)
+            }
             Command::Compare {
                 ctx,
                 a,
                 b,
                 n,
                 symmetric,
-                reply,
-            } => (
-                0,
-                0,
-                None,
-                Work::Compare {
-                    ctx,
-                    a: self.policy.normalize_actions(&a),
-                    b: self.policy.normalize_actions(&b),
-                    n,
+            } => {
+                let round = Round {
+                    a: policy.normalize_actions(&a),
+                    b: policy.normalize_actions(&b),
+                    pairs: n,
                     symmetric,
-                    reply,
-                },
-            ),
+                };
+                (0, 0, Some(ctx), Ok(Stage::Critic(round)), Work::Compare)
+            }
         };
         // The left-over in the model's normalized space, on its device, once per job.
-        let guidance = rtc.map(|r| {
-            guarded(self.stats, || {
-                let prev = self.policy.normalize_actions(&r.left_over);
-                Ok(self.policy.guidance(&prev, r.len, &r.config)?)
+        let guidance = rtc
+            .map(|r| {
+                guarded(self.stats, || {
+                    let prev = policy.normalize_actions(&r.left_over);
+                    Ok(policy.guidance(&prev, r.len, &r.config)?)
+                })
             })
-        });
-        let (guidance, failed) = match guidance {
-            None => (None, None),
-            Some(Ok(g)) => (Some(g), None),
-            Some(Err(e)) => (None, Some(e)),
+            .transpose();
+        let (stage, guidance) = match (stage, guidance) {
+            (Ok(stage), Ok(guidance)) => (stage, guidance),
+            (Err(e), _) | (_, Err(e)) => return send(self.stats, &span, reply, Err(e)),
         };
         let latest = enqueued + self.config.due_within;
         self.shares.join(&tenant);
-        self.jobs.push(Job {
-            seq: self.next_seq,
-            span,
-            enqueued,
-            deadline,
-            due: deadline.map_or(latest, |d| d.min(latest)),
-            tenant,
-            steps,
-            waited: 0,
-            groups: Vec::new(),
-            timing: Timing {
-                preprocess_us,
-                ..Timing::default()
+        self.jobs.insert(
+            self.next_seq,
+            Job {
+                span,
+                reply,
+                enqueued,
+                deadline,
+                due: deadline.map_or(latest, |d| d.min(latest)),
+                tenant,
+                steps,
+                waited: 0,
+                ctx,
+                guidance,
+                timing: Timing {
+                    preprocess_us,
+                    ..Timing::default()
+                },
+                started: None,
+                sample_start: None,
+                critic_start: None,
+                stage,
+                work,
             },
-            sample_start: None,
-            critic_start: None,
-            done: false,
-            guidance,
-            work,
-        });
+        );
         self.next_seq += 1;
-        if let Some(e) = failed {
-            if let Some(job) = self.jobs.last_mut() {
-                job.fail(self.stats, e);
-            }
+    }
+
+    /// Answers job `id` and removes it; a job already answered is not answered again.
+    fn finish(&mut self, id: u64, answer: Result<Answer, EngineError>) {
+        if let Some(job) = self.jobs.remove(&id) {
+            send(self.stats, &job.span, job.reply, answer);
         }
     }
 
-    /// One iteration: prefill, one Euler step, one critic pass; then answers and removes
-    /// what finished.
+    /// Removes job `id` unfinished (`skipped`): its caller left, or (`late`) its deadline
+    /// passed, which is answered.
+    fn skip(&mut self, id: u64, late: bool) {
+        let Some(job) = self.jobs.remove(&id) else {
+            return;
+        };
+        tracing::debug!(parent: &job.span, late, "caller gone or deadline passed; job skipped");
+        self.stats.skipped.fetch_add(1, Ordering::Relaxed);
+        if late {
+            let _ = job.reply.send(Err(deadline_exceeded()));
+        }
+    }
+
+    /// One iteration: drop what nobody waits for, then prefill, one Euler step and one
+    /// critic pass, each decided, run and applied.
     fn iterate(&mut self) {
         let start = Instant::now();
         if let Some(hook) = &self.hook {
             (hook.0)(self.iterations);
         }
         self.iterations += 1;
-        // A job that already failed (in `admit`) was answered: it is not skipped too.
-        for job in self.jobs.iter_mut().filter(|j| !j.done) {
-            if let Some(deadline) = job.gone_or_late() {
-                job.skip(self.stats, deadline);
-            }
+        let gone: Vec<(u64, bool)> = self
+            .jobs
+            .iter()
+            .filter_map(|(&id, j)| j.gone_or_late().map(|late| (id, late)))
+            .collect();
+        for (id, late) in gone {
+            self.skip(id, late);
         }
-        self.start_samples();
         self.waiting = self.tenants_ahead();
         let prefill = self.prefill_stage();
         let sample = self.sample_stage();
         let critic = self.critic_stage();
-        self.jobs.retain(|j| !j.done);
         let jobs = &self.jobs;
         self.shares
-            .update(|t| jobs.iter().any(|j| &*j.tenant == t), Instant::now());
+            .update(|t| jobs.values().any(|j| &*j.tenant == t), Instant::now());
         for (stage, ran) in [("prefill", prefill), ("sample", sample), ("critic", critic)] {
             if let Some((rows, took)) = ran {
                 self.metrics.record_iteration(stage, rows, took);
@@ -702,7 +674,7 @@ impl<'a> Scheduler<'a> {
     fn tenants_ahead(&self) -> Vec<Arc<str>> {
         let slack = self.share_slack();
         let mut ahead: Vec<Arc<str>> = Vec::new();
-        for job in self.jobs.iter().filter(|j| !j.done) {
+        for job in self.jobs.values() {
             if !ahead.contains(&job.tenant) && self.shares.ahead(&job.tenant, slack) {
                 ahead.push(Arc::clone(&job.tenant));
             }
@@ -710,370 +682,279 @@ impl<'a> Scheduler<'a> {
         ahead
     }
 
-    /// Whether job `i`'s tenant waits this iteration.
-    fn waits(&self, i: usize) -> bool {
-        self.waiting.contains(&self.jobs[i].tenant)
+    /// The jobs whose tenant does not wait this iteration.
+    fn runnable(&self) -> impl Iterator<Item = (u64, &Job)> {
+        self.jobs
+            .iter()
+            .filter(|(_, j)| !self.waiting.contains(&j.tenant))
+            .map(|(&id, j)| (id, j))
     }
 
-    /// Of each tenant's ready items (`(job, estimated seconds)`), most urgent first
-    /// (earliest due, then admission), those within its headroom: what it may use beyond
-    /// its count before it is more than the slack ahead of the least-served
-    /// ([`Shares::headroom`]); each tenant's first always. Returns the kept positions in
-    /// `items`, in their order.
-    fn within_shares(&self, items: &[(usize, f64)]) -> Vec<usize> {
+    /// Decides a stage's work: of the ready `items`, each tenant's within its headroom
+    /// (most urgent first, earliest due then admission: what it may use beyond its count
+    /// before it is more than the slack ahead of the least-served, [`Shares::headroom`],
+    /// at `per_unit` seconds per unit of size; each tenant's first always) are offered, and
+    /// `choose` picks among those. Returns what was offered and what was chosen.
+    fn decide<K: Copy>(
+        &self,
+        items: Vec<Candidate<K>>,
+        per_unit: f64,
+        choose: impl FnOnce(&[Ready]) -> Vec<usize>,
+    ) -> (Vec<Candidate<K>>, Vec<K>) {
         let slack = self.share_slack();
-        let mut order: Vec<usize> = (0..items.len()).collect();
-        order.sort_by(|&a, &b| {
-            let (ja, jb) = (&self.jobs[items[a].0], &self.jobs[items[b].0]);
-            (&ja.tenant, ja.due, ja.seq).cmp(&(&jb.tenant, jb.due, jb.seq))
+        let mut items = items;
+        items.sort_by(|a, b| {
+            let (ja, jb) = (&self.jobs[&a.job], &self.jobs[&b.job]);
+            (&ja.tenant, ja.due, a.job).cmp(&(&jb.tenant, jb.due, b.job))
         });
-        let mut keep = vec![false; items.len()];
         // The tenant being walked, its headroom and what its items so far would use.
         let mut current: Option<(&str, f64, f64)> = None;
-        for k in order {
-            let tenant = &*self.jobs[items[k].0].tenant;
-            let cost = items[k].1;
+        items.retain(|item| {
+            let tenant = &*self.jobs[&item.job].tenant;
+            let cost = per_unit * item.size as f64;
             match &mut current {
                 Some((t, headroom, spent)) if *t == tenant => {
                     *spent += cost;
-                    keep[k] = *spent <= *headroom;
+                    *spent <= *headroom
                 }
                 _ => {
                     current = Some((tenant, self.shares.headroom(tenant, slack), cost));
-                    keep[k] = true;
+                    true
                 }
             }
-        }
-        (0..items.len()).filter(|&k| keep[k]).collect()
-    }
-
-    /// Sample jobs draw their rows from their noise.
-    fn start_samples(&mut self) {
-        let info = self.policy.info();
-        let (h, d) = (info.horizon, info.max_action_dim);
-        let device = self.policy.device();
-        for job in self.jobs.iter_mut().filter(|j| !j.done) {
-            let Work::Sample { n, noise, .. } = &mut job.work else {
-                continue;
-            };
-            let Some(noise) = noise.take() else { continue };
-            let n = *n;
-            let x = NoiseSource::new(noise, h, d).next(n).and_then(|v| {
-                Tensor::from_vec(v, (n, h, d), device)
-                    .map_err(|e| EngineError::Internal(e.to_string()))
-            });
-            match x {
-                Ok(x) => {
-                    job.timing.queue_us = micros(job.enqueued.elapsed());
-                    job.groups.push(Group {
-                        kind: RowKind::Base,
-                        x,
-                        rows: n,
-                        k: 0,
-                        waited: 0,
-                    });
+        });
+        items.sort_by_key(|item| item.job);
+        let ready: Vec<Ready> = items
+            .iter()
+            .map(|item| {
+                let job = &self.jobs[&item.job];
+                Ready {
+                    size: item.size,
+                    base: item.base,
+                    waited: item.waited,
+                    due: job.due,
+                    seq: item.job,
+                    rank: 0,
+                    served: self.shares.order(&job.tenant),
                 }
-                Err(e) => job.fail(self.stats, e),
-            }
-        }
+            })
+            .collect();
+        let tenants: Vec<&str> = items.iter().map(|i| &*self.jobs[&i.job].tenant).collect();
+        let chosen = choose(&with_caller_ranks(ready, &tenants));
+        let chosen = chosen.into_iter().map(|k| items[k].key).collect();
+        (items, chosen)
     }
 
     /// One batched prefill over the most urgent observations within the token budget.
     /// Returns `(observations, time)`.
     fn prefill_stage(&mut self) -> Option<(usize, Duration)> {
-        let bound = self.config.max_wait_iterations;
-        let mut waiting: Vec<usize> = Vec::new();
-        for i in 0..self.jobs.len() {
-            if !self.jobs[i].done && self.jobs[i].input().is_some() && !self.waits(i) {
-                waiting.push(i);
-            }
-        }
-        if waiting.is_empty() {
-            return None;
-        }
+        // Decide.
         let info = self.policy.info();
-        let size_of = |job: &Job| match &job.work {
-            Work::Prefill { input: Some(p), .. } | Work::Act { input: Some(p), .. } => {
-                prefix_tokens(info, p)
-            }
-            _ => 0,
-        };
-        // Each tenant's observations within its share of the model.
-        let per_token = self.costs.per_token;
-        let items: Vec<(usize, f64)> = waiting
-            .iter()
-            .map(|&i| (i, per_token * size_of(&self.jobs[i]) as f64))
-            .collect();
-        let waiting: Vec<usize> = self
-            .within_shares(&items)
-            .into_iter()
-            .map(|k| waiting[k])
-            .collect();
-        let ready: Vec<Ready> = waiting
-            .iter()
-            .map(|&i| {
-                let job = &self.jobs[i];
-                let size = size_of(job);
-                Ready {
-                    size,
+        let items: Vec<Candidate<u64>> = self
+            .runnable()
+            .filter_map(|(id, job)| match &job.stage {
+                Stage::Prefill(obs) => Some(Candidate {
+                    key: id,
+                    job: id,
+                    size: prefix_tokens(info, obs),
                     base: true,
                     waited: job.waited,
-                    due: job.due,
-                    seq: job.seq,
-                    rank: 0,
-                    served: self.shares.order(&job.tenant),
-                }
+                }),
+                _ => None,
             })
             .collect();
-        let tenants: Vec<&str> = waiting.iter().map(|&i| &*self.jobs[i].tenant).collect();
-        let ready = with_caller_ranks(ready, &tenants);
-        let chosen_k = choose_prefill(&ready, self.config.max_batch_prefill_tokens, bound);
-        let tokens: Vec<(usize, usize)> = chosen_k
-            .iter()
-            .map(|&k| (waiting[k], ready[k].size))
-            .collect();
-        let chosen: Vec<usize> = chosen_k.into_iter().map(|k| waiting[k]).collect();
-        for &i in &waiting {
-            let job = &mut self.jobs[i];
-            if chosen.contains(&i) {
-                job.waited = 0;
-            } else {
-                job.waited += 1;
-            }
+        if items.is_empty() {
+            return None;
         }
+        let (max_tokens, bound) = (
+            self.config.max_batch_prefill_tokens,
+            self.config.max_wait_iterations,
+        );
+        let (offered, chosen) = self.decide(items, self.costs.per_token, |ready| {
+            choose_prefill(ready, max_tokens, bound)
+        });
+        for item in &offered {
+            let job = self
+                .jobs
+                .get_mut(&item.key)
+                .expect("offered jobs are admitted");
+            job.waited = if chosen.contains(&item.key) {
+                0
+            } else {
+                job.waited + 1
+            };
+        }
+        // Run.
         let start = Instant::now();
         let keep_hidden =
-            self.critic.is_some() && chosen.iter().any(|&i| self.jobs[i].needs_hidden());
-        let (chosen, prepared): (Vec<usize>, Vec<PreparedObservation>) = chosen
-            .into_iter()
-            .filter_map(|i| self.jobs[i].input().and_then(Option::take).map(|p| (i, p)))
-            .unzip();
-        let refs: Vec<&PreparedObservation> = prepared.iter().collect();
+            self.critic.is_some() && chosen.iter().any(|id| self.jobs[id].needs_hidden());
+        let observations: Vec<&PreparedObservation> = chosen
+            .iter()
+            .filter_map(|id| match &self.jobs[id].stage {
+                Stage::Prefill(obs) => Some(obs),
+                _ => None,
+            })
+            .collect();
+        let policy = self.policy;
         let batched = guarded(self.stats, || {
-            Ok(batch::prefill(self.policy, &refs, keep_hidden)?)
+            Ok(batch::prefill(policy, &observations, keep_hidden)?)
         });
         let results: Vec<Result<PrefixContext, EngineError>> = match batched {
             Ok(v) => v.into_iter().map(Ok).collect(),
             // One observation must not fail its neighbours: each again on its own.
-            Err(_) if refs.len() > 1 => refs
+            Err(_) if observations.len() > 1 => observations
                 .iter()
-                .map(|o| {
-                    guarded(self.stats, || {
-                        Ok(self.policy.prefill_with(o, keep_hidden)?)
-                    })
-                })
+                .map(|o| guarded(self.stats, || Ok(policy.prefill_with(o, keep_hidden)?)))
                 .collect(),
             Err(e) => vec![Err(e)],
         };
         let took = start.elapsed();
+        // Apply.
+        let tokens: Vec<(u64, usize)> = offered
+            .iter()
+            .filter(|item| chosen.contains(&item.key))
+            .map(|item| (item.key, item.size))
+            .collect();
         let jobs = &self.jobs;
-        self.shares.charge(
-            took.as_secs_f64(),
-            tokens
-                .iter()
-                .map(|&(i, size)| (&*jobs[i].tenant, size.max(1))),
-        );
+        let charged = tokens
+            .iter()
+            .map(|&(id, size)| (&*jobs[&id].tenant, size.max(1)));
+        self.shares.charge(took.as_secs_f64(), charged);
         let total: usize = tokens.iter().map(|t| t.1).sum();
         if total > 0 {
             ewma(&mut self.costs.per_token, took.as_secs_f64() / total as f64);
         }
-        for (&i, result) in chosen.iter().zip(results) {
-            let queue_us = micros(start.saturating_duration_since(self.jobs[i].enqueued));
-            let job = &mut self.jobs[i];
-            job.timing.queue_us = queue_us;
+        for (&id, result) in chosen.iter().zip(results) {
+            let job = self.jobs.get_mut(&id).expect("chosen jobs are admitted");
+            job.started.get_or_insert(start);
             job.timing.prefill_us = job.timing.preprocess_us + micros(took);
             match result {
-                Err(e) => job.fail(self.stats, e),
-                Ok(ctx) => self.prefilled(i, ctx),
+                Err(e) => self.finish(id, Err(e)),
+                Ok(ctx) => self.prefilled(id, ctx),
             }
         }
         Some((chosen.len(), took))
     }
 
-    /// A job's prefill is done.
-    fn prefilled(&mut self, i: usize, ctx: PrefixContext) {
-        let info = self.policy.info();
-        let (h, d) = (info.horizon, info.max_action_dim);
-        let device = self.policy.device().clone();
-        let stats = self.stats;
-        let job = &mut self.jobs[i];
-        let bytes = ctx.byte_size();
-        let prefix_tokens = ctx.prefix_tokens();
-        let stored = StoredContext::new(ctx);
+    /// A job's prefill is done: a Prefill is answered, an Act starts sampling.
+    fn prefilled(&mut self, id: u64, ctx: PrefixContext) {
+        let policy = self.policy;
+        let Some(job) = self.jobs.get_mut(&id) else {
+            return;
+        };
+        let ctx = Arc::new(StoredContext::new(ctx));
         match &mut job.work {
-            Work::Prefill { .. } => {
-                let timing = job.timing;
-                let reply = match std::mem::replace(
-                    &mut job.work,
-                    Work::Prefill {
-                        input: None,
-                        reply: closed(),
-                    },
-                ) {
-                    Work::Prefill { reply, .. } => reply,
-                    _ => unreachable!(),
+            Work::Prefill => {
+                let answer = Prefilled {
+                    prefix_tokens: ctx.ctx.prefix_tokens(),
+                    bytes: ctx.ctx.byte_size(),
+                    ctx,
+                    timing: job.timing(),
                 };
-                stats.executed.fetch_add(1, Ordering::Relaxed);
-                job.done = true;
-                let _ = reply.send(Ok(Prefilled {
-                    ctx: stored,
-                    prefix_tokens,
-                    bytes,
-                    timing,
-                }));
+                self.finish(id, Ok(Answer::Prefilled(answer)));
             }
-            Work::Act {
-                ctx,
-                bytes: b,
-                machine,
-                ..
-            } => {
-                *ctx = Some(stored);
-                *b = bytes;
-                let draws = machine.start();
-                let groups = draws.and_then(|draws| {
-                    draws
-                        .into_iter()
-                        .map(|Draw { kind, rows, noise }| {
-                            let x = Tensor::from_vec(noise, (rows, h, d), &device)
-                                .map_err(|e| EngineError::Internal(e.to_string()))?;
-                            Ok(Group {
-                                kind,
-                                x,
-                                rows,
-                                k: 0,
-                                waited: 0,
-                            })
-                        })
-                        .collect::<Result<Vec<_>, EngineError>>()
-                });
+            Work::Act { machine, .. } => {
+                let groups = machine
+                    .start()
+                    .and_then(|draws| draws.into_iter().map(|d| Group::new(policy, d)).collect());
+                job.ctx = Some(ctx);
                 match groups {
-                    Ok(g) => job.groups = g,
-                    Err(e) => job.fail(stats, e),
+                    Ok(groups) => job.stage = Stage::Sampling(groups),
+                    Err(e) => self.finish(id, Err(e)),
                 }
             }
-            Work::Sample { .. } | Work::Compare { .. } => {}
+            Work::Sample | Work::Compare => {}
         }
     }
 
     /// One Euler step over the chosen groups. Returns `(rows, time)`.
     fn sample_stage(&mut self) -> Option<(usize, Duration)> {
-        let bound = self.config.max_wait_iterations;
-        // (job, group) of every group ready to step, most urgent first.
-        let mut ready: Vec<(usize, usize)> = Vec::new();
-        for (i, job) in self.jobs.iter().enumerate() {
-            if !job.done && !self.waits(i) {
-                ready.extend((0..job.groups.len()).map(|g| (i, g)));
-            }
-        }
-        if ready.is_empty() {
-            return None;
-        }
-        // Each tenant's groups within its share of the model: only those are offered.
-        let per_row = self.costs.per_row;
-        let items: Vec<(usize, f64)> = ready
-            .iter()
-            .map(|&(i, g)| (i, per_row * self.jobs[i].groups[g].rows as f64))
-            .collect();
-        let ready: Vec<(usize, usize)> = self
-            .within_shares(&items)
-            .into_iter()
-            .map(|k| ready[k])
-            .collect();
-        let candidates: Vec<Ready> = ready
-            .iter()
-            .map(|&(i, g)| {
-                let job = &self.jobs[i];
-                let group = &job.groups[g];
-                Ready {
+        // Decide.
+        let mut items: Vec<Candidate<(u64, usize)>> = Vec::new();
+        for (id, job) in self.runnable() {
+            if let Stage::Sampling(groups) = &job.stage {
+                items.extend(groups.iter().enumerate().map(|(g, group)| Candidate {
+                    key: (id, g),
+                    job: id,
                     size: group.rows,
                     base: group.kind == RowKind::Base,
                     waited: group.waited,
-                    due: job.due,
-                    seq: job.seq,
-                    rank: 0,
-                    served: self.shares.order(&job.tenant),
-                }
-            })
-            .collect();
-        let tenants: Vec<&str> = ready.iter().map(|&(i, _)| &*self.jobs[i].tenant).collect();
-        let candidates = with_caller_ranks(candidates, &tenants);
-        let chosen: Vec<(usize, usize)> =
-            choose_rows(&candidates, self.config.max_batch_rows, bound)
-                .into_iter()
-                .map(|k| ready[k])
-                .collect();
-        let rows: usize = chosen
+                }));
+            }
+        }
+        if items.is_empty() {
+            return None;
+        }
+        let (max_rows, bound) = (self.config.max_batch_rows, self.config.max_wait_iterations);
+        let (offered, chosen) = self.decide(items, self.costs.per_row, |ready| {
+            choose_rows(ready, max_rows, bound)
+        });
+        let rows: usize = offered
             .iter()
-            .map(|&(i, g)| self.jobs[i].groups[g].rows)
+            .filter(|item| chosen.contains(&item.key))
+            .map(|item| item.size)
             .sum();
+        // Run.
         let start = Instant::now();
         let result = {
-            let policy = self.policy;
             let mut step: Vec<StepRows<'_>> = Vec::with_capacity(chosen.len());
-            for (i, job) in self.jobs.iter_mut().enumerate() {
-                let steps = job.steps;
-                let Some(ctx) = (match &job.work {
-                    Work::Prefill { .. } => None,
-                    Work::Sample { ctx, .. } | Work::Compare { ctx, .. } => Some(&ctx.ctx),
-                    Work::Act { ctx, .. } => ctx.as_ref().map(|c| &c.ctx),
-                }) else {
+            for (&id, job) in self.jobs.iter_mut() {
+                let (Some(ctx), Stage::Sampling(groups)) = (&job.ctx, &mut job.stage) else {
                     continue;
                 };
-                let guidance = job.guidance.as_ref();
-                for (g, group) in job.groups.iter_mut().enumerate() {
-                    if chosen.contains(&(i, g)) {
+                for (g, group) in groups.iter_mut().enumerate() {
+                    if chosen.contains(&(id, g)) {
                         step.push(StepRows {
-                            ctx,
+                            ctx: &ctx.ctx,
                             x: &mut group.x,
                             k: group.k,
-                            steps,
-                            guidance,
+                            steps: job.steps,
+                            guidance: job.guidance.as_ref(),
                         });
                     }
                 }
             }
+            let policy = self.policy;
             guarded(self.stats, || Ok(batch::euler_step(policy, &mut step)?))
         };
         let took = start.elapsed();
+        // Apply.
         let jobs = &self.jobs;
-        self.shares.charge(
-            took.as_secs_f64(),
-            chosen
-                .iter()
-                .map(|&(i, g)| (&*jobs[i].tenant, jobs[i].groups[g].rows)),
-        );
-        for &(i, _) in &chosen {
-            self.jobs[i].sample_start.get_or_insert(start);
+        let charged = offered
+            .iter()
+            .filter(|item| chosen.contains(&item.key))
+            .map(|item| (&*jobs[&item.job].tenant, item.size));
+        self.shares.charge(took.as_secs_f64(), charged);
+        for &(id, _) in &chosen {
+            let job = self.jobs.get_mut(&id).expect("chosen jobs are admitted");
+            job.started.get_or_insert(start);
+            job.sample_start.get_or_insert(start);
         }
         if let Err(e) = result {
-            // `chosen` is in urgency order: a job with two groups may appear apart, and it
-            // fails once.
-            let mut failed: Vec<usize> = chosen.iter().map(|&(i, _)| i).collect();
-            failed.sort_unstable();
-            failed.dedup();
-            for i in failed {
-                self.jobs[i].fail(self.stats, e.clone());
+            for &(id, _) in &chosen {
+                self.finish(id, Err(e.clone()));
             }
             return Some((rows, took));
         }
         // Advance the chosen groups; count the wait of the others offered (what waits for
         // its caller's share was not offered: that is not the starvation bound's).
-        let mut finished: Vec<(usize, usize)> = Vec::new();
-        for &(i, g) in &ready {
-            let steps = self.jobs[i].steps;
-            let group = &mut self.jobs[i].groups[g];
-            if chosen.contains(&(i, g)) {
+        let mut finished: Vec<(u64, usize)> = Vec::new();
+        for item in &offered {
+            let (id, g) = item.key;
+            let job = self.jobs.get_mut(&id).expect("offered jobs are admitted");
+            let Stage::Sampling(groups) = &mut job.stage else {
+                continue;
+            };
+            let group = &mut groups[g];
+            if chosen.contains(&item.key) {
                 if group.kind == RowKind::Deliberation {
-                    ewma(
-                        &mut self.costs.deliberation_every,
-                        (group.waited + 1) as f64,
-                    );
+                    let every = (group.waited + 1) as f64;
+                    ewma(&mut self.costs.deliberation_every, every);
                 }
                 group.waited = 0;
                 group.k += 1;
-                if group.k >= steps {
-                    finished.push((i, g));
+                if group.k >= job.steps {
+                    finished.push(item.key);
                 }
             } else {
                 group.waited += 1;
@@ -1081,15 +962,18 @@ impl<'a> Scheduler<'a> {
         }
         // Highest group index first, so removing one keeps the others' indices.
         finished.sort_by(|a, b| b.cmp(a));
-        for (i, g) in finished {
-            let group = self.jobs[i].groups.remove(g);
-            self.drawn(i, group, start + took);
+        for (id, g) in finished {
+            let group = match self.jobs.get_mut(&id).map(|j| &mut j.stage) {
+                Some(Stage::Sampling(groups)) => groups.remove(g),
+                _ => continue,
+            };
+            self.drawn(id, group, start + took);
         }
         Some((rows, took))
     }
 
-    /// A group finished its steps.
-    fn drawn(&mut self, i: usize, group: Group, at: Instant) {
+    /// A group finished its steps: a Sample is answered, an Act's machine says what next.
+    fn drawn(&mut self, id: u64, group: Group, at: Instant) {
         let policy = self.policy;
         let normalized = match group
             .x
@@ -1098,81 +982,80 @@ impl<'a> Scheduler<'a> {
             .and_then(|x| x.to_vec1::<f32>())
         {
             Ok(padded) => policy.slice_actions(&padded, group.rows),
-            Err(e) => return self.jobs[i].fail(self.stats, EngineError::Internal(e.to_string())),
+            Err(e) => return self.finish(id, Err(internal(e))),
         };
-        let job = &mut self.jobs[i];
+        let Some(job) = self.jobs.get_mut(&id) else {
+            return;
+        };
         if let Some(s) = job.sample_start {
             job.timing.sample_us = micros(at.saturating_duration_since(s));
         }
-        let next = match &mut job.work {
-            Work::Sample { .. } => {
-                return self.sampled(i, normalized);
+        match &mut job.work {
+            Work::Sample => self.sampled(id, group.rows, normalized),
+            Work::Act { machine, .. } => {
+                let next = machine.drawn(group.kind, normalized);
+                self.act_next(id, next);
             }
-            Work::Act { machine, .. } => machine.drawn(group.kind, normalized),
-            Work::Prefill { .. } | Work::Compare { .. } => return,
-        };
-        self.act_next(i, next);
+            Work::Prefill | Work::Compare => {}
+        }
     }
 
-    /// A Sample job has its rows: uncertainty and answer.
-    fn sampled(&mut self, i: usize, normalized: Vec<f32>) {
+    /// A Sample has its `n` rows: their uncertainty, and the answer.
+    fn sampled(&mut self, id: u64, n: usize, normalized: Vec<f32>) {
         let info = self.policy.info();
-        let (h, ad) = (info.horizon, info.action_dim);
-        let actions = self.policy.unnormalize_actions(&normalized);
-        let job = &mut self.jobs[i];
-        let Work::Sample { n, .. } = job.work else {
-            return;
-        };
-        let len = h * ad;
-        let uncertainty = if n >= 2 && ad > 0 {
-            dtw_distance(&normalized[..len], &normalized[len..2 * len], ad)
+        let len = info.horizon * info.action_dim;
+        let uncertainty = if n >= 2 && info.action_dim > 0 {
+            dtw_distance(
+                &normalized[..len],
+                &normalized[len..2 * len],
+                info.action_dim,
+            )
         } else {
             0.0
         };
-        let timing = job.timing;
-        let reply = match std::mem::replace(
-            &mut job.work,
-            Work::Prefill {
-                input: None,
-                reply: closed(),
-            },
-        ) {
-            Work::Sample { reply, .. } => reply,
-            _ => return,
+        let Some(job) = self.jobs.get(&id) else {
+            return;
         };
-        self.stats.executed.fetch_add(1, Ordering::Relaxed);
-        job.done = true;
-        let _ = reply.send(Ok(Sampled {
+        let answer = Sampled {
+            actions: self.policy.unnormalize_actions(&normalized),
             normalized,
-            actions,
             uncertainty,
-            timing,
-        }));
+            timing: job.timing(),
+        };
+        self.finish(id, Ok(Answer::Sampled(answer)));
     }
 
     /// Moves an Act on after its machine said `next`.
-    fn act_next(&mut self, i: usize, next: Next) {
+    fn act_next(&mut self, id: u64, next: Next) {
         match next {
             Next::Wait => {}
-            Next::Decide => self.decide(i),
+            Next::Decide => self.deliberate_or_shed(id),
             Next::Critic => {
-                self.jobs[i].critic_start.get_or_insert_with(Instant::now);
+                let Some(job) = self.jobs.get_mut(&id) else {
+                    return;
+                };
+                job.critic_start.get_or_insert_with(Instant::now);
+                let Work::Act { machine, .. } = &job.work else {
+                    return;
+                };
+                match machine.round() {
+                    Some(round) => job.stage = Stage::Critic(round),
+                    None => self.finish(id, Err(internal("the tournament has no round due"))),
+                }
             }
-            Next::Done => self.answer_act(i),
+            Next::Done => self.answer_act(id),
         }
     }
 
     /// AUTO's uncertainty exceeded the threshold: deliberate, unless nobody waits or the
-    /// deliberation cannot finish before the deadline.
-    fn decide(&mut self, i: usize) {
-        let info = self.policy.info();
-        let (h, d) = (info.horizon, info.max_action_dim);
-        let device = self.policy.device().clone();
-        let costs = self.costs;
-        let stats = self.stats;
-        let job = &mut self.jobs[i];
-        if let Some(deadline) = job.gone_or_late() {
-            return job.skip(stats, deadline);
+    /// deliberation cannot finish before the deadline (shed).
+    fn deliberate_or_shed(&mut self, id: u64) {
+        let (policy, costs) = (self.policy, self.costs);
+        let Some(job) = self.jobs.get_mut(&id) else {
+            return;
+        };
+        if let Some(late) = job.gone_or_late() {
+            return self.skip(id, late);
         }
         let steps = job.steps as f64;
         let Work::Act { machine, .. } = &mut job.work else {
@@ -1194,188 +1077,146 @@ impl<'a> Scheduler<'a> {
         if late && costs.iteration > 0.0 {
             machine.shed(Shed::Deadline);
             self.metrics.record_shed(Shed::Deadline.as_str());
-            return self.answer_act(i);
+            return self.answer_act(id);
         }
         let next = match machine.deliberate() {
-            Err(e) => return job.fail(stats, e),
+            Err(e) => return self.finish(id, Err(e)),
             Ok(Draw { rows: 0, .. }) => machine.nothing_more_to_draw(),
-            Ok(Draw { rows, noise, .. }) => match Tensor::from_vec(noise, (rows, h, d), &device) {
-                Ok(x) => {
-                    job.groups.push(Group {
-                        kind: RowKind::Deliberation,
-                        x,
-                        rows,
-                        k: 0,
-                        waited: 0,
-                    });
+            Ok(draw) => match (Group::new(policy, draw), &mut job.stage) {
+                (Ok(group), Stage::Sampling(groups)) => {
+                    groups.push(group);
                     Next::Wait
                 }
-                Err(e) => return job.fail(stats, EngineError::Internal(e.to_string())),
+                (Ok(_), _) => return self.finish(id, Err(internal("an act is not sampling"))),
+                (Err(e), _) => return self.finish(id, Err(e)),
             },
         };
-        self.act_next(i, next);
+        self.act_next(id, next);
     }
 
     /// Answers a finished Act.
-    fn answer_act(&mut self, i: usize) {
-        let policy = self.policy;
-        let stats = self.stats;
-        let job = &mut self.jobs[i];
-        if let Some(s) = job.critic_start {
-            job.timing.critic_us = micros(s.elapsed()).max(1);
-        }
-        let timing = job.timing;
-        let Work::Act { machine, .. } = &job.work else {
+    fn answer_act(&mut self, id: u64) {
+        let Some(job) = self.jobs.get(&id) else {
             return;
         };
-        let chosen = match machine.answer() {
-            Ok(c) => c,
-            Err(e) => return job.fail(stats, e),
-        };
-        let work = std::mem::replace(
-            &mut job.work,
-            Work::Prefill {
-                input: None,
-                reply: closed(),
-            },
-        );
-        let Work::Act {
-            ctx,
-            bytes,
-            keep,
-            reply,
-            ..
-        } = work
-        else {
+        let Work::Act { keep, machine } = &job.work else {
             return;
         };
-        stats
-            .critic_comparisons
-            .fetch_add(chosen.deliberation.comparisons as u64, Ordering::Relaxed);
-        stats.executed.fetch_add(1, Ordering::Relaxed);
-        job.done = true;
-        let _ = reply.send(Ok(Acted {
-            actions: policy.unnormalize_actions(&chosen.normalized),
-            deliberation: chosen.deliberation,
-            timing,
-            kept: if keep {
-                ctx.map(|ctx| Kept { ctx, bytes })
-            } else {
-                None
-            },
-        }));
+        let answer = machine.answer().map(|chosen| {
+            let comparisons = chosen.deliberation.comparisons as u64;
+            self.stats
+                .critic_comparisons
+                .fetch_add(comparisons, Ordering::Relaxed);
+            let kept = job.ctx.as_ref().filter(|_| *keep).map(|ctx| Kept {
+                ctx: Arc::clone(ctx),
+                bytes: ctx.ctx.byte_size(),
+            });
+            Answer::Acted(Acted {
+                actions: self.policy.unnormalize_actions(&chosen.normalized),
+                deliberation: chosen.deliberation,
+                timing: job.timing(),
+                kept,
+            })
+        });
+        self.finish(id, answer);
     }
 
     /// One critic pass over every pending round and Compare. Returns `(pairs, time)`.
     fn critic_stage(&mut self) -> Option<(usize, Duration)> {
-        let rounds: Vec<(usize, Round)> = self
-            .jobs
-            .iter()
-            .enumerate()
-            .filter(|(_, j)| !j.done && !self.waiting.contains(&j.tenant))
-            .filter_map(|(i, j)| j.critic_round().map(|r| (i, r)))
+        // Decide: every round due, of the tenants within their share.
+        let due: Vec<u64> = self
+            .runnable()
+            .filter(|(_, job)| matches!(job.stage, Stage::Critic(_)))
+            .map(|(id, _)| id)
             .collect();
-        if rounds.is_empty() {
+        if due.is_empty() {
             return None;
         }
         let start = Instant::now();
         let Some(critic) = self.critic else {
-            for (i, _) in rounds {
-                self.jobs[i].fail(
-                    self.stats,
-                    EngineError::FailedPrecondition("no critic is loaded".into()),
-                );
+            for id in due {
+                let e = EngineError::FailedPrecondition("no critic is loaded".into());
+                self.finish(id, Err(e));
             }
             return None;
         };
-        // The critic's per-context features, built at most once per context.
-        let mut ok = Vec::new();
-        for (i, round) in rounds {
-            self.jobs[i].critic_start.get_or_insert(start);
-            let built = self.jobs[i].context().map(|c| {
-                guarded(self.stats, || {
+        // Run: the critic's per-context features, built at most once per context, then
+        // one pass over every round.
+        let mut ready = Vec::new();
+        for id in due {
+            let job = self.jobs.get_mut(&id).expect("due jobs are admitted");
+            job.started.get_or_insert(start);
+            job.critic_start.get_or_insert(start);
+            let built = match &job.ctx {
+                Some(c) => guarded(self.stats, || {
                     c.critic_context(critic, self.policy, self.stats)
                         .map(|_| ())
-                })
-            });
+                }),
+                None => Err(internal("no context")),
+            };
             match built {
-                Some(Ok(())) => ok.push((i, round)),
-                Some(Err(e)) => self.jobs[i].fail(self.stats, e),
-                None => self.jobs[i].fail(self.stats, EngineError::Internal("no context".into())),
+                Ok(()) => ready.push(id),
+                Err(e) => self.finish(id, Err(e)),
             }
         }
-        let pairs: usize = ok.iter().map(|(_, r)| r.pairs).sum();
-        let result = {
-            let groups: Vec<_> = ok
-                .iter()
-                .filter_map(|(i, r)| {
-                    let cctx = self.jobs[*i].context()?.built_critic_context()?;
-                    Some((cctx, r.a.as_slice(), r.b.as_slice(), r.pairs, r.symmetric))
-                })
-                .collect();
-            if groups.len() == ok.len() {
-                guarded(self.stats, || Ok(batch::compare(critic, &groups)?))
-            } else {
-                Err(EngineError::Internal("a critic context is missing".into()))
-            }
+        let rounds: Vec<(u64, &Round)> = ready
+            .iter()
+            .filter_map(|id| match &self.jobs[id].stage {
+                Stage::Critic(round) => Some((*id, round)),
+                _ => None,
+            })
+            .collect();
+        let groups: Vec<_> = rounds
+            .iter()
+            .filter_map(|(id, round)| {
+                let cctx = self.jobs[id].ctx.as_ref()?.built_critic_context()?;
+                Some((cctx, *round))
+            })
+            .collect();
+        let result = if groups.len() == ready.len() {
+            guarded(self.stats, || Ok(batch::compare(critic, &groups)?))
+        } else {
+            Err(internal("a critic context is missing"))
         };
         let took = start.elapsed();
+        // Apply.
+        let pairs: Vec<(u64, usize)> = rounds.iter().map(|(id, r)| (*id, r.pairs)).collect();
         let jobs = &self.jobs;
-        self.shares.charge(
-            took.as_secs_f64(),
-            ok.iter().map(|(i, r)| (&*jobs[*i].tenant, r.pairs)),
-        );
+        let charged = pairs.iter().map(|&(id, n)| (&*jobs[&id].tenant, n));
+        self.shares.charge(took.as_secs_f64(), charged);
         match result {
             Err(e) => {
-                for (i, _) in ok {
-                    self.jobs[i].fail(self.stats, e.clone());
+                for id in ready {
+                    self.finish(id, Err(e.clone()));
                 }
             }
             Ok(probs) => {
-                for ((i, round), p) in ok.into_iter().zip(probs) {
-                    self.scored(i, round.pairs, p);
+                for (&(id, n), p) in pairs.iter().zip(probs) {
+                    self.scored(id, n, p);
                 }
             }
         }
-        Some((pairs, took))
+        Some((pairs.iter().map(|p| p.1).sum(), took))
     }
 
-    /// A job's critic round (or Compare) was scored.
-    fn scored(&mut self, i: usize, n: usize, p: Vec<f32>) {
-        let job = &mut self.jobs[i];
+    /// A job's critic round (`n` pairs) was scored: a Compare is answered, an Act's
+    /// tournament goes on.
+    fn scored(&mut self, id: u64, n: usize, p: Vec<f32>) {
+        let Some(job) = self.jobs.get_mut(&id) else {
+            return;
+        };
         match &mut job.work {
             Work::Act { machine, .. } => {
                 let next = machine.scored(&p);
-                self.act_next(i, next);
+                self.act_next(id, next);
             }
-            Work::Compare { .. } => {
-                self.stats
-                    .critic_comparisons
-                    .fetch_add(n as u64, Ordering::Relaxed);
-                if let Some(s) = job.critic_start {
-                    job.timing.critic_us = micros(s.elapsed()).max(1);
-                }
-                job.timing.queue_us = micros(
-                    job.critic_start
-                        .unwrap_or_else(Instant::now)
-                        .saturating_duration_since(job.enqueued),
-                );
-                let timing = job.timing;
-                let reply = match std::mem::replace(
-                    &mut job.work,
-                    Work::Prefill {
-                        input: None,
-                        reply: closed(),
-                    },
-                ) {
-                    Work::Compare { reply, .. } => reply,
-                    _ => return,
-                };
-                self.stats.executed.fetch_add(1, Ordering::Relaxed);
-                job.done = true;
-                let _ = reply.send(Ok(Compared { p, timing }));
+            Work::Compare => {
+                let stats = &self.stats.critic_comparisons;
+                stats.fetch_add(n as u64, Ordering::Relaxed);
+                let timing = job.timing();
+                self.finish(id, Ok(Answer::Compared(Compared { p, timing })));
             }
-            Work::Prefill { .. } | Work::Sample { .. } => {}
+            Work::Prefill | Work::Sample => {}
         }
     }
 }

@@ -27,7 +27,9 @@ use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
 use super::fields::PlainNames;
-use super::protocol::{deadline_exceeded, Acted, Command, Compared, Kept, StoredContext, Whose};
+use super::protocol::{
+    deadline_exceeded, Acted, Command, Compared, Kept, Prefilled, Sampled, StoredContext, Whose,
+};
 use super::request::{
     ActRequest, ClutchOptions, CompareRequest, NoiseSpec, Observation, PrefillRequest, Rules,
     SampleRequest,
@@ -207,15 +209,8 @@ impl Engine {
         let admitted = Arc::new(self.admit(caller, req.observation.in_flight_bytes())?);
         let slot = self.inner.worker.reserve()?;
         let (obs, preprocess_us) = self.preprocess(req.observation, caller, &admitted).await?;
-        let p = slot
-            .call(
-                |reply| Command::Prefill {
-                    obs,
-                    preprocess_us,
-                    reply,
-                },
-                whose(caller),
-            )
+        let p: Prefilled = slot
+            .call(Command::Prefill { obs, preprocess_us }, whose(caller))
             .await?;
         let context_id = self.store(p.ctx, p.bytes, caller)?;
         let timing = p.timing.finished(start);
@@ -248,17 +243,16 @@ impl Engine {
         let _admitted = self.admit(caller, self.chunk_bytes(n))?;
         let ctx = self.context(&context_id, caller)?;
         let report = rtc.as_ref().map(Rtc::report);
-        let s = self
+        let s: Sampled = self
             .inner
             .worker
             .call(
-                |reply| Command::Sample {
+                Command::Sample {
                     ctx,
                     n,
                     steps,
                     noise,
                     rtc,
-                    reply,
                 },
                 whose(caller),
             )
@@ -319,7 +313,7 @@ impl Engine {
             kept,
         } = slot
             .call(
-                |reply| Command::Act {
+                Command::Act {
                     obs,
                     preprocess_us,
                     steps: clutch.steps,
@@ -327,7 +321,6 @@ impl Engine {
                     plan,
                     keep: keep_context,
                     rtc,
-                    reply,
                 },
                 whose(caller),
             )
@@ -443,13 +436,12 @@ impl Engine {
             .inner
             .worker
             .call(
-                |reply| Command::Compare {
+                Command::Compare {
                     ctx,
                     a,
                     b,
                     n: count,
                     symmetric,
-                    reply,
                 },
                 whose(caller),
             )
@@ -526,13 +518,13 @@ impl Engine {
     /// Puts a prefilled context in the store for `caller`; returns its id.
     fn store(
         &self,
-        ctx: StoredContext,
+        ctx: Arc<StoredContext>,
         bytes: usize,
         caller: &Caller,
     ) -> Result<String, EngineError> {
         self.contexts()
             .insert(
-                Arc::new(ctx),
+                ctx,
                 bytes,
                 caller.owner.as_ref(),
                 &caller.tenant(),

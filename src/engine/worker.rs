@@ -32,7 +32,7 @@ use tracing::Span;
 
 use super::config::{CriticSource, IterationHook, SchedulerConfig};
 use super::error::EngineError;
-use super::protocol::{deadline_exceeded, panic_message, Command, Envelope, Reply, Whose};
+use super::protocol::{deadline_exceeded, panic_message, Answer, Command, Envelope, Whose};
 use super::scheduler::Scheduler;
 use super::types::WorkerStats;
 use crate::model::critic::Critic;
@@ -172,12 +172,12 @@ impl Worker {
     /// Queues a job and waits for its answer, at most until the caller's deadline: then the answer is
     /// DEADLINE_EXCEEDED and the job is skipped (or abandoned after its prefill). Dropping
     /// the returned future abandons the job too.
-    pub(crate) async fn call<T>(
+    pub(crate) async fn call<T: TryFrom<Answer, Error = EngineError>>(
         &self,
-        make: impl FnOnce(Reply<T>) -> Command,
+        cmd: Command,
         caller: Whose,
     ) -> Result<T, EngineError> {
-        self.reserve()?.call(make, caller).await
+        self.reserve()?.call(cmd, caller).await
     }
 
     /// Takes a place in the queue now (a full queue refuses at once), for a job that is
@@ -239,9 +239,9 @@ pub(crate) struct Slot {
 impl Slot {
     /// Sends the job into the reserved place and waits for its answer (see
     /// [`Worker::call`]).
-    pub(crate) async fn call<T>(
+    pub(crate) async fn call<T: TryFrom<Answer, Error = EngineError>>(
         self,
-        make: impl FnOnce(Reply<T>) -> Command,
+        cmd: Command,
         caller: Whose,
     ) -> Result<T, EngineError> {
         let Whose { deadline, tenant } = caller;
@@ -252,7 +252,8 @@ impl Slot {
         let (reply, answer) = oneshot::channel();
         self.stats.queued.fetch_add(1, Ordering::Relaxed);
         self.permit.send(Envelope {
-            cmd: make(reply),
+            cmd,
+            reply,
             span: Span::current(),
             enqueued: Instant::now(),
             deadline,
@@ -274,9 +275,11 @@ impl Slot {
                 Err(_) => return Err(deadline_exceeded()),
             },
         };
-        answered.ok_or_else(|| {
-            EngineError::Unavailable("the model worker stopped before answering".into())
-        })?
+        answered
+            .ok_or_else(|| {
+                EngineError::Unavailable("the model worker stopped before answering".into())
+            })??
+            .try_into()
     }
 }
 
