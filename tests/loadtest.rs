@@ -31,7 +31,6 @@ fn config(calibration: usize) -> ServerConfig {
                 d_model: 32,
                 seed: 0,
             }),
-            default_percentile: Some(80.0),
             ..EngineConfig::default()
         },
         metrics_listen: Some("127.0.0.1:0".parse().unwrap()),

@@ -10,6 +10,9 @@ use tokio::net::TcpListener;
 
 use crate::cli::serve::{self as server, ServerConfig};
 use crate::cli::tools::KindArg;
+use crate::engine::calibration::{
+    valid_percentile, valid_threshold, PERCENTILE_RULE, THRESHOLD_RULE,
+};
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
@@ -398,17 +401,11 @@ fn plan(
     t: &TrafficArgs,
     wait: Duration,
 ) -> anyhow::Result<Plan> {
-    if let Some(p) = t.percentile {
-        anyhow::ensure!(
-            (0.0..=100.0).contains(&p),
-            "--percentile must be in 0..=100, got {p}"
-        );
+    if let Some(p) = t.percentile.filter(|p| !valid_percentile(*p)) {
+        anyhow::bail!("--percentile {PERCENTILE_RULE}, got {p}");
     }
-    if let Some(u) = t.threshold {
-        anyhow::ensure!(
-            u.is_finite() && u >= 0.0,
-            "--threshold must be finite and >= 0, got {u}"
-        );
+    if let Some(u) = t.threshold.filter(|u| !valid_threshold(*u)) {
+        anyhow::bail!("--threshold {THRESHOLD_RULE}, got {u}");
     }
     anyhow::ensure!(
         t.hz.is_finite() && t.hz > 0.0 && t.hz <= 10_000.0,
@@ -534,7 +531,6 @@ pub async fn demo(args: DemoArgs) -> anyhow::Result<()> {
                 d_model: 64,
                 seed: 0,
             }),
-            default_percentile: Some(80.0),
             ..EngineConfig::default()
         },
         metrics_listen: Some(metrics_listen),

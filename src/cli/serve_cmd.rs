@@ -12,7 +12,7 @@ use super::placement::{demo_model, PlacementArgs};
 use super::serve::{self as server, ServerConfig};
 use crate::api::server::GrpcLimits;
 use crate::auth::{AuthTokens, TlsFiles};
-use crate::engine::calibration::Calibration;
+use crate::engine::calibration::{Calibration, ClutchDefaults};
 use crate::engine::{
     AdmissionLimits, CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig,
 };
@@ -387,12 +387,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         Some(http_timeout("keepalive-interval", keepalive_interval)?)
     };
     let keepalive_timeout = http_timeout("keepalive-timeout", keepalive_timeout)?;
-    if !(0.0..=100.0).contains(&default_percentile) {
-        anyhow::bail!("--default-percentile must be in 0..=100, got {default_percentile}");
-    }
-    if let Some(t) = default_threshold.filter(|t| !(t.is_finite() && *t >= 0.0)) {
-        anyhow::bail!("--default-threshold must be finite and >= 0, got {t}");
-    }
+    let clutch_defaults = ClutchDefaults::new(Some(default_percentile), default_threshold)?;
     let calibration = match calibration {
         Some(path) => {
             let cal = Calibration::load(&path)
@@ -430,8 +425,7 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             context_quota_bytes: usize::try_from(context_quota_bytes).unwrap_or(usize::MAX),
             calibration,
             demo_calibration,
-            default_percentile: Some(default_percentile),
-            default_threshold,
+            clutch_defaults,
             critic,
             limits: Limits {
                 max_decoded_pixels,

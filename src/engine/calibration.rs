@@ -2,6 +2,8 @@
 //! and the order in which a request's threshold is resolved (`docs/CLUTCH.md#threshold-order`).
 //!
 //! Owns: the calibration JSON format, its validation, percentile computation and lookup,
+//! the threshold and percentile rules ([`valid_threshold`], [`valid_percentile`]: every
+//! front end, `serve`'s defaults ([`ClutchDefaults`]) and `eval-clutch` check with these),
 //! and [`resolve_threshold`].
 //!
 //! Invariant: a [`Calibration`] that came out of [`Calibration::from_samples`],
@@ -11,7 +13,6 @@
 //! [`Calibration::threshold_at`] is finite, non-negative and non-decreasing in its
 //! argument. [`resolve_threshold`] only ever returns a finite threshold `>= 0`.
 
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -317,54 +318,17 @@ impl Calibration {
     }
 }
 
-/// Where a resolved clutch threshold came from (highest priority first).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ThresholdSource {
-    /// The request's explicit `clutch.threshold`.
-    RequestThreshold,
-    /// The request's `clutch.percentile` (the value), looked up in the calibration.
-    RequestPercentile(f32),
-    /// The server's default percentile (the value; 80 unless configured), looked up in
-    /// the calibration.
-    ServerDefaultPercentile(f32),
-    /// The server's configured default threshold.
-    ServerDefaultThreshold,
-}
-
-impl fmt::Display for ThresholdSource {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::RequestThreshold => write!(f, "request threshold"),
-            Self::RequestPercentile(p) => write!(f, "request percentile {p} of calibration"),
-            Self::ServerDefaultPercentile(p) => {
-                write!(f, "server default percentile {p} of calibration")
-            }
-            Self::ServerDefaultThreshold => write!(f, "server default threshold"),
-        }
-    }
-}
-
-/// The status class of a [`ThresholdError`], for mapping onto gRPC codes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ThresholdErrorKind {
-    /// The request carried a malformed value (gRPC INVALID_ARGUMENT).
-    InvalidArgument,
-    /// The loaded artifacts or configuration cannot serve the request (gRPC
-    /// FAILED_PRECONDITION).
-    FailedPrecondition,
-}
-
 /// Why no clutch threshold could be resolved.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ThresholdError {
     /// `clutch.threshold` is NaN, infinite or negative.
-    #[error("clutch.threshold must be finite and >= 0, got {value}")]
+    #[error("clutch.threshold {THRESHOLD_RULE}, got {value}")]
     InvalidThreshold {
         /// The rejected value.
         value: f32,
     },
     /// `clutch.percentile` is NaN or outside 0..100.
-    #[error("clutch.percentile must be in 0..100, got {value}")]
+    #[error("clutch.percentile {PERCENTILE_RULE}, got {value}")]
     InvalidPercentile {
         /// The rejected value.
         value: f32,
@@ -380,10 +344,12 @@ pub enum ThresholdError {
         percentile: f32,
     },
     /// A configured server default is unusable.
-    #[error("server default {what} is invalid: {value} (percentile must be in 0..100, threshold finite and >= 0)")]
+    #[error("--default-{what} {rule}, got {value}")]
     InvalidServerDefault {
         /// `"percentile"` or `"threshold"`.
         what: &'static str,
+        /// Its rule.
+        rule: &'static str,
         /// The configured value.
         value: f32,
     },
@@ -397,89 +363,101 @@ pub enum ThresholdError {
     NoThreshold,
 }
 
-impl ThresholdError {
-    /// The status class: malformed request values are invalid arguments, everything
-    /// else is a failed precondition (something must be loaded or configured).
-    pub fn kind(&self) -> ThresholdErrorKind {
-        match self {
-            Self::InvalidThreshold { .. } | Self::InvalidPercentile { .. } => {
-                ThresholdErrorKind::InvalidArgument
-            }
-            Self::PercentileWithoutCalibration { .. }
-            | Self::InvalidServerDefault { .. }
-            | Self::NoThreshold => ThresholdErrorKind::FailedPrecondition,
-        }
-    }
-}
-
-/// The threshold rule: finite and `>= 0`.
+/// The threshold rule: finite and `>= 0` ([`THRESHOLD_RULE`] says it in words).
 pub fn valid_threshold(t: f32) -> bool {
     t.is_finite() && t >= 0.0
 }
 
-/// The percentile rule: in `0..=100`.
+/// The percentile rule: in `0..=100` ([`PERCENTILE_RULE`]).
 pub fn valid_percentile(p: f32) -> bool {
     (0.0..=100.0).contains(&p)
 }
 
-/// Resolves the clutch threshold `tau` for mode AUTO, in the order of `docs/CLUTCH.md#threshold-order`:
+/// [`valid_threshold`] in the words of an error message.
+pub const THRESHOLD_RULE: &str = "must be finite and >= 0";
+/// [`valid_percentile`] in the words of an error message.
+pub const PERCENTILE_RULE: &str = "must be in 0..=100";
+
+/// What AUTO falls back on when a request names no threshold or percentile (`serve
+/// --default-percentile --default-threshold`), checked once, when it is made.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ClutchDefaults {
+    percentile: Option<f32>,
+    threshold: Option<f32>,
+}
+
+impl ClutchDefaults {
+    /// `percentile` is looked up in the calibration (80 when `None`); `threshold` is used
+    /// when there is no calibration.
+    pub fn new(percentile: Option<f32>, threshold: Option<f32>) -> Result<Self, ThresholdError> {
+        if let Some(value) = percentile.filter(|p| !valid_percentile(*p)) {
+            let (what, rule) = ("percentile", PERCENTILE_RULE);
+            return Err(ThresholdError::InvalidServerDefault { what, rule, value });
+        }
+        if let Some(value) = threshold.filter(|t| !valid_threshold(*t)) {
+            let (what, rule) = ("threshold", THRESHOLD_RULE);
+            return Err(ThresholdError::InvalidServerDefault { what, rule, value });
+        }
+        Ok(ClutchDefaults {
+            percentile,
+            threshold,
+        })
+    }
+
+    /// The percentile looked up in a calibration.
+    pub fn percentile(&self) -> f32 {
+        self.percentile.unwrap_or(DEFAULT_PERCENTILE)
+    }
+
+    /// The threshold used without a calibration.
+    pub fn threshold(&self) -> Option<f32> {
+        self.threshold
+    }
+}
+
+/// A request's own threshold and percentile, each by its rule (checked whatever the mode,
+/// so a malformed field is always an error).
+pub fn check_request(
+    threshold: Option<f32>,
+    percentile: Option<f32>,
+) -> Result<(), ThresholdError> {
+    if let Some(value) = threshold.filter(|t| !valid_threshold(*t)) {
+        return Err(ThresholdError::InvalidThreshold { value });
+    }
+    if let Some(value) = percentile.filter(|p| !valid_percentile(*p)) {
+        return Err(ThresholdError::InvalidPercentile { value });
+    }
+    Ok(())
+}
+
+/// Resolves the clutch threshold `tau` for mode AUTO, in the order of
+/// `docs/CLUTCH.md#threshold-order`:
 ///
 /// 1. the request's `threshold`;
 /// 2. the request's `percentile`, looked up in `calibration` (error if none is loaded);
-/// 3. `server_default_percentile` (80 when `None`) looked up in `calibration`, if one is
-///    loaded;
-/// 4. `server_default_threshold`;
-/// 5. otherwise a FAILED_PRECONDITION-kind error saying what to load.
+/// 3. the server's default percentile looked up in `calibration`, if one is loaded;
+/// 4. the server's default threshold;
+/// 5. otherwise [`ThresholdError::NoThreshold`].
 ///
-/// Request values present are validated even when a higher-priority one wins (a
-/// malformed field is always an INVALID_ARGUMENT). The returned threshold is finite and
-/// `>= 0`.
+/// The request's values are checked first ([`check_request`]); the defaults were checked
+/// when they were made. The returned threshold is finite and `>= 0`.
 pub fn resolve_threshold(
-    request_threshold: Option<f32>,
-    request_percentile: Option<f32>,
+    threshold: Option<f32>,
+    percentile: Option<f32>,
     calibration: Option<&Calibration>,
-    server_default_percentile: Option<f32>,
-    server_default_threshold: Option<f32>,
-) -> Result<(f32, ThresholdSource), ThresholdError> {
-    if let Some(value) = request_threshold.filter(|t| !valid_threshold(*t)) {
-        return Err(ThresholdError::InvalidThreshold { value });
-    }
-    if let Some(value) = request_percentile.filter(|p| !valid_percentile(*p)) {
-        return Err(ThresholdError::InvalidPercentile { value });
-    }
-    if let Some(t) = request_threshold {
-        return Ok((t, ThresholdSource::RequestThreshold));
-    }
-    if let Some(percentile) = request_percentile {
-        let cal = calibration.ok_or(ThresholdError::PercentileWithoutCalibration { percentile })?;
-        return Ok((
-            cal.threshold_at(percentile),
-            ThresholdSource::RequestPercentile(percentile),
-        ));
-    }
-    if let Some(cal) = calibration {
-        let p = server_default_percentile.unwrap_or(DEFAULT_PERCENTILE);
-        if !valid_percentile(p) {
-            return Err(ThresholdError::InvalidServerDefault {
-                what: "percentile",
-                value: p,
-            });
+    defaults: ClutchDefaults,
+) -> Result<f32, ThresholdError> {
+    check_request(threshold, percentile)?;
+    match (threshold, percentile, calibration, defaults.threshold) {
+        (Some(t), _, _, _) => Ok(t),
+        (None, Some(p), Some(cal), _) => Ok(cal.threshold_at(p)),
+        (None, Some(percentile), None, _) => {
+            Err(ThresholdError::PercentileWithoutCalibration { percentile })
         }
-        return Ok((
-            cal.threshold_at(p),
-            ThresholdSource::ServerDefaultPercentile(p),
-        ));
+        (None, None, Some(cal), _) => Ok(cal.threshold_at(defaults.percentile())),
+        (None, None, None, Some(t)) => Ok(t),
+        (None, None, None, None) => Err(ThresholdError::NoThreshold),
     }
-    if let Some(t) = server_default_threshold {
-        if !valid_threshold(t) {
-            return Err(ThresholdError::InvalidServerDefault {
-                what: "threshold",
-                value: t,
-            });
-        }
-        return Ok((t, ThresholdSource::ServerDefaultThreshold));
-    }
-    Err(ThresholdError::NoThreshold)
 }
 
 #[cfg(test)]
@@ -698,55 +676,40 @@ mod tests {
         }
     }
 
-    #[test]
-    fn resolve_request_threshold_wins() {
-        let c = linear_cal();
-        let r = resolve_threshold(Some(0.7), Some(50.0), Some(&c), Some(90.0), Some(3.0)).unwrap();
-        assert_eq!(r, (0.7, ThresholdSource::RequestThreshold));
-        // Zero is a valid threshold.
-        let r = resolve_threshold(Some(0.0), None, None, None, None).unwrap();
-        assert_eq!(r, (0.0, ThresholdSource::RequestThreshold));
+    fn defaults(percentile: Option<f32>, threshold: Option<f32>) -> ClutchDefaults {
+        ClutchDefaults::new(percentile, threshold).unwrap()
     }
 
     #[test]
-    fn resolve_request_percentile_via_calibration() {
+    fn resolve_follows_the_threshold_order() {
+        // threshold_at(p) = 2p: each source gives its own value.
         let c = linear_cal();
-        let r = resolve_threshold(None, Some(50.0), Some(&c), Some(90.0), Some(3.0)).unwrap();
-        assert_eq!(r, (100.0, ThresholdSource::RequestPercentile(50.0)));
-    }
-
-    #[test]
-    fn resolve_request_percentile_without_calibration_is_an_error() {
-        let e = resolve_threshold(None, Some(50.0), None, Some(90.0), Some(3.0)).unwrap_err();
+        let d = defaults(Some(90.0), Some(3.0));
+        // 1. The request's threshold wins over everything (zero is a threshold).
         assert_eq!(
-            e,
-            ThresholdError::PercentileWithoutCalibration { percentile: 50.0 }
+            resolve_threshold(Some(0.7), Some(50.0), Some(&c), d),
+            Ok(0.7)
         );
-        assert_eq!(e.kind(), ThresholdErrorKind::FailedPrecondition);
-        assert!(e.to_string().contains("serve --calibration FILE"), "{e}");
+        assert_eq!(resolve_threshold(Some(0.0), None, None, d), Ok(0.0));
+        // 2. The request's percentile, in the calibration.
+        assert_eq!(resolve_threshold(None, Some(50.0), Some(&c), d), Ok(100.0));
+        // 3. The server's default percentile (80 unless configured) beats its threshold.
+        assert_eq!(resolve_threshold(None, None, Some(&c), d), Ok(180.0));
+        let unset = defaults(None, Some(3.0));
+        assert_eq!(resolve_threshold(None, None, Some(&c), unset), Ok(160.0));
+        // 4. The server's default threshold without a calibration.
+        assert_eq!(resolve_threshold(None, None, None, d), Ok(3.0));
     }
 
     #[test]
-    fn resolve_server_default_percentile_via_calibration() {
-        let c = linear_cal();
-        let r = resolve_threshold(None, None, Some(&c), Some(90.0), Some(3.0)).unwrap();
-        assert_eq!(r, (180.0, ThresholdSource::ServerDefaultPercentile(90.0)));
-        // Unconfigured default percentile is 80, and beats a server default threshold.
-        let r = resolve_threshold(None, None, Some(&c), None, Some(3.0)).unwrap();
-        assert_eq!(r, (160.0, ThresholdSource::ServerDefaultPercentile(80.0)));
-    }
-
-    #[test]
-    fn resolve_server_default_threshold_without_calibration() {
-        let r = resolve_threshold(None, None, None, Some(90.0), Some(3.0)).unwrap();
-        assert_eq!(r, (3.0, ThresholdSource::ServerDefaultThreshold));
-    }
-
-    #[test]
-    fn resolve_nothing_is_failed_precondition_saying_what_to_load() {
-        let e = resolve_threshold(None, None, None, Some(80.0), None).unwrap_err();
+    fn resolve_without_a_source_says_what_is_missing() {
+        let d = defaults(Some(90.0), Some(3.0));
+        assert_eq!(
+            resolve_threshold(None, Some(50.0), None, d),
+            Err(ThresholdError::PercentileWithoutCalibration { percentile: 50.0 })
+        );
+        let e = resolve_threshold(None, None, None, defaults(Some(80.0), None)).unwrap_err();
         assert_eq!(e, ThresholdError::NoThreshold);
-        assert_eq!(e.kind(), ThresholdErrorKind::FailedPrecondition);
         let msg = e.to_string();
         assert!(
             msg.contains("serve --calibration FILE") && msg.contains("clutch.threshold"),
@@ -757,34 +720,33 @@ mod tests {
     #[test]
     fn resolve_rejects_malformed_request_values() {
         let c = linear_cal();
+        let d = ClutchDefaults::default();
         for bad in [f32::NAN, f32::INFINITY, -0.1] {
-            let e = resolve_threshold(Some(bad), None, Some(&c), None, None).unwrap_err();
-            assert_eq!(e.kind(), ThresholdErrorKind::InvalidArgument);
-            assert!(e.to_string().contains("clutch.threshold"));
+            let e = resolve_threshold(Some(bad), None, Some(&c), d).unwrap_err();
+            assert!(matches!(e, ThresholdError::InvalidThreshold { .. }), "{e}");
         }
         for bad in [f32::NAN, -1.0, 100.5] {
-            // Validated even when a request threshold would win.
-            let e = resolve_threshold(Some(1.0), Some(bad), Some(&c), None, None).unwrap_err();
-            assert_eq!(e.kind(), ThresholdErrorKind::InvalidArgument);
-            assert!(e.to_string().contains("clutch.percentile"));
+            // Checked even when a request threshold would win.
+            let e = resolve_threshold(Some(1.0), Some(bad), Some(&c), d).unwrap_err();
+            assert!(matches!(e, ThresholdError::InvalidPercentile { .. }), "{e}");
         }
         // Percentile bounds are inclusive.
-        assert!(resolve_threshold(None, Some(0.0), Some(&c), None, None).is_ok());
-        assert!(resolve_threshold(None, Some(100.0), Some(&c), None, None).is_ok());
+        assert!(resolve_threshold(None, Some(0.0), Some(&c), d).is_ok());
+        assert!(resolve_threshold(None, Some(100.0), Some(&c), d).is_ok());
     }
 
     #[test]
-    fn resolve_rejects_invalid_server_defaults() {
-        let c = linear_cal();
-        let e = resolve_threshold(None, None, Some(&c), Some(101.0), None).unwrap_err();
-        assert_eq!(e.kind(), ThresholdErrorKind::FailedPrecondition);
-        let e = resolve_threshold(None, None, None, None, Some(-1.0)).unwrap_err();
-        assert!(matches!(
-            e,
-            ThresholdError::InvalidServerDefault {
-                what: "threshold",
-                ..
-            }
-        ));
+    fn server_defaults_are_checked_when_made() {
+        let e = ClutchDefaults::new(Some(101.0), None).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "--default-percentile must be in 0..=100, got 101"
+        );
+        let e = ClutchDefaults::new(None, Some(-1.0)).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "--default-threshold must be finite and >= 0, got -1"
+        );
+        assert!(ClutchDefaults::new(Some(100.0), Some(0.0)).is_ok());
     }
 }

@@ -76,6 +76,23 @@ impl ActPlan {
     }
 }
 
+/// The base rows of AUTO and ALWAYS: the first two chunks, whose DTW is the uncertainty.
+const BASE_ROWS: usize = 2;
+
+/// AUTO's rule: deliberate when the uncertainty of the first two chunks exceeds the
+/// threshold (`docs/CLUTCH.md#modes`).
+pub fn auto_deliberates(uncertainty: f32, threshold: f32) -> bool {
+    uncertainty > threshold
+}
+
+/// The noise `[candidates - 2, H, D]` a seeded AUTO step's deliberation draws with:
+/// the rows after the two base rows in the seed's stream (the order of the module docs).
+pub fn deliberation_noise(seed: u64, candidates: usize, horizon: usize, dim: usize) -> Vec<f32> {
+    let mut stream = NoiseStream::new(seed);
+    stream.next_chunks(BASE_ROWS, horizon, dim);
+    stream.next_chunks(candidates.saturating_sub(BASE_ROWS), horizon, dim)
+}
+
 /// Rows to draw: `rows` chunks of `kind` from `noise` `[rows, H, D]`.
 #[derive(Debug)]
 pub(crate) struct Draw {
@@ -207,7 +224,7 @@ impl ActMachine {
     fn base_rows(&self) -> usize {
         match self.plan {
             ActPlan::Never => 1,
-            ActPlan::Auto { .. } | ActPlan::Always(_) => 2,
+            ActPlan::Auto { .. } | ActPlan::Always(_) => BASE_ROWS,
         }
     }
 
@@ -257,7 +274,7 @@ impl ActMachine {
         match self.plan {
             ActPlan::Never => self.done(0, 0, 0),
             ActPlan::Auto { threshold, .. } if self.deliberation.is_none() => {
-                if self.uncertainty > threshold {
+                if auto_deliberates(self.uncertainty, threshold) {
                     self.triggered = true;
                     Next::Decide
                 } else {

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::admission::AdmissionLimits;
-use super::calibration::Calibration;
+use super::calibration::{Calibration, ClutchDefaults};
 use super::types::Limits;
 use crate::telemetry::Metrics;
 
@@ -43,10 +43,8 @@ pub struct EngineConfig {
     /// Without a calibration: compute one at start from synthetic observations (the
     /// embedded demo model only; such a threshold means nothing for a real robot).
     pub demo_calibration: Option<DemoCalibration>,
-    /// The percentile AUTO uses when the request names none (80 when `None`).
-    pub default_percentile: Option<f32>,
-    /// The threshold AUTO uses when neither the request nor a calibration gives one.
-    pub default_threshold: Option<f32>,
+    /// What AUTO uses when the request names no threshold or percentile.
+    pub clutch_defaults: ClutchDefaults,
     /// The critic, if any; a critic that fails to load fails the start.
     pub critic: Option<CriticSource>,
     /// Where the engine records its metrics (a private registry unless the server shares
@@ -71,8 +69,7 @@ impl Default for EngineConfig {
             limits: Limits::default(),
             calibration: None,
             demo_calibration: None,
-            default_percentile: None,
-            default_threshold: None,
+            clutch_defaults: ClutchDefaults::default(),
             critic: None,
             metrics: Metrics::new(""),
             scheduler: SchedulerConfig::default(),
@@ -97,15 +94,6 @@ impl Default for DemoCalibration {
             seed: 0,
         }
     }
-}
-
-/// What AUTO falls back on when a request names no threshold or percentile.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct ClutchDefaults {
-    /// The percentile looked up in the calibration (80 when `None`).
-    pub percentile: Option<f32>,
-    /// The threshold used when there is no calibration.
-    pub threshold: Option<f32>,
 }
 
 /// The scheduler's budgets (`serve --max-batch-prefill-tokens --max-batch-rows

@@ -26,10 +26,9 @@ pub mod worker;
 
 pub use crate::model::RtcSchedule;
 pub use admission::AdmissionLimits;
+pub use calibration::ClutchDefaults;
 pub use chunk::ChunkInput;
-pub use config::{
-    ClutchDefaults, CriticSource, DemoCalibration, EngineConfig, IterationHook, SchedulerConfig,
-};
+pub use config::{CriticSource, DemoCalibration, EngineConfig, IterationHook, SchedulerConfig};
 pub use error::EngineError;
 pub use fields::{Field, FieldNames, PlainNames, RtcPart};
 pub use request::{

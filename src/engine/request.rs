@@ -11,10 +11,10 @@
 use std::io::Cursor;
 
 use super::calibration::{
-    resolve_threshold, valid_percentile, valid_threshold, Calibration, ThresholdError,
+    check_request, resolve_threshold, Calibration, ClutchDefaults, ThresholdError, PERCENTILE_RULE,
+    THRESHOLD_RULE,
 };
 use super::chunk::{check_chunk, ChunkHorizon, ChunkInput};
-use super::config::ClutchDefaults;
 use super::error::EngineError;
 use super::fields::{invalid, ChunkPart, Field, FieldNames, ImagePart, NoisePart};
 use super::rtc::Rtc;
@@ -433,20 +433,7 @@ impl Clutch {
             selector,
             symmetric,
         } = options;
-        if let Some(t) = threshold.filter(|t| !valid_threshold(*t)) {
-            return Err(invalid(
-                names,
-                Field::Threshold,
-                format!("must be finite and >= 0, got {t}"),
-            ));
-        }
-        if let Some(p) = percentile.filter(|p| !valid_percentile(*p)) {
-            return Err(invalid(
-                names,
-                Field::Percentile,
-                format!("must be in 0..=100, got {p}"),
-            ));
-        }
+        check_request(threshold, percentile).map_err(|e| threshold_error(e, names))?;
         let max = info.limits.max_candidates;
         let candidates = match num_candidates {
             0 => info.default_clutch.num_candidates,
@@ -478,13 +465,10 @@ impl Clutch {
             }
         };
         let threshold = match mode {
-            ClutchMode::Auto => Some(Self::threshold(
-                calibration,
-                defaults,
-                threshold,
-                percentile,
-                names,
-            )?),
+            ClutchMode::Auto => Some(
+                resolve_threshold(threshold, percentile, calibration, defaults)
+                    .map_err(|e| threshold_error(e, names))?,
+            ),
             ClutchMode::Never | ClutchMode::Always => None,
         };
         Ok(Clutch {
@@ -497,59 +481,45 @@ impl Clutch {
         })
     }
 
-    fn threshold(
-        calibration: Option<&Calibration>,
-        defaults: ClutchDefaults,
-        threshold: Option<f32>,
-        percentile: Option<f32>,
-        names: &dyn FieldNames,
-    ) -> Result<f32, EngineError> {
-        resolve_threshold(
-            threshold,
-            percentile,
-            calibration,
-            defaults.percentile,
-            defaults.threshold,
-        )
-        .map(|(tau, _source)| tau)
-        .map_err(|e| match e {
-            // Checked above; kept for the function's own contract.
-            ThresholdError::InvalidThreshold { value } => invalid(
-                names,
-                Field::Threshold,
-                format!("must be finite and >= 0, got {value}"),
-            ),
-            ThresholdError::InvalidPercentile { value } => invalid(
-                names,
-                Field::Percentile,
-                format!("must be in 0..=100, got {value}"),
-            ),
-            ThresholdError::PercentileWithoutCalibration { percentile } => {
-                EngineError::FailedPrecondition(format!(
-                    "{} = {percentile} needs a calibration, and this server has none loaded \
-                     (its operator passes `serve --calibration FILE`); send a {} instead",
-                    names.name(Field::Percentile),
-                    names.name(Field::Threshold)
-                ))
-            }
-            ThresholdError::NoThreshold => EngineError::FailedPrecondition(format!(
-                "clutch mode AUTO needs an uncertainty threshold, and this server has no \
-                 calibration and no default threshold (its operator passes `serve \
-                 --calibration FILE` or `--default-threshold U`); send a {}, or use mode NEVER \
-                 or ALWAYS",
-                names.name(Field::Threshold)
-            )),
-            other @ ThresholdError::InvalidServerDefault { .. } => {
-                EngineError::FailedPrecondition(other.to_string())
-            }
-        })
-    }
-
     /// How many noise rows the step may draw: 1 in NEVER, the candidates otherwise.
     pub fn draws(&self) -> usize {
         match self.mode {
             ClutchMode::Never => 1,
             ClutchMode::Auto | ClutchMode::Always => self.candidates,
+        }
+    }
+}
+
+/// A threshold the clutch cannot use, as the caller hears it, in its front end's names.
+fn threshold_error(e: ThresholdError, names: &dyn FieldNames) -> EngineError {
+    match e {
+        ThresholdError::InvalidThreshold { value } => invalid(
+            names,
+            Field::Threshold,
+            format!("{THRESHOLD_RULE}, got {value}"),
+        ),
+        ThresholdError::InvalidPercentile { value } => invalid(
+            names,
+            Field::Percentile,
+            format!("{PERCENTILE_RULE}, got {value}"),
+        ),
+        ThresholdError::PercentileWithoutCalibration { percentile } => {
+            EngineError::FailedPrecondition(format!(
+                "{} = {percentile} needs a calibration, and this server has none loaded (its \
+                 operator passes `serve --calibration FILE`); send a {} instead",
+                names.name(Field::Percentile),
+                names.name(Field::Threshold)
+            ))
+        }
+        ThresholdError::NoThreshold => EngineError::FailedPrecondition(format!(
+            "clutch mode AUTO needs an uncertainty threshold, and this server has no \
+             calibration and no default threshold (its operator passes `serve --calibration \
+             FILE` or `--default-threshold U`); send a {}, or use mode NEVER or ALWAYS",
+            names.name(Field::Threshold)
+        )),
+        // Checked when the defaults were made (`ClutchDefaults::new`).
+        other @ ThresholdError::InvalidServerDefault { .. } => {
+            EngineError::FailedPrecondition(other.to_string())
         }
     }
 }
@@ -1082,10 +1052,7 @@ mod tests {
         assert!(
             matches!(clutch(auto, None, none), Err(EngineError::FailedPrecondition(m)) if m.contains("threshold"))
         );
-        let with_default = ClutchDefaults {
-            threshold: Some(2.5),
-            percentile: None,
-        };
+        let with_default = ClutchDefaults::new(None, Some(2.5)).unwrap();
         assert_eq!(
             clutch(auto, None, with_default).unwrap().threshold,
             Some(2.5)

@@ -20,9 +20,10 @@ use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
 
 use super::admission::{Admission, Admitted};
-use super::calibration::{Calibration, DEFAULT_PERCENTILE};
+use super::calibration::Calibration;
+use super::calibration::ClutchDefaults;
 use super::clutch::ActPlan;
-use super::config::{ClutchDefaults, EngineConfig};
+use super::config::EngineConfig;
 use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
@@ -88,13 +89,10 @@ impl Engine {
             (None, Some(d)) => Some(demo::calibration(&worker, &policy, &preprocessor, d).await?),
             (None, None) => None,
         };
-        let defaults = ClutchDefaults {
-            percentile: config.default_percentile,
-            threshold: config.default_threshold,
-        };
+        let defaults = config.clutch_defaults;
         // AUTO needs a threshold source; without one the default clutch is NEVER, so a
         // client that sends no clutch (openpi's, or a Control step without one) is served.
-        let auto = calibration.is_some() || defaults.threshold.is_some();
+        let auto = calibration.is_some() || defaults.threshold().is_some();
         if !auto {
             tracing::warn!(
                 "no calibration and no default threshold: the default clutch is NEVER (one \
@@ -107,10 +105,8 @@ impl Engine {
             } else {
                 ClutchMode::Never
             },
-            threshold: defaults.threshold,
-            percentile: calibration
-                .as_ref()
-                .map(|_| defaults.percentile.unwrap_or(DEFAULT_PERCENTILE)),
+            threshold: defaults.threshold(),
+            percentile: calibration.as_ref().map(|_| defaults.percentile()),
             num_candidates: 16.min(config.limits.max_candidates),
             num_steps: policy.default_steps,
             selector: if critic_loaded {

@@ -12,8 +12,9 @@
 //! One prefill per frame serves every setting, through the same `Engine` calls a server
 //! makes: NEVER is `Sample(1)` of the frame's seed (noise row 0), the clutch's first draw is
 //! `Sample(2)` (rows 0..2; its DTW is the uncertainty `U`), and a setting with N
-//! candidates deliberates iff `U > tau_p` (the calibration's threshold at its percentile)
-//! over rows 0..2 and rows 2..N drawn in one batch, as AUTO draws them (one extra draw per
+//! candidates deliberates by the clutch's own rule (`clutch::auto_deliberates`: `U > tau_p`,
+//! the calibration's threshold at its percentile) over rows 0..2 and rows 2..N drawn in one
+//! batch, the clutch's own noise rows (`clutch::deliberation_noise`; one extra draw per
 //! candidate count, shared by all percentiles and selectors). The critic's tournament runs
 //! round by round through `Compare` on that context; MEDOID is the server's function;
 //! RANDOM (the baseline showing what a selector adds) picks a seeded random candidate.
@@ -40,9 +41,9 @@ use serde::Serialize;
 
 use super::train::{data::same_path, Split};
 use super::Interrupt;
-use crate::engine::calibration::{valid_percentile, Calibration};
+use crate::engine::calibration::{valid_percentile, Calibration, PERCENTILE_RULE};
+use crate::engine::clutch::{auto_deliberates, deliberation_noise};
 use crate::engine::dtw::{dtw_distance, medoid};
-use crate::engine::noise::NoiseStream;
 use crate::engine::tournament::Bracket;
 use crate::engine::{
     Caller, ChunkInput, CompareOutput, CompareRequest, ContextId, CriticSource, Engine,
@@ -345,7 +346,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
     anyhow::ensure!(!o.candidates.is_empty(), "--candidates is empty");
     anyhow::ensure!(!o.selectors.is_empty(), "--selectors is empty");
     for &p in &o.percentiles {
-        anyhow::ensure!(valid_percentile(p), "--percentiles {p}: must be in 0..=100");
+        anyhow::ensure!(valid_percentile(p), "--percentiles {p}: {PERCENTILE_RULE}");
     }
     let with_critic = o.selectors.contains(&EvalSelector::Critic);
     anyhow::ensure!(
@@ -415,7 +416,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
     });
     anyhow::ensure!(
         valid_percentile(at_p),
-        "--at-percentile {at_p}: must be in 0..=100"
+        "--at-percentile {at_p}: {PERCENTILE_RULE}"
     );
     let steps = o.steps.unwrap_or(cal.steps as usize);
     if steps != cal.steps as usize {
@@ -491,7 +492,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
         // Which candidate counts some setting deliberates with on this frame.
         let needed: BTreeSet<usize> = plan
             .iter()
-            .filter(|(s, _)| u > s.threshold)
+            .filter(|(s, _)| auto_deliberates(u, s.threshold))
             .map(|(s, _)| s.candidates)
             .collect();
         // Rows 2..N of the frame's noise stream, one batch per N as AUTO draws them.
@@ -501,9 +502,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
                 (first.normalized.values.clone(), first.chunks.values.clone());
             let mut us = 0;
             if n > 2 {
-                let mut stream = NoiseStream::new(seed);
-                stream.next_chunks(2, h, pd);
-                let rows = stream.next_chunks(n - 2, h, pd);
+                let rows = deliberation_noise(seed, n, h, pd);
                 let SampleOutput {
                     chunks,
                     normalized: extra,
@@ -565,7 +564,7 @@ pub async fn run(o: &EvalClutchOptions, stop: &Interrupt) -> anyhow::Result<Eval
         let base_us = prefill_us + first.timing.sample_us;
         let mut rows = Vec::with_capacity(plan.len());
         for (s, _) in &plan {
-            let triggered = u > s.threshold;
+            let triggered = auto_deliberates(u, s.threshold);
             let (chunk, winner, us) = if triggered {
                 let (normalized, _, draw_us) = &cands[&s.candidates];
                 let (w, sel_us) = winners[&(s.selector, s.candidates)];
