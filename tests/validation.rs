@@ -305,6 +305,9 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
         .position(|w| w == b"IDAT")
         .expect("IDAT");
     truncated_png.truncate(idat + 4 + 3);
+    // A PNG header declaring 4096x2048 (the default budget's 8 Mi pixels alone).
+    let mut big_png_header = png(4096, 2048);
+    big_png_header.truncate(64);
     let unknown_ctx = "0123456789abcdef0123456789abcdef";
     let vocab = i.vocab_size;
 
@@ -415,6 +418,16 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             "image sides must be in 1..=4096, got 4097x1",
         ),
         bad(
+            "images past the request's decoded-pixels budget together",
+            prefill(obs_with(&|o| {
+                o.images[1].height = 2048;
+                o.images[1].width = 4096;
+                o.images[1].pixels = Some(pb::image::Pixels::Encoded(big_png_header.clone()));
+            })),
+            "observation.images[1].encoded",
+            "decode to 8388864 pixels, over the request's budget of 8388608 decoded pixels",
+        ),
+        bad(
             "encoded PNG whose declared height lies",
             prefill(encoded0(png(8, 6), 7, 0)),
             "observation.images[0].height",
@@ -469,6 +482,12 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             act(obs_with(&|o| o.token_ids = vec![1, vocab, 2])),
             "observation.token_ids[1]",
             &format!("must be below the vocabulary size {vocab}, got {vocab}"),
+        ),
+        bad(
+            "more token ids than the limit (their length is checked first)",
+            prefill(obs_with(&|o| o.token_ids = vec![u32::MAX; 4097])),
+            "observation.token_ids",
+            "must hold at most 4096 ids, got 4097",
         ),
         bad(
             "token id u32::MAX",

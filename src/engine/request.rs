@@ -774,207 +774,14 @@ impl CompareRequest {
 
 #[cfg(test)]
 mod tests {
+    // Each rejection is tested once, at the contract, by `tests/validation.rs`'s table (over
+    // gRPC, with the proto's field names); here what the constructors resolve, and the two
+    // rules that table's server (which has a critic) cannot reach.
     use super::*;
     use crate::engine::fields::PlainNames;
 
     fn info() -> EngineInfo {
         EngineInfo::example_pi0(1024)
-    }
-
-    fn rgb(camera: &str, h: u32, w: u32) -> RawImage {
-        RawImage {
-            camera: camera.into(),
-            pixels: Pixels::Rgb8 {
-                height: h,
-                width: w,
-                data: vec![0; (h * w * 3) as usize],
-            },
-        }
-    }
-
-    fn png(w: u32, h: u32) -> Vec<u8> {
-        let img = image::RgbImage::new(w, h);
-        let mut out = Vec::new();
-        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
-            .unwrap();
-        out
-    }
-
-    fn observation() -> RawObservation {
-        RawObservation {
-            images: vec![rgb("base_0_rgb", 4, 6)],
-            state: vec![0.5; 8],
-            instruction: "pick up the cube".into(),
-            token_ids: vec![],
-        }
-    }
-
-    /// `(field, rule)` of an invalid observation.
-    fn obs_err(o: RawObservation) -> (String, String) {
-        match Observation::new(o, &info(), &PlainNames) {
-            Err(EngineError::InvalidInput { field, rule }) => (field, rule),
-            other => panic!("expected InvalidInput, got {other:?}"),
-        }
-    }
-
-    #[test]
-    fn observation_rules_name_the_field() {
-        assert!(Observation::new(observation(), &info(), &PlainNames).is_ok());
-
-        let mut o = observation();
-        o.images.clear();
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "images");
-        assert!(r.contains("at least one image"), "{r}");
-
-        let mut o = observation();
-        o.images.push(rgb("top", 2, 2));
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "images[1].camera");
-        assert!(r.contains("unknown camera \"top\""), "{r}");
-
-        let mut o = observation();
-        o.images.push(rgb("base_0_rgb", 2, 2));
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "images[1].camera");
-        assert!(r.contains("more than once"), "{r}");
-
-        let mut o = observation();
-        o.images[0] = rgb("base_0_rgb", 0, 6);
-        assert_eq!(obs_err(o).0, "images[0].height");
-
-        let mut o = observation();
-        o.images[0].pixels = Pixels::Rgb8 {
-            height: 4,
-            width: 4097,
-            data: vec![],
-        };
-        assert_eq!(obs_err(o).0, "images[0].width");
-
-        let mut o = observation();
-        o.images[0].pixels = Pixels::Rgb8 {
-            height: 4,
-            width: 6,
-            data: vec![0; 5],
-        };
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "images[0].rgb8");
-        assert!(r.contains("4*6*3 = 72"), "{r}");
-
-        let mut o = observation();
-        o.state.pop();
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "state");
-        assert!(r.contains("state_dim = 8"), "{r}");
-
-        let mut o = observation();
-        o.state[3] = f32::NAN;
-        assert_eq!(obs_err(o).0, "state[3]");
-
-        let mut o = observation();
-        o.instruction = "x".repeat(4097);
-        assert_eq!(obs_err(o).0, "instruction");
-
-        let mut o = observation();
-        o.token_ids = vec![1, 2, 1024];
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "token_ids[2]");
-        assert!(r.contains("1024"), "{r}");
-
-        // The list's length is checked before its ids are looked at.
-        let mut o = observation();
-        o.token_ids = vec![1; crate::engine::types::Limits::default().max_token_ids + 1];
-        let (f, r) = obs_err(o);
-        assert_eq!(f, "token_ids");
-        assert!(r.contains("at most 4096 ids, got 4097"), "{r}");
-    }
-
-    #[test]
-    fn encoded_images_are_checked_from_their_header() {
-        let mut o = observation();
-        o.images[0].pixels = Pixels::Encoded(png(5, 3));
-        assert!(Observation::new(o.clone(), &info(), &PlainNames).is_ok());
-        o.images[0].pixels = Pixels::Encoded(b"not an image".to_vec());
-        assert_eq!(obs_err(o).0, "images[0].encoded");
-    }
-
-    #[test]
-    fn the_decoded_pixels_budget_names_the_image_past_it() {
-        let mut info = info();
-        info.limits.max_decoded_pixels = 5 * 3 + 4 * 6;
-        let mut o = observation();
-        o.images.push(RawImage {
-            camera: "left_wrist_0_rgb".into(),
-            pixels: Pixels::Encoded(png(5, 3)),
-        });
-        assert!(Observation::new(o.clone(), &info, &PlainNames).is_ok());
-        info.limits.max_decoded_pixels -= 1;
-        match Observation::new(o, &info, &PlainNames) {
-            Err(EngineError::InvalidInput { field, rule }) => {
-                assert_eq!(field, "images[1].encoded");
-                assert!(
-                    rule.contains("39 pixels") && rule.contains("budget of 38"),
-                    "{rule}"
-                );
-            }
-            other => panic!("{other:?}"),
-        }
-    }
-
-    fn sample(noise: NoiseSpec, n: usize, steps: usize) -> Result<SampleRequest, EngineError> {
-        SampleRequest::new("0011".into(), n, steps, noise, &info(), &PlainNames)
-    }
-
-    fn field_of<T: std::fmt::Debug>(r: Result<T, EngineError>) -> String {
-        match r {
-            Err(EngineError::InvalidInput { field, .. }) => field,
-            other => panic!("expected InvalidInput, got {other:?}"),
-        }
-    }
-
-    #[test]
-    fn sample_rules() {
-        let v = sample(NoiseSpec::Seed(7), 2, 0).unwrap();
-        assert_eq!(v.noise, Noise::Seed(7));
-        assert_eq!(v.steps, 10, "0 = the model's default steps");
-        assert_eq!(
-            field_of(SampleRequest::new(
-                String::new(),
-                2,
-                0,
-                NoiseSpec::Seed(7),
-                &info(),
-                &PlainNames
-            )),
-            "context_id"
-        );
-        assert_eq!(field_of(sample(NoiseSpec::Seed(7), 0, 0)), "num_samples");
-        assert_eq!(field_of(sample(NoiseSpec::Seed(7), 65, 0)), "num_samples");
-        assert_eq!(field_of(sample(NoiseSpec::Seed(7), 2, 101)), "num_steps");
-        let noise =
-            |count, horizon, dim, len| NoiseSpec::explicit(count, horizon, dim, vec![0.1; len]);
-        assert!(
-            matches!(sample(noise(2, 50, 32, 3200), 2, 0).unwrap().noise, Noise::Explicit(v) if v.len() == 3200)
-        );
-        assert_eq!(
-            field_of(sample(noise(1, 50, 32, 1600), 2, 0)),
-            "noise.count"
-        );
-        assert_eq!(
-            field_of(sample(noise(2, 49, 32, 3136), 2, 0)),
-            "noise.horizon"
-        );
-        assert_eq!(field_of(sample(noise(2, 50, 7, 700), 2, 0)), "noise.dim");
-        assert_eq!(
-            field_of(sample(noise(2, 50, 32, 3199), 2, 0)),
-            "noise.values"
-        );
-        let mut values = vec![0.1; 3200];
-        values[17] = f32::INFINITY;
-        assert_eq!(
-            field_of(sample(NoiseSpec::explicit(2, 50, 32, values), 2, 0)),
-            "noise.values[17]"
-        );
     }
 
     fn clutch(
@@ -992,66 +799,17 @@ mod tests {
     }
 
     #[test]
-    fn clutch_rules() {
+    fn the_clutch_resolves_zeros_and_its_threshold_against_the_server() {
         let never = ClutchOptions::mode(ClutchMode::Never);
         let none = ClutchDefaults::default();
         let c = clutch(never, None, none).unwrap();
         assert_eq!(
-            (c.mode, c.threshold, c.candidates, c.steps),
-            (ClutchMode::Never, None, 16, 10)
+            (c.mode, c.threshold, c.candidates, c.steps, c.draws()),
+            (ClutchMode::Never, None, 16, 10, 1)
         );
-        assert_eq!(c.draws(), 1);
-        for (options, field) in [
-            (
-                ClutchOptions {
-                    threshold: Some(-1.0),
-                    ..never
-                },
-                "threshold",
-            ),
-            (
-                ClutchOptions {
-                    threshold: Some(f32::NAN),
-                    ..never
-                },
-                "threshold",
-            ),
-            (
-                ClutchOptions {
-                    percentile: Some(100.5),
-                    ..never
-                },
-                "percentile",
-            ),
-            (
-                ClutchOptions {
-                    num_candidates: 1,
-                    ..never
-                },
-                "num_candidates",
-            ),
-            (
-                ClutchOptions {
-                    num_candidates: 65,
-                    ..never
-                },
-                "num_candidates",
-            ),
-            (
-                ClutchOptions {
-                    num_steps: 101,
-                    ..never
-                },
-                "num_steps",
-            ),
-        ] {
-            assert_eq!(field_of(clutch(options, None, none)), field, "{options:?}");
-        }
-        // AUTO without any threshold source, explicitly asked for: FAILED_PRECONDITION.
+        // AUTO's threshold: the server's default, the request's own, a percentile of the
+        // calibration.
         let auto = ClutchOptions::mode(ClutchMode::Auto);
-        assert!(
-            matches!(clutch(auto, None, none), Err(EngineError::FailedPrecondition(m)) if m.contains("threshold"))
-        );
         let with_default = ClutchDefaults::new(None, Some(2.5)).unwrap();
         assert_eq!(
             clutch(auto, None, with_default).unwrap().threshold,
@@ -1062,21 +820,21 @@ mod tests {
             ..auto
         };
         assert_eq!(clutch(req, None, none).unwrap().threshold, Some(1.5));
-        // A percentile needs a calibration.
         let p = ClutchOptions {
             percentile: Some(50.0),
             ..auto
         };
-        assert!(matches!(
-            clutch(p, None, none),
-            Err(EngineError::FailedPrecondition(_))
-        ));
         let cal = Calibration::from_samples(&[0.0, 100.0], 10, "m").unwrap();
         assert_eq!(
             clutch(p, Some(&cal), none).unwrap().threshold,
             Some(cal.threshold_at(50.0))
         );
-        // The critic selector needs a critic.
+        // Without a critic the default selector is MEDOID and the critic one is refused.
+        let always = clutch(ClutchOptions::mode(ClutchMode::Always), None, none).unwrap();
+        assert_eq!(
+            (always.selector, always.pick, always.draws()),
+            (Selector::Medoid, Pick::Medoid, 16)
+        );
         let critic = ClutchOptions {
             selector: Selector::Critic,
             ..ClutchOptions::mode(ClutchMode::Always)
@@ -1084,76 +842,18 @@ mod tests {
         assert!(
             matches!(clutch(critic, None, none), Err(EngineError::FailedPrecondition(m)) if m.starts_with("selector:"))
         );
-        let always = clutch(ClutchOptions::mode(ClutchMode::Always), None, none).unwrap();
-        assert_eq!(
-            (always.selector, always.pick, always.draws()),
-            (Selector::Medoid, Pick::Medoid, 16)
-        );
     }
 
     #[test]
-    fn act_noise_covers_every_draw_of_the_step() {
-        let never = clutch(
-            ClutchOptions::mode(ClutchMode::Never),
-            None,
-            ClutchDefaults::default(),
-        )
-        .unwrap();
-        let obs = Observation::new(observation(), &info(), &PlainNames).unwrap();
-        let noise = NoiseSpec::explicit(2, 50, 32, vec![0.0; 3200]);
-        match ActRequest::with(obs, never, noise, false, &info(), &PlainNames) {
-            Err(EngineError::InvalidInput { field, rule }) => {
-                assert_eq!(field, "noise.count");
-                assert!(rule.contains("mode NEVER"), "{rule}");
-            }
-            other => panic!("{other:?}"),
-        }
-    }
-
-    #[test]
-    fn compare_rules() {
-        let mut info = info();
-        info.critic_loaded = true;
+    fn compare_needs_a_critic() {
         let chunk = || ChunkInput {
             horizon: 50,
             action_dim: 7,
             values: vec![0.5; 350],
         };
-        let good = || (Some(chunk()), Some(chunk()));
-        let req = |pairs: Vec<(Option<ChunkInput>, Option<ChunkInput>)>| {
-            CompareRequest::new("abc".into(), pairs, true, &info, &PlainNames)
-        };
-        let v = req(vec![good(), good()]).unwrap();
-        assert_eq!(
-            (v.count, v.a.len(), v.b.len(), v.symmetric),
-            (2, 700, 700, true)
-        );
-        assert_eq!(field_of(req(vec![])), "pairs");
-        assert_eq!(field_of(req(vec![good(); 257])), "pairs");
-        assert_eq!(
-            field_of(req(vec![good(), (Some(chunk()), None)])),
-            "pairs[1].b"
-        );
-        let mut bad = chunk();
-        bad.horizon = 49;
-        assert_eq!(
-            field_of(req(vec![(Some(bad), Some(chunk()))])),
-            "pairs[0].a.horizon"
-        );
-        let mut bad = chunk();
-        bad.values[3] = f32::INFINITY;
-        assert_eq!(
-            field_of(req(vec![
-                good(),
-                good(),
-                good(),
-                (Some(chunk()), Some(bad))
-            ])),
-            "pairs[3].b.values"
-        );
-        info.critic_loaded = false;
+        let pairs = vec![(Some(chunk()), Some(chunk()))];
         assert!(matches!(
-            CompareRequest::new("abc".into(), vec![good()], false, &info, &PlainNames),
+            CompareRequest::new("abc".into(), pairs, false, &info(), &PlainNames),
             Err(EngineError::FailedPrecondition(_))
         ));
     }
