@@ -914,6 +914,12 @@ fn cases(i: &pb::ModelInfo, ctx: &str, released: &str) -> Vec<Case> {
             "must be finite and > 0",
         ),
         bad(
+            "rtc control_period_s negative",
+            act_rtc(rtc_with(&|r| r.control_period_s = -1.0)),
+            "rtc.control_period_s",
+            "must be finite and >= 0",
+        ),
+        bad(
             "rtc unknown schedule",
             sample_rtc(ctx, rtc_with(&|r| r.schedule = 9)),
             "rtc.schedule",

@@ -252,6 +252,7 @@ impl RtcStream {
 
 #[cfg(test)]
 mod tests {
+    // Each rejection is tested once, at the contract: `tests/validation.rs`'s table.
     use super::*;
     use crate::engine::fields::PlainNames;
 
@@ -265,10 +266,6 @@ mod tests {
             action_dim: 7,
             values: (0..l * 7).map(|i| i as f32).collect(),
         }
-    }
-
-    fn err(o: RtcOptions) -> String {
-        Rtc::new(o, &info(), &PlainNames).unwrap_err().to_string()
     }
 
     #[test]
@@ -294,59 +291,6 @@ mod tests {
             (rep.inference_delay, rep.execution_horizon, rep.left_over),
             (3, 10, 15)
         );
-    }
-
-    #[test]
-    fn bad_rtc_names_the_field_and_the_rule() {
-        let with = |f: &dyn Fn(&mut RtcOptions)| {
-            let mut o = RtcOptions {
-                prev_chunk: Some(prev(20)),
-                ..RtcOptions::default()
-            };
-            f(&mut o);
-            err(o)
-        };
-        for (e, want) in [
-            (with(&|o| o.prev_chunk = None), "prev_chunk: is required"),
-            (
-                with(&|o| o.prev_chunk = Some(prev(0))),
-                "prev_chunk.horizon: must be in 1..=50",
-            ),
-            (
-                with(&|o| o.prev_chunk = Some(prev(51))),
-                "prev_chunk.horizon: must be in 1..=50",
-            ),
-            (
-                with(&|o| o.prev_chunk.as_mut().unwrap().action_dim = 6),
-                "prev_chunk.action_dim: must be the model's action_dim 7",
-            ),
-            (
-                with(&|o| o.prev_chunk.as_mut().unwrap().values[3] = f32::NAN),
-                "prev_chunk.values: must be finite, got NaN at index 3",
-            ),
-            (
-                with(&|o| o.inference_delay = Some(21)),
-                "inference_delay: must be at most",
-            ),
-            (
-                with(&|o| o.max_guidance_weight = Some(0.0)),
-                "max_guidance_weight: must be finite and > 0",
-            ),
-            (
-                with(&|o| o.max_guidance_weight = Some(f32::INFINITY)),
-                "max_guidance_weight: must be finite and > 0",
-            ),
-            (
-                with(&|o| o.executed_steps = 20),
-                "executed_steps: must be below",
-            ),
-            (
-                with(&|o| o.control_period_s = -1.0),
-                "control_period_s: must be finite and >= 0",
-            ),
-        ] {
-            assert!(e.contains(&format!("rtc.{want}")), "{e}");
-        }
     }
 
     #[test]
