@@ -29,7 +29,7 @@ fi
 
 echo "== build"
 cargo build --bin vla-attc
-cargo test --no-run --test openpi >/dev/null 2>&1 || cargo test --no-run --test openpi
+cargo build --example grpc_act
 
 # serve_openpi LOG [FLAGS...]: starts the server; sets server_pid, grpc_addr, openpi_addr.
 serve_openpi() {
@@ -65,8 +65,7 @@ with urllib.request.urlopen(f"http://{sys.argv[1]}/healthz", timeout=10) as r:
 PY
 
 echo "== gRPC Act with seed 5 (server default clutch)"
-VLA_ATTC_GRPC_ADDR="$grpc_addr" VLA_ATTC_SEED=5 VLA_ATTC_ACT_JSON="$work/act.json" \
-  cargo test --test openpi -- --ignored --exact emit_grpc_act_json --quiet
+"$target/debug/examples/grpc_act" "http://$grpc_addr" 5 > "$work/act.json"
 
 echo "== openpi-client WebsocketClientPolicy, default settings"
 "$venv/bin/python" tests/openpi_client_check.py --host "${openpi_addr%:*}" --port "${openpi_addr##*:}" \

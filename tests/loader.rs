@@ -318,50 +318,6 @@ fn a_file_shorter_than_its_header_says_is_an_error_naming_it() {
     assert!(msg.contains("model.safetensors"), "{msg}");
 }
 
-/// A peak-RSS probe, run by hand under `/usr/bin/time -v` (ignored in `cargo test`):
-/// `VLA_ATTC_RSS_DIR=DIR cargo test --test loader -- --ignored --exact load_for_peak_rss`.
-/// Without `DIR/model.safetensors` it writes the `bench` preset there first (then run it
-/// again to measure). `VLA_ATTC_RSS_MODE=read-all` loads the way the loader did before the
-/// weights were read on demand: the whole file read into memory, every tensor copied out
-/// of it, all held while the model is built.
-#[test]
-#[ignore]
-fn load_for_peak_rss() {
-    use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
-    use vla_attc::model::PolicyKind;
-    let dir = std::path::PathBuf::from(std::env::var("VLA_ATTC_RSS_DIR").unwrap());
-    let file = dir.join("model.safetensors");
-    if !file.exists() {
-        write_checkpoint(&MakeTinyOptions {
-            kind: PolicyKind::Pi0,
-            preset: Preset::Bench,
-            seed: 0,
-            out: dir.clone(),
-        })
-        .unwrap();
-        eprintln!("wrote {}; run again to measure", dir.display());
-        return;
-    }
-    let opts = LoadOptions::default();
-    let p = if std::env::var("VLA_ATTC_RSS_MODE").as_deref() == Ok("read-all") {
-        let cfg = LeRobotConfig::load(&dir).unwrap();
-        let side = Sidecar::load(&dir).unwrap();
-        let w = {
-            let bytes = std::fs::read(&file).unwrap();
-            let raw = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-            Weights::from_tensors_on(raw, &file, &opts.placement).unwrap()
-        };
-        Policy::from_parts(&dir, &cfg, side.as_ref(), &w, &opts).unwrap()
-    } else {
-        Policy::load(&dir, &opts).unwrap()
-    };
-    eprintln!(
-        "loaded {} ({} bytes)",
-        p.fingerprint(),
-        std::fs::metadata(&file).unwrap().len()
-    );
-}
-
 /// The SmolVLA fixture built with its config and sidecar rewritten by `edit`, and its
 /// expert cut to the first `expert_layers` layers.
 fn smolvla_with(

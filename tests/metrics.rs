@@ -438,12 +438,11 @@ impl Drop for Child {
     }
 }
 
-/// Starts `vla-attc serve` (embedded demo model) on port 0 with metrics on port 0, sends
-/// traffic, scrapes and writes the scrape to `$VLA_ATTC_SCRAPE_OUT` (for `.ci/run`'s
-/// `promtool check metrics`).
+/// The real binary: `vla-attc serve` (embedded demo model) on port 0 with metrics on port
+/// 0, traffic, one scrape, which must match the metric table. With `$VLA_ATTC_SCRAPE_OUT`
+/// set the scrape is also written there (`.ci/run` sets it for `promtool check metrics`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "starts the serve binary; run by .ci/run with VLA_ATTC_SCRAPE_OUT set"]
-async fn ci_scrape_of_the_serve_binary() {
+async fn a_scrape_of_the_serve_binary_matches_the_metric_table() {
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vla-attc"))
         .args([
             "serve",
@@ -508,9 +507,8 @@ async fn ci_scrape_of_the_serve_binary() {
     assert!(status.contains("200"), "{status}");
     assert_scrape_matches_the_metric_table(&text);
     assert!(!text.contains("secret-marker"));
-    match std::env::var_os("VLA_ATTC_SCRAPE_OUT") {
-        Some(path) => std::fs::write(&path, &text).expect("write the scrape"),
-        None => print!("{text}"),
+    if let Some(path) = std::env::var_os("VLA_ATTC_SCRAPE_OUT") {
+        std::fs::write(&path, &text).expect("write the scrape");
     }
     drop(child);
 }

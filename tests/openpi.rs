@@ -492,38 +492,6 @@ async fn pings_while_working_two_clients_and_healthz() {
     }
 }
 
-/// For `scripts/openpi-client-check.sh`: the gRPC Act actions of the Python check's
-/// observation (frame `VLA_ATTC_FRAME`, default 0) with seed `VLA_ATTC_SEED` (default 5)
-/// and the server's default clutch, from the running server at `VLA_ATTC_GRPC_ADDR`,
-/// written as JSON to `VLA_ATTC_ACT_JSON`.
-#[tokio::test]
-#[ignore = "needs a running server; run by scripts/openpi-client-check.sh"]
-async fn emit_grpc_act_json() {
-    let env = |k: &str| std::env::var(k).unwrap_or_else(|_| panic!("{k} is required"));
-    let addr: SocketAddr = env("VLA_ATTC_GRPC_ADDR").parse().expect("an address");
-    let seed: u64 = std::env::var("VLA_ATTC_SEED").map_or(5, |s| s.parse().expect("seed"));
-    let frame: usize = std::env::var("VLA_ATTC_FRAME").map_or(0, |s| s.parse().expect("frame"));
-    let mut g = grpc(addr).await;
-    let info = g
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
-    let chunk = g
-        .act(grpc_act(frame, seed, None, &info.cameras))
-        .await
-        .expect("Act")
-        .into_inner()
-        .chunk
-        .expect("chunk");
-    let json = serde_json::json!({
-        "horizon": chunk.horizon,
-        "action_dim": chunk.action_dim,
-        "values": chunk.values,
-    });
-    std::fs::write(env("VLA_ATTC_ACT_JSON"), json.to_string()).expect("write the JSON");
-}
-
 /// Real-time chunking over openpi: `rtc/...` observation keys. The first step has no
 /// previous answer on the connection (unguided, `rtc.guided` false); the second is guided
 /// by the connection's last answer minus `rtc/executed_steps` with the given delay, and

@@ -5,7 +5,7 @@ metadata, infers a LIBERO-shaped observation and checks the actions' shape; with
 `--expect FILE` (JSON: {"horizon", "action_dim", "values": [...]}) or `--expect-values`
 it also checks that the actions equal those (gRPC Act with the same seed and images).
 
-The observation is the one `tests/openpi.rs` (`emit_grpc_act_json`) sends over gRPC:
+The observation is the one `examples/grpc_act.rs` sends over gRPC:
 32x32 images with pixel i of camera c = (i*7 + c*31 + k*13) % 256, a fixed 8-dim state,
 the prompt "pick up the red cube".
 
