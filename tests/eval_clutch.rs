@@ -3,12 +3,12 @@
 //! setting and seed (checked against `Engine::act`); only the critic's held-out frames are
 //! evaluated; progress lines on a non-terminal stderr; Ctrl-C keeps what is done.
 //!
-//! One test function: it sets the progress environment before anything runs. It runs on a
-//! current-thread runtime (`#[tokio::test]`'s default): the critic tournament used to
-//! block on the runtime (`block_in_place`), which panics there.
+//! One evaluation serves every test ([`evaluated`]): it sets the progress environment and
+//! the log capture before anything runs, and runs on a current-thread runtime, where the
+//! critic tournament used to panic (it blocked on the runtime with `block_in_place`).
 
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use vla_attc::dataset::{Dataset, FeatureMap};
 use vla_attc::engine::calibration::Calibration;
@@ -17,7 +17,9 @@ use vla_attc::engine::{
     PlainNames, Selector,
 };
 use vla_attc::jobs::calibrate::{self, CalibrateOptions};
-use vla_attc::jobs::eval_clutch::{self, masked_mse, EvalClutchOptions, EvalSelector};
+use vla_attc::jobs::eval_clutch::{
+    self, masked_mse, EvalClutchOptions, EvalClutchReport, EvalSelector,
+};
 use vla_attc::jobs::train::Split;
 use vla_attc::jobs::Interrupt;
 use vla_attc::model::critic::Critic;
@@ -44,22 +46,56 @@ impl std::io::Write for Captured {
     }
 }
 
-#[tokio::test]
-async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
-    // Progress as lines, every update (stderr of a test is not a terminal anyway).
-    std::env::set_var("VLA_ATTC_PROGRESS", "lines");
-    std::env::set_var("VLA_ATTC_PROGRESS_EVERY", "0");
-    let logs = Captured::default();
-    let writer = logs.clone();
-    tracing_subscriber::fmt()
-        .with_writer(move || writer.clone())
-        .with_ansi(false)
-        .init();
+/// What the tests read: the evaluation's options and report, its calibration and critic,
+/// the frames the critic did not train on, and the log lines of the run.
+struct Evaluated {
+    options: EvalClutchOptions,
+    report: EvalClutchReport,
+    heldout: Vec<usize>,
+    logs: Captured,
+}
 
-    let dir = tempfile::tempdir().unwrap();
+/// The tiny PI0 calibrated on 20 frames with 3 steps, a random critic whose split holds out
+/// frames 10..20, and eval-clutch on 3 of those frames; made once, by the first test that
+/// asks, on a current-thread runtime of its own (a thread of its own too).
+fn evaluated() -> &'static Evaluated {
+    static EVALUATED: OnceLock<Evaluated> = OnceLock::new();
+    EVALUATED.get_or_init(|| {
+        // Progress as lines, every update (stderr of a test is not a terminal anyway).
+        std::env::set_var("VLA_ATTC_PROGRESS", "lines");
+        std::env::set_var("VLA_ATTC_PROGRESS_EVERY", "0");
+        let logs = Captured::default();
+        let writer = logs.clone();
+        tracing_subscriber::fmt()
+            .with_writer(move || writer.clone())
+            .with_ansi(false)
+            .init();
+        // On a thread of its own: the test asking may be inside a runtime already.
+        let (options, report, heldout) = std::thread::spawn(|| {
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            runtime.block_on(evaluate())
+        })
+        .join()
+        .expect("the evaluation");
+        Evaluated {
+            options,
+            report,
+            heldout,
+            logs,
+        }
+    })
+}
+
+async fn evaluate() -> (EvalClutchOptions, EvalClutchReport, Vec<usize>) {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("eval_clutch");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
     let model = fixture("tiny_pi0");
     let dataset = fixture("tiny_dataset");
-    let cal = dir.path().join("cal.json");
+    let cal = dir.join("cal.json");
     calibrate::run(
         &CalibrateOptions {
             model: model.clone(),
@@ -77,12 +113,12 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
     .await
     .unwrap();
     // A random critic, with a split saying it trained on every frame but 10..20.
-    let critic = dir.path().join("critic");
+    let critic = dir.join("critic");
     let policy = Policy::load(&model, &LoadOptions::default()).unwrap();
     Critic::write_random(&policy, 32, 3, &critic).unwrap();
     let heldout: Vec<usize> = (10..20).collect();
     Split {
-        pairs: dir.path().join("pairs"),
+        pairs: dir.join("pairs"),
         dataset: dataset.clone(),
         base_model_hash: vla_attc::jobs::model_hash(&model).unwrap(),
         holdout: 0.1,
@@ -100,18 +136,19 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
         at_candidates: Some(5),
         at_percentile: Some(50.0),
         seed: 4,
-        ..EvalClutchOptions::new(
-            model.clone(),
-            Some(critic.clone()),
-            cal.clone(),
-            dataset.clone(),
-        )
+        ..EvalClutchOptions::new(model, Some(critic), cal, dataset)
     };
     let t = std::time::Instant::now();
     let report = eval_clutch::run(&o, &Interrupt::default()).await.unwrap();
     eprintln!("eval-clutch on 3 frames: {:?}", t.elapsed());
-    let tables = report.tables();
-    eprintln!("{tables}");
+    (o, report, heldout)
+}
+
+#[test]
+fn only_the_critics_heldout_frames_are_evaluated_with_the_calibrations_steps() {
+    let Evaluated {
+        report, heldout, ..
+    } = evaluated();
     assert_eq!((report.frames, report.frame_pool), (3, "heldout"));
     assert!(!report.interrupted);
     assert_eq!(report.steps, 3, "the calibration's steps");
@@ -122,6 +159,13 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
             f.frame
         );
     }
+}
+
+#[test]
+fn the_tables_and_the_json_give_every_settings_numbers() {
+    let report = &evaluated().report;
+    let tables = report.tables();
+    eprintln!("{tables}");
     // 3 selectors x (3 percentiles at N = 5, plus N = 2 and 3 at p50).
     assert_eq!(report.settings.len(), 3 * 5);
     assert!(
@@ -130,7 +174,7 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
     assert!(tables.contains("NEVER") && tables.contains("random"));
 
     // --json: every setting has its numbers.
-    let json = serde_json::to_value(&report).unwrap();
+    let json = serde_json::to_value(report).unwrap();
     for s in json["settings"].as_array().unwrap() {
         for key in ["mse", "dtw", "deliberation_rate", "ms_per_step", "improved"] {
             assert!(!s[key].is_null(), "{key} missing in {s}");
@@ -153,6 +197,13 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
             .deliberation_rate
     };
     assert!(rate(EvalSelector::Critic, 0.0, 5) >= rate(EvalSelector::Critic, 95.0, 5));
+}
+
+#[tokio::test]
+async fn every_chunk_is_what_act_answers_for_that_setting_and_seed() {
+    let Evaluated {
+        options: o, report, ..
+    } = evaluated();
     assert!(
         report
             .per_frame
@@ -160,16 +211,14 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
             .any(|f| f.settings.iter().any(|s| s.triggered)),
         "nothing deliberated: the equality check below would be vacuous"
     );
-
-    // Every chunk is the server's Act answer for that setting and seed.
-    let engine_model = model.clone();
+    let (model, dataset) = (o.model.clone(), o.dataset.clone());
     let engine = Engine::start(
         EngineConfig {
-            calibration: Some(Calibration::load(&cal).unwrap()),
-            critic: Some(CriticSource::Dir(critic.clone())),
+            calibration: Some(Calibration::load(&o.calibration).unwrap()),
+            critic: o.critic.clone().map(CriticSource::Dir),
             ..EngineConfig::default()
         },
-        move || Policy::load(&engine_model, &LoadOptions::default()),
+        move || Policy::load(&model, &LoadOptions::default()),
     )
     .await
     .unwrap();
@@ -179,7 +228,7 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
         .resolve_cameras(&engine.info().policy.cameras, &ds.image_features())
         .unwrap();
     let info = engine.info().policy.clone();
-    let norms = Normalizers::load(&model, info.state_dim, info.action_dim).unwrap();
+    let norms = Normalizers::load(&o.model, info.state_dim, info.action_dim).unwrap();
     let mut checked = 0;
     for f in &report.per_frame {
         let (raw, pad) = ds.action_chunk(f.frame, info.horizon).unwrap();
@@ -256,24 +305,30 @@ async fn eval_clutch_tables_json_act_equality_heldout_frames_and_progress() {
         assert!((mse - f.never_mse).abs() <= 1e-5 * f.never_mse.max(1e-3));
     }
     assert!(checked > 0, "no deliberating setting was compared with Act");
+}
 
-    // Progress lines went to the log (stderr is not a terminal here).
-    let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+#[test]
+fn progress_lines_go_to_a_non_terminal_stderr() {
+    let text = String::from_utf8(evaluated().logs.0.lock().unwrap().clone()).unwrap();
     for k in 1..=3 {
         assert!(
             text.contains(&format!("eval-clutch: {k}/3 (")),
             "no progress line for frame {k}:\n{text}"
         );
     }
+}
 
-    // Interrupted before the first frame: an empty report that says so.
+#[tokio::test]
+async fn an_interrupt_before_the_first_frame_gives_an_empty_report_that_says_so() {
     let stop = Interrupt::default();
     stop.trigger();
-    let r = eval_clutch::run(&o, &stop).await.unwrap();
+    let r = eval_clutch::run(&evaluated().options, &stop).await.unwrap();
     assert!(r.interrupted && r.frames == 0 && r.frames_planned == 3);
+}
 
-    // Without a critic the critic selector is refused, naming the flag.
-    let mut no_critic = o.clone();
+#[tokio::test]
+async fn the_critic_selector_without_a_critic_is_refused_naming_the_flag() {
+    let mut no_critic = evaluated().options.clone();
     no_critic.critic = None;
     let e = eval_clutch::run(&no_critic, &Interrupt::default())
         .await
