@@ -10,7 +10,6 @@ use std::time::Duration;
 
 use tokio::net::TcpListener;
 use tonic::transport::Channel;
-use tonic::Code;
 
 use vla_attc::cli::serve::{self as server, ServerConfig, ServerHandle};
 use vla_attc::engine::error::EngineError;
@@ -316,25 +315,15 @@ fn pair(a: &pb::Chunk, b: &pb::Chunk) -> pb::ChunkPair {
     }
 }
 
-/// (c) Compare over gRPC, plus GetInfo and an Act with the default selector.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn compare_over_grpc() {
-    let (handle, mut c) = serve(true).await;
-    let engine = handle.engine().expect("engine");
-    let i = c
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
-    assert!(i.critic_loaded);
-    assert_eq!(
-        i.default_clutch.as_ref().map(|d| d.selector),
-        Some(pb::Selector::Critic as i32)
-    );
-
+/// Three pairs `(a_k, b_k)` of the chunks Sample draws on a Prefill's context, and the
+/// same pairs the other way round: the context id and both lists.
+async fn sampled_pairs(
+    c: &mut PolicyServiceClient<Channel>,
+    i: &pb::ModelInfo,
+) -> (String, Vec<pb::ChunkPair>, Vec<pb::ChunkPair>) {
     let ctx = c
         .prefill(pb::PrefillRequest {
-            observation: Some(pb_observation(&i)),
+            observation: Some(pb_observation(i)),
         })
         .await
         .expect("Prefill")
@@ -353,43 +342,48 @@ async fn compare_over_grpc() {
         .expect("Sample")
         .into_inner()
         .chunks;
-    let compare = |pairs: Vec<pb::ChunkPair>, symmetric: bool, id: &str| pb::CompareRequest {
+    let forward = (0..3).map(|k| pair(&chunks[k], &chunks[k + 3])).collect();
+    let backward = (0..3).map(|k| pair(&chunks[k + 3], &chunks[k])).collect();
+    (ctx, forward, backward)
+}
+
+fn compare(pairs: Vec<pb::ChunkPair>, symmetric: bool, id: &str) -> pb::CompareRequest {
+    pb::CompareRequest {
         context_id: id.into(),
         pairs,
         symmetric,
-    };
+    }
+}
+
+async fn probabilities(c: &mut PolicyServiceClient<Channel>, req: pb::CompareRequest) -> Vec<f32> {
+    c.compare(req).await.expect("Compare").into_inner().p
+}
+
+/// Compare over gRPC: each pair of a batch is judged as it is alone, the symmetric critic's
+/// two directions sum to one, and every Compare on one context shares one critic context.
+/// (Its input rules are `tests/validation.rs`'s.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compare_judges_each_pair_as_alone_on_one_critic_context() {
+    let (handle, mut c) = serve(true).await;
+    let engine = handle.engine().expect("engine");
+    let i = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let (ctx, forward, backward) = sampled_pairs(&mut c, &i).await;
     let builds = engine.stats().worker.critic_context_builds;
-    let forward: Vec<_> = (0..3).map(|k| pair(&chunks[k], &chunks[k + 3])).collect();
-    let backward: Vec<_> = (0..3).map(|k| pair(&chunks[k + 3], &chunks[k])).collect();
-    let mut one_sided = Vec::new();
     for symmetric in [false, true] {
-        let p = c
-            .compare(compare(forward.clone(), symmetric, &ctx))
-            .await
-            .expect("Compare")
-            .into_inner()
-            .p;
-        if !symmetric {
-            one_sided = p.clone();
-        }
+        let p = probabilities(&mut c, compare(forward.clone(), symmetric, &ctx)).await;
         assert_eq!(p.len(), 3);
         assert!(p.iter().all(|p| (0.0..=1.0).contains(p)), "{p:?}");
         for (k, pk) in p.iter().enumerate() {
-            let one = c
-                .compare(compare(vec![forward[k].clone()], symmetric, &ctx))
-                .await
-                .expect("Compare one")
-                .into_inner()
-                .p;
+            let one = probabilities(&mut c, compare(vec![forward[k].clone()], symmetric, &ctx));
+            let one = one.await;
             assert!((one[0] - pk).abs() < 1e-6, "pair {k}: {} vs {pk}", one[0]);
         }
         if symmetric {
-            let q = c
-                .compare(compare(backward.clone(), true, &ctx))
-                .await
-                .expect("Compare back")
-                .into_inner()
-                .p;
+            let q = probabilities(&mut c, compare(backward.clone(), true, &ctx)).await;
             for k in 0..3 {
                 assert_eq!(p[k] + q[k], 1.0, "pair {k}: {} + {}", p[k], q[k]);
             }
@@ -400,10 +394,22 @@ async fn compare_over_grpc() {
         builds + 1,
         "every Compare on one context shares one critic context"
     );
+    handle.shutdown().await.expect("shutdown");
+}
 
-    // A NEVER Act that keeps its context keeps the critic's features too (a NEVER step
-    // that does not keep it skips them): Compare on it answers as on the Prefill's context
-    // of the same observation.
+/// A NEVER Act that keeps its context keeps the critic's features too (a NEVER step that
+/// does not keep it skips them): Compare on it answers as on the Prefill's context of the
+/// same observation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_never_act_that_keeps_its_context_can_be_compared_on() {
+    let (handle, mut c) = serve(true).await;
+    let i = c
+        .get_info(pb::GetInfoRequest {})
+        .await
+        .expect("GetInfo")
+        .into_inner();
+    let (ctx, forward, _) = sampled_pairs(&mut c, &i).await;
+    let on_prefill = probabilities(&mut c, compare(forward.clone(), false, &ctx)).await;
     let kept = c
         .act(act_request(&i, pb::ClutchMode::Never, 0, 1, true))
         .await
@@ -411,60 +417,29 @@ async fn compare_over_grpc() {
         .into_inner()
         .context_id;
     assert!(!kept.is_empty());
-    let on_kept = c
-        .compare(compare(forward.clone(), false, &kept))
-        .await
-        .expect("Compare on the context a NEVER Act kept")
-        .into_inner()
-        .p;
-    assert_eq!(on_kept.len(), one_sided.len());
-    for (k, (x, y)) in one_sided.iter().zip(&on_kept).enumerate() {
+    let on_kept = probabilities(&mut c, compare(forward, false, &kept)).await;
+    assert_eq!(on_kept.len(), on_prefill.len());
+    for (k, (x, y)) in on_prefill.iter().zip(&on_kept).enumerate() {
         assert!((x - y).abs() < 1e-6, "pair {k}: {x} vs {y}");
     }
+    handle.shutdown().await.expect("shutdown");
+}
 
-    // Unknown context.
-    let err = c
-        .compare(compare(
-            forward.clone(),
-            false,
-            "0123456789abcdef0123456789abcdef",
-        ))
+/// With a critic loaded, GetInfo's default selector is the critic, and an Act with
+/// SELECTOR_DEFAULT plays its tournament.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_default_selector_is_the_critic_tournament_when_a_critic_is_loaded() {
+    let (handle, mut c) = serve(true).await;
+    let i = c
+        .get_info(pb::GetInfoRequest {})
         .await
-        .unwrap_err();
-    assert_eq!(err.code(), Code::NotFound, "{err:?}");
-    // Shapes and values are checked and the field named.
-    let mut short = forward.clone();
-    if let Some(b) = short[1].b.as_mut() {
-        b.values.pop();
-    }
-    let mut wide = forward.clone();
-    if let Some(a) = wide[2].a.as_mut() {
-        a.action_dim += 1;
-    }
-    let mut nan = forward.clone();
-    if let Some(a) = nan[0].a.as_mut() {
-        a.values[5] = f32::NAN;
-    }
-    let mut missing = forward.clone();
-    missing[0].b = None;
-    for (pairs, field) in [
-        (short, "pairs[1].b.values"),
-        (wide, "pairs[2].a.action_dim"),
-        (nan, "pairs[0].a.values"),
-        (missing, "pairs[0].b"),
-        (vec![], "pairs"),
-        (vec![forward[0].clone(); 257], "pairs"),
-    ] {
-        let err = c.compare(compare(pairs, false, &ctx)).await.unwrap_err();
-        assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
-        assert!(
-            err.message().starts_with(&format!("{field}: ")),
-            "{field}: {}",
-            err.message()
-        );
-    }
-
-    // SELECTOR_DEFAULT is the critic tournament when a critic is loaded.
+        .expect("GetInfo")
+        .into_inner();
+    assert!(i.critic_loaded);
+    assert_eq!(
+        i.default_clutch.as_ref().map(|d| d.selector),
+        Some(pb::Selector::Critic as i32)
+    );
     let a = c
         .act(act_request(&i, pb::ClutchMode::Always, 4, 2, false))
         .await
