@@ -20,8 +20,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
 
 use super::admission::{Admission, Admitted};
-use super::calibration::Calibration;
-use super::calibration::ClutchDefaults;
+use super::calibration::{Calibration, ClutchDefaults};
 use super::clutch::ActPlan;
 use super::config::EngineConfig;
 use super::contexts::ContextStore;
