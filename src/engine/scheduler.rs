@@ -697,12 +697,11 @@ impl<'a> Scheduler<'a> {
     /// `choose` picks among those. Returns what was offered and what was chosen.
     fn decide<K: Copy>(
         &self,
-        items: Vec<Candidate<K>>,
+        mut items: Vec<Candidate<K>>,
         per_unit: f64,
         choose: impl FnOnce(&[Ready]) -> Vec<usize>,
     ) -> (Vec<Candidate<K>>, Vec<K>) {
         let slack = self.share_slack();
-        let mut items = items;
         items.sort_by(|a, b| {
             let (ja, jb) = (&self.jobs[&a.job], &self.jobs[&b.job]);
             (&ja.tenant, ja.due, a.job).cmp(&(&jb.tenant, jb.due, b.job))
