@@ -283,6 +283,8 @@ impl ValueFormatter for CpuFormatter {
 }
 
 fn main() {
+    // The threads every subcommand runs with (`cli::threads`), before any thread starts.
+    vla_attc::cli::threads::configure(None);
     if std::env::var_os("VLA_ATTC_BENCH_CPU_TIME").is_some() {
         let mut c = Criterion::default()
             .with_measurement(CpuTime)

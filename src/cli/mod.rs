@@ -17,7 +17,7 @@ mod memory;
 mod placement;
 pub mod serve;
 mod serve_cmd;
-mod threads;
+pub mod threads;
 mod tools;
 pub use load::{DemoArgs, LoadtestArgs, ModeArg, SelectorArg, TrafficArgs};
 pub use logging::LogFormat;
