@@ -14,14 +14,10 @@
 //! Threads are not pinned: on shared machines the kernel's placement does better than a
 //! fixed mask (candle's `CANDLE_CPU_AFFINITY=1` pins them for a dedicated box).
 //!
-//! Two pools share those cores: the matmuls run on rayon's (gemm), candle's element-wise
-//! and copy ops on candle's own barrier pool, whose workers spin 25 000 times after each op
-//! before they park. Between two ops that is nothing, but during a matmul the spinning
-//! workers take the cores from gemm's threads (under perf, 15 % of the bench prefill's
-//! samples were candle's workers spinning). So `CANDLE_BARRIER_POOL_SPIN_LIMIT` is published
-//! as 0 (park at once) unless set: the bench preset's prefill took a median 0.87x the time
-//! in eight interleaved pairs on a 2-core machine, a NEVER chunk's ten steps 0.96x
-//! (docs/MODEL.md, the threads paragraph of "Performance arithmetic").
+//! candle's own pool (its element-wise and copy ops) spins after each op before parking;
+//! `CANDLE_BARRIER_POOL_SPIN_LIMIT` is left to the operator: less spinning made the bench
+//! preset's prefill faster and the tiny model's latency under a flood slower (measured in
+//! docs/MODEL.md, the threads paragraph of "Performance arithmetic").
 
 /// What was decided, for the start-up log line.
 #[derive(Debug, Clone, Copy)]
@@ -35,10 +31,9 @@ pub struct Threads {
 }
 
 /// Decides and publishes the model's thread count: `--threads` if given, else
-/// `RAYON_NUM_THREADS` if set, else the physical cores (at most the usable CPUs); and
-/// candle's pool spin limit, 0 unless set. Call before any thread is started (it sets
-/// environment variables): `cli::run` does, and so do the benches, which measure what the
-/// subcommands run.
+/// `RAYON_NUM_THREADS` if set, else the physical cores (at most the usable CPUs). Call
+/// before any thread is started (it sets environment variables): `cli::run` does, and so
+/// do the benches, which measure what the subcommands run.
 pub fn configure(requested: Option<usize>) -> Threads {
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let from_env = std::env::var("RAYON_NUM_THREADS").ok();
@@ -51,14 +46,8 @@ pub fn configure(requested: Option<usize>) -> Threads {
     let value = t.model.to_string();
     std::env::set_var("RAYON_NUM_THREADS", &value);
     std::env::set_var("CANDLE_NUM_THREADS", &value);
-    if std::env::var_os(SPIN_LIMIT).is_none() {
-        std::env::set_var(SPIN_LIMIT, "0");
-    }
     t
 }
-
-/// How many times candle's pool workers spin before they park (see the module docs).
-const SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
 
 fn decide(requested: Option<usize>, env: Option<&str>, physical: usize, cpus: usize) -> Threads {
     let from_env = env
