@@ -38,10 +38,7 @@ fuzz_target!(|data: &[u8]| {
     let info = info();
     // The engine's rules as `validate::act` applies them, against a server with a default
     // threshold (so AUTO resolves without a calibration file).
-    let defaults = ClutchDefaults {
-        percentile: None,
-        threshold: Some(1.0),
-    };
+    let defaults = ClutchDefaults::new(None, Some(1.0)).expect("valid defaults");
     let parts = match validate::act_parts(req) {
         Ok(p) => p,
         Err(e) => return check_rejection(e),
