@@ -1,9 +1,9 @@
 //! Prometheus metrics end to end: a real server with its metrics listener on
 //! `127.0.0.1:0`, gRPC traffic from real tonic clients, then a scrape over real HTTP.
 //!
-//! `ci_scrape_of_the_serve_binary` (ignored; `.ci/run` runs it) does the same against the
-//! `vla-attc serve` binary with its embedded demo model and writes the scrape to
-//! `$VLA_ATTC_SCRAPE_OUT` for `promtool check metrics`.
+//! `a_scrape_of_the_serve_binary_matches_the_metric_table` does the same against the
+//! `vla-attc serve` binary with its embedded demo model and, with `$VLA_ATTC_SCRAPE_OUT`
+//! set (`.ci/run` sets it), writes the scrape there for `promtool check metrics`.
 
 use std::io::{BufRead, Read, Write};
 use std::net::SocketAddr;
