@@ -111,16 +111,6 @@ pub(crate) struct Round {
     pub symmetric: bool,
 }
 
-/// Where one Act is (see the module docs).
-#[derive(Debug)]
-pub(crate) enum ActState {
-    Prefill,
-    Base,
-    Deliberate,
-    Tournament(Bracket),
-    Done,
-}
-
 /// Which rows a draw is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum RowKind {
@@ -190,12 +180,13 @@ pub(crate) struct ActMachine {
     /// `H * action_dim`: one normalized chunk.
     len: usize,
     action_dim: usize,
-    pub state: ActState,
     base: Option<Vec<f32>>,
     deliberation: Option<Vec<f32>>,
     uncertainty: f32,
     triggered: bool,
     shed: Option<Shed>,
+    /// The critic's tournament, while it is played.
+    bracket: Option<Bracket>,
     result: Option<TournamentResult>,
 }
 
@@ -211,12 +202,12 @@ impl ActMachine {
             noise,
             len: horizon * action_dim,
             action_dim,
-            state: ActState::Prefill,
             base: None,
             deliberation: None,
             uncertainty: 0.0,
             triggered: false,
             shed: None,
+            bracket: None,
             result: None,
         }
     }
@@ -251,7 +242,6 @@ impl ActMachine {
             }
             self.triggered = true;
         }
-        self.state = ActState::Base;
         Ok(draws)
     }
 
@@ -289,7 +279,6 @@ impl ActMachine {
                 if self.base.is_none() || (self.deliberation.is_none() && self.candidates() > 2) {
                     return Next::Wait;
                 }
-                self.state = ActState::Deliberate;
                 self.pick(pick)
             }
         }
@@ -298,7 +287,6 @@ impl ActMachine {
     /// AUTO deliberates: the rows `2..N` to draw.
     pub(crate) fn deliberate(&mut self) -> Result<Draw, EngineError> {
         let more = self.candidates() - self.base_rows();
-        self.state = ActState::Deliberate;
         self.draw(RowKind::Deliberation, more)
     }
 
@@ -354,7 +342,7 @@ impl ActMachine {
                 self.done(winner, 0, 0)
             }
             Pick::Critic { .. } => {
-                self.state = ActState::Tournament(Bracket::new(self.candidates()));
+                self.bracket = Some(Bracket::new(self.candidates()));
                 self.after_round()
             }
         }
@@ -363,12 +351,12 @@ impl ActMachine {
     /// The critic round due, `None` unless one is.
     pub(crate) fn round(&self) -> Option<Round> {
         let (
-            ActState::Tournament(bracket),
+            Some(bracket),
             Some(Deliberate {
                 pick: Pick::Critic { symmetric },
                 ..
             }),
-        ) = (&self.state, self.plan.deliberation())
+        ) = (&self.bracket, self.plan.deliberation())
         else {
             return None;
         };
@@ -390,14 +378,14 @@ impl ActMachine {
 
     /// The critic scored the round.
     pub(crate) fn scored(&mut self, probs: &[f32]) -> Next {
-        if let ActState::Tournament(bracket) = &mut self.state {
+        if let Some(bracket) = &mut self.bracket {
             bracket.play(probs);
         }
         self.after_round()
     }
 
     fn after_round(&mut self) -> Next {
-        let ActState::Tournament(bracket) = &self.state else {
+        let Some(bracket) = &self.bracket else {
             return Next::Done;
         };
         match bracket.result() {
@@ -412,7 +400,7 @@ impl ActMachine {
             rounds,
             comparisons,
         });
-        self.state = ActState::Done;
+        self.bracket = None;
         Next::Done
     }
 
