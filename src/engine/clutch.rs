@@ -361,17 +361,11 @@ impl ActMachine {
             return None;
         };
         let chunks: Vec<&[f32]> = self.all().collect();
-        let pairs = bracket.pairs();
-        let mut a = Vec::with_capacity(pairs.len() * self.len);
-        let mut b = Vec::with_capacity(pairs.len() * self.len);
-        for &(i, j) in pairs {
-            a.extend_from_slice(chunks.get(i)?);
-            b.extend_from_slice(chunks.get(j)?);
-        }
+        let (a, b) = bracket.sides(&chunks)?;
         Some(Round {
             a,
             b,
-            pairs: pairs.len(),
+            pairs: bracket.pairs().len(),
             symmetric,
         })
     }

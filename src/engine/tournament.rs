@@ -76,6 +76,20 @@ impl Bracket {
         &self.pairs
     }
 
+    /// The round's pairs as its two stacked sides `(a, b)`: the chunk of each pair's first
+    /// candidate, and of its second, from `candidates` (one slice per candidate). `None`
+    /// when a pair names a candidate not given.
+    pub fn sides(&self, candidates: &[&[f32]]) -> Option<(Vec<f32>, Vec<f32>)> {
+        let len = candidates.first().map_or(0, |c| c.len());
+        let mut a = Vec::with_capacity(self.pairs.len() * len);
+        let mut b = Vec::with_capacity(self.pairs.len() * len);
+        for &(i, j) in &self.pairs {
+            a.extend_from_slice(candidates.get(i)?);
+            b.extend_from_slice(candidates.get(j)?);
+        }
+        Some((a, b))
+    }
+
     /// Plays the round: `probs[k]` is `p(a beats b)` of pair `k`; `a` advances when it is
     /// `>= 0.5` (a NaN therefore advances `b`).
     ///

@@ -700,6 +700,7 @@ async fn critic_tournament(
     len: usize,
     caller: &Caller,
 ) -> anyhow::Result<(usize, u64)> {
+    let candidates: Vec<&[f32]> = real.chunks_exact(len).collect();
     let mut bracket = Bracket::new(n);
     let mut us = 0u64;
     loop {
@@ -707,12 +708,9 @@ async fn critic_tournament(
             return Ok((r.winner, us));
         }
         let round = bracket.pairs();
-        let mut a = Vec::with_capacity(round.len() * len);
-        let mut b = Vec::with_capacity(round.len() * len);
-        for &(x, y) in round {
-            a.extend_from_slice(&real[x * len..(x + 1) * len]);
-            b.extend_from_slice(&real[y * len..(y + 1) * len]);
-        }
+        let (a, b) = bracket
+            .sides(&candidates)
+            .with_context(|| format!("a round names a candidate beyond the {n} drawn"))?;
         let out = compare(engine, id, &a, &b, caller).await?;
         anyhow::ensure!(
             out.p.len() == round.len(),
