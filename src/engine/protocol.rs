@@ -126,8 +126,6 @@ answer_of!(Prefilled, Sampled, Acted, Compared);
 /// A prefilled context, not yet stored.
 pub(crate) struct Prefilled {
     pub ctx: Arc<StoredContext>,
-    pub prefix_tokens: usize,
-    pub bytes: usize,
     pub timing: Timing,
 }
 
@@ -152,14 +150,8 @@ pub(crate) struct Acted {
     pub actions: Vec<f32>,
     pub deliberation: Deliberation,
     pub timing: Timing,
-    /// The prefix context, when the job was asked to keep it.
-    pub kept: Option<Kept>,
-}
-
-/// A prefix context an Act hands back for the store, with its size.
-pub(crate) struct Kept {
-    pub ctx: Arc<StoredContext>,
-    pub bytes: usize,
+    /// The prefix context, when the job was asked to keep it (for the store).
+    pub kept: Option<Arc<StoredContext>>,
 }
 
 pub(crate) struct Envelope {

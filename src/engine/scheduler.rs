@@ -61,8 +61,8 @@ use super::config::{IterationHook, SchedulerConfig};
 use super::dtw::dtw_distance;
 use super::error::EngineError;
 use super::protocol::{
-    deadline_exceeded, panic_message, Acted, Answer, Command, Compared, Envelope, Kept, Prefilled,
-    Reply, Sampled, StoredContext,
+    deadline_exceeded, panic_message, Acted, Answer, Command, Compared, Envelope, Prefilled, Reply,
+    Sampled, StoredContext,
 };
 use super::share::Shares;
 use super::tournament::rounds_for;
@@ -845,8 +845,6 @@ impl<'a> Scheduler<'a> {
         match &mut job.work {
             Work::Prefill => {
                 let answer = Prefilled {
-                    prefix_tokens: ctx.ctx.prefix_tokens(),
-                    bytes: ctx.ctx.byte_size(),
                     ctx,
                     timing: job.timing(),
                 };
@@ -1106,10 +1104,7 @@ impl<'a> Scheduler<'a> {
             self.stats
                 .critic_comparisons
                 .fetch_add(comparisons, Ordering::Relaxed);
-            let kept = job.ctx.as_ref().filter(|_| *keep).map(|ctx| Kept {
-                ctx: Arc::clone(ctx),
-                bytes: ctx.ctx.byte_size(),
-            });
+            let kept = job.ctx.as_ref().filter(|_| *keep).map(Arc::clone);
             Answer::Acted(Acted {
                 actions: self.policy.unnormalize_actions(&chosen.normalized),
                 deliberation: chosen.deliberation,

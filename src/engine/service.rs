@@ -28,7 +28,7 @@ use super::demo;
 use super::error::EngineError;
 use super::fields::PlainNames;
 use super::protocol::{
-    deadline_exceeded, Acted, Command, Compared, Kept, Prefilled, Sampled, StoredContext, Whose,
+    deadline_exceeded, Acted, Command, Compared, Prefilled, Sampled, StoredContext, Whose,
 };
 use super::request::{
     ActRequest, ClutchOptions, CompareRequest, NoiseSpec, Observation, PrefillRequest, Rules,
@@ -207,7 +207,8 @@ impl Engine {
         let p: Prefilled = slot
             .call(Command::Prefill { obs, preprocess_us }, whose(caller))
             .await?;
-        let context_id = self.store(p.ctx, p.bytes, caller)?;
+        let prefix_tokens = p.ctx.ctx.prefix_tokens();
+        let context_id = self.store(p.ctx, caller)?;
         let timing = p.timing.finished(start);
         self.inner
             .metrics
@@ -215,7 +216,7 @@ impl Engine {
         Ok(PrefillOutput {
             context_id,
             expires_in: self.inner.info.context_ttl,
-            prefix_tokens: p.prefix_tokens,
+            prefix_tokens,
             timing,
         })
     }
@@ -321,7 +322,7 @@ impl Engine {
             )
             .await?;
         let context_id = match kept {
-            Some(Kept { ctx, bytes }) => Some(ContextId::issued(self.store(ctx, bytes, caller)?)),
+            Some(ctx) => Some(ContextId::issued(self.store(ctx, caller)?)),
             None => None,
         };
         let (chunk, _) = self.chunks(1, actions, Vec::new());
@@ -510,13 +511,10 @@ impl Engine {
             .ok_or_else(|| not_found(id.as_str()))
     }
 
-    /// Puts a prefilled context in the store for `caller`; returns its id.
-    fn store(
-        &self,
-        ctx: Arc<StoredContext>,
-        bytes: usize,
-        caller: &Caller,
-    ) -> Result<String, EngineError> {
+    /// Puts a prefilled context in the store for `caller`, charged at its size; returns
+    /// its id.
+    fn store(&self, ctx: Arc<StoredContext>, caller: &Caller) -> Result<String, EngineError> {
+        let bytes = ctx.ctx.byte_size();
         self.contexts()
             .insert(
                 ctx,
