@@ -66,7 +66,7 @@ use super::protocol::{
 };
 use super::share::Shares;
 use super::tournament::rounds_for;
-use super::types::{Shed, Timing, WorkerStats};
+use super::types::{micros, Shed, Timing, WorkerStats};
 use crate::model::critic::Critic;
 use crate::model::preprocess::prefix_tokens;
 use crate::model::{Guidance, Policy, PrefixContext, PreparedObservation};
@@ -197,10 +197,6 @@ fn send(stats: &WorkerStats, span: &Span, reply: Reply, answer: Result<Answer, E
     }
     stats.executed.fetch_add(1, Ordering::Relaxed);
     let _ = reply.send(answer);
-}
-
-fn micros(d: Duration) -> u64 {
-    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
 }
 
 fn internal(e: impl std::fmt::Display) -> EngineError {

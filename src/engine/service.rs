@@ -36,8 +36,8 @@ use super::request::{
 };
 use super::rtc::Rtc;
 use super::types::{
-    ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId, EngineInfo,
-    EngineStats, PrefillOutput, SampleOutput, Selector,
+    micros, ActOutput, Caller, Chunks, ClutchMode, ClutchSettings, CompareOutput, ContextId,
+    EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector,
 };
 use super::worker::Worker;
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
@@ -403,10 +403,7 @@ impl Engine {
                 .map_err(|_| deadline_exceeded())?,
         }
         .map_err(|e| EngineError::Internal(format!("preprocessing failed: {e}")))?;
-        Ok((
-            prepared?,
-            u64::try_from(took.as_micros()).unwrap_or(u64::MAX),
-        ))
+        Ok((prepared?, micros(took)))
     }
 
     /// Critic probabilities `p(a_k > b_k)` for pairs of real-unit chunks on a stored

@@ -121,6 +121,11 @@ impl Chunks {
     }
 }
 
+/// A duration in whole microseconds, as [`Timing`] counts (saturating).
+pub(crate) fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
 /// Where the time of one request went, in microseconds. The model thread fills in the
 /// stages; [`Timing::finished`] adds the total when the answer leaves the engine.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -141,7 +146,7 @@ impl Timing {
     /// With the total: the time since `start` (the request's arrival at the engine).
     pub fn finished(self, start: Instant) -> Timing {
         Timing {
-            total_us: u64::try_from(start.elapsed().as_micros()).unwrap_or(u64::MAX),
+            total_us: micros(start.elapsed()),
             ..self
         }
     }
