@@ -236,13 +236,15 @@ async fn without_a_critic_critic_work_is_a_failed_precondition() {
     );
 }
 
-async fn serve(with_critic: bool) -> (ServerHandle, PolicyServiceClient<Channel>) {
+/// A gRPC server with the random critic, a client of it and its GetInfo (asked until it
+/// serves).
+async fn serve() -> (ServerHandle, PolicyServiceClient<Channel>, pb::ModelInfo) {
     let model = dirs().model.clone();
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let handle = server::start(
         listener,
         ServerConfig {
-            engine: config(with_critic),
+            engine: config(true),
             ..ServerConfig::default()
         },
         move || Policy::load(&model, &LoadOptions::default()),
@@ -257,11 +259,13 @@ async fn serve(with_critic: bool) -> (ServerHandle, PolicyServiceClient<Channel>
         .expect("connect");
     let mut client = PolicyServiceClient::new(channel);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    while client.get_info(pb::GetInfoRequest {}).await.is_err() {
+    loop {
+        if let Ok(info) = client.get_info(pb::GetInfoRequest {}).await {
+            return (handle, client, info.into_inner());
+        }
         assert!(tokio::time::Instant::now() < deadline, "never served");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    (handle, client)
 }
 
 fn pb_observation(i: &pb::ModelInfo) -> pb::Observation {
@@ -364,13 +368,8 @@ async fn probabilities(c: &mut PolicyServiceClient<Channel>, req: pb::CompareReq
 /// (Its input rules are `tests/validation.rs`'s.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn compare_judges_each_pair_as_alone_on_one_critic_context() {
-    let (handle, mut c) = serve(true).await;
+    let (handle, mut c, i) = serve().await;
     let engine = handle.engine().expect("engine");
-    let i = c
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
     let (ctx, forward, backward) = sampled_pairs(&mut c, &i).await;
     let builds = engine.stats().worker.critic_context_builds;
     for symmetric in [false, true] {
@@ -402,12 +401,7 @@ async fn compare_judges_each_pair_as_alone_on_one_critic_context() {
 /// same observation.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_never_act_that_keeps_its_context_can_be_compared_on() {
-    let (handle, mut c) = serve(true).await;
-    let i = c
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
+    let (handle, mut c, i) = serve().await;
     let (ctx, forward, _) = sampled_pairs(&mut c, &i).await;
     let on_prefill = probabilities(&mut c, compare(forward.clone(), false, &ctx)).await;
     let kept = c
@@ -429,12 +423,7 @@ async fn a_never_act_that_keeps_its_context_can_be_compared_on() {
 /// SELECTOR_DEFAULT plays its tournament.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_default_selector_is_the_critic_tournament_when_a_critic_is_loaded() {
-    let (handle, mut c) = serve(true).await;
-    let i = c
-        .get_info(pb::GetInfoRequest {})
-        .await
-        .expect("GetInfo")
-        .into_inner();
+    let (handle, mut c, i) = serve().await;
     assert!(i.critic_loaded);
     assert_eq!(
         i.default_clutch.as_ref().map(|d| d.selector),
