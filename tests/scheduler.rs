@@ -3,7 +3,7 @@
 //! mid-batch takes its rows out, a full queue refuses at once under a mixed load, no request
 //! waits past the starvation bound beside a stream of ALWAYS steps (nor do they), and the
 //! load-aware clutch sheds an AUTO deliberation that cannot finish inside its deadline
-//! (ALWAYS never sheds).
+//! (ALWAYS never sheds), and a step that cannot finish in time does not start.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -398,6 +398,59 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
         Ok(out) => assert!(out.deliberation.shed.is_none() && out.deliberation.triggered),
         Err(other) => panic!("{other:?}"),
     }
+}
+
+/// A step whose deadline is nearer than what it costs alone (its prefill and its Euler
+/// steps at the rates measured) is answered DEADLINE_EXCEEDED before its prefill runs: the
+/// model's time goes to answers someone will read.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_step_that_cannot_finish_in_time_is_refused_before_its_prefill() {
+    let metrics = Metrics::new("");
+    let e = engine(
+        "tiny_pi0",
+        EngineConfig {
+            metrics: Arc::clone(&metrics),
+            ..EngineConfig::default()
+        },
+    )
+    .await;
+    let g = Golden::load("tiny_pi0");
+    let never = || {
+        let clutch = ClutchOptions {
+            num_steps: 40,
+            ..ClutchOptions::mode(ClutchMode::Never)
+        };
+        act_request(&e, g.observation(0), clutch, NoiseSpec::Seed(3))
+    };
+    let prefills = || {
+        let text = metrics.render();
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("vla_attc_iteration_seconds_count{stage=\"prefill\"}"))
+            .map(str::to_owned);
+        line.expect("the prefill iteration count")
+    };
+    // The rates: one step alone, timed.
+    let t = Instant::now();
+    act(&e, never(), &Caller::default()).await.unwrap();
+    let alone = t.elapsed();
+    let before = prefills();
+    let caller = Caller {
+        deadline: Some(Instant::now() + alone.mul_f64(0.5)),
+        ..Caller::default()
+    };
+    match act(&e, never(), &caller).await {
+        Err(EngineError::DeadlineExceeded(_)) => {}
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(prefills(), before, "no prefill ran for the refused step");
+    // With room for it, the same step runs.
+    let caller = Caller {
+        deadline: Some(Instant::now() + alone.mul_f64(20.0)),
+        ..Caller::default()
+    };
+    act(&e, never(), &caller).await.expect("answered in time");
+    assert_ne!(prefills(), before);
 }
 
 /// A hook that panics on the iterations where `armed` says so (`Always`: every one).

@@ -631,7 +631,10 @@ impl<'a> Scheduler<'a> {
         let gone: Vec<(u64, bool)> = self
             .jobs
             .iter()
-            .filter_map(|(&id, j)| j.gone_or_late().map(|late| (id, late)))
+            .filter_map(|(&id, j)| {
+                let hopeless = || self.cannot_finish_in_time(j).then_some(true);
+                j.gone_or_late().or_else(hopeless).map(|late| (id, late))
+            })
             .collect();
         for (id, late) in gone {
             self.skip(id, late);
@@ -657,6 +660,23 @@ impl<'a> Scheduler<'a> {
         if prefill.is_some() || sample.is_some() || critic.is_some() {
             ewma(&mut self.costs.iteration, start.elapsed().as_secs_f64());
         }
+    }
+
+    /// Whether a job awaiting its prefill cannot finish before its deadline even alone:
+    /// its prefill and its chunk's Euler steps (one row) at the measured rates take longer
+    /// than the time left. Such a job is answered DEADLINE_EXCEEDED before it starts
+    /// instead of spending the model's time on an answer its caller will not read (a
+    /// deadline flood of large images whose decode leaves too little time: before this, a
+    /// third of them were prefilled and then dropped, `tests/abuse.rs`). The estimate errs
+    /// short (a batch's per-row and per-token cost is below one's alone), so a job that
+    /// could make it is not refused; until the rates are measured nothing is.
+    fn cannot_finish_in_time(&self, job: &Job) -> bool {
+        let (Some(deadline), Stage::Prefill(obs)) = (job.deadline, &job.stage) else {
+            return false;
+        };
+        let tokens = prefix_tokens(self.policy.info(), obs) as f64;
+        let least = self.costs.per_token * tokens + self.costs.per_row * job.steps as f64;
+        Instant::now() + Duration::from_secs_f64(least) > deadline
     }
 
     /// How far a tenant may run ahead of the least-served one, in seconds: two iterations
