@@ -667,9 +667,10 @@ impl<'a> Scheduler<'a> {
     /// than the time left. Such a job is answered DEADLINE_EXCEEDED before it starts
     /// instead of spending the model's time on an answer its caller will not read (a
     /// deadline flood of large images whose decode leaves too little time: before this, a
-    /// third of them were prefilled and then dropped, `tests/abuse.rs`). The estimate errs
-    /// short (a batch's per-row and per-token cost is below one's alone), so a job that
-    /// could make it is not refused; until the rates are measured nothing is.
+    /// third of them were prefilled and then dropped, `tests/abuse.rs`). For one row and
+    /// one observation the rates err short or are exact (measured over batches, whose cost
+    /// per row and per token is at most one's alone), so a job that would make it is not
+    /// refused, noise aside; until the rates are measured nothing is.
     fn cannot_finish_in_time(&self, job: &Job) -> bool {
         let (Some(deadline), Stage::Prefill(obs)) = (job.deadline, &job.stage) else {
             return false;
