@@ -21,14 +21,15 @@ observation, which is `sample_actions`), `rows_16` (16 identical rows in one
 
 from __future__ import annotations
 
-import argparse
+import importlib
+import itertools
 import json
-import time
 from pathlib import Path
 
 import torch
 
-from lerobot_smolvla import timed  # noqa: E402  (same directory)
+import peer  # same directory
+
 
 P = "model.paligemma_with_expert."
 
@@ -44,7 +45,7 @@ def gemma(M, s: dict, prefix: str, heads: dict):
     """A LeRobot GemmaConfig from the tensors under `prefix` (…model.layers.N…)."""
     depth = len({k[len(prefix + "layers."):].split(".")[0] for k in s if k.startswith(prefix + "layers.")})
     l0 = prefix + "layers.0."
-    width = s[l0 + "input_layernorm.weight"][0] if l0 + "input_layernorm.weight" in s else s[l0 + "self_attn.q_proj.weight"][1]
+    width = s[l0 + "self_attn.q_proj.weight"][1]
     kv = heads.get("num_kv_heads", 1)
     head_dim = s[l0 + "self_attn.k_proj.weight"][0] // kv
     return M.GemmaConfig(width=width, depth=depth, mlp_dim=s[l0 + "mlp.gate_proj.weight"][0],
@@ -68,8 +69,8 @@ def install_sizes(model: Path, raw: dict):
     # LeRobot asks for the VLM's variant, then the expert's (both may be named "bench").
     sizes = [gemma(M, s, P + "paligemma.model.language_model.", side.get("vlm", {})),
              gemma(M, s, P + "gemma_expert.model.", side.get("expert", {}))]
-    calls = iter(range(1 << 30))
-    M.get_gemma_config = lambda v: sizes[next(calls) % 2]
+    in_turn = itertools.cycle(sizes)
+    M.get_gemma_config = lambda variant: next(in_turn)
     orig_post_init = Cfg.__post_init__
 
     def post_init(self):  # the stock validator only knows gemma_2b / gemma_300m
@@ -124,26 +125,12 @@ def load(model: Path):
     return policy.eval(), raw
 
 
-def batch(raw: dict, rows: int) -> dict:
-    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
-
-    b = {}
-    for k, f in raw["input_features"].items():
-        if f["type"] == "VISUAL":
-            b[k] = torch.rand((rows, *f["shape"]), generator=torch.Generator().manual_seed(0))
-    b[OBS_STATE] = torch.zeros(rows, raw["input_features"]["observation.state"]["shape"][0])
-    ids = torch.tensor([[4 + i % 200 for i in range(48)]] * rows)
-    b[OBS_LANGUAGE_TOKENS] = ids
-    b[OBS_LANGUAGE_ATTENTION_MASK] = torch.ones_like(ids, dtype=torch.bool)
-    return b
-
-
 def prefill(policy, b):
     """What `sample_actions` does before its Euler steps."""
     from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
     m = policy.model
-    M = __import__(type(m).__module__, fromlist=["make_att_2d_masks"])
+    M = importlib.import_module(type(m).__module__)
     images, img_masks = policy._preprocess_images(b)  # noqa: SLF001
     embs, pad, att = m.embed_prefix(images, img_masks, b[OBS_LANGUAGE_TOKENS], b[OBS_LANGUAGE_ATTENTION_MASK])
     mask = M.prepare_attention_masks_4d(M.make_att_2d_masks(pad, att))
@@ -152,30 +139,5 @@ def prefill(policy, b):
                                            past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, required=True)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--skip-16", action="store_true", help="leave out the 16-row case (slow on big models)")
-    a = ap.parse_args()
-    torch.set_num_threads(a.threads)
-    t = time.perf_counter()
-    policy, raw = load(a.model)
-    load_s = time.perf_counter() - t
-    one, many = batch(raw, 1), batch(raw, 16)
-    x = torch.randn(1024, 1024)
-    with torch.inference_mode():
-        res = {
-            "model": str(a.model), "threads": a.threads, "torch": torch.__version__, "load_s": round(load_s, 2),
-            "matmul_1024_ms": timed(lambda: x @ x, 10),
-            "prefill_ms": timed(lambda: prefill(policy, one), a.runs),
-            "never_ms": timed(lambda: policy.predict_action_chunk(one), a.runs),
-        }
-        if not a.skip_16:
-            res["rows_16_ms"] = timed(lambda: policy.predict_action_chunk(many), a.runs)
-    print(json.dumps(res))
-
-
 if __name__ == "__main__":
-    main()
+    peer.main(__doc__, load, prefill)
