@@ -26,6 +26,16 @@ async fn engine(kind: &str, config: EngineConfig) -> Engine {
         .expect("engine")
 }
 
+/// An engine with the defaults and its metrics, to read what it ran.
+async fn engine_with_metrics(kind: &str) -> (Engine, Arc<Metrics>) {
+    let metrics = Metrics::new("");
+    let config = EngineConfig {
+        metrics: Arc::clone(&metrics),
+        ..EngineConfig::default()
+    };
+    (engine(kind, config).await, metrics)
+}
+
 fn act_request(
     e: &Engine,
     obs: RawObservation,
@@ -320,15 +330,7 @@ async fn no_request_waits_past_the_starvation_bound_beside_a_flood_of_always() {
 /// and answers its first chunk (NEVER's chunk for the seed); ALWAYS runs to its deadline.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_does() {
-    let metrics = Metrics::new("");
-    let e = engine(
-        "tiny_pi0",
-        EngineConfig {
-            metrics: Arc::clone(&metrics),
-            ..EngineConfig::default()
-        },
-    )
-    .await;
+    let (e, metrics) = engine_with_metrics("tiny_pi0").await;
     let g = Golden::load("tiny_pi0");
     let clutch = |mode, threshold| ClutchOptions {
         threshold,
@@ -405,15 +407,7 @@ async fn auto_sheds_a_deliberation_it_cannot_finish_in_time_and_always_never_doe
 /// model's time goes to answers someone will read.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_step_that_cannot_finish_in_time_is_refused_before_its_prefill() {
-    let metrics = Metrics::new("");
-    let e = engine(
-        "tiny_pi0",
-        EngineConfig {
-            metrics: Arc::clone(&metrics),
-            ..EngineConfig::default()
-        },
-    )
-    .await;
+    let (e, metrics) = engine_with_metrics("tiny_pi0").await;
     let g = Golden::load("tiny_pi0");
     let never = || {
         let clutch = ClutchOptions {
