@@ -8,14 +8,14 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use vla_attc::engine::calibration::Calibration;
-use vla_attc::engine::dtw::{dtw, DtwScratch};
-use vla_attc::engine::noise::seeded_noise;
-use vla_attc::engine::tournament::run_tournament;
 use vla_attc::engine::{
     ActRequest, Caller, ClutchMode, ClutchOptions, ContextId, CriticSource, Engine, EngineConfig,
     NoiseSpec, PlainNames, PrefillRequest, SampleRequest, Selector,
 };
+use vla_attc::method::calibration::Calibration;
+use vla_attc::method::dtw::{dtw, DtwScratch};
+use vla_attc::method::noise::seeded_noise;
+use vla_attc::method::tournament::run_tournament;
 use vla_attc::model::critic::Critic;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 use vla_attc::model::{LoadOptions, Pixels, Policy, PolicyKind, RawImage, RawObservation};

@@ -1,7 +1,8 @@
-//! vla-attc: a gRPC inference server for PI0 / PI0.5 robot policies with adaptive
-//! test-time compute (VLA-ATTC). Dependencies point one way (`docs/ARCHITECTURE.md`):
-//! front ends (`api`, `openpi`, `jobs`) -> `engine` -> `model`, with the leaves `domain`,
-//! `telemetry`, `shutdown` and `proto` shared; `cli` composes them.
+//! vla-attc: a gRPC inference server for LeRobot's PI0 / PI0.5 / SmolVLA robot policies
+//! with adaptive test-time compute (VLA-ATTC). Dependencies point one way
+//! (`docs/ARCHITECTURE.md`): front ends (`api`, `openpi`, `jobs`) -> `engine` -> `model`,
+//! with the leaves `domain`, `method` (the paper's pure algorithms), `telemetry`,
+//! `shutdown` and `proto` shared; `cli` composes them.
 
 /// `--features mimalloc`: mimalloc as the allocator of every binary built on this crate.
 /// glibc's malloc serves each block over its mmap threshold (at most 32 MiB) with a fresh
@@ -25,6 +26,7 @@ pub mod domain;
 pub mod engine;
 pub mod jobs;
 pub mod loadtest;
+pub mod method;
 pub mod model;
 pub mod openpi;
 pub mod proto;

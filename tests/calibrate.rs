@@ -8,12 +8,12 @@ mod common;
 use std::path::PathBuf;
 
 use vla_attc::dataset::{Dataset, FeatureMap};
-use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::{
     Caller, ContextId, Engine, EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleRequest,
 };
 use vla_attc::jobs::calibrate::{self, spread, CalibrateOptions};
 use vla_attc::jobs::Interrupt;
+use vla_attc::method::calibration::Calibration;
 use vla_attc::model::{LoadOptions, Policy};
 
 fn fixture(name: &str) -> PathBuf {

@@ -11,7 +11,6 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex, OnceLock};
 
 use vla_attc::dataset::{Dataset, FeatureMap};
-use vla_attc::engine::calibration::Calibration;
 use vla_attc::engine::{
     ActRequest, Caller, ClutchMode, ClutchOptions, CriticSource, Engine, EngineConfig, NoiseSpec,
     PlainNames, Selector,
@@ -22,6 +21,7 @@ use vla_attc::jobs::eval_clutch::{
 };
 use vla_attc::jobs::train::Split;
 use vla_attc::jobs::Interrupt;
+use vla_attc::method::calibration::Calibration;
 use vla_attc::model::critic::Critic;
 use vla_attc::model::processor::Normalizers;
 use vla_attc::model::{LoadOptions, Policy};

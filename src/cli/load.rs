@@ -10,13 +10,13 @@ use tokio::net::TcpListener;
 
 use crate::cli::serve::{self as server, ServerConfig};
 use crate::cli::tools::KindArg;
-use crate::engine::calibration::{
-    valid_percentile, valid_threshold, PERCENTILE_RULE, THRESHOLD_RULE,
-};
 use crate::engine::{CriticSource, DemoCalibration, EngineConfig};
 use crate::loadtest::connect::{ClientTls, Target};
 use crate::loadtest::report::Report;
 use crate::loadtest::{self, ControlPlan, LiveSink, Plan, SourceSpec};
+use crate::method::calibration::{
+    valid_percentile, valid_threshold, PERCENTILE_RULE, THRESHOLD_RULE,
+};
 use crate::model::PolicyKind;
 use crate::proto as pb;
 

@@ -12,10 +12,10 @@ use super::placement::{demo_model, PlacementArgs};
 use super::serve::{self as server, ServerConfig};
 use crate::api::server::GrpcLimits;
 use crate::auth::{AuthTokens, TlsFiles};
-use crate::engine::calibration::{Calibration, ClutchDefaults};
 use crate::engine::{
     AdmissionLimits, CriticSource, DemoCalibration, EngineConfig, Limits, SchedulerConfig,
 };
+use crate::method::calibration::{Calibration, ClutchDefaults};
 use crate::model::{LoadOptions, Policy, PolicyKind};
 use crate::telemetry::http::{HttpLimits, MetricsListenerOptions};
 

@@ -18,12 +18,12 @@
 //! `k..N`, so NEVER's chunk is AUTO's first chunk and a plain Sample of N with the same seed
 //! draws the same candidates.
 
-use super::dtw::{dtw_distance, medoid};
 use super::error::EngineError;
-use super::noise::NoiseStream;
 use super::request::{Clutch, Noise};
-use super::tournament::{Bracket, TournamentResult};
 use super::types::{ClutchMode, Deliberation, Pick, Selector, Shed};
+use crate::method::dtw::{dtw_distance, medoid};
+use crate::method::noise::NoiseStream;
+use crate::method::tournament::{Bracket, TournamentResult};
 
 /// What an Act job draws after its prefill: the request's clutch mode as the machine plays
 /// it.

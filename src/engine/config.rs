@@ -5,8 +5,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::admission::AdmissionLimits;
-use super::calibration::{Calibration, ClutchDefaults};
 use super::types::Limits;
+use crate::method::calibration::{Calibration, ClutchDefaults};
 use crate::telemetry::Metrics;
 
 /// Where the Relative Action Critic comes from (loaded on the model thread after the

@@ -7,7 +7,6 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::calibration::{Calibration, DEFAULT_PERCENTILE};
 use super::clutch::{ActPlan, Deliberate};
 use super::config::DemoCalibration;
 use super::error::EngineError;
@@ -16,6 +15,7 @@ use super::request::Noise;
 use super::types::Pick;
 use super::worker::Worker;
 use crate::domain::{Pixels, RawImage, RawObservation};
+use crate::method::calibration::{Calibration, DEFAULT_PERCENTILE};
 use crate::model::{PolicyInfo, Preprocessor};
 
 /// An observation with every camera at the model's image size: pixel `i` of each image is

@@ -10,16 +10,16 @@
 
 use std::io::Cursor;
 
-use super::calibration::{
-    check_request, resolve_threshold, Calibration, ClutchDefaults, ThresholdError, PERCENTILE_RULE,
-    THRESHOLD_RULE,
-};
 use super::chunk::{check_chunk, ChunkHorizon, ChunkInput};
 use super::error::EngineError;
 use super::fields::{invalid, ChunkPart, Field, FieldNames, ImagePart, NoisePart};
 use super::rtc::Rtc;
 use super::types::{ClutchMode, ContextId, EngineInfo, Pick, Selector};
 use crate::domain::{Pixels, RawImage, RawObservation};
+use crate::method::calibration::{
+    check_request, resolve_threshold, Calibration, ClutchDefaults, ThresholdError, PERCENTILE_RULE,
+    THRESHOLD_RULE,
+};
 
 /// A validated observation: at least one image, each camera known and at most once, image
 /// sides within the limit, raw pixels of the right length, encoded images JPEG or PNG

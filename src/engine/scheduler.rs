@@ -58,15 +58,15 @@ use tracing::Span;
 use super::batch::{self, StepRows};
 use super::clutch::{ActMachine, Draw, Next, NoiseSource, Round, RowKind};
 use super::config::{IterationHook, SchedulerConfig};
-use super::dtw::dtw_distance;
 use super::error::EngineError;
 use super::protocol::{
     deadline_exceeded, panic_message, Acted, Answer, Command, Compared, Envelope, Prefilled, Reply,
     Sampled, StoredContext,
 };
 use super::share::Shares;
-use super::tournament::rounds_for;
 use super::types::{micros, Shed, Timing, WorkerStats};
+use crate::method::dtw::dtw_distance;
+use crate::method::tournament::rounds_for;
 use crate::model::critic::Critic;
 use crate::model::preprocess::prefix_tokens;
 use crate::model::{Guidance, Policy, PrefixContext, PreparedObservation};

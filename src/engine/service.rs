@@ -20,7 +20,6 @@ use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
 
 use super::admission::{Admission, Admitted};
-use super::calibration::{Calibration, ClutchDefaults};
 use super::clutch::ActPlan;
 use super::config::EngineConfig;
 use super::contexts::ContextStore;
@@ -40,6 +39,7 @@ use super::types::{
     EngineInfo, EngineStats, PrefillOutput, SampleOutput, Selector,
 };
 use super::worker::Worker;
+use crate::method::calibration::{Calibration, ClutchDefaults};
 use crate::model::{ModelError, Policy, PreparedObservation, Preprocessor};
 use crate::telemetry::{Metrics, Snapshot};
 

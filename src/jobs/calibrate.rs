@@ -13,10 +13,10 @@ use anyhow::Context as _;
 use serde::Serialize;
 
 use super::Interrupt;
-use crate::engine::calibration::Calibration;
 use crate::engine::{
     ActRequest, Caller, ClutchMode, ClutchOptions, NoiseSpec, PlainNames, Selector,
 };
+use crate::method::calibration::Calibration;
 use crate::telemetry::Frontend;
 
 /// What to calibrate.

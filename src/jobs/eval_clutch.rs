@@ -41,14 +41,14 @@ use serde::Serialize;
 
 use super::train::{data::same_path, Split};
 use super::Interrupt;
-use crate::engine::calibration::{valid_percentile, Calibration, PERCENTILE_RULE};
 use crate::engine::clutch::{auto_deliberates, deliberation_noise};
-use crate::engine::dtw::{dtw_distance, medoid};
-use crate::engine::tournament::Bracket;
 use crate::engine::{
     Caller, ChunkInput, CompareOutput, CompareRequest, ContextId, CriticSource, Engine,
     EngineConfig, NoiseSpec, PlainNames, PrefillRequest, SampleOutput, SampleRequest,
 };
+use crate::method::calibration::{valid_percentile, Calibration, PERCENTILE_RULE};
+use crate::method::dtw::{dtw_distance, medoid};
+use crate::method::tournament::Bracket;
 use crate::model::processor::Normalizers;
 
 /// How a deliberating setting picks its chunk.

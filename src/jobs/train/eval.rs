@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::data::{by_frame, Frames, PairSet, Split};
 use super::loss::focal_loss;
-use crate::engine::tournament::run_tournament;
 use crate::jobs::curate::{is_cross_noise, pair_type_name, CROSS_GOOD_BAD};
+use crate::method::tournament::run_tournament;
 use crate::model::critic::Critic;
 
 /// Pairwise accuracy overall and by pair type.
