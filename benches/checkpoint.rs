@@ -20,7 +20,9 @@ use vla_attc::model::config::LeRobotConfig;
 use vla_attc::model::{LoadOptions, Pixels, Policy, RawImage, RawObservation};
 
 fn main() {
-    // The allocator as `serve` sets it (src/cli/alloc.rs).
+    // The threads and the allocator as `serve` sets them (src/cli/threads.rs, alloc.rs):
+    // without the thread count published, candle reads /proc/cpuinfo at every matmul.
+    vla_attc::cli::threads::configure(None);
     vla_attc::cli::alloc::one_arena();
     let dir = std::env::var_os("VLA_ATTC_BENCH_MODEL")
         .map(PathBuf::from)
