@@ -21,6 +21,7 @@ mod share;
 pub mod types;
 pub mod worker;
 
+pub use crate::method::calibration::ClutchDefaults;
 pub use crate::model::RtcSchedule;
 pub use admission::AdmissionLimits;
 pub use chunk::ChunkInput;
