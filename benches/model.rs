@@ -1,4 +1,5 @@
-//! Model benchmarks on the `bench` preset (`docs/MODEL.md#bench-preset`, `#performance-arithmetic`): vision, prefill, and sample
+//! Model benchmarks on the `bench` preset (`docs/MODEL.md#bench-preset`, `#performance-arithmetic`): preprocessing
+//! (two 640x480 or 32x32 cameras to 224x224), vision, prefill, and sample
 //! for N = 1, 2, 4, 8, 16, 32 on one shared prefix, plus a plain 1024^3 matmul in the same
 //! run as the machine's yardstick; for the iteration-level scheduler, `prefill_batch` of
 //! B = 1, 2, 4, 8 observations and one Euler step over R rows from R different contexts
@@ -74,6 +75,24 @@ fn benches<M: Measurement + 'static>(c: &mut Criterion<M>) {
     let b = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
     g.throughput(Throughput::Elements(2 * 1024 * 1024 * 1024));
     g.bench_function("matmul_1024", |bch| bch.iter(|| a.matmul(&b).unwrap()));
+    g.finish();
+
+    // Preprocessing as the front end's threads run it (decode lanes): two cameras resized
+    // to 224 x 224 with padding, the state normalized, the prompt tokenized.
+    let mut g = c.benchmark_group("preprocess");
+    for (h, w) in [(480usize, 640usize), (32, 32)] {
+        let mut raw = observation();
+        for (k, im) in raw.images.iter_mut().enumerate() {
+            im.pixels = Pixels::Rgb8 {
+                height: h as u32,
+                width: w as u32,
+                data: (0..h * w * 3).map(|i| (i * 7 + k * 31) as u8).collect(),
+            };
+        }
+        g.bench_function(format!("{w}x{h}"), |bch| {
+            bch.iter(|| policy.preprocess(&raw).unwrap())
+        });
+    }
     g.finish();
 
     let mut g = c.benchmark_group("model");

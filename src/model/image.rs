@@ -195,7 +195,7 @@ fn source_index(scale: f32, dst: usize) -> f32 {
 /// `a * w0 + b * w1` rounded as torch's x86-64 CPU build computes `t0 * w0 + t1 * w1` in its
 /// generic kernel: the compiler contracts it to `fma(a, w0, b * w1)`. This is bit-exact with
 /// torch 2.15 (AVX2 / AVX512 dispatch); the plain two-product form differs by up to 1 ulp.
-#[inline]
+#[inline(always)]
 fn lerp(a: f32, b: f32, w0: f32, w1: f32) -> f32 {
     a.mul_add(w0, b * w1)
 }
@@ -253,6 +253,65 @@ pub fn resize_with_pad_at(img: &Rgb8Image<'_>, out_h: usize, out_w: usize, pad: 
     let ty = taps(h, rh);
     let tx = taps(w, rw);
     let mut data = vec![0.0f32; out_h * out_w * CHANNELS];
+    let at = Placed {
+        top: pad_top,
+        left: pad_left,
+        out_w,
+    };
+    bilinear(src, w, &ty, &tx, at, &mut data);
+    ImageF32 {
+        height: out_h,
+        width: out_w,
+        data,
+    }
+}
+
+/// Where the resized image goes in the padded output: its top-left corner and the output's
+/// width.
+#[derive(Clone, Copy)]
+struct Placed {
+    top: usize,
+    left: usize,
+    out_w: usize,
+}
+
+/// The bilinear loop of [`resize_with_pad_at`], compiled with FMA where the CPU has it. A
+/// baseline x86-64 build has no FMA instruction, so `f32::mul_add` (which [`lerp`] needs for
+/// torch's rounding) is a call to libm's `fmaf` per multiply-add: a 32x32 -> 224x224 resize
+/// took 1.6 ms on the front end's threads, 0.56 ms with FMA (`cargo bench --bench model --
+/// preprocess`, two cameras: 2.6-3.1 ms -> 1.1-1.5 ms). A fused multiply-add is exactly
+/// rounded either way, so both paths give the same bits.
+fn bilinear(src: &[u8], w: usize, ty: &[Tap], tx: &[Tap], at: Placed, data: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "fma")]
+        unsafe fn with_fma(
+            src: &[u8],
+            w: usize,
+            ty: &[Tap],
+            tx: &[Tap],
+            at: Placed,
+            data: &mut [f32],
+        ) {
+            bilinear_rows(src, w, ty, tx, at, data)
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the instructions `with_fma` was compiled for.
+            return unsafe { with_fma(src, w, ty, tx, at, data) };
+        }
+    }
+    bilinear_rows(src, w, ty, tx, at, data)
+}
+
+/// The loop itself, inlined into both of [`bilinear`]'s variants.
+#[inline(always)]
+fn bilinear_rows(src: &[u8], w: usize, ty: &[Tap], tx: &[Tap], at: Placed, data: &mut [f32]) {
+    let Placed {
+        top: pad_top,
+        left: pad_left,
+        out_w,
+    } = at;
+    let rw = tx.len();
     let row_len = w * CHANNELS;
     for (oy, t) in ty.iter().enumerate() {
         let row0 = &src[t.i0 * row_len..(t.i0 + 1) * row_len];
@@ -272,11 +331,6 @@ pub fn resize_with_pad_at(img: &Rgb8Image<'_>, out_h: usize, out_w: usize, pad: 
                 *out = lerp(top, bottom, t.w0, t.w1).clamp(0.0, 1.0);
             }
         }
-    }
-    ImageF32 {
-        height: out_h,
-        width: out_w,
-        data,
     }
 }
 
