@@ -1,7 +1,7 @@
 //! vla-attc: a gRPC inference server for LeRobot's PI0 / PI0.5 / SmolVLA robot policies
 //! with adaptive test-time compute (VLA-ATTC). Dependencies point one way
 //! (`docs/ARCHITECTURE.md`): front ends (`api`, `openpi`, `jobs`) -> `engine` -> `model`,
-//! with the leaves `domain`, `method` (the paper's pure algorithms), `telemetry`,
+//! with the leaves `domain`, `method` (the paper's algorithms), `telemetry`,
 //! `shutdown` and `proto` shared; `cli` composes them.
 
 /// `--features mimalloc`: mimalloc as the allocator of every binary built on this crate.

@@ -1,6 +1,6 @@
 //! The paper's logic served, and the concurrency around the model: requests validated by
 //! their constructors ([`request`]), the [`Engine`] handle, the model worker and its queue,
-//! the clutch's machine and the context store. The pure algorithms it runs (DTW, the noise
+//! the clutch's machine and the context store. The algorithms it runs (DTW, the noise
 //! rows, the tournament, calibration) are in [`crate::method`].
 
 pub mod admission;
