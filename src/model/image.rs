@@ -13,6 +13,7 @@
 
 use std::borrow::Cow;
 
+use crate::model::kernels::multiversion;
 use crate::model::{ModelError, Pixels, Result};
 
 /// A decoded camera image: HWC row-major RGB8, borrowed from the request when it sent raw
@@ -275,35 +276,17 @@ struct Placed {
     out_w: usize,
 }
 
-/// The bilinear loop of [`resize_with_pad_at`], compiled with FMA where the CPU has it. A
-/// baseline x86-64 build has no FMA instruction, so `f32::mul_add` (which [`lerp`] needs for
-/// torch's rounding) is a call to libm's `fmaf` per multiply-add: a 32x32 -> 224x224 resize
-/// took 1.6 ms on the front end's threads, 0.56 ms with FMA (`cargo bench --bench model --
-/// preprocess`, two cameras: 2.6-3.1 ms -> 1.1-1.5 ms). A fused multiply-add is exactly
-/// rounded either way, so both paths give the same bits.
-fn bilinear(src: &[u8], w: usize, ty: &[Tap], tx: &[Tap], at: Placed, data: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "fma")]
-        unsafe fn with_fma(
-            src: &[u8],
-            w: usize,
-            ty: &[Tap],
-            tx: &[Tap],
-            at: Placed,
-            data: &mut [f32],
-        ) {
-            bilinear_rows(src, w, ty, tx, at, data)
-        }
-        if std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has the instructions `with_fma` was compiled for.
-            return unsafe { with_fma(src, w, ty, tx, at, data) };
-        }
-    }
-    bilinear_rows(src, w, ty, tx, at, data)
-}
+// The bilinear loop of [`resize_with_pad_at`], compiled for the CPU's vector width with
+// FMA where it has it. A baseline x86-64 build has no FMA instruction, so the `f32::mul_add`
+// that [`lerp`] needs for torch's rounding is a call to libm's `fmaf` per multiply-add: a
+// 32x32 -> 224x224 resize took 1.6 ms on the front end's threads, 0.56 ms with FMA
+// (`cargo bench --bench model -- preprocess`, two cameras: 2.6-3.1 ms -> 1.1-1.5 ms). A
+// fused multiply-add is exactly rounded either way, so every variant gives the same bits.
+multiversion!(bilinear => bilinear_rows(
+    src: &[u8], w: usize, ty: &[Tap], tx: &[Tap], at: Placed, data: &mut [f32]
+));
 
-/// The loop itself, inlined into both of [`bilinear`]'s variants.
+/// The loop itself, inlined into each of `bilinear`'s variants.
 #[inline(always)]
 fn bilinear_rows(src: &[u8], w: usize, ty: &[Tap], tx: &[Tap], at: Placed, data: &mut [f32]) {
     let Placed {

@@ -160,9 +160,11 @@ fn softmax_rows(o: &mut [f32], x: &[f32], dim: usize) {
     }
 }
 
-/// `$name(args)` runs `$body(args)` compiled for AVX-512 or AVX2 when the CPU has them,
-/// else for the baseline. Rust never fuses a*b+c on its own, so every variant computes
-/// bit-identical results.
+/// `$name(args)` runs `$body(args)` compiled for AVX-512 (which implies FMA) or AVX2 with
+/// FMA when the CPU has them, else for the baseline. Rust never fuses a*b+c on its own, so
+/// every variant computes bit-identical results; an explicit `f32::mul_add` is one
+/// instruction in the wide variants and a call to libm's `fmaf` in the baseline, exactly
+/// rounded in both (`model::image`'s resize needs it for torch's rounding).
 macro_rules! multiversion {
     ($name:ident => $body:ident($($arg:ident: $ty:ty),*)) => {
         fn $name($($arg: $ty),*) {
@@ -172,7 +174,7 @@ macro_rules! multiversion {
                 unsafe fn avx512($($arg: $ty),*) {
                     $body($($arg),*)
                 }
-                #[target_feature(enable = "avx2")]
+                #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) {
                     $body($($arg),*)
                 }
@@ -180,7 +182,9 @@ macro_rules! multiversion {
                     // SAFETY: the CPU supports the instructions the function was compiled for.
                     return unsafe { avx512($($arg),*) };
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
                     // SAFETY: as above.
                     return unsafe { avx2($($arg),*) };
                 }
@@ -189,6 +193,8 @@ macro_rules! multiversion {
         }
     };
 }
+
+pub(crate) use multiversion;
 
 multiversion!(gelu_dispatch => gelu_slice(o: &mut [f32], x: &[f32]));
 multiversion!(geglu_dispatch => geglu_rows(o: &mut [f32], x: &[f32], m: usize));
