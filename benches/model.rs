@@ -1,7 +1,8 @@
 //! Model benchmarks on the `bench` preset (`docs/MODEL.md#bench-preset`, `#performance-arithmetic`): preprocessing
 //! (two 640x480 or 32x32 cameras to 224x224), vision, prefill, and sample
 //! for N = 1, 2, 4, 8, 16, 32 on one shared prefix, plus a plain 1024^3 matmul in the same
-//! run as the machine's yardstick; for the iteration-level scheduler, `prefill_batch` of
+//! run as the machine's yardstick (candle's, and through the model's linear layer, which is
+//! OpenBLAS with `--features openblas`); for the iteration-level scheduler, `prefill_batch` of
 //! B = 1, 2, 4, 8 observations and one Euler step over R rows from R different contexts
 //! against R rows on one context (R = 1, 16, 64); and the cost of RTC guidance on a
 //! NEVER-like sample of one chunk.
@@ -19,6 +20,7 @@ use std::time::Duration;
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::{BenchmarkId, Criterion, Throughput};
 use std::sync::OnceLock;
+use vla_attc::model::layers::Linear;
 use vla_attc::model::make_tiny::{write_checkpoint, MakeTinyOptions, Preset};
 
 use vla_attc::model::{
@@ -75,6 +77,12 @@ fn benches<M: Measurement + 'static>(c: &mut Criterion<M>) {
     let b = Tensor::randn(0f32, 1.0, (1024, 1024), &Device::Cpu).unwrap();
     g.throughput(Throughput::Elements(2 * 1024 * 1024 * 1024));
     g.bench_function("matmul_1024", |bch| bch.iter(|| a.matmul(&b).unwrap()));
+    // The same product through the model's linear layer: candle's matmul, or OpenBLAS in a
+    // `--features openblas` build (src/model/blas.rs).
+    let linear = Linear::new(&b.t().unwrap(), None).unwrap();
+    g.bench_function("linear_1024", |bch| {
+        bch.iter(|| linear.forward(&a).unwrap())
+    });
     g.finish();
 
     // Preprocessing as the front end's threads run it (decode lanes): two cameras resized

@@ -4,6 +4,7 @@
 #
 #   benches/peer/run.sh DIR [ROUNDS]        e.g. DIR from make-tiny --kind smolvla --preset full
 #   PY=/path/to/lerobot-venv/bin/python THREADS=2 benches/peer/run.sh DIR
+#   FEATURES=openblas benches/peer/run.sh DIR     (ours on OpenBLAS: scripts/openblas.sh)
 #
 # Ours: benches/checkpoint.rs; LeRobot: benches/peer/lerobot_pi.py (PI0 / PI0.5) or
 # benches/peer/lerobot_smolvla.py, by config.json's `type`; each case RUNS
@@ -12,18 +13,18 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 dir="$1"; rounds="${2:-2}"
-py="${PY:-python3}"; threads="${THREADS:-2}"; runs="${RUNS:-3}"
+py="${PY:-python3}"; threads="${THREADS:-2}"; runs="${RUNS:-3}"; features="${FEATURES:-}"
 out="$(mktemp -d)"; trap 'rm -rf "$out"' EXIT
 case "$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["type"])' "$dir/config.json")" in
   pi0|pi05) peer=benches/peer/lerobot_pi.py ;;
   smolvla) peer=benches/peer/lerobot_smolvla.py ;;
   *) echo "$dir/config.json: no LeRobot peer for this type" >&2; exit 2 ;;
 esac
-cargo bench --bench checkpoint --no-run >/dev/null 2>&1
+cargo bench --features "$features" --bench checkpoint --no-run >/dev/null 2>&1
 for r in $(seq "$rounds"); do
   echo "== round $r: ours" >&2
   RAYON_NUM_THREADS="$threads" VLA_ATTC_BENCH_MODEL="$dir" VLA_ATTC_BENCH_RUNS="$runs" \
-    cargo bench --bench checkpoint 2>/dev/null | tail -1 >>"$out/ours.jsonl"
+    cargo bench --features "$features" --bench checkpoint 2>/dev/null | tail -1 >>"$out/ours.jsonl"
   echo "== round $r: lerobot" >&2
   HF_HUB_OFFLINE=1 "$py" "$peer" --model "$dir" --threads "$threads" --runs "$runs" \
     | tail -1 >>"$out/lerobot.jsonl"

@@ -85,6 +85,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     logging::init_logging(cli.log_format);
     if !matches!(cli.command, Command::Inspect(_) | Command::MakeTiny(_)) {
         threads.log();
+        #[cfg(feature = "openblas")]
+        threads::open_blas(threads.model)?;
     }
     match cli.command {
         Command::Serve(args) => {

@@ -65,6 +65,37 @@ fn decide(requested: Option<usize>, env: Option<&str>, physical: usize, cpus: us
     }
 }
 
+/// Opens OpenBLAS for the linear layers (`--features openblas`, `model::blas`) with the
+/// model's thread count and logs what it loaded; a build with the feature but no library
+/// fails here, at start. Warns when `OPENBLAS_CORETYPE` keeps an AVX-512 CPU on AVX2
+/// kernels (some images set it for numpy; measured 1.8x slower, docs/MODEL.md).
+#[cfg(feature = "openblas")]
+pub fn open_blas(model_threads: usize) -> anyhow::Result<()> {
+    let info = crate::model::blas::init(model_threads).map_err(anyhow::Error::msg)?;
+    tracing::info!(
+        library = %info.path,
+        config = %info.config,
+        kernels = %info.core,
+        threads = info.threads,
+        "matmuls: the linear layers on OpenBLAS ({} kernels, {} threads)",
+        info.core,
+        info.threads
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f")
+        && !["SkylakeX", "Cooperlake", "SapphireRapids"].contains(&info.core.as_str())
+    {
+        tracing::warn!(
+            kernels = %info.core,
+            coretype = ?std::env::var("OPENBLAS_CORETYPE").ok(),
+            "OpenBLAS runs {} kernels on a CPU with AVX-512; unset OPENBLAS_CORETYPE (or set \
+             it to SkylakeX) for its AVX-512 kernels",
+            info.core
+        );
+    }
+    Ok(())
+}
+
 impl Threads {
     pub fn log(&self) {
         tracing::info!(

@@ -192,8 +192,8 @@ struct Mlp {
 impl Mlp {
     fn load(w: &Weights, key: &str, input: usize, hidden: usize, out: usize) -> Result<Self> {
         Ok(Mlp {
-            fc1: Linear::load(w, &format!("{key}.fc1"), input, hidden, true)?,
-            fc2: Linear::load(w, &format!("{key}.fc2"), hidden, out, true)?,
+            fc1: Linear::load(w, &format!("{key}.fc1"), input, hidden, true)?.row_invariant(),
+            fc2: Linear::load(w, &format!("{key}.fc2"), hidden, out, true)?.row_invariant(),
         })
     }
 
@@ -211,9 +211,9 @@ struct Branch {
 impl Branch {
     fn load(w: &Weights, key: &str, d: usize, kv_in: usize) -> Result<Self> {
         Ok(Branch {
-            q: Linear::load(w, &format!("{key}.q"), d, d, true)?,
-            k: Linear::load(w, &format!("{key}.k"), kv_in, d, true)?,
-            v: Linear::load(w, &format!("{key}.v"), kv_in, d, true)?,
+            q: Linear::load(w, &format!("{key}.q"), d, d, true)?.row_invariant(),
+            k: Linear::load(w, &format!("{key}.k"), kv_in, d, true)?.row_invariant(),
+            v: Linear::load(w, &format!("{key}.v"), kv_in, d, true)?.row_invariant(),
         })
     }
 }
@@ -355,7 +355,8 @@ impl Critic {
                 query: queries
                     .then(|| Branch::load(w, &format!("{p}.query_attn"), d, cfg.vlm_width))
                     .transpose()?,
-                fuse: Linear::load(w, &format!("{p}.fuse"), cfg.branches() * d, d, true)?,
+                fuse: Linear::load(w, &format!("{p}.fuse"), cfg.branches() * d, d, true)?
+                    .row_invariant(),
                 gate: gated
                     .then(|| w.get(&format!("{p}.gate"), &[1]))
                     .transpose()?,

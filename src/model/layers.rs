@@ -16,6 +16,9 @@ pub struct Linear {
     wt: Tensor,
     b: Option<Tensor>,
     out: usize,
+    /// Stays on candle's matmul in an OpenBLAS build ([`Linear::row_invariant`]).
+    #[cfg_attr(not(feature = "openblas"), allow(dead_code))]
+    row_invariant: bool,
 }
 
 impl Linear {
@@ -26,6 +29,7 @@ impl Linear {
             wt: weight.t()?.contiguous()?,
             b,
             out,
+            row_invariant: false,
         })
     }
 
@@ -40,7 +44,17 @@ impl Linear {
             wt: weight.t()?.contiguous()?,
             b,
             out,
+            row_invariant: false,
         })
+    }
+
+    /// Keeps this layer on candle's matmul in a `--features openblas` build: there each
+    /// output row comes out the same bits whatever its position in the batch, where
+    /// OpenBLAS's kernels round rows by their position (1 ulp apart). The critic relies on
+    /// it: its symmetric mode gives p(a, b) + p(b, a) = 1 exactly across two batches.
+    pub fn row_invariant(mut self) -> Self {
+        self.row_invariant = true;
+        self
     }
 
     /// The dtype it multiplies in.
@@ -53,13 +67,32 @@ impl Linear {
         let input = dims[dims.len() - 1];
         let rows = x.elem_count() / input;
         let x2 = x.reshape((rows, input))?.to_dtype(self.wt.dtype())?;
-        let mut y = x2.matmul(&self.wt)?;
+        let mut y = self.matmul(&x2)?;
         if let Some(b) = &self.b {
             y = y.broadcast_add(b)?;
         }
         let mut shape = dims.to_vec();
         *shape.last_mut().expect("rank >= 1") = self.out;
         Ok(y.reshape(shape)?)
+    }
+
+    /// `x [m, k] @ W^T`: OpenBLAS for f32 on the CPU in a `--features openblas` build
+    /// ([`super::blas`]), else candle's matmul (always for tensors that carry gradients:
+    /// the BLAS op has no backward, and the critic's training runs through this layer).
+    fn matmul(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        #[cfg(feature = "openblas")]
+        if !self.row_invariant
+            && x.device().is_cpu()
+            && x.dtype() == DType::F32
+            && self.wt.dtype() == DType::F32
+            && !x.track_op()
+            && !self.wt.track_op()
+        {
+            return x
+                .contiguous()?
+                .apply_op2_no_bwd(&self.wt, &super::blas::Matmul);
+        }
+        x.matmul(&self.wt)
     }
 }
 

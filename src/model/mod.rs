@@ -26,6 +26,8 @@ pub use prefix::{PrefixContext, PreparedObservation, MASK_VALUE};
 mod registry;
 pub mod rtc;
 pub use rtc::{Guidance, RtcConfig, RtcSchedule};
+#[cfg(feature = "openblas")]
+pub mod blas;
 pub mod config;
 pub mod critic;
 pub mod decoder;
