@@ -210,6 +210,16 @@ mod tests {
         assert!(s.critic.is_none());
         assert!(s.openpi_listen.is_none());
         assert_eq!(s.openpi_preset, crate::openpi::Preset::Libero);
+        // One observation per prefill on CPU, 4096 tokens on CUDA; a given value on both.
+        let budget = |flag, cpu| serve_cmd::prefill_token_budget(flag, cpu);
+        assert_eq!(
+            (
+                budget(s.max_batch_prefill_tokens, true),
+                budget(None, false)
+            ),
+            (1, 4096)
+        );
+        assert_eq!(budget(Some(512), true), 512);
     }
 
     #[test]

@@ -190,10 +190,13 @@ pub struct ServeArgs {
     )]
     pub keepalive_timeout: f64,
     /// Prefix tokens one scheduler iteration may prefill together (at least one
-    /// observation runs).
-    #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..),
+    /// observation runs). Default: 4096 on CUDA; 1 on CPU, i.e. one observation per
+    /// iteration: there a batched prefill costs each observation what it costs alone, so
+    /// batching only makes the iterations the other robots' steps wait between longer and
+    /// holds several observations' activations at once (docs/MODEL.md).
+    #[arg(help_heading = "Scheduler", long, value_name = "TOKENS", value_parser = clap::value_parser!(u32).range(1..),
           env = "VLA_ATTC_MAX_BATCH_PREFILL_TOKENS")]
-    pub max_batch_prefill_tokens: u32,
+    pub max_batch_prefill_tokens: Option<u32>,
     /// Rows one Euler step holds when base rows and deliberation rows compete (base rows
     /// go first; an iteration without base rows takes every deliberation).
     #[arg(help_heading = "Scheduler", long, value_name = "ROWS", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..),
@@ -315,6 +318,12 @@ pub struct ServeArgs {
     pub config: Option<PathBuf>,
 }
 
+/// `--max-batch-prefill-tokens`, or its default: one observation per iteration on CPU (a
+/// budget of 1 token: at least one observation always runs), 4096 tokens on CUDA.
+pub(super) fn prefill_token_budget(flag: Option<u32>, on_cpu: bool) -> u32 {
+    flag.unwrap_or(if on_cpu { 1 } else { 4096 })
+}
+
 pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     // Paths and numbers only: token values live in the token file and are never read here.
     tracing::info!("effective configuration: {args:?}");
@@ -364,6 +373,9 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if !(shutdown_grace.is_finite() && shutdown_grace >= 0.0) {
         anyhow::bail!("--shutdown-grace must be finite and >= 0, got {shutdown_grace}");
     }
+    let placement = placement.resolve()?;
+    let max_batch_prefill_tokens =
+        prefill_token_budget(max_batch_prefill_tokens, placement.device.is_cpu());
     let http_timeout = |flag: &str, s: f64| {
         if s.is_finite() && s > 0.0 && s <= 86_400.0 {
             Ok(Duration::from_secs_f64(s))
@@ -489,7 +501,6 @@ pub(crate) async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let listener = TcpListener::bind(&listen)
         .await
         .with_context(|| format!("cannot listen on {listen}"))?;
-    let placement = placement.resolve()?;
     let opts = LoadOptions {
         tokenizer,
         placement: placement.clone(),

@@ -25,7 +25,9 @@
 //!   deadline is due. So a tight deadline goes ahead, while a lax one (a client's 60 s
 //!   timeout) and none (openpi, Control streams) share the model first come, first
 //!   served: every front end gets the same share in the same mode. Prefill takes up to
-//!   `max_batch_prefill_tokens` prefix tokens (at least one observation).
+//!   `max_batch_prefill_tokens` prefix tokens (at least one observation; `serve` makes it
+//!   one observation on CPU, where a batched prefill costs each observation what it costs
+//!   alone: a batch there only makes the iteration, and the memory it holds, larger).
 //! - Rows: base rows (a request's first one or two: every step needs them) go ahead of
 //!   deliberation rows. Deliberation rows join an iteration that has base rows only while
 //!   it stays within `max_batch_rows`; an iteration without base rows takes every
