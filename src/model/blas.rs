@@ -19,6 +19,8 @@ use std::sync::OnceLock;
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
+use super::kernels::contiguous;
+
 /// Where `scripts/openblas.sh` puts the wheel's library, under `$HOME`.
 pub const USER_LIBRARY: &str = ".local/share/vla-attc/openblas/libscipy_openblas.so";
 
@@ -194,17 +196,9 @@ impl CustomOp2 for Matmul {
         if k != k2 {
             return Err(bad(&format!("inner dims {k} and {k2}")));
         }
-        let slice = |s: &'_ CpuStorage, l: &Layout| -> Option<std::ops::Range<usize>> {
-            let (a, b) = l.contiguous_offsets()?;
-            matches!(s, CpuStorage::F32(_)).then_some(a..b)
-        };
-        let (Some(r1), Some(r2)) = (slice(s1, l1), slice(s2, l2)) else {
+        let (Some(x), Some(w)) = (contiguous(s1, l1), contiguous(s2, l2)) else {
             return Err(bad("contiguous f32 operands only"));
         };
-        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
-            unreachable!("checked above")
-        };
-        let (x, w) = (&x[r1], &w[r2]);
         if m == 0 || n == 0 || k == 0 {
             // BLAS refuses a zero leading dimension; the product is all zeros (or empty).
             return Ok((CpuStorage::F32(vec![0.0; m * n]), Shape::from((m, n))));

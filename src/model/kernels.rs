@@ -204,7 +204,8 @@ multiversion!(joint_dispatch => joint_softmax_rows(
     oa: &mut [f32], ob: &mut [f32], a: &[f32], b: &[f32], pa: usize, pb: usize
 ));
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Option<&'a [f32]> {
+/// The f32 elements of a contiguous CPU tensor (`model::blas` reads its operands so too).
+pub(super) fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Option<&'a [f32]> {
     let (start, end) = l.contiguous_offsets()?;
     match s {
         CpuStorage::F32(v) => Some(&v[start..end]),
