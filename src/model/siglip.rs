@@ -129,8 +129,18 @@ impl Siglip {
             let q = split_heads(&qkv.narrow(2, 0, d)?, c, t, h, hd)?;
             let k = split_heads(&qkv.narrow(2, d, d)?, c, t, h, hd)?;
             let v = split_heads(&qkv.narrow(2, 2 * d, d)?, c, t, h, hd)?;
-            let att = (q.matmul(&k.t()?)? * scale)?;
-            let att = softmax(&att)?.matmul(&v)?;
+            // One image at a time: all images' `[heads, t, t]` scores at once, alive twice
+            // over (scaled, softmaxed), were the peak of a full SmolVLA prefill (3 x 12 x
+            // 1024^2 f32 = 151 MB each). Per image the operations are the same ones.
+            let attend = |i: usize| -> Result<Tensor> {
+                let (q, k, v) = (q.narrow(0, i, 1)?, k.narrow(0, i, 1)?, v.narrow(0, i, 1)?);
+                let att = (q.matmul(&k.t()?)? * scale)?;
+                Ok(softmax(&att)?.matmul(&v)?)
+            };
+            let att = match c {
+                1 => attend(0)?,
+                _ => Tensor::cat(&(0..c).map(attend).collect::<Result<Vec<_>>>()?, 0)?,
+            };
             let o = b.o.forward(&merge_heads(&att)?)?.reshape((c, t, d))?;
             x = (x + o)?;
             let y = b.ln2.forward(&x)?;
