@@ -249,10 +249,22 @@ fn smolvla_euler_step_groups_equal_alone_and_lerobot() {
     euler_step_golden("tiny_smolvla");
 }
 
-/// A make-tiny checkpoint, f32 and bf16 (bf16 takes the composed attention, one group at a
-/// time: the path CUDA and bf16 serve with).
 #[test]
-fn make_tiny_groups_equal_alone_f32_and_bf16() {
+fn make_tiny_groups_equal_alone_f32() {
+    make_tiny_groups_equal_alone(Precision::F32);
+}
+
+/// bf16 on the CPU stands in for CUDA's path here (`serve` refuses bf16 on CPU). The
+/// OpenBLAS run in CI skips it: that build's f32 parts (SigLIP, the projections) round a
+/// row by its position in the batch, 1 f32 ulp, which bf16 turns into a few bf16 ulps.
+#[test]
+fn make_tiny_groups_equal_alone_bf16() {
+    make_tiny_groups_equal_alone(Precision::Bf16);
+}
+
+/// A make-tiny checkpoint in f32 or bf16 (bf16 takes the composed attention, one group at a
+/// time: the path CUDA and bf16 serve with).
+fn make_tiny_groups_equal_alone(precision: Precision) {
     for kind in [PolicyKind::Pi0, PolicyKind::Pi05] {
         let dir = tempfile::tempdir().unwrap();
         write_checkpoint(&MakeTinyOptions {
@@ -262,7 +274,7 @@ fn make_tiny_groups_equal_alone_f32_and_bf16() {
             out: dir.path().to_path_buf(),
         })
         .unwrap();
-        for precision in [Precision::F32, Precision::Bf16] {
+        {
             let opts = LoadOptions {
                 placement: Placement {
                     device: Device::Cpu,
