@@ -274,94 +274,92 @@ fn make_tiny_groups_equal_alone(precision: Precision) {
             out: dir.path().to_path_buf(),
         })
         .unwrap();
-        {
-            let opts = LoadOptions {
-                placement: Placement {
-                    device: Device::Cpu,
-                    precision,
-                },
-                ..Default::default()
-            };
-            let p = Policy::load(dir.path(), &opts).unwrap();
-            let info = p.info().clone();
-            let obs: Vec<PreparedObservation> = (0..3)
-                .map(|k| {
-                    let mut raw = vla_attc::model::RawObservation {
-                        state: (0..info.state_dim).map(|i| 0.1 * (i + k) as f32).collect(),
-                        token_ids: (0..(4 + 3 * k as u32)).map(|i| 2 + i * 5).collect(),
-                        ..Default::default()
-                    };
-                    for (c, cam) in info.cameras.iter().enumerate().take(1 + k % 2) {
-                        raw.images.push(vla_attc::model::RawImage {
-                            camera: cam.clone(),
-                            pixels: vla_attc::model::Pixels::Rgb8 {
-                                height: 16,
-                                width: 16,
-                                data: (0..16 * 16 * 3)
-                                    .map(|i| ((i * 7 + c * 31 + k * 11) % 256) as u8)
-                                    .collect(),
-                            },
-                        });
-                    }
-                    p.preprocess(&raw).unwrap()
-                })
-                .collect();
-            let refs: Vec<&PreparedObservation> = obs.iter().collect();
-            let ctxs = p.prefill_batch(&refs, true).unwrap();
-            let tol = if precision == Precision::Bf16 {
-                2e-2
-            } else {
-                ALONE
-            };
-            let mut worst = 0f32;
-            for (o, ctx) in obs.iter().zip(&ctxs) {
-                let alone = p.prefill_with(o, true).unwrap();
-                for ((ka, va), (kb, vb)) in ctx.cache().layers.iter().zip(&alone.cache().layers) {
-                    worst = worst
-                        .max(max_abs_diff(&flat(ka), &flat(kb)))
-                        .max(max_abs_diff(&flat(va), &flat(vb)));
+        let opts = LoadOptions {
+            placement: Placement {
+                device: Device::Cpu,
+                precision,
+            },
+            ..Default::default()
+        };
+        let p = Policy::load(dir.path(), &opts).unwrap();
+        let info = p.info().clone();
+        let obs: Vec<PreparedObservation> = (0..3)
+            .map(|k| {
+                let mut raw = vla_attc::model::RawObservation {
+                    state: (0..info.state_dim).map(|i| 0.1 * (i + k) as f32).collect(),
+                    token_ids: (0..(4 + 3 * k as u32)).map(|i| 2 + i * 5).collect(),
+                    ..Default::default()
+                };
+                for (c, cam) in info.cameras.iter().enumerate().take(1 + k % 2) {
+                    raw.images.push(vla_attc::model::RawImage {
+                        camera: cam.clone(),
+                        pixels: vla_attc::model::Pixels::Rgb8 {
+                            height: 16,
+                            width: 16,
+                            data: (0..16 * 16 * 3)
+                                .map(|i| ((i * 7 + c * 31 + k * 11) % 256) as u8)
+                                .collect(),
+                        },
+                    });
                 }
+                p.preprocess(&raw).unwrap()
+            })
+            .collect();
+        let refs: Vec<&PreparedObservation> = obs.iter().collect();
+        let ctxs = p.prefill_batch(&refs, true).unwrap();
+        let tol = if precision == Precision::Bf16 {
+            2e-2
+        } else {
+            ALONE
+        };
+        let mut worst = 0f32;
+        for (o, ctx) in obs.iter().zip(&ctxs) {
+            let alone = p.prefill_with(o, true).unwrap();
+            for ((ka, va), (kb, vb)) in ctx.cache().layers.iter().zip(&alone.cache().layers) {
+                worst = worst
+                    .max(max_abs_diff(&flat(ka), &flat(kb)))
+                    .max(max_abs_diff(&flat(va), &flat(vb)));
             }
-            assert!(
-                worst < tol,
-                "{kind:?} {precision:?}: batched prefill K/V off by {worst}"
-            );
-            let per = info.horizon * info.max_action_dim;
-            let noise = |n: usize, s: usize| -> Vec<f32> {
-                (0..n * per)
-                    .map(|i| (((i * 31 + s * 7) % 97) as f32 / 48.0) - 1.0)
-                    .collect()
-            };
-            let requests = vec![
-                Request {
-                    ctx: 0,
-                    noise: noise(2, 0),
-                    n: 2,
-                    steps: 6,
-                    joins_at: 0,
-                },
-                Request {
-                    ctx: 1,
-                    noise: noise(1, 1),
-                    n: 1,
-                    steps: 4,
-                    joins_at: 1,
-                },
-                Request {
-                    ctx: 2,
-                    noise: noise(3, 2),
-                    n: 3,
-                    steps: 6,
-                    joins_at: 2,
-                },
-            ];
-            let together = schedule(&p, &ctxs, &requests);
-            for (i, (r, got)) in requests.iter().zip(&together).enumerate() {
-                let alone = p.sample(&ctxs[r.ctx], &r.noise, r.n, r.steps).unwrap();
-                let e = max_abs_diff(got, &alone);
-                assert!(e < tol, "{kind:?} {precision:?} request {i}: off by {e}");
-                eprintln!("{kind:?} {precision:?} request {i}: {e:.2e} vs alone");
-            }
+        }
+        assert!(
+            worst < tol,
+            "{kind:?} {precision:?}: batched prefill K/V off by {worst}"
+        );
+        let per = info.horizon * info.max_action_dim;
+        let noise = |n: usize, s: usize| -> Vec<f32> {
+            (0..n * per)
+                .map(|i| (((i * 31 + s * 7) % 97) as f32 / 48.0) - 1.0)
+                .collect()
+        };
+        let requests = vec![
+            Request {
+                ctx: 0,
+                noise: noise(2, 0),
+                n: 2,
+                steps: 6,
+                joins_at: 0,
+            },
+            Request {
+                ctx: 1,
+                noise: noise(1, 1),
+                n: 1,
+                steps: 4,
+                joins_at: 1,
+            },
+            Request {
+                ctx: 2,
+                noise: noise(3, 2),
+                n: 3,
+                steps: 6,
+                joins_at: 2,
+            },
+        ];
+        let together = schedule(&p, &ctxs, &requests);
+        for (i, (r, got)) in requests.iter().zip(&together).enumerate() {
+            let alone = p.sample(&ctxs[r.ctx], &r.noise, r.n, r.steps).unwrap();
+            let e = max_abs_diff(got, &alone);
+            assert!(e < tol, "{kind:?} {precision:?} request {i}: off by {e}");
+            eprintln!("{kind:?} {precision:?} request {i}: {e:.2e} vs alone");
         }
     }
 }

@@ -86,7 +86,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     if !matches!(cli.command, Command::Inspect(_) | Command::MakeTiny(_)) {
         threads.log();
         #[cfg(feature = "openblas")]
-        threads::open_blas(threads.model)?;
+        threads::open_blas()?;
     }
     match cli.command {
         Command::Serve(args) => {

@@ -65,13 +65,13 @@ fn decide(requested: Option<usize>, env: Option<&str>, physical: usize, cpus: us
     }
 }
 
-/// Opens OpenBLAS for the linear layers (`--features openblas`, `model::blas`) with the
-/// model's thread count and logs what it loaded; a build with the feature but no library
-/// fails here, at start. Warns when `OPENBLAS_CORETYPE` keeps an AVX-512 CPU on AVX2
+/// Opens OpenBLAS for the linear layers (`--features openblas`, `model::blas`) on the
+/// thread count [`configure`] published and logs what it loaded; a build with the feature
+/// but no library fails here, at start. Warns when `OPENBLAS_CORETYPE` keeps an AVX-512 CPU on AVX2
 /// kernels (some images set it for numpy; measured 1.8x slower, docs/MODEL.md).
 #[cfg(feature = "openblas")]
-pub fn open_blas(model_threads: usize) -> anyhow::Result<()> {
-    let info = crate::model::blas::init(model_threads).map_err(anyhow::Error::msg)?;
+pub fn open_blas() -> anyhow::Result<()> {
+    let info = crate::model::blas::init().map_err(anyhow::Error::msg)?;
     tracing::info!(
         library = %info.path,
         config = %info.config,

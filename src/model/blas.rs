@@ -67,15 +67,13 @@ struct OpenBlas {
 
 static LIB: OnceLock<Result<OpenBlas, String>> = OnceLock::new();
 
-/// Opens OpenBLAS (once) with `threads` threads and says what was loaded, or why it could
-/// not be (no library found, a symbol missing). `cli::threads::open_blas` calls it at start
-/// so a missing library fails there; a model used without it (tests, benches) opens it at
-/// its first matmul with `RAYON_NUM_THREADS` threads.
-pub fn init(threads: usize) -> Result<&'static Info, String> {
-    match LIB.get_or_init(|| open(threads)) {
-        Ok(lib) => Ok(&lib.info),
-        Err(e) => Err(e.clone()),
-    }
+/// Opens OpenBLAS (once) and says what was loaded, or why it could not be (no library
+/// found, a symbol missing). `cli::threads::open_blas` calls it at start so a missing
+/// library fails there; a model used without it (tests, benches) opens it at its first
+/// matmul. Its threads: `RAYON_NUM_THREADS`, which `cli::threads::configure` publishes as
+/// the model's thread count (else the physical cores).
+pub fn init() -> Result<&'static Info, String> {
+    get().map(|lib| &lib.info)
 }
 
 fn get() -> Result<&'static OpenBlas, String> {
