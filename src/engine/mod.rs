@@ -12,6 +12,7 @@ pub mod contexts;
 mod demo;
 pub mod error;
 pub mod fields;
+mod lanes;
 mod protocol;
 pub mod request;
 pub mod rtc;

@@ -17,8 +17,6 @@
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use tokio::sync::Semaphore;
-
 use super::admission::{Admission, Admitted};
 use super::clutch::ActPlan;
 use super::config::EngineConfig;
@@ -26,6 +24,7 @@ use super::contexts::ContextStore;
 use super::demo;
 use super::error::EngineError;
 use super::fields::PlainNames;
+use super::lanes::{self, Lanes};
 use super::protocol::{
     deadline_exceeded, Acted, Command, Compared, Prefilled, Sampled, StoredContext, Whose,
 };
@@ -48,9 +47,9 @@ struct Inner {
     /// What requests in flight may hold, taken before anything is decoded, so a flood is
     /// refused at once instead of queueing memory.
     admission: Arc<Admission>,
-    /// Preprocessing runs on tokio's blocking pool in two lanes of bounded decodes
-    /// ([`Lanes`]). The permit moves into the blocking task, so a caller whose deadline
-    /// passes mid-decode frees its admission but not the decode's permit: no more decodes
+    /// Preprocessing runs in two lanes of bounded decodes, a caller's one at a time
+    /// ([`Lanes`]). The permits move into the decoding task, so a caller whose deadline
+    /// passes mid-decode frees its admission but not the decode's permits: no more decodes
     /// run than permits.
     preprocessor: Arc<Preprocessor>,
     lanes: Lanes,
@@ -361,10 +360,10 @@ impl Engine {
         caller: &Caller,
         admitted: &Arc<Admitted>,
     ) -> Result<(PreparedObservation, u64), EngineError> {
-        let large = obs.decoded_pixels() > SMALL_PIXELS;
-        let lane = self.inner.lanes.lane(large);
-        let acquire = Arc::clone(lane).acquire_owned();
-        let permit = match caller.deadline {
+        let large = lanes::is_large(obs.decoded_pixels());
+        let tenant = caller.tenant();
+        let acquire = self.inner.lanes.turn(&tenant, large);
+        let turn = match caller.deadline {
             None => acquire.await,
             Some(d) => tokio::time::timeout_at(d.into(), acquire)
                 .await
@@ -378,7 +377,7 @@ impl Engine {
         let held = Arc::clone(admitted);
         let (tx, rx) = tokio::sync::oneshot::channel();
         let work = move || {
-            let _permit = permit;
+            let _turn = turn;
             let _held = held;
             let t = Instant::now();
             let prepared = pre.preprocess(&raw);
@@ -386,12 +385,7 @@ impl Engine {
             let _ = tx.send((prepared, t.elapsed()));
         };
         // A decode that panics drops `tx`: the caller hears it below.
-        let spawned = if large {
-            Lanes::background(work)
-        } else {
-            drop(tokio::task::spawn_blocking(work));
-            Ok(())
-        };
+        let spawned = lanes::spawn(large, work);
         let decode = async move {
             spawned.map_err(|e| format!("cannot start a decode thread: {e}"))?;
             rx.await.map_err(|_| "the decode panicked".to_owned())
@@ -532,70 +526,6 @@ impl Engine {
             values,
         };
         (make(actions), make(normalized))
-    }
-}
-
-/// The two decode lanes. Small observations (at most [`SMALL_PIXELS`] decoded pixels, what
-/// robots' cameras send) have their own permits, so they never queue behind the decodes of
-/// large images; large ones decode one at a time per core left to the model thread (at
-/// least one, at most 4), each on a thread of its own at the lowest CPU priority
-/// ([`Lanes::background`]), so a flood of large images takes what the model leaves of the
-/// cores instead of slowing every robot's step. Each permit may hold a whole decoded image
-/// of its lane: this is the decode term of the memory bound in
-/// `docs/API.md#memory-per-request`.
-struct Lanes {
-    small: Arc<Semaphore>,
-    large: Arc<Semaphore>,
-}
-
-/// Decoded pixels of an observation on the small lane: two 640x400 cameras, or one 724x724.
-pub const SMALL_PIXELS: u64 = 1 << 19;
-
-/// Permits of the small lane (each holds at most [`SMALL_PIXELS`] decoded).
-const SMALL_PERMITS: usize = 8;
-
-impl Lanes {
-    fn new() -> Self {
-        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-        Lanes {
-            small: Arc::new(Semaphore::new(SMALL_PERMITS)),
-            large: Arc::new(Semaphore::new((cores - 1).clamp(1, 4))),
-        }
-    }
-
-    fn lane(&self, large: bool) -> &Arc<Semaphore> {
-        if large {
-            &self.large
-        } else {
-            &self.small
-        }
-    }
-
-    /// Starts `work` on a new thread at nice 19. A thread of its own because an unprivileged thread cannot take its priority back (tokio's pool
-    /// reuses threads); the large lane's permits bound how many run. Measured with
-    /// `tests/abuse.rs` (10 s per attack, 2 cores): the robot's p99 under the 4096x2047
-    /// JPEG / PNG floods went from 4.2-5.0x / 10.4x its baseline (decodes at the model's
-    /// priority) to 2.0-3.3x / 2.6-3.7x (five runs, alone and in the full sequence).
-    fn background(work: impl FnOnce() + Send + 'static) -> std::io::Result<()> {
-        std::thread::Builder::new()
-            .name("vla-attc-decode".into())
-            .spawn(move || {
-                lowest_priority();
-                work();
-            })
-            .map(drop)
-    }
-}
-
-/// Lowers the calling thread's CPU priority to nice 19 (Linux: per thread; elsewhere
-/// nothing). Failure leaves the priority as it was.
-fn lowest_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take no pointers; PRIO_PROCESS with a thread id sets
-    // that thread's nice value only (Linux).
-    unsafe {
-        let tid = libc::gettid();
-        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
     }
 }
 
