@@ -23,7 +23,7 @@ use std::sync::{Arc, Mutex, PoisonError, Weak};
 use tokio::sync::{AcquireError, OwnedSemaphorePermit, Semaphore};
 
 /// Decoded pixels of an observation on the small lane: two 640x400 cameras, or one 724x724.
-pub const SMALL_PIXELS: u64 = 1 << 19;
+pub(crate) const SMALL_PIXELS: u64 = 1 << 19;
 
 /// Permits of the small lane (each holds at most [`SMALL_PIXELS`] decoded).
 const SMALL_PERMITS: usize = 8;
@@ -31,11 +31,13 @@ const SMALL_PERMITS: usize = 8;
 /// Decodes one caller may run at once: one per 4 cores (at least 1, at most 4). Why one
 /// on 2 cores: a decode at the model's priority is one more runnable thread beside the
 /// model's two, and a client that opens 32 calls at once started 8 (every small permit),
-/// so for a few tens of ms the model ran on a fifth of the cores. Measured with
+/// so for a few tens of ms the model ran on a fifth of the cores (a per-iteration trace:
+/// the flood's prefills took 50-80 ms instead of 12-16 then). Measured with
 /// `tests/abuse.rs`'s stream flood (2000 calls on one connection, 10 s, 2 cores,
-/// interleaved): the robot's p99 4.36 / 3.85 / 3.62 / 3.90x its baseline with 8 decodes at
-/// once, 2.93 / 3.07 / 2.87 / 2.84x with one.
-pub fn per_caller() -> usize {
+/// interleaved), the robot's p99 against its baseline: with the small lane cut to one
+/// permit as a stand-in, 4.36 / 3.85 / 3.62 / 3.90x -> 2.93 / 3.07 / 2.87 / 2.84x; this
+/// rule, in a noisier hour, 3.65 / 2.98 / 3.81x -> 2.50 / 3.36 / 3.23x.
+fn per_caller() -> usize {
     (cores() / 4).clamp(1, 4)
 }
 
@@ -73,8 +75,8 @@ impl Lanes {
         }
     }
 
-    /// Waits for a decode turn of `tenant` in the lane of an observation that decodes to
-    /// `pixels`: first the caller's permit, then the lane's (both first come, first
+    /// Waits for a decode turn of `tenant` in the small or the `large` lane
+    /// ([`is_large`]): first the caller's permit, then the lane's (both first come, first
     /// served), so a caller waiting on itself holds no lane permit.
     pub(crate) async fn turn(&self, tenant: &str, large: bool) -> Result<Turn, AcquireError> {
         let mine = self.caller(tenant).acquire_owned().await?;
