@@ -36,7 +36,9 @@ const SMALL_PERMITS: usize = 8;
 /// `tests/abuse.rs`'s stream flood (2000 calls on one connection, 10 s, 2 cores,
 /// interleaved), the robot's p99 against its baseline: with the small lane cut to one
 /// permit as a stand-in, 4.36 / 3.85 / 3.62 / 3.90x -> 2.93 / 3.07 / 2.87 / 2.84x; this
-/// rule, in a noisier hour, 3.65 / 2.98 / 3.81x -> 2.50 / 3.36 / 3.23x.
+/// rule, six pairs in two sittings, 3.65 / 2.98 / 3.81 / 4.23 / 3.78 / 3.68x (median 3.7)
+/// -> 2.50 / 3.36 / 3.23 / 3.17 / 3.40 / 4.50x (median 3.3). The loadtest's fleet (one
+/// caller to the server: every robot on 127.0.0.1) was unchanged within the noise.
 fn per_caller() -> usize {
     (cores() / 4).clamp(1, 4)
 }
