@@ -137,10 +137,8 @@ impl Siglip {
                 let att = (q.matmul(&k.t()?)? * scale)?;
                 Ok(softmax(&att)?.matmul(&v)?)
             };
-            let att = match c {
-                1 => attend(0)?,
-                _ => Tensor::cat(&(0..c).map(attend).collect::<Result<Vec<_>>>()?, 0)?,
-            };
+            // (`cat` of one tensor is that tensor: no copy for a single camera.)
+            let att = Tensor::cat(&(0..c).map(attend).collect::<Result<Vec<_>>>()?, 0)?;
             let o = b.o.forward(&merge_heads(&att)?)?.reshape((c, t, d))?;
             x = (x + o)?;
             let y = b.ln2.forward(&x)?;
